@@ -1,0 +1,121 @@
+"""The one home of rotation conversions (DESIGN §3). numpy, float64 in, same dtype out.
+
+Conventions: rotation matrices act on column vectors (world = R @ p + t). The 6D representation
+(Zhou et al. 2019) is the first two *columns* of R, concatenated: [R[:, 0], R[:, 1]]. Quaternions are
+(w, x, y, z). Axis-angle is a 3-vector whose norm is the angle in radians.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _check(name: str, x: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape[x.ndim - len(tail):] != tail or x.ndim < len(tail):
+        raise ValueError(f"{name}: expected shape (..., {', '.join(map(str, tail))}), got {x.shape}")
+    return x
+
+
+def matrix_to_rot6d(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 6): first column, then second column."""
+    R = _check("R", R, (3, 3))
+    return np.concatenate([R[..., :, 0], R[..., :, 1]], axis=-1)
+
+
+def rot6d_to_matrix(d6: np.ndarray) -> np.ndarray:
+    """(..., 6) -> (..., 3, 3) by Gram-Schmidt on the two columns (exact for valid input)."""
+    d6 = _check("rot6d", d6, (6,))
+    a, b = d6[..., :3], d6[..., 3:]
+    c0 = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+    b = b - np.sum(c0 * b, axis=-1, keepdims=True) * c0
+    c1 = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
+    c2 = np.cross(c0, c1)
+    return np.stack([c0, c1, c2], axis=-1)
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions (w, x, y, z), any norm > 0 -> (..., 3, 3)."""
+    q = _check("quat", q, (4,))
+    q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    R = np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], axis=-1)
+    return R.reshape(q.shape[:-1] + (3, 3))
+
+
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> (..., 4) unit quaternions (w, x, y, z) with w >= 0."""
+    R = _check("R", R, (3, 3))
+    m = R.reshape(-1, 3, 3)
+    tr = np.trace(m, axis1=1, axis2=2)
+    # Choose the numerically largest of 4w^2, 4x^2, 4y^2, 4z^2 per matrix.
+    cand = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
+    k = np.argmax(cand, axis=1)
+    q = np.empty((m.shape[0], 4))
+    for i in range(4):
+        s = k == i
+        if not s.any():
+            continue
+        r = m[s]
+        if i == 0:
+            t = np.sqrt(np.maximum(1 + r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2], 1e-18)) * 2
+            q[s] = np.stack([t / 4, (r[:, 2, 1] - r[:, 1, 2]) / t, (r[:, 0, 2] - r[:, 2, 0]) / t,
+                             (r[:, 1, 0] - r[:, 0, 1]) / t], 1)
+        elif i == 1:
+            t = np.sqrt(np.maximum(1 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2], 1e-18)) * 2
+            q[s] = np.stack([(r[:, 2, 1] - r[:, 1, 2]) / t, t / 4, (r[:, 0, 1] + r[:, 1, 0]) / t,
+                             (r[:, 0, 2] + r[:, 2, 0]) / t], 1)
+        elif i == 2:
+            t = np.sqrt(np.maximum(1 - r[:, 0, 0] + r[:, 1, 1] - r[:, 2, 2], 1e-18)) * 2
+            q[s] = np.stack([(r[:, 0, 2] - r[:, 2, 0]) / t, (r[:, 0, 1] + r[:, 1, 0]) / t, t / 4,
+                             (r[:, 1, 2] + r[:, 2, 1]) / t], 1)
+        else:
+            t = np.sqrt(np.maximum(1 - r[:, 0, 0] - r[:, 1, 1] + r[:, 2, 2], 1e-18)) * 2
+            q[s] = np.stack([(r[:, 1, 0] - r[:, 0, 1]) / t, (r[:, 0, 2] + r[:, 2, 0]) / t,
+                             (r[:, 1, 2] + r[:, 2, 1]) / t, t / 4], 1)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q.reshape(R.shape[:-2] + (4,))
+
+
+def axis_angle_to_matrix(aa: np.ndarray) -> np.ndarray:
+    """(..., 3) axis-angle -> (..., 3, 3) (Rodrigues)."""
+    aa = _check("axis_angle", aa, (3,))
+    theta = np.linalg.norm(aa, axis=-1, keepdims=True)
+    half = theta / 2
+    # sin(half)/theta, with its limit 1/2 at theta -> 0
+    scale = np.where(theta > 1e-8, np.sin(half) / np.maximum(theta, 1e-12), 0.5 - theta**2 / 48)
+    q = np.concatenate([np.cos(half), aa * scale], axis=-1)
+    return quat_to_matrix(q)
+
+
+def matrix_to_axis_angle(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> (..., 3) axis-angle with angle in [0, pi]."""
+    q = matrix_to_quat(R)
+    w = np.clip(q[..., :1], -1.0, 1.0)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = 2 * np.arctan2(s, w)
+    scale = np.where(s > 1e-8, angle / np.maximum(s, 1e-12), 2.0 + 2 * s**2 / 3)
+    return v * scale
+
+
+def rotation_about_y(angle: np.ndarray) -> np.ndarray:
+    """(...) yaw angles (radians, counter-clockwise seen from above) -> (..., 3, 3)."""
+    a = np.asarray(angle, dtype=np.float64)
+    c, s, z, o = np.cos(a), np.sin(a), np.zeros_like(a), np.ones_like(a)
+    return np.stack([c, z, s, z, o, z, -s, z, c], axis=-1).reshape(a.shape + (3, 3))
+
+
+def rotation_about_axis(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Unit ``axis`` (..., 3) and ``angle`` (...) -> (..., 3, 3)."""
+    axis = _check("axis", axis, (3,))
+    axis = axis / np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-12)
+    return axis_angle_to_matrix(axis * np.asarray(angle, dtype=np.float64)[..., None])
+
+
+Z_UP_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+"""Rotation taking a z-up frame to this project's y-up frame: (x, y, z) -> (x, z, -y)."""

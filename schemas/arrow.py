@@ -1,0 +1,143 @@
+"""Versioned Arrow schemas of the two dataset tables (DESIGN §4).
+
+Every change to a schema in this module must bump :data:`FORMAT_VERSION`; the golden snapshot
+test (``tests/schemas/test_golden.py``) fails otherwise.
+
+Per-frame arrays are stored one row per sequence, as ``list<fixed_size_list<float32, D>>``: a
+(T, D) array per row with T free and D fixed by the schema.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import pyarrow as pa
+
+FORMAT_VERSION = 1
+
+NUM_JOINTS = 52
+JOINT_DIMS = NUM_JOINTS * 3  # 156
+HAND_ROT_DIMS = 30
+ROT6D_DIMS = 6
+TRANS_DIMS = 3
+FOOT_CONTACT_JOINTS = 4  # left ankle, left foot, right ankle, right foot (FACTS §1)
+BPS_POINTS = 1024
+BPS_DIMS = 2 * BPS_POINTS * 3 + 1  # 6145, FACTS §3
+SURFACE_PARAM_DIMS = 4  # part index, then the point's coordinates in the part's frame in [-1, 1]^3
+
+SEQUENCE_KINDS = ("source", "augmented", "generated")
+SPLITS = ("train", "val", "test")
+
+
+def _frames(width: int, value: pa.DataType = pa.float32()) -> pa.DataType:
+    """(T, width) per row."""
+    return pa.list_(pa.list_(value, width))
+
+
+QUALITY_METRICS = (
+    "penetration",
+    "floating",
+    "ch_prec",
+    "ch_rec",
+    "ch_f1",
+    "contact_distance_error",
+    "bone_length_error",
+    "jitter",
+    "foot_skating",
+)
+
+PROVENANCE_TYPE = pa.struct(
+    [
+        pa.field("kind", pa.string(), nullable=False),
+        pa.field("source_object_id", pa.string()),
+        pa.field("target_object_id", pa.string()),
+        pa.field("correspondence_model_id", pa.string()),
+        pa.field("recipe_hash", pa.string()),
+        pa.field("code_version", pa.string()),
+    ]
+)
+
+QUALITY_TYPE = pa.struct(
+    [pa.field(name, pa.float32()) for name in QUALITY_METRICS]
+    + [
+        pa.field("accepted", pa.bool_(), nullable=False),
+        pa.field("reject_reason", pa.string()),
+    ]
+)
+
+
+def _metadata(table: str) -> dict[bytes, bytes]:
+    return {
+        b"light_hoi.table": table.encode(),
+        b"light_hoi.format_version": str(FORMAT_VERSION).encode(),
+    }
+
+
+SEQUENCE_SCHEMA = pa.schema(
+    [
+        pa.field("sequence_id", pa.string(), nullable=False),
+        pa.field("source_sequence_id", pa.string(), nullable=False),
+        pa.field("dataset", pa.string(), nullable=False),
+        pa.field("split", pa.string(), nullable=False),
+        pa.field("texts", pa.list_(pa.string()), nullable=False),
+        pa.field("fps", pa.float32(), nullable=False),
+        pa.field("num_frames", pa.int32(), nullable=False),
+        pa.field("betas", pa.list_(pa.float32())),
+        pa.field("gender", pa.string()),
+        pa.field("joints", _frames(JOINT_DIMS), nullable=False),
+        pa.field("hand_rot", _frames(HAND_ROT_DIMS), nullable=False),
+        pa.field("obj_rot6d", _frames(ROT6D_DIMS), nullable=False),
+        pa.field("obj_trans", _frames(TRANS_DIMS), nullable=False),
+        pa.field("object_id", pa.string(), nullable=False),
+        pa.field("object_category", pa.string(), nullable=False),
+        pa.field("contacts", _frames(NUM_JOINTS, pa.bool_()), nullable=False),
+        pa.field("foot_contacts", _frames(FOOT_CONTACT_JOINTS, pa.bool_()), nullable=False),
+        pa.field("provenance", PROVENANCE_TYPE, nullable=False),
+        pa.field("quality", QUALITY_TYPE, nullable=False),
+    ],
+    metadata=_metadata("sequences"),
+)
+
+OBJECT_SCHEMA = pa.schema(
+    [
+        pa.field("object_id", pa.string(), nullable=False),
+        pa.field("name", pa.string(), nullable=False),
+        pa.field("category", pa.string(), nullable=False),
+        pa.field("source", pa.string(), nullable=False),
+        pa.field("licence", pa.string(), nullable=False),
+        # Mesh in the object's own frame, metres, y up (world = R p + t).
+        pa.field("vertices", _frames(3), nullable=False),
+        pa.field("faces", pa.list_(pa.list_(pa.int32(), 3)), nullable=False),
+        # Area-uniform surface samples in the mesh frame, outward unit normals, and (synthetic
+        # objects only) their parametric coordinate: part index, then [-1, 1]^3 in the part frame.
+        pa.field("surface_points", _frames(3), nullable=False),
+        pa.field("surface_normals", _frames(3), nullable=False),
+        pa.field("surface_params", _frames(SURFACE_PARAM_DIMS)),
+        # Normalisation of FACTS §3: p_norm = (p - norm_center) * norm_scale, AABB diagonal 1.
+        pa.field("norm_center", pa.list_(pa.float32(), 3), nullable=False),
+        pa.field("norm_scale", pa.float32(), nullable=False),
+        # Signed distance (metres, negative inside) on a regular grid spanning [sdf_min, sdf_max]
+        # of the mesh frame, C order (x, y, z), sdf_resolution^3 values.
+        pa.field("sdf_resolution", pa.int32(), nullable=False),
+        pa.field("sdf_min", pa.list_(pa.float32(), 3), nullable=False),
+        pa.field("sdf_max", pa.list_(pa.float32(), 3), nullable=False),
+        pa.field("sdf_grid", pa.list_(pa.float32()), nullable=False),
+        # LIGHT geometry vector (FACTS §3): raw BPS deltas, normalised BPS deltas, scale.
+        pa.field("bps", pa.list_(pa.float32(), BPS_DIMS), nullable=False),
+        # Generator parameters (JSON) of a synthetic object; null for read meshes.
+        pa.field("shape_params", pa.string()),
+    ],
+    metadata=_metadata("objects"),
+)
+
+TABLES = {"sequences": SEQUENCE_SCHEMA, "objects": OBJECT_SCHEMA}
+
+
+def schema_text(schema: pa.Schema) -> str:
+    """Canonical text of a schema, including field nullability and metadata."""
+    return schema.to_string(show_field_metadata=True, show_schema_metadata=True)
+
+
+def schema_hash(schema: pa.Schema) -> str:
+    """sha256 hex digest of :func:`schema_text`."""
+    return hashlib.sha256(schema_text(schema).encode()).hexdigest()

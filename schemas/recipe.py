@@ -1,0 +1,311 @@
+"""Dataset recipes: what a build makes (DESIGN §5), as typed dataclasses with validation.
+
+A recipe is hand-written YAML. :func:`Recipe.from_dict` checks every field and raises
+:class:`~schemas.errors.RecipeError` naming the first bad one (``sources[1].path``), so a bad recipe is
+refused before any work starts. Relative paths are resolved against the recipe's folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import RecipeError
+
+SOURCE_KINDS = ("synthetic", "joints_npz", "interact", "omomo")
+OBJECT_KINDS = ("synthetic", "mesh_folder")
+SPLIT_MODES = ("sequence", "object", "category")
+MESH_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
+
+
+def _check_keys(where: str, raw: dict, allowed: set[str]) -> None:
+    if not isinstance(raw, dict):
+        raise RecipeError(where, f"must be a mapping, got {type(raw).__name__}")
+    unknown = sorted(set(raw) - allowed)
+    if unknown:
+        raise RecipeError(f"{where}.{unknown[0]}" if where else unknown[0],
+                          f"unknown field; expected one of {sorted(allowed)}")
+
+
+def _int(where: str, value: Any, minimum: int = 0) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise RecipeError(where, f"must be an integer, got {value!r}")
+    if value < minimum:
+        raise RecipeError(where, f"must be >= {minimum}, got {value}")
+    return value
+
+
+def _float(where: str, value: Any, lo: float | None = None, hi: float | None = None) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise RecipeError(where, f"must be a number, got {value!r}")
+    value = float(value)
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise RecipeError(where, f"must be in [{lo}, {hi}], got {value}")
+    return value
+
+
+def _choice(where: str, value: Any, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise RecipeError(where, f"must be one of {list(choices)}, got {value!r}")
+    return value
+
+
+def _path(where: str, value: Any, base: Path, must_exist: bool = True) -> Path:
+    if not isinstance(value, str) or not value:
+        raise RecipeError(where, f"must be a path string, got {value!r}")
+    path = Path(value)
+    if not path.is_absolute():
+        path = (base / path).resolve()
+    if must_exist and not path.exists():
+        raise RecipeError(where, f"path does not exist: {path}")
+    return path
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    """One sequence source.
+
+    kind: ``synthetic`` (embedded procedural data), ``joints_npz`` (folder of the README's npz
+    interchange files), ``interact`` (InterAct layout, FACTS §7) or ``omomo`` (OMOMO/CHOIS pickle).
+    """
+
+    kind: str
+    path: Path | None = None  # folder or file; not used by ``synthetic``
+    num_sequences: int = 0  # synthetic: how many to generate
+    seed: int = 0  # synthetic: generator seed
+    smplh_dir: Path | None = None  # interact: folder of SMPL-H model files, used only when given
+    name: str = ""  # dataset name written to each row; defaults to the kind
+
+    @staticmethod
+    def from_dict(where: str, raw: dict, base: Path) -> "SourceSpec":
+        _check_keys(where, raw, {"kind", "path", "num_sequences", "seed", "smplh_dir", "name"})
+        kind = _choice(f"{where}.kind", raw.get("kind"), SOURCE_KINDS)
+        if kind == "synthetic":
+            if "path" in raw:
+                raise RecipeError(f"{where}.path", "a synthetic source takes no path")
+            num = _int(f"{where}.num_sequences", raw.get("num_sequences", 0), minimum=1)
+            return SourceSpec(kind, None, num, _int(f"{where}.seed", raw.get("seed", 0)),
+                              None, raw.get("name", "synthetic"))
+        if "path" not in raw:
+            raise RecipeError(f"{where}.path", f"a {kind} source needs a path")
+        smplh = raw.get("smplh_dir")
+        return SourceSpec(
+            kind,
+            _path(f"{where}.path", raw["path"], base),
+            0,
+            0,
+            _path(f"{where}.smplh_dir", smplh, base) if smplh is not None else None,
+            raw.get("name", kind),
+        )
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """One object library: the embedded procedural one or a folder of meshes."""
+
+    kind: str
+    path: Path | None = None
+    instances_per_category: int = 0  # synthetic
+    seed: int = 0  # synthetic
+    categories: tuple[str, ...] = ()  # synthetic: which families; empty = all
+    unit: str = "m"  # mesh_folder: unit of the files
+    category_map: Path | None = None  # mesh_folder: optional YAML/JSON {file stem or path: category}
+
+    @staticmethod
+    def from_dict(where: str, raw: dict, base: Path, known_categories: tuple[str, ...]) -> "ObjectSpec":
+        _check_keys(where, raw, {"kind", "path", "instances_per_category", "seed", "categories",
+                                 "unit", "category_map"})
+        kind = _choice(f"{where}.kind", raw.get("kind"), OBJECT_KINDS)
+        if kind == "synthetic":
+            cats = tuple(raw.get("categories", ()))
+            for i, c in enumerate(cats):
+                _choice(f"{where}.categories[{i}]", c, known_categories)
+            return ObjectSpec(kind, None,
+                              _int(f"{where}.instances_per_category",
+                                   raw.get("instances_per_category", 10), minimum=1),
+                              _int(f"{where}.seed", raw.get("seed", 0)), cats)
+        if "path" not in raw:
+            raise RecipeError(f"{where}.path", "a mesh_folder library needs a path")
+        unit = raw.get("unit", "m")
+        _choice(f"{where}.unit", unit, tuple(MESH_UNITS))
+        cmap = raw.get("category_map")
+        return ObjectSpec(kind, _path(f"{where}.path", raw["path"], base), unit=unit,
+                          category_map=_path(f"{where}.category_map", cmap, base) if cmap else None)
+
+
+@dataclass(frozen=True)
+class SplitSpec:
+    """How sequences are split. ``by``: sequence (main protocol), object or category (unseen)."""
+
+    by: str = "sequence"
+    val_fraction: float = 0.0
+    test_fraction: float = 0.2
+    held_out: tuple[str, ...] = ()  # object ids/names or categories forced into test (by object/category)
+
+    @staticmethod
+    def from_dict(where: str, raw: dict) -> "SplitSpec":
+        _check_keys(where, raw, {"by", "val_fraction", "test_fraction", "held_out"})
+        spec = SplitSpec(
+            _choice(f"{where}.by", raw.get("by", "sequence"), SPLIT_MODES),
+            _float(f"{where}.val_fraction", raw.get("val_fraction", 0.0), 0.0, 1.0),
+            _float(f"{where}.test_fraction", raw.get("test_fraction", 0.2), 0.0, 1.0),
+            tuple(raw.get("held_out", ())),
+        )
+        if spec.val_fraction + spec.test_fraction >= 1.0:
+            raise RecipeError(f"{where}.test_fraction", "val_fraction + test_fraction must be < 1")
+        return spec
+
+
+@dataclass(frozen=True)
+class QualitySpec:
+    """Quality-gate thresholds (metres unless stated). An item failing any of them is rejected."""
+
+    max_penetration: float = 0.02
+    max_floating: float = 0.05  # fraction of frames
+    min_ch_f1: float = 0.9
+    max_bone_length_error: float = 0.001
+    max_foot_skating: float = 0.2  # fraction of ground-contact frames
+
+    @staticmethod
+    def from_dict(where: str, raw: dict) -> "QualitySpec":
+        names = {f.name for f in dataclasses.fields(QualitySpec)}
+        _check_keys(where, raw, names)
+        d = QualitySpec()
+        return QualitySpec(
+            _float(f"{where}.max_penetration", raw.get("max_penetration", d.max_penetration), 0.0, 1.0),
+            _float(f"{where}.max_floating", raw.get("max_floating", d.max_floating), 0.0, 1.0),
+            _float(f"{where}.min_ch_f1", raw.get("min_ch_f1", d.min_ch_f1), 0.0, 1.0),
+            _float(f"{where}.max_bone_length_error",
+                   raw.get("max_bone_length_error", d.max_bone_length_error), 0.0, 0.1),
+            _float(f"{where}.max_foot_skating", raw.get("max_foot_skating", d.max_foot_skating), 0.0, 1.0),
+        )
+
+
+@dataclass(frozen=True)
+class ShardSpec:
+    """Shard layout: roll over to a new file after about ``target_bytes``."""
+
+    target_bytes: int = 128 * 1024 * 1024
+    row_group_rows: int = 64
+
+    @staticmethod
+    def from_dict(where: str, raw: dict) -> "ShardSpec":
+        _check_keys(where, raw, {"target_bytes", "row_group_rows"})
+        return ShardSpec(
+            _int(f"{where}.target_bytes", raw.get("target_bytes", ShardSpec.target_bytes), minimum=1024),
+            _int(f"{where}.row_group_rows", raw.get("row_group_rows", ShardSpec.row_group_rows), minimum=1),
+        )
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A whole dataset recipe. ``path`` is the YAML file it came from (None when built in code)."""
+
+    name: str
+    output: Path
+    sources: tuple[SourceSpec, ...]
+    objects: tuple[ObjectSpec, ...]
+    seed: int = 0
+    # source category -> categories whose objects may replace it in augmentation
+    category_map: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    targets_per_sequence: int = 0
+    split: SplitSpec = SplitSpec()
+    quality: QualitySpec = QualitySpec()
+    shards: ShardSpec = ShardSpec()
+    # settings of later stages, kept verbatim and hashed into work-item keys
+    correspondence: dict[str, Any] = field(default_factory=dict)
+    retarget: dict[str, Any] = field(default_factory=dict)
+    path: Path | None = None
+
+    TOP_LEVEL = {"name", "output", "sources", "objects", "seed", "category_map",
+                 "targets_per_sequence", "split", "quality", "shards", "correspondence", "retarget"}
+
+    @staticmethod
+    def from_dict(raw: dict, base: Path, known_categories: tuple[str, ...],
+                  path: Path | None = None) -> "Recipe":
+        """Validate ``raw`` (parsed YAML). ``known_categories`` are those the synthetic library makes."""
+        _check_keys("", raw, Recipe.TOP_LEVEL)
+        name = raw.get("name")
+        if not isinstance(name, str) or not name:
+            raise RecipeError("name", "must be a non-empty string")
+        if "output" not in raw:
+            raise RecipeError("output", "missing: where the dataset is written")
+        output = _path("output", raw["output"], base, must_exist=False)
+        srcs = raw.get("sources")
+        if not isinstance(srcs, list) or not srcs:
+            raise RecipeError("sources", "must be a non-empty list")
+        objs = raw.get("objects", [])
+        if not isinstance(objs, list):
+            raise RecipeError("objects", "must be a list")
+        objects = tuple(ObjectSpec.from_dict(f"objects[{i}]", o, base, known_categories)
+                        for i, o in enumerate(objs))
+        cmap_raw = raw.get("category_map", {})
+        if not isinstance(cmap_raw, dict):
+            raise RecipeError("category_map", "must map a category to a list of categories")
+        cmap = {}
+        for k, v in cmap_raw.items():
+            if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+                raise RecipeError(f"category_map.{k}", "must be a list of category names")
+            cmap[str(k)] = tuple(v)
+        for key in ("correspondence", "retarget"):
+            if not isinstance(raw.get(key, {}), dict):
+                raise RecipeError(key, "must be a mapping of settings")
+        return Recipe(
+            name=name,
+            output=output,
+            sources=tuple(SourceSpec.from_dict(f"sources[{i}]", s, base) for i, s in enumerate(srcs)),
+            objects=objects,
+            seed=_int("seed", raw.get("seed", 0)),
+            category_map=cmap,
+            targets_per_sequence=_int("targets_per_sequence", raw.get("targets_per_sequence", 0)),
+            split=SplitSpec.from_dict("split", raw.get("split", {})),
+            quality=QualitySpec.from_dict("quality", raw.get("quality", {})),
+            shards=ShardSpec.from_dict("shards", raw.get("shards", {})),
+            correspondence=dict(raw.get("correspondence", {})),
+            retarget=dict(raw.get("retarget", {})),
+            path=path,
+        )
+
+    @staticmethod
+    def load(path: str | Path, known_categories: tuple[str, ...]) -> "Recipe":
+        """Read and validate a YAML recipe file."""
+        import yaml
+
+        path = Path(path).resolve()
+        if not path.is_file():
+            raise RecipeError("recipe", f"file not found: {path}")
+        try:
+            raw = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as exc:
+            raise RecipeError("recipe", f"{path} is not valid YAML: {exc}") from None
+        return Recipe.from_dict(raw or {}, path.parent, known_categories, path)
+
+    def with_output(self, output: str | Path) -> "Recipe":
+        return dataclasses.replace(self, output=Path(output).resolve())
+
+    def content(self) -> dict:
+        """JSON-able content of the recipe that determines the build (not where it is written)."""
+
+        def plain(v):
+            if isinstance(v, Path):
+                return str(v)
+            if isinstance(v, tuple):
+                return [plain(x) for x in v]
+            if isinstance(v, dict):
+                return {k: plain(x) for k, x in sorted(v.items())}
+            if dataclasses.is_dataclass(v):
+                return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+            return v
+
+        d = plain(self)
+        d.pop("output")
+        d.pop("path")
+        return d
+
+    def content_hash(self) -> str:
+        text = json.dumps(self.content(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
