@@ -29,9 +29,15 @@ SEQUENCE_KINDS = ("source", "augmented", "generated")
 SPLITS = ("train", "val", "test")
 
 
+def _list(value: pa.DataType, size: int = -1) -> pa.DataType:
+    """A list type whose child is named ``element``, as Parquet's compliant nested types store it,
+    so that a schema read back from a file equals the one written."""
+    return pa.list_(pa.field("element", value), size)
+
+
 def _frames(width: int, value: pa.DataType = pa.float32()) -> pa.DataType:
     """(T, width) per row."""
-    return pa.list_(pa.list_(value, width))
+    return _list(_list(value, width))
 
 
 QUALITY_METRICS = (
@@ -79,10 +85,10 @@ SEQUENCE_SCHEMA = pa.schema(
         pa.field("source_sequence_id", pa.string(), nullable=False),
         pa.field("dataset", pa.string(), nullable=False),
         pa.field("split", pa.string(), nullable=False),
-        pa.field("texts", pa.list_(pa.string()), nullable=False),
+        pa.field("texts", _list(pa.string()), nullable=False),
         pa.field("fps", pa.float32(), nullable=False),
         pa.field("num_frames", pa.int32(), nullable=False),
-        pa.field("betas", pa.list_(pa.float32())),
+        pa.field("betas", _list(pa.float32())),
         pa.field("gender", pa.string()),
         pa.field("joints", _frames(JOINT_DIMS), nullable=False),
         pa.field("hand_rot", _frames(HAND_ROT_DIMS), nullable=False),
@@ -107,23 +113,23 @@ OBJECT_SCHEMA = pa.schema(
         pa.field("licence", pa.string(), nullable=False),
         # Mesh in the object's own frame, metres, y up (world = R p + t).
         pa.field("vertices", _frames(3), nullable=False),
-        pa.field("faces", pa.list_(pa.list_(pa.int32(), 3)), nullable=False),
+        pa.field("faces", _frames(3, pa.int32()), nullable=False),
         # Area-uniform surface samples in the mesh frame, outward unit normals, and (synthetic
         # objects only) their parametric coordinate: part index, then [-1, 1]^3 in the part frame.
         pa.field("surface_points", _frames(3), nullable=False),
         pa.field("surface_normals", _frames(3), nullable=False),
         pa.field("surface_params", _frames(SURFACE_PARAM_DIMS)),
         # Normalisation of FACTS §3: p_norm = (p - norm_center) * norm_scale, AABB diagonal 1.
-        pa.field("norm_center", pa.list_(pa.float32(), 3), nullable=False),
+        pa.field("norm_center", _list(pa.float32(), 3), nullable=False),
         pa.field("norm_scale", pa.float32(), nullable=False),
         # Signed distance (metres, negative inside) on a regular grid spanning [sdf_min, sdf_max]
         # of the mesh frame, C order (x, y, z), sdf_resolution^3 values.
         pa.field("sdf_resolution", pa.int32(), nullable=False),
-        pa.field("sdf_min", pa.list_(pa.float32(), 3), nullable=False),
-        pa.field("sdf_max", pa.list_(pa.float32(), 3), nullable=False),
-        pa.field("sdf_grid", pa.list_(pa.float32()), nullable=False),
+        pa.field("sdf_min", _list(pa.float32(), 3), nullable=False),
+        pa.field("sdf_max", _list(pa.float32(), 3), nullable=False),
+        pa.field("sdf_grid", _list(pa.float32()), nullable=False),
         # LIGHT geometry vector (FACTS §3): raw BPS deltas, normalised BPS deltas, scale.
-        pa.field("bps", pa.list_(pa.float32(), BPS_DIMS), nullable=False),
+        pa.field("bps", _list(pa.float32(), BPS_DIMS), nullable=False),
         # Generator parameters (JSON) of a synthetic object; null for read meshes.
         pa.field("shape_params", pa.string()),
     ],

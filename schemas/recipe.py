@@ -77,12 +77,13 @@ class SourceSpec:
     path: Path | None = None  # folder or file; not used by ``synthetic``
     num_sequences: int = 0  # synthetic: how many to generate
     seed: int = 0  # synthetic: generator seed
-    smplh_dir: Path | None = None  # interact: folder of SMPL-H model files, used only when given
+    smplh_dir: Path | None = None  # interact/omomo: folder of SMPL-H model files, used only when given
     name: str = ""  # dataset name written to each row; defaults to the kind
+    mesh_dir: Path | None = None  # omomo: folder of the object meshes
 
     @staticmethod
     def from_dict(where: str, raw: dict, base: Path) -> "SourceSpec":
-        _check_keys(where, raw, {"kind", "path", "num_sequences", "seed", "smplh_dir", "name"})
+        _check_keys(where, raw, {"kind", "path", "num_sequences", "seed", "smplh_dir", "name", "mesh_dir"})
         kind = _choice(f"{where}.kind", raw.get("kind"), SOURCE_KINDS)
         if kind == "synthetic":
             if "path" in raw:
@@ -93,6 +94,9 @@ class SourceSpec:
         if "path" not in raw:
             raise RecipeError(f"{where}.path", f"a {kind} source needs a path")
         smplh = raw.get("smplh_dir")
+        mesh_dir = raw.get("mesh_dir")
+        if kind == "omomo" and mesh_dir is None:
+            raise RecipeError(f"{where}.mesh_dir", "an omomo source needs the folder of its object meshes")
         return SourceSpec(
             kind,
             _path(f"{where}.path", raw["path"], base),
@@ -100,6 +104,7 @@ class SourceSpec:
             0,
             _path(f"{where}.smplh_dir", smplh, base) if smplh is not None else None,
             raw.get("name", kind),
+            _path(f"{where}.mesh_dir", mesh_dir, base) if mesh_dir is not None else None,
         )
 
 
@@ -254,10 +259,14 @@ class Recipe:
         for key in ("correspondence", "retarget"):
             if not isinstance(raw.get(key, {}), dict):
                 raise RecipeError(key, "must be a mapping of settings")
+        sources = tuple(SourceSpec.from_dict(f"sources[{i}]", s, base) for i, s in enumerate(srcs))
+        for i, src in enumerate(sources):
+            if src.kind == "synthetic" and not any(o.kind == "synthetic" for o in objects):
+                raise RecipeError(f"sources[{i}]", "a synthetic source needs a synthetic library in objects")
         return Recipe(
             name=name,
             output=output,
-            sources=tuple(SourceSpec.from_dict(f"sources[{i}]", s, base) for i, s in enumerate(srcs)),
+            sources=sources,
             objects=objects,
             seed=_int("seed", raw.get("seed", 0)),
             category_map=cmap,

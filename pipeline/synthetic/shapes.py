@@ -364,6 +364,7 @@ def generate_instance(category: str, index: int, seed: int, num_samples: int = 4
     if not mesh.is_watertight or mesh.body_count != 1:
         raise RuntimeError(f"generated {category} #{index} is not one watertight solid")
     samples = _param_samples(parts, mesh, num_samples, int(rng.integers(2**31)))
-    inst = ShapeInstance(category, f"{category}_{index:03d}", np.asarray(mesh.vertices), np.asarray(mesh.faces),
+    name = f"{category}_{index:03d}" if seed == 0 else f"{category}_{index:03d}_s{seed}"
+    inst = ShapeInstance(category, name, np.asarray(mesh.vertices), np.asarray(mesh.faces),
                          parts, extra["params"], extra["affordance"])
     return inst, samples

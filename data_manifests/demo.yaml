@@ -1,0 +1,33 @@
+# The embedded default: procedural objects and HOI motions, nothing downloaded.
+name: demo
+output: ../out/demo            # relative to this file
+seed: 0
+objects:
+  - kind: synthetic
+    instances_per_category: 12  # 6 categories x 12 = 72 objects
+    seed: 0
+sources:
+  - kind: synthetic
+    num_sequences: 120
+    seed: 0
+# augmentation: which categories may replace which, and how many targets per source sequence
+category_map:
+  box: [box]
+  chair: [chair, stool]
+  stool: [stool, chair]
+  table: [table]
+  bottle: [bottle]
+  mug: [mug]
+targets_per_sequence: 2
+split:
+  by: sequence
+  test_fraction: 0.2
+  val_fraction: 0.0
+quality:
+  max_penetration: 0.02
+  max_floating: 0.05
+  min_ch_f1: 0.9
+  max_bone_length_error: 0.001
+shards:
+  target_bytes: 134217728
+  row_group_rows: 64

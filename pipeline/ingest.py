@@ -1,0 +1,281 @@
+"""Building a dataset of source sequences and objects from a recipe (no augmentation).
+
+Written as named steps -- load the object libraries, read the sequence sources, resolve each
+sequence's object, label contacts and measure quality, assign splits, write and commit -- that
+the Prefect flows reuse. Bad inputs are kept out of the data with their reason (``rejected``),
+never dropped silently; a configuration error (a missing SMPL-H folder, say) stops the build
+before anything is written.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from schemas.arrow import OBJECT_SCHEMA, SEQUENCE_SCHEMA, schema_hash
+from schemas.manifest import FileEntry, Info, InputEntry, ItemEntry, Lock, RejectedInput, Stats
+from schemas.recipe import MESH_UNITS, Recipe
+
+from . import metrics
+from .contacts import MeshQuery, contact_labels, foot_contacts, joint_object_distances
+from .objects import PreparedObject, prepare_object
+from .records import Provenance, Quality, SequenceRecord, objects_table, sequence_content_id, sequences_table
+from .rotation import matrix_to_rot6d
+from .shards.dataset import BuildLock, commit
+from .shards.files import resolve
+from .shards.stats import STAT_FEATURES, compute, merge
+from .shards.writer import ParquetSettings, ShardWriter
+from .sources.interact import read_interact_sequence, sequence_dirs
+from .sources.joints_npz import list_joints_npz, read_joints_npz
+from .sources.meshes import MeshError, list_mesh_folder, read_mesh
+from .sources.omomo import load_records, read_omomo_record
+from .sources.record import RawSequence
+from .sources.smplh import SmplhUnavailable
+from .splits import held_out_objects, sequence_split
+from .synthetic.library import SyntheticObject, synthetic_objects, synthetic_sequence
+from .synthetic.motion import Infeasible
+from .synthetic.rig import hand_rotation_scalars
+from .version import code_version
+
+USER_LICENCE = "user-supplied (see the source's own licence)"
+Progress = Callable[[str], None]
+
+
+@dataclass
+class Library:
+    """The objects of a build, by id, with the synthetic ones also kept as generator instances."""
+
+    objects: dict[str, PreparedObject] = field(default_factory=dict)
+    by_name: dict[str, str] = field(default_factory=dict)  # library object name -> id
+    synthetic: list[SyntheticObject] = field(default_factory=list)
+    origins: dict[str, str] = field(default_factory=dict)  # id -> where it came from
+
+    def add(self, obj: PreparedObject, origin: str) -> str:
+        self.objects.setdefault(obj.object_id, obj)
+        self.origins.setdefault(obj.object_id, origin)
+        self.by_name.setdefault(obj.name, obj.object_id)
+        return obj.object_id
+
+
+@dataclass
+class IngestReport:
+    location: str
+    info: Info
+    lock: Lock
+    rejected: list[RejectedInput]
+    repairs: list[str]
+    seconds: float
+
+
+def load_libraries(recipe: Recipe, rejected: list[RejectedInput], repairs: list[str]) -> Library:
+    """Step 1: every object library of the recipe, prepared (normalisation, samples, SDF, BPS)."""
+    lib = Library()
+    for spec in recipe.objects:
+        if spec.kind == "synthetic":
+            objs = synthetic_objects(spec.instances_per_category, spec.seed, spec.categories)
+            lib.synthetic.extend(objs)
+            for o in objs:
+                lib.add(o.prepared, f"synthetic:{spec.seed}:{o.prepared.name}")
+            continue
+        for entry in list_mesh_folder(spec.path, spec.category_map):
+            obj = _read_object(str(entry.path), entry.name, entry.category, MESH_UNITS[spec.unit],
+                               rejected, repairs)
+            if obj is not None:
+                lib.add(obj, str(entry.path))
+    return lib
+
+
+def _read_object(path: str, name: str, category: str, scale: float, rejected: list[RejectedInput],
+                 repairs: list[str]) -> PreparedObject | None:
+    try:
+        mesh = read_mesh(path, scale)
+        obj = prepare_object(mesh.vertices, mesh.faces, name=name, category=category,
+                             source="mesh_file", licence=USER_LICENCE)
+    except (MeshError, ValueError) as exc:
+        rejected.append(RejectedInput(path, str(exc)))
+        return None
+    repairs.extend(f"{path}: {r}" for r in mesh.repairs)
+    return obj
+
+
+def read_sources(recipe: Recipe, lib: Library, rejected: list[RejectedInput],
+                 progress: Progress | None = None) -> list[RawSequence]:
+    """Step 2: every sequence of every source, canonicalised (y up, 30 fps). A file that cannot be
+    read is rejected with its reason; a missing SMPL-H folder stops the build."""
+    out: list[RawSequence] = []
+    for spec in recipe.sources:
+        name = spec.name or spec.kind
+        if spec.kind == "synthetic":
+            queries: dict[str, MeshQuery] = {}
+            for k in range(spec.num_sequences):
+                try:
+                    out.append(synthetic_sequence(k, lib.synthetic, spec.seed, queries))
+                except Infeasible as exc:
+                    rejected.append(RejectedInput(f"synthetic:{spec.seed}:{k}", str(exc)))
+                if progress and (k + 1) % 25 == 0:
+                    progress(f"generated {k + 1}/{spec.num_sequences} synthetic sequences")
+            continue
+        if spec.kind == "joints_npz":
+            jobs = [(str(p), lambda p=p: read_joints_npz(p, name)) for p in list_joints_npz(spec.path)]
+        elif spec.kind == "interact":
+            jobs = [(str(d), lambda d=d: read_interact_sequence(d, spec.smplh_dir, name))
+                    for d in sequence_dirs(spec.path)]
+        else:
+            recs = load_records(spec.path)
+            jobs = [(f"{spec.path}#{i}", lambda r=r, i=i: read_omomo_record(r, spec.mesh_dir, spec.smplh_dir,
+                                                                             f"{spec.path}#{i}", name))
+                    for i, r in enumerate(recs)]
+        for origin, job in jobs:
+            try:
+                out.append(job())
+            except SmplhUnavailable:
+                raise
+            except (ValueError, OSError, KeyError) as exc:
+                rejected.append(RejectedInput(origin, str(exc)))
+    return out
+
+
+def resolve_objects(raws: list[RawSequence], lib: Library, rejected: list[RejectedInput],
+                    repairs: list[str]) -> list[tuple[RawSequence, str]]:
+    """Step 3: the object id of each sequence; meshes that sequences bring are read and prepared
+    (once per file). A sequence whose object cannot be used is rejected."""
+    out = []
+    cache: dict[tuple, str | None] = {}
+    for raw in raws:
+        if raw.object_name is not None:
+            oid = lib.by_name.get(raw.object_name)
+            if oid is None:
+                rejected.append(RejectedInput(raw.origin, f"object {raw.object_name!r} is in no library of the recipe"))
+                continue
+        else:
+            key = (raw.mesh.path, raw.mesh.scale, raw.mesh.category)
+            if key not in cache:
+                obj = _read_object(raw.mesh.path, Path(raw.mesh.path).stem, raw.mesh.category,
+                                   raw.mesh.scale, rejected, repairs)
+                cache[key] = None if obj is None else lib.add(obj, raw.mesh.path)
+            oid = cache[key]
+            if oid is None:
+                rejected.append(RejectedInput(raw.origin, f"its object mesh {raw.mesh.path} was rejected"))
+                continue
+        out.append((raw, oid))
+    return out
+
+
+def source_record(raw: RawSequence, obj: PreparedObject, query: MeshQuery, recipe_hash: str) -> SequenceRecord:
+    """Step 4: contacts, foot contacts, hand scalars and quality metrics of one source sequence."""
+    dist = joint_object_distances(query, raw.joints, raw.obj_R, raw.obj_t)
+    hand_rot = raw.hand_rot if raw.hand_rot is not None else hand_rotation_scalars(raw.joints)
+    sid = sequence_content_id(raw.joints, raw.obj_R, raw.obj_t, obj.object_id, raw.texts)
+    low = metrics.lowest_point(obj.vertices, raw.obj_R, raw.obj_t)
+    quality = Quality({
+        "penetration": metrics.penetration_joints(dist),
+        "floating": metrics.floating(low, metrics.hand_distances(dist)),
+        "bone_length_error": metrics.bone_length_error(raw.joints),
+        "jitter": metrics.jitter(raw.joints, raw.fps),
+        "foot_skating": metrics.foot_skating(raw.joints),
+    })
+    return SequenceRecord(
+        sequence_id=sid, source_sequence_id=sid, dataset=raw.dataset, split="train", texts=list(raw.texts),
+        fps=raw.fps, joints=raw.joints, hand_rot=hand_rot, obj_R=raw.obj_R, obj_t=raw.obj_t,
+        object_id=obj.object_id, object_category=obj.category, contacts=contact_labels(dist),
+        foot_contacts=foot_contacts(raw.joints, raw.fps),
+        provenance=Provenance("source", source_object_id=obj.object_id, recipe_hash=recipe_hash,
+                              code_version=code_version()),
+        quality=quality, betas=raw.betas, gender=raw.gender,
+    )
+
+
+def feature_stats(records: list[SequenceRecord]) -> dict:
+    """Mergeable statistics of the model features over all frames of ``records``."""
+    feats = {name: compute(np.zeros((0, d))) for name, d in STAT_FEATURES.items()}
+    for r in records:
+        parts = {"joints": r.joints.reshape(len(r.joints), -1), "hand_rot": r.hand_rot,
+                 "obj_rot6d": matrix_to_rot6d(r.obj_R), "obj_trans": r.obj_t}
+        for name, v in parts.items():
+            feats[name] = merge(feats[name], compute(np.asarray(v, dtype=np.float32)))
+    return feats
+
+
+def dataset_counts(records: list[SequenceRecord], objects: list[PreparedObject], files: list[FileEntry],
+                   rejected: list[RejectedInput]) -> dict:
+    frames = sum(r.num_frames for r in records)
+    return {
+        "sequences": len(records), "objects": len(objects), "frames": frames,
+        "hours": round(frames / 30.0 / 3600.0, 4),
+        "by_category": dict(sorted(Counter(r.object_category for r in records).items())),
+        "objects_by_category": dict(sorted(Counter(o.category for o in objects).items())),
+        "by_kind": dict(sorted(Counter(r.provenance.kind for r in records).items())),
+        "by_source": dict(sorted(Counter(r.dataset for r in records).items())),
+        "by_split": dict(sorted(Counter(r.split for r in records).items())),
+        "accepted": sum(r.quality.accepted for r in records),
+        "rejected_inputs": len(rejected),
+        "bytes": sum(f.bytes for f in files),
+    }
+
+
+def write_dataset(recipe: Recipe, location: str, records: list[SequenceRecord], objects: list[PreparedObject],
+                  lock_inputs: list[InputEntry], rejected: list[RejectedInput]) -> tuple[Info, Lock]:
+    """Step 6: shards, then the commit (lock, info, stats). Rows sorted by id: same inputs, same bytes."""
+    fs, root = resolve(location)
+    fs.create_dir(root, recursive=True)
+    objects = sorted(objects, key=lambda o: o.object_id)
+    records = sorted(records, key=lambda r: r.sequence_id)
+    files = []
+    for name, schema, table in (("objects", OBJECT_SCHEMA, objects_table(objects)),
+                                ("sequences", SEQUENCE_SCHEMA, sequences_table(records))):
+        w = ShardWriter(fs, root, name, schema, recipe.shards.target_bytes,
+                        ParquetSettings(row_group_rows=recipe.shards.row_group_rows))
+        w.write(table)
+        files.extend(w.close())
+    lock = Lock(
+        recipe_name=recipe.name, recipe_hash=recipe.content_hash(), code_version=code_version(),
+        schema_hashes={"sequences": schema_hash(SEQUENCE_SCHEMA), "objects": schema_hash(OBJECT_SCHEMA)},
+        files=tuple(files), inputs=tuple(sorted(lock_inputs, key=lambda e: (e.kind, e.id))),
+        items=tuple(ItemEntry(r.sequence_id, r.provenance.kind, r.sequence_id, r.object_id, r.quality.accepted,
+                              r.quality.reject_reason or "") for r in records),
+        rejected_inputs=tuple(sorted(rejected, key=lambda r: (r.origin, r.reason))),
+    )
+    info = commit(fs, root, lock, dataset_counts(records, objects, files, rejected),
+                  Stats("", feature_stats(records)))
+    return info, lock
+
+
+def ingest(recipe: Recipe, progress: Progress | None = None) -> IngestReport:
+    """Build the source dataset of ``recipe`` at ``recipe.output``."""
+    t0 = time.perf_counter()
+    say = progress or (lambda msg: None)
+    location = str(recipe.output)
+    rejected: list[RejectedInput] = []
+    repairs: list[str] = []
+    with BuildLock(location):
+        lib = load_libraries(recipe, rejected, repairs)
+        say(f"objects: {len(lib.objects)} prepared, {len(rejected)} rejected")
+        raws = read_sources(recipe, lib, rejected, progress)
+        say(f"sequences: {len(raws)} read")
+        pairs = resolve_objects(raws, lib, rejected, repairs)
+        queries: dict[str, MeshQuery] = {}
+        records = []
+        inputs = [InputEntry("object", oid, oid, lib.origins[oid]) for oid in lib.objects]
+        rhash = recipe.content_hash()
+        seen: dict[str, str] = {}
+        for raw, oid in pairs:
+            obj = lib.objects[oid]
+            if oid not in queries:
+                queries[oid] = MeshQuery(obj.vertices, obj.faces)
+            rec = source_record(raw, obj, queries[oid], rhash)
+            if rec.sequence_id in seen:
+                rejected.append(RejectedInput(raw.origin, f"duplicate of {seen[rec.sequence_id]}"))
+                continue
+            seen[rec.sequence_id] = raw.origin
+            records.append(rec)
+            inputs.append(InputEntry("sequence", rec.sequence_id, rec.sequence_id, raw.origin))
+        held = held_out_objects(recipe.split, {i: (o.name, o.category) for i, o in lib.objects.items()}, recipe.seed)
+        for r in records:
+            r.split = sequence_split(recipe.split, r.source_sequence_id, r.object_id, held, recipe.seed)
+        info, lock = write_dataset(recipe, location, records, list(lib.objects.values()), inputs, rejected)
+    return IngestReport(location, info, lock, rejected, repairs, time.perf_counter() - t0)

@@ -1,0 +1,173 @@
+"""Dataset rows in memory and their Arrow tables (schemas.arrow): sequences and objects."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+import pyarrow as pa
+
+from schemas.arrow import OBJECT_SCHEMA, QUALITY_METRICS, SEQUENCE_SCHEMA
+
+from .objects import PreparedObject
+from .rotation import matrix_to_rot6d, rot6d_to_matrix
+from .shards.columns import fixed_array, frames_array, list_array, to_fixed, to_frames
+
+
+@dataclass
+class Quality:
+    metrics: dict[str, float | None] = field(default_factory=dict)
+    accepted: bool = True
+    reject_reason: str | None = None
+
+
+@dataclass
+class Provenance:
+    kind: str  # "source" | "augmented" | "generated"
+    source_object_id: str | None = None
+    target_object_id: str | None = None
+    correspondence_model_id: str | None = None
+    recipe_hash: str | None = None
+    code_version: str | None = None
+
+
+@dataclass
+class SequenceRecord:
+    """One sequence row. T frames at ``fps``; joints (T, 52, 3), obj_R (T, 3, 3), obj_t (T, 3)."""
+
+    sequence_id: str
+    source_sequence_id: str
+    dataset: str
+    split: str
+    texts: list[str]
+    fps: float
+    joints: np.ndarray
+    hand_rot: np.ndarray  # (T, 30)
+    obj_R: np.ndarray
+    obj_t: np.ndarray
+    object_id: str
+    object_category: str
+    contacts: np.ndarray  # (T, 52) bool
+    foot_contacts: np.ndarray  # (T, 4) bool
+    provenance: Provenance
+    quality: Quality
+    betas: np.ndarray | None = None
+    gender: str | None = None
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.joints)
+
+
+def sequence_content_id(joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, object_id: str,
+                        texts: list[str] | tuple[str, ...]) -> str:
+    """``seq-`` + 16 hex digits hashing the motion (float32), the object id and the captions."""
+    h = hashlib.sha256()
+    for a in (joints, obj_R, obj_t):
+        h.update(np.ascontiguousarray(a, dtype="<f4").tobytes())
+    h.update(object_id.encode() + b"\0" + json.dumps(list(texts)).encode())
+    return "seq-" + h.hexdigest()[:16]
+
+
+def sequences_table(records: list[SequenceRecord]) -> pa.Table:
+    """Arrow table (SEQUENCE_SCHEMA) of the records, in the given order."""
+    n = len(records)
+    cols = {
+        "sequence_id": pa.array([r.sequence_id for r in records], pa.string()),
+        "source_sequence_id": pa.array([r.source_sequence_id for r in records], pa.string()),
+        "dataset": pa.array([r.dataset for r in records], pa.string()),
+        "split": pa.array([r.split for r in records], pa.string()),
+        "texts": pa.array([list(r.texts) for r in records], pa.list_(pa.string())),
+        "fps": pa.array([r.fps for r in records], pa.float32()),
+        "num_frames": pa.array([r.num_frames for r in records], pa.int32()),
+        "betas": list_array([r.betas for r in records]),
+        "gender": pa.array([r.gender for r in records], pa.string()),
+        "joints": frames_array([r.joints.reshape(len(r.joints), -1) for r in records], 156),
+        "hand_rot": frames_array([r.hand_rot for r in records], 30),
+        "obj_rot6d": frames_array([matrix_to_rot6d(r.obj_R) for r in records], 6),
+        "obj_trans": frames_array([r.obj_t for r in records], 3),
+        "object_id": pa.array([r.object_id for r in records], pa.string()),
+        "object_category": pa.array([r.object_category for r in records], pa.string()),
+        "contacts": frames_array([r.contacts for r in records], 52, np.bool_),
+        "foot_contacts": frames_array([r.foot_contacts for r in records], 4, np.bool_),
+        "provenance": pa.array([vars(r.provenance) for r in records], SEQUENCE_SCHEMA.field("provenance").type),
+        "quality": pa.array(
+            [{**{m: r.quality.metrics.get(m) for m in QUALITY_METRICS}, "accepted": r.quality.accepted,
+              "reject_reason": r.quality.reject_reason} for r in records],
+            SEQUENCE_SCHEMA.field("quality").type),
+    }
+    assert all(len(c) == n for c in cols.values())
+    return pa.Table.from_pydict(cols, schema=SEQUENCE_SCHEMA)
+
+
+def objects_table(objects: list[PreparedObject]) -> pa.Table:
+    """Arrow table (OBJECT_SCHEMA) of prepared objects, in the given order."""
+    cols = {
+        "object_id": pa.array([o.object_id for o in objects], pa.string()),
+        "name": pa.array([o.name for o in objects], pa.string()),
+        "category": pa.array([o.category for o in objects], pa.string()),
+        "source": pa.array([o.source for o in objects], pa.string()),
+        "licence": pa.array([o.licence for o in objects], pa.string()),
+        "vertices": frames_array([o.vertices for o in objects], 3),
+        "faces": frames_array([o.faces for o in objects], 3, np.int32),
+        "surface_points": frames_array([o.surface_points for o in objects], 3),
+        "surface_normals": frames_array([o.surface_normals for o in objects], 3),
+        "surface_params": frames_array([o.surface_params for o in objects], 4),
+        "norm_center": fixed_array([o.norm_center for o in objects], 3),
+        "norm_scale": pa.array([o.norm_scale for o in objects], pa.float32()),
+        "sdf_resolution": pa.array([o.sdf_grid.shape[0] for o in objects], pa.int32()),
+        "sdf_min": fixed_array([o.sdf_min for o in objects], 3),
+        "sdf_max": fixed_array([o.sdf_max for o in objects], 3),
+        "sdf_grid": list_array([o.sdf_grid.ravel() for o in objects]),
+        "bps": fixed_array([o.bps for o in objects], 6145),
+        "shape_params": pa.array([o.shape_params for o in objects], pa.string()),
+    }
+    return pa.Table.from_pydict(cols, schema=OBJECT_SCHEMA)
+
+
+def objects_from_table(table: pa.Table) -> list[PreparedObject]:
+    """Inverse of :func:`objects_table`."""
+    d = {name: table.column(name) for name in table.column_names}
+    verts, faces = to_frames(d["vertices"], 3), to_frames(d["faces"], 3)
+    pts, nrm = to_frames(d["surface_points"], 3), to_frames(d["surface_normals"], 3)
+    params = d["surface_params"].combine_chunks() if table.num_rows else None
+    res = d["sdf_resolution"].to_numpy()
+    grids = d["sdf_grid"].to_pylist()
+    lo, hi = to_fixed(d["sdf_min"], 3), to_fixed(d["sdf_max"], 3)
+    centre, bps = to_fixed(d["norm_center"], 3), to_fixed(d["bps"], 6145)
+    out = []
+    for i in range(table.num_rows):
+        g = int(res[i])
+        out.append(PreparedObject(
+            object_id=d["object_id"][i].as_py(), name=d["name"][i].as_py(), category=d["category"][i].as_py(),
+            source=d["source"][i].as_py(), licence=d["licence"][i].as_py(),
+            vertices=verts[i].astype(np.float32), faces=faces[i].astype(np.int32),
+            surface_points=pts[i].astype(np.float32), surface_normals=nrm[i].astype(np.float32),
+            surface_params=None if not params[i].is_valid else to_frames(params.slice(i, 1), 4)[0].astype(np.float32),
+            norm_center=centre[i].astype(np.float32), norm_scale=float(d["norm_scale"][i].as_py()),
+            sdf_min=lo[i].astype(np.float32), sdf_max=hi[i].astype(np.float32),
+            sdf_grid=np.asarray(grids[i], np.float32).reshape(g, g, g), bps=bps[i].astype(np.float32),
+            shape_params=d["shape_params"][i].as_py(),
+        ))
+    return out
+
+
+def sequence_arrays(table: pa.Table) -> list[dict]:
+    """Per-row numpy views of a sequences table: joints (T, 52, 3), obj_R (T, 3, 3), obj_t (T, 3),
+    hand_rot (T, 30), contacts (T, 52), plus the scalar columns."""
+    joints = to_frames(table.column("joints"), 156) if "joints" in table.column_names else None
+    rot = to_frames(table.column("obj_rot6d"), 6) if "obj_rot6d" in table.column_names else None
+    trans = to_frames(table.column("obj_trans"), 3) if "obj_trans" in table.column_names else None
+    out = []
+    for i in range(table.num_rows):
+        row = {}
+        if joints is not None:
+            row["joints"] = joints[i].reshape(-1, 52, 3)
+        if rot is not None:
+            row["obj_R"] = rot6d_to_matrix(rot[i])
+        if trans is not None:
+            row["obj_t"] = trans[i]
+        out.append(row)
+    return out

@@ -1,0 +1,109 @@
+"""Shard writer: explicit schema, zstd, page checksums, deterministic bytes, size-based rollover,
+content-addressed names written through a temporary file."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pyarrow as pa
+import pyarrow.fs as pafs
+import pyarrow.parquet as pq
+
+from schemas.manifest import FileEntry
+
+from .files import atomic_write, join, sha256
+
+DEFAULT_TARGET_BYTES = 128 * 1024 * 1024
+
+
+@dataclass(frozen=True)
+class ParquetSettings:
+    compression: str = "zstd"
+    compression_level: int = 3
+    row_group_rows: int = 64
+
+    def writer_kwargs(self) -> dict:
+        return dict(compression=self.compression, compression_level=self.compression_level,
+                    write_page_checksum=True, write_statistics=True, use_dictionary=True)
+
+
+def conform(table: pa.Table, schema: pa.Schema, what: str) -> pa.Table:
+    """Cast ``table`` to ``schema`` (same field names, in order); ValueError names a bad column."""
+    names = [f.name for f in schema]
+    missing = [n for n in names if n not in table.column_names]
+    if missing:
+        raise ValueError(f"{what}: missing column {missing[0]!r}")
+    extra = [n for n in table.column_names if n not in names]
+    if extra:
+        raise ValueError(f"{what}: unexpected column {extra[0]!r}")
+    cols = []
+    for f in schema:
+        col = table.column(f.name)
+        if not f.nullable and col.null_count:
+            raise ValueError(f"{what}: column {f.name!r} has nulls but is required")
+        try:
+            cols.append(col.cast(f.type))
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
+            raise ValueError(f"{what}: column {f.name!r} has type {col.type}, expected {f.type}: {exc}") from None
+    return pa.Table.from_arrays(cols, schema=schema)
+
+
+class ShardWriter:
+    """Writes the rows of one table into ``<root>/<table>/part-NNNNN-<sha16>.parquet`` files.
+
+    Rows are grouped into row groups of exactly ``row_group_rows`` (the last may be shorter)
+    whatever the sizes of the tables passed to :meth:`write`, and a new file starts once the
+    current one reaches ``target_bytes``: the same rows in the same order give the same bytes.
+    """
+
+    def __init__(self, fs: pafs.FileSystem, root: str, table: str, schema: pa.Schema,
+                 target_bytes: int = DEFAULT_TARGET_BYTES, settings: ParquetSettings = ParquetSettings()):
+        self.fs, self.root, self.table, self.schema = fs, root, table, schema
+        self.target_bytes, self.settings = target_bytes, settings
+        self.entries: list[FileEntry] = []
+        self._pending: list[pa.Table] = []
+        self._pending_rows = 0
+        self._sink: pa.BufferOutputStream | None = None
+        self._writer: pq.ParquetWriter | None = None
+        self._rows = 0
+
+    def write(self, table: pa.Table) -> None:
+        table = conform(table, self.schema, self.table)
+        self._pending.append(table)
+        self._pending_rows += table.num_rows
+        n = self.settings.row_group_rows
+        while self._pending_rows >= n:
+            merged = pa.concat_tables(self._pending)
+            self._write_group(merged.slice(0, n))
+            rest = merged.slice(n)
+            self._pending, self._pending_rows = ([rest] if rest.num_rows else []), rest.num_rows
+
+    def _write_group(self, group: pa.Table) -> None:
+        if self._writer is None:
+            self._sink = pa.BufferOutputStream()
+            self._writer = pq.ParquetWriter(self._sink, self.schema, **self.settings.writer_kwargs())
+        self._writer.write_table(group, row_group_size=group.num_rows)
+        self._rows += group.num_rows
+        if self._sink.tell() >= self.target_bytes:
+            self._finish_file()
+
+    def _finish_file(self) -> None:
+        self._writer.close()
+        data = self._sink.getvalue()
+        digest = sha256(memoryview(data))
+        rel = f"{self.table}/part-{len(self.entries):05d}-{digest[:16]}.parquet"
+        atomic_write(self.fs, join(self.root, rel), data)
+        self.entries.append(FileEntry(rel, self.table, digest, data.size, self._rows))
+        self._writer, self._sink, self._rows = None, None, 0
+
+    def close(self) -> list[FileEntry]:
+        """Flush and return the written files. A table with no rows gets one empty file, so that
+        its schema is always on disk."""
+        if self._pending_rows:
+            self._write_group(pa.concat_tables(self._pending))
+            self._pending, self._pending_rows = [], 0
+        if self._writer is None and not self.entries:
+            self._write_group(self.schema.empty_table())
+        if self._writer is not None:
+            self._finish_file()
+        return self.entries

@@ -1,0 +1,93 @@
+"""The InterAct layout (FACTS §7)::
+
+    <root>/objects/<name>/<mesh file>
+    <root>/sequences_canonical/<seq>/human.npz    poses (T, 156), betas, trans (T, 3), gender
+                                     object.npz   angles (T, 3) axis-angle, trans (T, 3), name
+                                     text.txt     one caption per line
+                                     joints.npy   optional precomputed joints (T, 52, 3)
+
+``sequences/`` is read when ``sequences_canonical/`` is absent. Sequences are y-up at 30 fps.
+Joints come from ``joints.npy`` (or a ``joints`` array in human.npz), else from SMPL-H through
+``smplx`` when a model folder is given; with neither, :class:`SmplhUnavailable` says so.
+An object's category is its folder name without trailing digits and underscores.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from ..rotation import axis_angle_to_matrix
+from .meshes import MESH_SUFFIXES
+from .record import MeshRef, RawSequence, canonicalise
+from .smplh import SmplhUnavailable, smplh_joints
+
+FPS = 30.0
+
+
+def category_of(object_name: str) -> str:
+    return re.sub(r"[\d_]+$", "", object_name) or object_name
+
+
+def sequence_dirs(root: str | Path) -> list[Path]:
+    root = Path(root)
+    base = root / "sequences_canonical"
+    if not base.is_dir():
+        base = root / "sequences"
+    if not base.is_dir():
+        raise ValueError(f"{root}: no sequences_canonical/ or sequences/ folder (InterAct layout)")
+    return sorted(p for p in base.iterdir() if p.is_dir())
+
+
+def object_mesh(root: Path, name: str) -> Path:
+    folder = root / "objects" / name
+    meshes = sorted(p for p in folder.glob("*") if p.suffix.lower() in MESH_SUFFIXES) if folder.is_dir() else []
+    if not meshes:
+        raise ValueError(f"object {name!r}: no mesh under {folder}")
+    return meshes[0]
+
+
+def read_interact_sequence(seq_dir: str | Path, smplh_dir: str | Path | None = None,
+                           dataset: str = "interact") -> RawSequence:
+    seq_dir = Path(seq_dir)
+    root = seq_dir.parent.parent
+    try:
+        human = dict(np.load(seq_dir / "human.npz", allow_pickle=False))
+        obj = dict(np.load(seq_dir / "object.npz", allow_pickle=False))
+    except FileNotFoundError as exc:
+        raise ValueError(f"{seq_dir.name}: missing {Path(exc.filename).name}") from None
+    for key, d, f in (("angles", obj, "object.npz"), ("trans", obj, "object.npz"), ("name", obj, "object.npz")):
+        if key not in d:
+            raise ValueError(f"{seq_dir.name}: {f} has no {key!r}")
+    if (seq_dir / "joints.npy").is_file():
+        joints = np.load(seq_dir / "joints.npy")
+    elif "joints" in human:
+        joints = human["joints"]
+    elif smplh_dir is not None:
+        for key in ("poses", "betas", "trans"):
+            if key not in human:
+                raise ValueError(f"{seq_dir.name}: human.npz has no {key!r}")
+        joints = smplh_joints(smplh_dir, human["poses"], human["betas"], human["trans"],
+                              str(human.get("gender", "neutral")))
+    else:
+        raise SmplhUnavailable(
+            f"{seq_dir.name}: no precomputed joints (joints.npy, or 'joints' in human.npz) and no SMPL-H "
+            "model folder; give the source a smplh_dir or precompute the joints")
+    name = str(np.asarray(obj["name"]).item())
+    texts = ()
+    if (seq_dir / "text.txt").is_file():
+        texts = tuple(line.strip() for line in (seq_dir / "text.txt").read_text().splitlines() if line.strip())
+    seq = RawSequence(
+        origin=str(seq_dir), dataset=dataset, joints=np.asarray(joints, dtype=np.float64),
+        obj_R=axis_angle_to_matrix(np.asarray(obj["angles"], dtype=np.float64)),
+        obj_t=np.asarray(obj["trans"], dtype=np.float64), fps=FPS, texts=texts,
+        betas=np.asarray(human["betas"], dtype=np.float64).ravel() if "betas" in human else None,
+        gender=str(np.asarray(human["gender"]).item()) if "gender" in human else None,
+        mesh=MeshRef(str(object_mesh(root, name)), category_of(name)),
+    )
+    try:
+        return canonicalise(seq, "y")
+    except ValueError as exc:
+        raise ValueError(f"{seq_dir.name}: {exc}") from None

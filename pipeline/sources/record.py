@@ -1,0 +1,120 @@
+"""What every sequence reader returns, and the conversions every reader applies on ingest:
+resampling to the canonical 30 fps and z-up to y-up (DESIGN §3)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ..rotation import Z_UP_TO_Y_UP, matrix_to_quat, quat_to_matrix
+from ..skeleton import NUM_JOINTS
+
+CANONICAL_FPS = 30.0
+
+
+@dataclass(frozen=True)
+class MeshRef:
+    """The object of a read sequence when it is not in an object library: a mesh file."""
+
+    path: str
+    category: str
+    scale: float = 1.0  # multiply the file's coordinates (unit conversion, OMOMO obj_scale)
+
+
+@dataclass(frozen=True)
+class RawSequence:
+    """One sequence as read, before contacts, ids and splits. T frames.
+
+    ``object_name`` names an object of a library in the recipe; ``mesh`` gives the sequence's own
+    object instead (readers of real data). Exactly one of them is set.
+    """
+
+    origin: str  # where it came from (file path, generator index): for messages, never for keys
+    dataset: str
+    joints: np.ndarray  # (T, 52, 3) metres, y up
+    obj_R: np.ndarray  # (T, 3, 3)
+    obj_t: np.ndarray  # (T, 3)
+    fps: float = CANONICAL_FPS
+    texts: tuple[str, ...] = ()
+    betas: np.ndarray | None = None  # (B,)
+    gender: str | None = None
+    hand_rot: np.ndarray | None = None  # (T, 30)
+    object_name: str | None = None
+    mesh: MeshRef | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def validate_raw(seq: RawSequence) -> None:
+    """Raise ValueError naming the bad field of a read sequence."""
+    T = seq.joints.shape[0] if seq.joints.ndim == 3 else -1
+    if seq.joints.shape != (T, NUM_JOINTS, 3) or T < 2:
+        raise ValueError(f"joints: expected shape (T, 52, 3) with T >= 2, got {seq.joints.shape}")
+    if seq.obj_R.shape != (T, 3, 3):
+        raise ValueError(f"obj_rot: expected shape ({T}, 3, 3), got {seq.obj_R.shape}")
+    if seq.obj_t.shape != (T, 3):
+        raise ValueError(f"obj_trans: expected shape ({T}, 3), got {seq.obj_t.shape}")
+    if seq.hand_rot is not None and seq.hand_rot.shape != (T, 30):
+        raise ValueError(f"hand_rot: expected shape ({T}, 30), got {seq.hand_rot.shape}")
+    for name, arr in (("joints", seq.joints), ("obj_rot", seq.obj_R), ("obj_trans", seq.obj_t)):
+        if not np.isfinite(arr).all():
+            raise ValueError(f"{name}: contains NaN or inf")
+    ortho = np.abs(np.einsum("tji,tjk->tik", seq.obj_R, seq.obj_R) - np.eye(3)).max()
+    if ortho > 1e-3 or (np.linalg.det(seq.obj_R) < 0).any():
+        raise ValueError(f"obj_rot: not rotation matrices (max |R^T R - I| = {ortho:.2g})")
+    if not seq.fps > 0:
+        raise ValueError(f"fps: must be positive, got {seq.fps}")
+    if (seq.object_name is None) == (seq.mesh is None):
+        raise ValueError("object: exactly one of a library object name or a mesh must be given")
+
+
+def z_up_to_y_up(seq: RawSequence) -> RawSequence:
+    """Rotate a z-up sequence into the y-up world (the object's mesh frame is unchanged)."""
+    Z = Z_UP_TO_Y_UP
+    return replace(seq, joints=seq.joints @ Z.T, obj_R=Z @ seq.obj_R, obj_t=seq.obj_t @ Z.T)
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
+    dot = np.sum(q0 * q1, -1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)
+    dot = np.abs(dot)
+    theta = np.arccos(np.clip(dot, -1, 1))
+    s = np.sin(theta)
+    small = theta < 1e-6
+    a = np.where(small, 1 - w, np.sin((1 - w) * theta) / np.where(small, 1, s))
+    b = np.where(small, w, np.sin(w * theta) / np.where(small, 1, s))
+    q = a * q0 + b * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def resample(seq: RawSequence, fps: float = CANONICAL_FPS) -> RawSequence:
+    """Resample to ``fps``: positions linearly, object rotation by slerp. Same duration (the last
+    output frame is at or before the last input frame)."""
+    if abs(seq.fps - fps) < 1e-9:
+        return seq
+    T = seq.joints.shape[0]
+    duration = (T - 1) / seq.fps
+    n = int(np.floor(duration * fps + 1e-9)) + 1
+    src = np.arange(n) * (seq.fps / fps)
+    i0 = np.clip(np.floor(src).astype(int), 0, T - 1)
+    i1 = np.clip(i0 + 1, 0, T - 1)
+    w = (src - i0)[:, None]
+
+    def lerp(x):
+        flat = x.reshape(T, -1)
+        return (flat[i0] * (1 - w) + flat[i1] * w).reshape((n,) + x.shape[1:])
+
+    q = matrix_to_quat(seq.obj_R)
+    R = quat_to_matrix(_slerp(q[i0], q[i1], w))
+    return replace(seq, joints=lerp(seq.joints), obj_R=R, obj_t=lerp(seq.obj_t), fps=fps,
+                   hand_rot=None if seq.hand_rot is None else lerp(seq.hand_rot))
+
+
+def canonicalise(seq: RawSequence, up_axis: str) -> RawSequence:
+    """The conversions every reader applies: validate, z-up -> y-up, resample to 30 fps."""
+    if up_axis not in ("y", "z"):
+        raise ValueError(f"up_axis: must be 'y' or 'z', got {up_axis!r}")
+    validate_raw(seq)
+    if up_axis == "z":
+        seq = z_up_to_y_up(seq)
+    return resample(seq)

@@ -1,0 +1,121 @@
+"""Checking a dataset on disk: schema, checksums against the lock, and values (NaN, per-frame
+lengths, bone-length consistency, rotation orthonormality, object references)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pyarrow as pa
+
+from schemas.arrow import TABLES, schema_hash
+from schemas.errors import DatasetError
+
+from .shards.columns import to_frames
+from .shards.dataset import Dataset
+from .shards.reader import read_shard
+from .skeleton import bone_lengths
+
+BONE_TOLERANCE = 0.005  # metres a bone may vary within a sequence before it is reported
+ORTHO_TOLERANCE = 1e-3
+PER_FRAME = {"joints": 156, "hand_rot": 30, "obj_rot6d": 6, "obj_trans": 3, "contacts": 52, "foot_contacts": 4}
+
+
+@dataclass
+class ValidationResult:
+    problems: list[str] = field(default_factory=list)
+    files_checked: int = 0
+    sequences: int = 0
+    objects: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def _check_sequences(path: str, table: pa.Table, object_ids: set[str], out: list[str]) -> None:
+    nf = table.column("num_frames").to_numpy()
+    ids = table.column("sequence_id").to_pylist()
+    cols = {name: to_frames(table.column(name), w) for name, w in PER_FRAME.items()}
+    for i, sid in enumerate(ids):
+        where = f"{path}: sequence {sid}"
+        for name, rows in cols.items():
+            if len(rows[i]) != nf[i]:
+                out.append(f"{where}: {name} has {len(rows[i])} frames, num_frames says {nf[i]}")
+        for name in ("joints", "hand_rot", "obj_rot6d", "obj_trans"):
+            if not np.isfinite(cols[name][i]).all():
+                out.append(f"{where}: {name} contains NaN or inf")
+        j = cols["joints"][i].reshape(-1, 52, 3)
+        if np.isfinite(j).all() and len(j) > 1:
+            bl = bone_lengths(j)
+            dev = float(np.abs(bl - bl.mean(0)).max())
+            if dev > BONE_TOLERANCE:
+                out.append(f"{where}: bone lengths vary by {dev * 1000:.1f} mm (tolerance {BONE_TOLERANCE * 1000:.0f} mm)")
+        r6 = cols["obj_rot6d"][i].astype(np.float64)
+        a, b = r6[:, :3], r6[:, 3:]
+        err = max(np.abs(np.linalg.norm(a, axis=1) - 1).max(initial=0), np.abs(np.linalg.norm(b, axis=1) - 1).max(initial=0),
+                  np.abs((a * b).sum(1)).max(initial=0))
+        if not err <= ORTHO_TOLERANCE:
+            out.append(f"{where}: object rotation not orthonormal (error {err:.2g})")
+    for oid in set(table.column("object_id").to_pylist()) - object_ids:
+        out.append(f"{path}: sequences reference object {oid}, which is not in the objects table")
+
+
+def _check_objects(path: str, table: pa.Table, out: list[str]) -> None:
+    verts = to_frames(table.column("vertices"), 3)
+    faces = to_frames(table.column("faces"), 3)
+    res = table.column("sdf_resolution").to_numpy()
+    grid_len = [len(g) for g in table.column("sdf_grid").to_pylist()]
+    for i, oid in enumerate(table.column("object_id").to_pylist()):
+        where = f"{path}: object {oid}"
+        if not np.isfinite(verts[i]).all():
+            out.append(f"{where}: vertices contain NaN or inf")
+        if len(faces[i]) and (faces[i].min() < 0 or faces[i].max() >= len(verts[i])):
+            out.append(f"{where}: face indices out of range")
+        if grid_len[i] != int(res[i]) ** 3:
+            out.append(f"{where}: sdf_grid has {grid_len[i]} values, expected {int(res[i])}^3")
+
+
+def validate(location: str) -> ValidationResult:
+    """Every check on the dataset at ``location``; problems name the file they concern."""
+    result = ValidationResult()
+    try:
+        ds = Dataset.open(location)
+    except DatasetError as exc:
+        result.problems.append(str(exc))
+        return result
+    result.problems.extend(ds.warnings)
+    for table, schema in TABLES.items():
+        if ds.lock.schema_hashes.get(table) != schema_hash(schema):
+            result.problems.append(f"lock.json: {table} schema hash differs from this code's (format changed?)")
+    tables: dict[str, list[tuple[str, pa.Table]]] = {"objects": [], "sequences": []}
+    for entry in ds.lock.files:
+        try:
+            t = read_shard(ds.fs, ds.root, entry)
+        except DatasetError as exc:
+            result.problems.append(str(exc))
+            continue
+        result.files_checked += 1
+        expected = TABLES.get(entry.table)
+        if expected is None:
+            result.problems.append(f"{entry.path}: unknown table {entry.table!r}")
+            continue
+        if not t.schema.equals(expected, check_metadata=True):
+            result.problems.append(f"{entry.path}: schema differs from the {entry.table} schema")
+            continue
+        if t.num_rows != entry.rows:
+            result.problems.append(f"{entry.path}: {t.num_rows} rows, the lock says {entry.rows}")
+        tables[entry.table].append((entry.path, t))
+    object_ids: set[str] = set()
+    for path, t in tables["objects"]:
+        _check_objects(path, t, result.problems)
+        object_ids.update(t.column("object_id").to_pylist())
+        result.objects += t.num_rows
+    for path, t in tables["sequences"]:
+        _check_sequences(path, t, object_ids, result.problems)
+        result.sequences += t.num_rows
+    if ds.info is not None and not ds.warnings:
+        for key, have in (("sequences", result.sequences), ("objects", result.objects)):
+            if ds.info.counts.get(key) != have and result.files_checked == len(ds.lock.files):
+                result.problems.append(f"info.json: counts.{key} = {ds.info.counts.get(key)}, the shards hold {have}")
+    return result
