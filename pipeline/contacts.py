@@ -25,10 +25,12 @@ class MeshQuery:
         self.scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, dtype=np.float32)),
                                  o3d.core.Tensor(np.asarray(faces, dtype=np.uint32)))
 
-    def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """points (..., 3) -> (...). Three rays decide the sign (one gets it wrong near edges)."""
+    def signed_distance(self, points: np.ndarray, robust_sign: bool = True) -> np.ndarray:
+        """points (..., 3) -> (...). Three rays decide the sign (one gets it wrong near edges);
+        ``robust_sign=False`` casts one, about three times faster, for points known to be far
+        from edges or where a rare sign error is tolerable."""
         q = self._o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
-        return self.scene.compute_signed_distance(q, nthreads=1, nsamples=3).numpy()
+        return self.scene.compute_signed_distance(q, nthreads=1, nsamples=3 if robust_sign else 1).numpy()
 
     def distance(self, points: np.ndarray) -> np.ndarray:
         """Unsigned distance, points (..., 3) -> (...)."""
@@ -47,10 +49,10 @@ def to_object_frame(points: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray) ->
     return np.einsum("tji,tnj->tni", obj_R, points - obj_t[:, None, :])
 
 
-def joint_object_distances(query: MeshQuery, joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray
-                           ) -> np.ndarray:
+def joint_object_distances(query: MeshQuery, joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray,
+                           robust_sign: bool = True) -> np.ndarray:
     """Signed distance of every joint to the object surface. joints (T, J, 3) -> (T, J)."""
-    return query.signed_distance(to_object_frame(joints, obj_R, obj_t))
+    return query.signed_distance(to_object_frame(joints, obj_R, obj_t), robust_sign)
 
 
 def contact_labels(distances: np.ndarray, threshold: float = CONTACT_THRESHOLD) -> np.ndarray:

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..contacts import MeshQuery, contact_labels, foot_contacts, joint_object_distances
+from ..metrics import lowest_point
 from ..rotation import rotation_about_axis, rotation_about_y
 from ..skeleton import HAND_JOINTS, bone_lengths
 from . import rig
@@ -327,7 +328,10 @@ def _pose_ok(body: Body, query: MeshQuery, root_xz, yaw, drops, pitches, obj_R, 
     skip = set(() if check_legs else _LEGS) | set(() if check_arms else _ARMS)
     skip |= {20 + s for s, g in enumerate(grips) if g is not None}
     body_j = [j for j in range(22) if j not in skip]
-    d = joint_object_distances(query, J[:, body_j], np.repeat(obj_R[None], N, 0), np.repeat(obj_t[None], N, 0))
+    # a screening test at BODY_CLEARANCE from the surface: one sign ray is enough (realised
+    # sequences are checked exactly)
+    d = joint_object_distances(query, J[:, body_j], np.repeat(obj_R[None], N, 0), np.repeat(obj_t[None], N, 0),
+                               robust_sign=False)
     return ok & (d.min(1) > BODY_CLEARANCE)
 
 
@@ -715,11 +719,6 @@ PROGRAMS = {"lift_carry": lift_carry, "push": push, "sit": sit, "drink": drink, 
 # --------------------------------------------------------------------------- checks and entry point
 
 
-def _lowest_point(vertices: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray) -> np.ndarray:
-    """Height of the object's lowest vertex per frame (T,)."""
-    return (obj_R[:, 1, :] @ vertices.T).min(1) + obj_t[:, 1]
-
-
 def check(seq_joints, obj_R, obj_t, vertices, dist, weight, wrist_err) -> str | None:
     """Why a realised draw is not acceptable, or None."""
     bl = bone_lengths(seq_joints)
@@ -729,7 +728,7 @@ def check(seq_joints, obj_R, obj_t, vertices, dist, weight, wrist_err) -> str | 
         return f"penetration {-dist.min():.3f} m"
     if wrist_err.max() > 2e-3:
         return "hand off its grip"
-    low = _lowest_point(vertices, obj_R, obj_t)
+    low = lowest_point(vertices, obj_R, obj_t)
     if low.min() < -1e-3:
         return "object below ground"
     held = (dist[:, HAND_JOINTS] < 0.03).any(1)

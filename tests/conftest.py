@@ -1,0 +1,55 @@
+"""Shared fixtures: small recipes and datasets the tests build themselves."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import pytest
+import yaml
+
+# Quiet, isolated Prefect for any test that runs a flow (issue: flows).
+_prefect_home = tempfile.mkdtemp(prefix="light-hoi-prefect-")
+os.environ.setdefault("PREFECT_HOME", _prefect_home)
+os.environ.setdefault("PREFECT_RESULTS_LOCAL_STORAGE_PATH", os.path.join(_prefect_home, "results"))
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
+os.environ.setdefault("PREFECT_LOGGING_LEVEL", "ERROR")
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def write_recipe(folder: Path, **overrides) -> Path:
+    """A small synthetic recipe (2 objects per category, 12 sequences) written to ``folder``."""
+    raw = {
+        "name": "tiny",
+        "output": "out",
+        "seed": 0,
+        "objects": [{"kind": "synthetic", "instances_per_category": 2, "seed": 0}],
+        "sources": [{"kind": "synthetic", "num_sequences": 12, "seed": 0}],
+        "split": {"by": "sequence", "test_fraction": 0.25},
+        "shards": {"target_bytes": 1024 * 1024, "row_group_rows": 4},
+    }
+    raw.update(overrides)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "recipe.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_recipe_path(tmp_path_factory) -> Path:
+    return write_recipe(tmp_path_factory.mktemp("recipe"))
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tiny_recipe_path, tmp_path_factory) -> Path:
+    """The tiny recipe ingested once for the session (read-only for tests: copy before changing)."""
+    from pipeline.ingest import ingest
+    from pipeline.synthetic.shapes import CATEGORIES
+    from schemas.recipe import Recipe
+
+    out = tmp_path_factory.mktemp("tiny") / "ds"
+    ingest(Recipe.load(tiny_recipe_path, CATEGORIES).with_output(out))
+    return out
