@@ -82,7 +82,8 @@ class ShardWriter:
         if self._writer is None:
             self._sink = pa.BufferOutputStream()
             self._writer = pq.ParquetWriter(self._sink, self.schema, **self.settings.writer_kwargs())
-        self._writer.write_table(group, row_group_size=group.num_rows)
+        if group.num_rows:
+            self._writer.write_table(group, row_group_size=group.num_rows)
         self._rows += group.num_rows
         if self._sink.tell() >= self.target_bytes:
             self._finish_file()

@@ -16,6 +16,7 @@ MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 MIN_DIAGONAL = 0.01  # metres; smaller is almost surely a unit mistake
 MAX_DIAGONAL = 10.0  # metres
 DEBRIS_AREA = 0.01  # components below this fraction of the total area are dropped
+MAX_PATCH_AREA = 0.1  # hole patches may add at most this fraction of the surface area
 
 
 class MeshError(ValueError):
@@ -75,7 +76,7 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, scale: float = 1.0) -> C
     if not MIN_DIAGONAL <= diag <= MAX_DIAGONAL:
         raise MeshError(f"implausible size: bounding-box diagonal {diag:.4g} m "
                         f"(expected {MIN_DIAGONAL}-{MAX_DIAGONAL} m; check the unit option)")
-    parts = mesh.split(only_watertight=False)
+    parts = mesh.split(only_watertight=False, repair=False)
     if len(parts) > 1:
         areas = np.array([p.area for p in parts])
         keep = [p for p, a in zip(parts, areas) if a >= DEBRIS_AREA * areas.sum()]
@@ -85,11 +86,15 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, scale: float = 1.0) -> C
     fixed = []
     for p in parts:
         if not p.is_watertight:
+            area = p.area
             trimesh.repair.fill_holes(p)
             if not p.is_watertight:
                 p = _meshlab_close_holes(p)
             if not p.is_watertight:
                 raise MeshError("not watertight and its holes could not be closed")
+            if p.area - area > MAX_PATCH_AREA * area:
+                raise MeshError(f"not watertight: closing its holes would add {100 * (p.area - area) / area:.0f}% "
+                                f"of its area (more than {100 * MAX_PATCH_AREA:.0f}% is not a safe repair)")
             repairs.append("closed holes")
         if not p.is_winding_consistent or p.volume < 0:
             trimesh.repair.fix_normals(p)
