@@ -31,6 +31,16 @@ INFO_FILE = "info.json"
 STATS_FILE = "stats.json"
 
 
+def _load_json(text: str, where: str) -> dict:
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise DatasetError(where, f"not valid JSON: {exc}") from None
+    if not isinstance(raw, dict):
+        raise DatasetError(where, "must be a JSON object")
+    return raw
+
+
 def _require(raw: dict, name: str, where: str, kinds: tuple[type, ...]) -> Any:
     if name not in raw:
         raise DatasetError(where, f"missing field {name!r}")
@@ -111,12 +121,7 @@ class Lock:
 
     @staticmethod
     def from_json(text: str, where: str = LOCK_FILE) -> "Lock":
-        try:
-            raw = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise DatasetError(where, f"not valid JSON: {exc}") from None
-        if not isinstance(raw, dict):
-            raise DatasetError(where, "must be a JSON object")
+        raw = _load_json(text, where)
         version = _require(raw, "format_version", where, (int,))
         if version != FORMAT_VERSION:
             raise DatasetError(where, f"format version {version}; this code reads {FORMAT_VERSION}")
@@ -154,10 +159,7 @@ class Info:
 
     @staticmethod
     def from_json(text: str, where: str = INFO_FILE) -> "Info":
-        try:
-            raw = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise DatasetError(where, f"not valid JSON: {exc}") from None
+        raw = _load_json(text, where)
         names = {f.name for f in dataclasses.fields(Info)}
         missing = sorted(n for n in names if n not in raw and n not in ("fps", "up_axis", "units"))
         if missing:
@@ -187,9 +189,6 @@ class Stats:
 
     @staticmethod
     def from_json(text: str, where: str = STATS_FILE) -> "Stats":
-        try:
-            raw = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise DatasetError(where, f"not valid JSON: {exc}") from None
+        raw = _load_json(text, where)
         feats = {k: FeatureStats(**v) for k, v in _require(raw, "features", where, (dict,)).items()}
         return Stats(_require(raw, "lock_sha256", where, (str,)), feats)

@@ -446,14 +446,11 @@ def _carry_program(body, query, inst, rng, grips_at, ground_yaw, dz_options, car
             continue
     else:
         raise Infeasible("object out of reach")
+    R_off = R0
     for up, fwd in carry_options:
-        R_off = R0.copy()
         t_off = np.array([0.0, up, fwd])
-        try:
-            if _upright_ok(body, query, R_off, t_off, grips):
-                break
-        except Infeasible:
-            continue
+        if _upright_ok(body, query, R_off, t_off, grips):
+            break
     else:
         raise Infeasible("no carry pose")
     a_walk, b_walk = tl.at("walk")

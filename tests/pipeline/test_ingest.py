@@ -174,12 +174,23 @@ def test_interrupted_build_leaves_the_earlier_dataset(tiny_dataset, tiny_recipe_
 def test_sigkilled_build_leaves_a_readable_dataset(tiny_dataset, tmp_path):
     copy = tmp_path / "ds"
     shutil.copytree(tiny_dataset, copy)
-    bigger = write_recipe(tmp_path / "r2", sources=[{"kind": "synthetic", "num_sequences": 30, "seed": 0}])
+    # new objects and many small shards: the build spends a while writing files before its commit
+    bigger = write_recipe(tmp_path / "r2", sources=[{"kind": "synthetic", "num_sequences": 30, "seed": 0}],
+                          objects=[{"kind": "synthetic", "instances_per_category": 3, "seed": 0}],
+                          shards={"target_bytes": 16384, "row_group_rows": 1})
+    old_files = set(data_files(copy))
+    before = (copy / "lock.json").read_text()
     proc = subprocess.Popen([sys.executable, "-m", "flows.cli", "ingest", str(bigger), "--out", str(copy)],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    time.sleep(4.0)
+    deadline = time.time() + 120
+    # kill it half-way: once it has written a data file of the new build, before its commit
+    while time.time() < deadline and proc.poll() is None:
+        if set(data_files(copy)) - old_files:
+            break
+        time.sleep(0.02)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+    assert (copy / "lock.json").read_text() == before, "the build committed before it could be killed"
     res = validate(str(copy))
     assert res.ok, res.problems
     # the stale claim of the killed build does not block the next one
