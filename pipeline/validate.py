@@ -33,7 +33,7 @@ class ValidationResult:
         return not self.problems
 
 
-def _check_sequences(path: str, table: pa.Table, object_ids: set[str], out: list[str]) -> None:
+def _check_sequences(path: str, table: pa.Table, object_ids: set[str] | None, out: list[str]) -> None:
     nf = table.column("num_frames").to_numpy()
     ids = table.column("sequence_id").to_pylist()
     cols = {name: to_frames(table.column(name), w) for name, w in PER_FRAME.items()}
@@ -57,8 +57,9 @@ def _check_sequences(path: str, table: pa.Table, object_ids: set[str], out: list
                   np.abs((a * b).sum(1)).max(initial=0))
         if not err <= ORTHO_TOLERANCE:
             out.append(f"{where}: object rotation not orthonormal (error {err:.2g})")
-    for oid in set(table.column("object_id").to_pylist()) - object_ids:
-        out.append(f"{path}: sequences reference object {oid}, which is not in the objects table")
+    if object_ids is not None:
+        for oid in sorted(set(table.column("object_id").to_pylist()) - object_ids):
+            out.append(f"{path}: sequences reference object {oid}, which is not in the objects table")
 
 
 def _check_objects(path: str, table: pa.Table, out: list[str]) -> None:
@@ -111,8 +112,10 @@ def validate(location: str) -> ValidationResult:
         _check_objects(path, t, result.problems)
         object_ids.update(t.column("object_id").to_pylist())
         result.objects += t.num_rows
+    objects_complete = len(tables["objects"]) == len(ds.lock.files_of("objects"))
     for path, t in tables["sequences"]:
-        _check_sequences(path, t, object_ids, result.problems)
+        # object references are only checkable when every objects shard could be read
+        _check_sequences(path, t, object_ids if objects_complete else None, result.problems)
         result.sequences += t.num_rows
     if ds.info is not None and not ds.warnings:
         for key, have in (("sequences", result.sequences), ("objects", result.objects)):

@@ -56,8 +56,11 @@ def read_shard(fs: pafs.FileSystem, root: str, entry: FileEntry, columns: list[s
     hasher.start()
     try:
         table = _decode(entry, data, columns)
-    finally:
+    except DatasetError:
         hasher.join()
+        _check_digest(entry, result["d"])  # a changed file is reported as corrupt, not as unreadable
+        raise
+    hasher.join()
     _check_digest(entry, result["d"])
     return table
 

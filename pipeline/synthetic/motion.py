@@ -355,17 +355,14 @@ def solve_posture(body: Body, query: MeshQuery, root_xz, yaw, obj_R, obj_t, grip
     dd, pp = dd.ravel(), pp.ravel()
     root_xz = np.asarray(root_xz, float)
     ok = _pose_ok(body, query, root_xz, yaw, dd, pp, obj_R, obj_t, grips, **kw)
-    for frac in (0.25, 0.5, 0.75):
-        if not ok.any():
-            break
-        d_mid = min_drop + (dd - min_drop) * frac
-        ok &= _pose_ok(body, query, root_xz, yaw, d_mid, pp * frac, obj_R, obj_t, [None, None],
-                       check_arms=False, **kw)
-    if not ok.any():
-        raise Infeasible("no posture reaches the grips")
     cost = dd / max(max_drop, 1e-6) + pp / np.radians(80)
-    i = int(np.argmin(np.where(ok, cost, np.inf)))
-    return float(dd[i]), float(pp[i])
+    fracs = np.array([0.25, 0.5, 0.75])
+    for i in np.argsort(np.where(ok, cost, np.inf), kind="stable")[: int(ok.sum())]:
+        way = _pose_ok(body, query, root_xz, yaw, min_drop + (dd[i] - min_drop) * fracs, pp[i] * fracs,
+                       obj_R, obj_t, [None, None], check_arms=False, **kw)
+        if way.all():
+            return float(dd[i]), float(pp[i])
+    raise Infeasible("no posture reaches the grips")
 
 
 def _grip_weight(T: int, reach: tuple[int, int], release: tuple[int, int]) -> np.ndarray:
