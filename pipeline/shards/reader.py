@@ -17,16 +17,20 @@ from schemas.manifest import FileEntry
 from .files import join
 
 
-def _fetch(fs: pafs.FileSystem, root: str, entry: FileEntry) -> bytes:
+def _fetch(fs: pafs.FileSystem, root: str, entry: FileEntry) -> pa.Buffer:
     path = join(root, entry.path)
     try:
-        with fs.open_input_file(path) as f:
-            data = f.read()
+        if isinstance(fs, pafs.LocalFileSystem):
+            # zero-copy from the page cache; the buffer keeps the mapping alive (shards are immutable)
+            data = pa.memory_map(path).read_buffer()
+        else:
+            with fs.open_input_file(path) as f:
+                data = f.read_buffer()
     except FileNotFoundError:
         raise DatasetError(entry.path, "missing: listed in the lock but not on disk") from None
-    if len(data) != entry.bytes:
-        kind = "truncated" if len(data) < entry.bytes else "longer than recorded"
-        raise DatasetError(entry.path, f"{kind}: {len(data)} bytes on disk, {entry.bytes} in the lock")
+    if data.size != entry.bytes:
+        kind = "truncated" if data.size < entry.bytes else "longer than recorded"
+        raise DatasetError(entry.path, f"{kind}: {data.size} bytes on disk, {entry.bytes} in the lock")
     return data
 
 
@@ -36,7 +40,7 @@ def _check_digest(entry: FileEntry, digest: str) -> None:
                                        f"{entry.sha256[:16]}...")
 
 
-def _decode(entry: FileEntry, data: bytes, columns: list[str] | None) -> pa.Table:
+def _decode(entry: FileEntry, data: pa.Buffer, columns: list[str] | None) -> pa.Table:
     try:
         return pq.read_table(pa.BufferReader(data), columns=columns)
     except (pa.ArrowException, OSError) as exc:
@@ -52,7 +56,7 @@ def read_shard(fs: pafs.FileSystem, root: str, entry: FileEntry, columns: list[s
     if not verify:
         return _decode(entry, data, columns)
     result: dict[str, str] = {}
-    hasher = threading.Thread(target=lambda: result.setdefault("d", hashlib.sha256(data).hexdigest()))
+    hasher = threading.Thread(target=lambda: result.setdefault("d", hashlib.sha256(memoryview(data)).hexdigest()))
     hasher.start()
     try:
         table = _decode(entry, data, columns)
@@ -71,7 +75,7 @@ def iter_shard_batches(fs: pafs.FileSystem, root: str, entry: FileEntry, columns
     yielded, so no unverified row reaches the caller."""
     data = _fetch(fs, root, entry)
     if verify:
-        _check_digest(entry, hashlib.sha256(data).hexdigest())
+        _check_digest(entry, hashlib.sha256(memoryview(data)).hexdigest())
     try:
         pf = pq.ParquetFile(pa.BufferReader(data))
         yield from pf.iter_batches(batch_size=batch_size, columns=columns)

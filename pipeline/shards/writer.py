@@ -3,6 +3,10 @@ content-addressed names written through a temporary file."""
 
 from __future__ import annotations
 
+import hashlib
+import queue
+import threading
+import uuid
 from dataclasses import dataclass
 
 import pyarrow as pa
@@ -11,7 +15,7 @@ import pyarrow.parquet as pq
 
 from schemas.manifest import FileEntry
 
-from .files import atomic_write, join, sha256
+from .files import exists, join
 
 DEFAULT_TARGET_BYTES = 128 * 1024 * 1024
 
@@ -48,6 +52,59 @@ def conform(table: pa.Table, schema: pa.Schema, what: str) -> pa.Table:
     return pa.Table.from_arrays(cols, schema=schema)
 
 
+class _HashingSink:
+    """A file-like sink for ParquetWriter: bytes go straight to a temporary file while a second
+    thread hashes them (hashlib releases the GIL), so checksumming overlaps encoding."""
+
+    def __init__(self, fs: pafs.FileSystem, path: str):
+        self.path = path
+        self._out = fs.open_output_stream(path)
+        self._hash = hashlib.sha256()
+        self._queue: queue.Queue = queue.Queue(maxsize=64)
+        self._thread = threading.Thread(target=self._digest, daemon=True)
+        self._thread.start()
+        self._pos = 0
+        self.closed = False
+
+    def _digest(self) -> None:
+        while (chunk := self._queue.get()) is not None:
+            self._hash.update(chunk)
+
+    def write(self, data) -> int:
+        chunk = bytes(data)
+        self._out.write(chunk)
+        self._queue.put(chunk)
+        self._pos += len(chunk)
+        return len(chunk)
+
+    def tell(self) -> int:
+        return self._pos
+
+    def flush(self) -> None:
+        pass
+
+    def writable(self) -> bool:
+        return True
+
+    def close(self) -> None:
+        """Called by ParquetWriter.close(); the file stays open until :meth:`finish`."""
+
+    def finish(self) -> tuple[str, int]:
+        """Close the file; returns (sha256 hex digest, size)."""
+        self._queue.put(None)
+        self._thread.join()
+        self._out.close()
+        self.closed = True
+        return self._hash.hexdigest(), self._pos
+
+    def abort(self) -> None:
+        if not self.closed:
+            self._queue.put(None)
+            self._thread.join()
+            self._out.close()
+            self.closed = True
+
+
 class ShardWriter:
     """Writes the rows of one table into ``<root>/<table>/part-NNNNN-<sha16>.parquet`` files.
 
@@ -63,7 +120,7 @@ class ShardWriter:
         self.entries: list[FileEntry] = []
         self._pending: list[pa.Table] = []
         self._pending_rows = 0
-        self._sink: pa.BufferOutputStream | None = None
+        self._sink: _HashingSink | None = None
         self._writer: pq.ParquetWriter | None = None
         self._rows = 0
 
@@ -80,7 +137,9 @@ class ShardWriter:
 
     def _write_group(self, group: pa.Table) -> None:
         if self._writer is None:
-            self._sink = pa.BufferOutputStream()
+            self.fs.create_dir(join(self.root, self.table), recursive=True)
+            tmp = join(self.root, self.table, f".tmp-{uuid.uuid4().hex}.parquet")
+            self._sink = _HashingSink(self.fs, tmp)
             self._writer = pq.ParquetWriter(self._sink, self.schema, **self.settings.writer_kwargs())
         if group.num_rows:
             self._writer.write_table(group, row_group_size=group.num_rows)
@@ -89,12 +148,24 @@ class ShardWriter:
             self._finish_file()
 
     def _finish_file(self) -> None:
-        self._writer.close()
-        data = self._sink.getvalue()
-        digest = sha256(memoryview(data))
+        """Close the current file and rename it to its content-addressed name."""
+        try:
+            self._writer.close()
+            digest, size = self._sink.finish()
+        except BaseException:
+            self.abort()
+            raise
         rel = f"{self.table}/part-{len(self.entries):05d}-{digest[:16]}.parquet"
-        atomic_write(self.fs, join(self.root, rel), data)
-        self.entries.append(FileEntry(rel, self.table, digest, data.size, self._rows))
+        self.fs.move(self._sink.path, join(self.root, rel))
+        self.entries.append(FileEntry(rel, self.table, digest, size, self._rows))
+        self._writer, self._sink, self._rows = None, None, 0
+
+    def abort(self) -> None:
+        """Drop the file being written (its temporary name never becomes a shard)."""
+        if self._sink is not None:
+            self._sink.abort()
+            if exists(self.fs, self._sink.path):
+                self.fs.delete_file(self._sink.path)
         self._writer, self._sink, self._rows = None, None, 0
 
     def close(self) -> list[FileEntry]:
