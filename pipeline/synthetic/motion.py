@@ -539,16 +539,15 @@ def push(body: Body, inst: ShapeInstance, query: MeshQuery, rng) -> Program:
     if inst.category == "table":
         hx, _, hz = inst.affordance["top_half"]
         top = inst.affordance["top"]
-        inset = hz * (0.2 if inst.affordance["round_top"] else 0.0)  # a round top's edge curves away
     else:
         hx, hy, hz = inst.affordance["half"]
-        top, inset = 2 * hy, 0.0
+        top = 2 * hy
     on_top = inst.category == "table" or top < 0.36 or rng.uniform() < 0.3
     if on_top:  # palms down on the top, near the edge in front of the person
         spread = min(0.2, hx - 0.08)
 
         def grips_at(R, t):
-            out = [flat_grip(body, t + R @ np.array([SIDE_SIGN[s] * spread, top, -hz + 0.1 + inset]),
+            out = [flat_grip(body, t + R @ np.array([SIDE_SIGN[s] * spread, top, -hz + 0.1]),
                              R @ np.array([0, 1.0, 0]), R @ np.array([0, 0, 1.0]), R, t) for s in (LEFT, RIGHT)]
             return [o[0] for o in out], [o[1] for o in out]
     else:  # palms on the face in front of the person, fingers up
@@ -558,9 +557,8 @@ def push(body: Body, inst: ShapeInstance, query: MeshQuery, rng) -> Program:
             out = [flat_grip(body, t + R @ np.array([SIDE_SIGN[s] * spread, top - 0.11, -hz]),
                              R @ np.array([0, 0, -1.0]), R @ np.array([0, 1.0, 0]), R, t) for s in (LEFT, RIGHT)]
             return [o[0] for o in out], [o[1] for o in out]
-    near = hz - inset
     for d in (0.25, 0.32, 0.40, 0.48):
-        R0, t0 = _ground_pose(0.0, near + d, 0.0)
+        R0, t0 = _ground_pose(0.0, hz + d, 0.0)
         try:
             grips, wrists = grips_at(R0, t0)
             drop, pitch = solve_posture(body, query, np.zeros(2), 0.0, R0, t0, grips,

@@ -180,7 +180,9 @@ def _legs(rng, corners_xz, top_y, splay_deg, r_top, taper, square) -> list[Part]
 
 
 def make_box(rng: np.random.Generator) -> tuple[list[Part], list[Part], dict]:
-    half = rng.uniform([0.13, 0.10, 0.12], [0.32, 0.27, 0.28])
+    # axes ordered by size (x wide, z deep, y low), so that one canonical frame fits the family
+    hx = rng.uniform(0.14, 0.32)
+    half = np.array([hx, hx * rng.uniform(0.35, 0.62), hx * rng.uniform(0.7, 0.95)])
     radius = float(rng.uniform(0.01, 0.35)) * half.min()
     part = rounded_box(half, radius).moved(np.eye(3), np.array([0.0, half[1], 0.0]))
     p = {"half_extents": half.round(4).tolist(), "edge_radius": round(radius, 4)}
@@ -213,28 +215,21 @@ def make_chair(rng: np.random.Generator):
 
 
 def make_table(rng: np.random.Generator):
+    """Rectangular tops only: a round top has no parametric correspondence with a rectangular one
+    that a geometric map could honour (normalised coordinates send a disc's rim into a
+    rectangle's interior), so the two would make an ill-posed ground truth within one family."""
     height = rng.uniform(0.66, 0.78)
     thick = rng.uniform(0.012, 0.025)
-    round_top = bool(rng.uniform() < 0.3)
-    if round_top:
-        r = rng.uniform(0.35, 0.55)
-        half = np.array([r, thick, r])
-        top = revolved(np.array([[0, -thick], [r, -thick], [r, thick], [0, thick]]), sections=48)
-        top = top.moved(np.eye(3), np.array([0, height - thick, 0]) - top.center)
-        reach = r / np.sqrt(2)
-    else:
-        half = np.array([rng.uniform(0.35, 0.70), thick, rng.uniform(0.25, 0.45)])
-        top = rounded_box(half, rng.uniform(0.3, 0.9) * thick).moved(np.eye(3), np.array([0, height - thick, 0]))
-        reach = None
+    hx = rng.uniform(0.35, 0.70)
+    half = np.array([hx, thick, hx * rng.uniform(0.45, 0.8)])  # longer along x
+    top = rounded_box(half, rng.uniform(0.3, 0.9) * thick).moved(np.eye(3), np.array([0, height - thick, 0]))
     r_leg = rng.uniform(0.02, 0.04)
     inset = r_leg + rng.uniform(0.02, 0.08)
-    hx, hz = (reach, reach) if round_top else (half[0], half[2])
-    corners = [(s * (hx - inset), t * (hz - inset)) for t in (1, -1) for s in (1, -1)]
+    corners = [(s * (half[0] - inset), t * (half[2] - inset)) for t in (1, -1) for s in (1, -1)]
     legs = _legs(rng, corners, height - 2 * thick + 0.005, rng.uniform(0, 3), r_leg,
                  rng.uniform(0.7, 1.0), bool(rng.uniform() < 0.6))
-    p = {"height": round(height, 4), "top_half": half.round(4).tolist(), "round_top": round_top,
-         "leg_radius": round(r_leg, 4)}
-    aff = {"top": height, "top_half": half, "round_top": round_top}
+    p = {"height": round(height, 4), "top_half": half.round(4).tolist(), "leg_radius": round(r_leg, 4)}
+    aff = {"top": height, "top_half": half}
     return [top] + legs, [], {"params": p, "affordance": aff}
 
 
@@ -250,7 +245,8 @@ def make_stool(rng: np.random.Generator):
         half = np.array([r, thick, r])
         hx = hz = r / np.sqrt(2)
     else:
-        half = np.array([rng.uniform(0.14, 0.20), thick, rng.uniform(0.14, 0.20)])
+        side = rng.uniform(0.14, 0.20)
+        half = np.array([side, thick, side])  # square
         seat = rounded_box(half, rng.uniform(0.3, 0.9) * thick).moved(np.eye(3), np.array([0, height - thick, 0]))
         hx, hz = half[0], half[2]
     r_leg = rng.uniform(0.013, 0.024)

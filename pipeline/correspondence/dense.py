@@ -1,0 +1,91 @@
+"""Dense correspondence between two objects of a category: canonicalise both, settle the remaining
+discrete ambiguity and refine rigidly (ICP), then account for the difference in shape with
+an affine ICP in the canonical frame (measured better than coherent point drift against the
+parametric ground truth; see the issue's closing note)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .frames import _check_cloud, cube_rotations, kabsch, pca_frame
+from .model import Canonicaliser, canonical_rotation, subsample_index
+
+
+@dataclass(frozen=True)
+class CorrespondenceResult:
+    """For each of the P source samples: its corresponding target sample."""
+
+    target_index: np.ndarray  # (P,) index into the target's samples
+    target_points: np.ndarray  # (P, 3) in the target's input frame
+    target_normals: np.ndarray  # (P, 3)
+    confidence: np.ndarray  # (P,) in [0, 1]
+    rotation: np.ndarray  # (3, 3) rigid source -> target rotation found before the non-rigid step
+
+
+def _chamfer_np(a: np.ndarray, b: np.ndarray, tree_b: cKDTree) -> float:
+    return float(np.mean(tree_b.query(a)[0] ** 2) + np.mean(cKDTree(a).query(b)[0] ** 2))
+
+
+def rigid_refine(src: np.ndarray, tgt: np.ndarray, iterations: int = 15) -> tuple[np.ndarray, np.ndarray]:
+    """Best of the 24 cube rotations by chamfer, then ICP. Returns (R, t) with tgt ~ src @ R.T + t."""
+    tree = cKDTree(tgt)
+    cands = cube_rotations()
+    scores = [_chamfer_np(src @ Q.T, tgt, tree) for Q in cands]
+    R, t = cands[int(np.argmin(scores))], np.zeros(3)
+    for _ in range(iterations):
+        moved = src @ R.T + t
+        _, idx = tree.query(moved)
+        R, t = kabsch(src, tgt[idx])
+    return R, t
+
+
+def affine_refine(src: np.ndarray, tgt: np.ndarray, iterations: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """Affine ICP (A, t) with tgt ~ src @ A.T + t, on nearest pairs in both directions: absorbs
+    differences of proportion between instances."""
+    tree = cKDTree(tgt)
+    A, t = np.eye(3), np.zeros(3)
+    ones = np.ones((2 * len(src) if len(src) == len(tgt) else len(src) + len(tgt), 1))
+    for _ in range(iterations):
+        moved = src @ A.T + t
+        _, i = tree.query(moved)
+        _, j = cKDTree(moved).query(tgt)
+        a = np.concatenate([src, src[j]])
+        b = np.concatenate([tgt[i], tgt])
+        sol, *_ = np.linalg.lstsq(np.concatenate([a, ones[: len(a)]], 1), b, rcond=None)
+        A, t = sol[:3].T, sol[3]
+    return A, t
+
+
+def correspond(model: Canonicaliser | None, src_points: np.ndarray, src_normals: np.ndarray,
+               tgt_points: np.ndarray, tgt_normals: np.ndarray, refine: bool = True) -> CorrespondenceResult:
+    """Corresponding target samples for every source sample.
+
+    src_points/normals (P, 3), tgt_points/normals (Q, 3): normalised clouds (AABB centred, diagonal
+    1) in any orientation. ``model`` None canonicalises by the sign-fixed PCA frame alone;
+    ``refine`` False stops after canonicalisation (nearest points in the canonical frame); else the
+    source is fitted to the target in the canonical frame -- best cube rotation, rigid ICP, then
+    affine ICP for the difference in shape -- before taking nearest points.
+    """
+    sp, sn = _check_cloud("src_points", src_points), np.asarray(src_normals, float)
+    tp, tn = _check_cloud("tgt_points", tgt_points), np.asarray(tgt_normals, float)
+    if sn.shape != sp.shape or tn.shape != tp.shape:
+        raise ValueError("normals: must have the same shape as their points")
+    Cs = canonical_rotation(model, sp, sn) if model is not None else pca_frame(sp)
+    Ct = canonical_rotation(model, tp, tn) if model is not None else pca_frame(tp)
+    ys = (sp - sp.mean(0)) @ Cs.T
+    yt = (tp - tp.mean(0)) @ Ct.T
+    R = np.eye(3)
+    if refine:
+        sub_s, sub_t = subsample_index(len(ys), 1024), subsample_index(len(yt), 1024)
+        R, t = rigid_refine(ys[sub_s], yt[sub_t])
+        ys = ys @ R.T + t
+        A, ta = affine_refine(ys[sub_s], yt[sub_t])
+        ys = ys @ A.T + ta
+    dist, idx = cKDTree(yt).query(ys)
+    rot_total = Ct.T @ R @ Cs  # source input frame -> target input frame (rigid part)
+    agree = np.clip(np.sum((sn @ rot_total.T) * tn[idx], 1), 0, 1)
+    conf = np.exp(-np.square(dist / 0.02) / 2) * agree
+    return CorrespondenceResult(idx, tp[idx], tn[idx], conf, rot_total)
