@@ -74,6 +74,47 @@ def cmd_validate(args) -> int:
     return 1
 
 
+def cmd_corr_train(args) -> int:
+    from pipeline.correspondence import TrainConfig, clouds_from_dataset, train_canonicaliser
+
+    clouds = clouds_from_dataset(args.dataset, args.category)
+    held = args.held_out if args.held_out is not None else (len(clouds) // 5 if len(clouds) >= 5 else 0)
+    if held < 0 or held >= len(clouds):
+        raise ValueError(f"--held-out: must be in [0, {len(clouds) - 1}] for {len(clouds)} {args.category} objects")
+    train = clouds[: len(clouds) - held]
+    print(f"training the {args.category} canonicaliser on {len(train)} objects ({held} held out)")
+    ck = train_canonicaliser(train, TrainConfig(steps=args.steps, seed=args.seed),
+                             progress=lambda step, loss: print(f"  step {step}: loss {loss:.4f}", flush=True))
+    ck.save(args.out)
+    print(f"done in {ck.seconds:.1f} s: model {ck.model_id} -> {args.out}")
+    return 0
+
+
+def cmd_corr_eval(args) -> int:
+    from pipeline.correspondence import Checkpoint, clouds_from_dataset
+    from pipeline.correspondence.evaluate import evaluate_category, format_table, self_consistency
+
+    ck = Checkpoint.load(args.ckpt)
+    clouds = clouds_from_dataset(args.dataset, ck.category)
+    trained = set(ck.object_ids)
+    train = [c for c in clouds if c.object_id in trained]
+    test = [c for c in clouds if c.object_id not in trained]
+    print(f"model {ck.model_id}: {ck.category}, trained on {len(ck.object_ids)} objects "
+          f"({len(train)} in this dataset), {len(test)} held out, code {ck.code_version}")
+    if test and train and all(c.params is not None for c in clouds):
+        rep = evaluate_category(ck.model, train, test, seed=args.seed, max_pairs=args.pairs)
+        print("mean correspondence error, normalised units (AABB diagonal 1), best over the target's symmetries:")
+        print(format_table([rep]))
+        print(f"inference {rep.seconds_per_pair:.2f} s per pair")
+        return 0
+    if len(clouds) < 2:
+        raise ValueError(f"dataset has {len(clouds)} {ck.category} objects: nothing to evaluate")
+    print("no parametric ground truth (read meshes) or no held-out objects: ground-truth-free figures")
+    for k, v in self_consistency(ck.model, test or clouds, seed=args.seed, max_pairs=args.pairs).items():
+        print(f"  {k:<18} {v:.3f}" if isinstance(v, float) else f"  {k:<18} {v}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="light-hoi", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -87,6 +128,23 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("validate", help="check schema, checksums and values; non-zero exit on any problem")
     s.add_argument("dataset")
     s.set_defaults(func=cmd_validate)
+    corr = sub.add_parser("correspondence", help="per-category canonicaliser: train, evaluate")
+    csub = corr.add_subparsers(dest="corr_command", required=True)
+    s = csub.add_parser("train", help="train a category's canonicaliser on a dataset's objects")
+    s.add_argument("--dataset", required=True)
+    s.add_argument("--category", required=True)
+    s.add_argument("--out", required=True, help="checkpoint file to write")
+    s.add_argument("--steps", type=int, default=400)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--held-out", type=int, default=None,
+                   help="objects (last by name) kept out of training for evaluation; default 20%% from 5 objects up")
+    s.set_defaults(func=cmd_corr_train)
+    s = csub.add_parser("eval", help="correspondence error against the ground truth, with baselines")
+    s.add_argument("--dataset", required=True)
+    s.add_argument("--ckpt", required=True)
+    s.add_argument("--pairs", type=int, default=24)
+    s.add_argument("--seed", type=int, default=1)
+    s.set_defaults(func=cmd_corr_eval)
     return p
 
 
@@ -94,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ContractError as exc:
+    except (ContractError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # a clear line for known failure kinds, not a traceback

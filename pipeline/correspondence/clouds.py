@@ -39,3 +39,13 @@ def random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
     from ..rotation import quat_to_matrix
 
     return quat_to_matrix(rng.normal(size=(n, 4)))
+
+
+def clouds_from_dataset(location: str, category: str) -> list[ObjectCloud]:
+    """The objects of ``category`` in a dataset, as normalised clouds, sorted by name then id."""
+    from ..records import objects_from_table
+    from ..shards.dataset import Dataset
+
+    ds = Dataset.open(location)
+    objs = [o for o in objects_from_table(ds.read("objects")) if o.category == category]
+    return [cloud_of(o) for o in sorted(objs, key=lambda o: (o.name, o.object_id))]

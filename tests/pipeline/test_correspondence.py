@@ -1,0 +1,122 @@
+import numpy as np
+import pytest
+import torch
+
+from pipeline.correspondence import Checkpoint, TrainConfig, cloud_of, correspond, train_canonicaliser
+from pipeline.correspondence.chamfer import chamfer
+from pipeline.correspondence.clouds import random_rotations
+from pipeline.correspondence.evaluate import evaluate_category, ground_truth, pair_error
+from pipeline.correspondence.frames import cube_rotations, pca_frame, rotation_angle, symmetry_group
+from pipeline.correspondence.model import Canonicaliser, CanonicaliserConfig, canonical_rotation
+from pipeline.synthetic.library import synthetic_objects
+
+SMALL = TrainConfig(steps=4, points=64, model=CanonicaliserConfig(width=32, head=32, points=128))
+
+
+@pytest.fixture(scope="module")
+def chairs():
+    return [cloud_of(o.prepared) for o in synthetic_objects(5, 0, ("chair",))]
+
+
+def test_chamfer_against_slow_reference():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(2, 30, 3)), rng.normal(size=(2, 45, 3))
+    got = chamfer(torch.from_numpy(a), torch.from_numpy(b)).numpy()
+    for n in range(2):
+        d = ((a[n][:, None] - b[n][None]) ** 2).sum(-1)
+        assert np.isclose(got[n], d.min(1).mean() + d.min(0).mean())
+
+
+def test_pca_frame_is_equivariant_and_proper(chairs):
+    p = chairs[0].points
+    F = pca_frame(p)
+    assert np.allclose(F @ F.T, np.eye(3)) and np.isclose(np.linalg.det(F), 1)
+    for R in random_rotations(np.random.default_rng(1), 5):
+        assert np.allclose(pca_frame(p @ R.T), F @ R.T, atol=1e-8)
+    with pytest.raises(ValueError, match="degenerate"):
+        pca_frame(np.outer(np.linspace(0, 1, 50), [1.0, 2.0, 3.0]))
+
+
+def test_cube_rotations_and_symmetry_groups():
+    cube = cube_rotations()
+    assert cube.shape == (24, 3, 3) and np.allclose(np.linalg.det(cube), 1)
+    assert len({tuple(m.ravel()) for m in cube}) == 24
+    for cat in ("box", "chair", "table", "stool", "bottle", "mug"):
+        g = symmetry_group(cat)
+        assert np.allclose(g[0], np.eye(3)) and np.allclose(g @ g.transpose(0, 2, 1), np.eye(3))
+
+
+def test_canonicaliser_is_rotation_equivariant(chairs):
+    """Turning the input by R turns the prediction accordingly: C(R x) R = C(x)."""
+    torch.manual_seed(0)
+    model = Canonicaliser(CanonicaliserConfig(width=32, head=32)).eval()
+    with torch.no_grad():  # a non-trivial network, not the identity it starts as
+        for prm in model.parameters():
+            prm.add_(0.3 * torch.randn_like(prm))
+    c = chairs[1]
+    C = canonical_rotation(model, c.points, c.normals)
+    assert np.allclose(C @ C.T, np.eye(3), atol=1e-5)
+    for R in random_rotations(np.random.default_rng(2), 4):
+        r = c.rotated(R)
+        assert rotation_angle(canonical_rotation(model, r.points, r.normals) @ R @ C.T) < 1e-3
+
+
+def test_identical_shapes_give_the_identity_map(chairs):
+    c = chairs[2]
+    model = Canonicaliser(CanonicaliserConfig(width=32, head=32)).eval()
+    res = correspond(model, c.points, c.normals, c.points, c.normals)
+    assert (res.target_index == np.arange(len(c.points))).mean() > 0.99
+    assert res.confidence.mean() > 0.95
+    # and turned: the same samples, up to sampling noise
+    r = c.rotated(random_rotations(np.random.default_rng(3), 1)[0])
+    res = correspond(model, c.points, c.normals, r.points, r.normals)
+    assert np.linalg.norm(c.points[res.target_index] - c.points, axis=1).mean() < 0.01
+    assert np.array_equal(ground_truth(c, c), np.arange(len(c.points)))
+
+
+def test_bad_inputs_are_refused(chairs):
+    with pytest.raises(ValueError, match="at least 2 instances"):
+        train_canonicaliser(chairs[:1], SMALL)
+    boxes = [cloud_of(o.prepared) for o in synthetic_objects(1, 0, ("box",))]
+    with pytest.raises(ValueError, match="one category"):
+        train_canonicaliser(chairs[:2] + boxes, SMALL)
+    flat = chairs[0].__class__(**{**chairs[0].__dict__, "points": np.outer(np.linspace(0, 1, 64), [1, 1, 1.0]),
+                                  "normals": np.tile([0, 0, 1.0], (64, 1))})
+    with pytest.raises(ValueError, match="degenerate"):
+        train_canonicaliser([chairs[0], flat], SMALL)
+    bad = chairs[0].points.copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match="src_points: contains NaN"):
+        correspond(None, bad, chairs[0].normals, chairs[1].points, chairs[1].normals)
+    with pytest.raises(ValueError, match=r"expected shape \(P, 3\)"):
+        correspond(None, bad[:, :2], chairs[0].normals, chairs[1].points, chairs[1].normals)
+
+
+def test_training_is_deterministic_and_checkpoints_round_trip(chairs, tmp_path):
+    a = train_canonicaliser(chairs[:3], SMALL)
+    b = train_canonicaliser(chairs[:3], SMALL)
+    for (k, va), vb in zip(a.model.state_dict().items(), b.model.state_dict().values()):
+        assert torch.equal(va, vb), k
+    a.save(tmp_path / "c.pt")
+    back = Checkpoint.load(tmp_path / "c.pt")
+    assert back.category == "chair" and back.object_ids == [c.object_id for c in chairs[:3]]
+    assert back.model_id == a.model_id and back.code_version == a.code_version and back.config == SMALL
+    c = chairs[4]
+    assert np.allclose(canonical_rotation(back.model, c.points, c.normals),
+                       canonical_rotation(a.model, c.points, c.normals))
+    with pytest.raises(ValueError, match="not found"):
+        Checkpoint.load(tmp_path / "missing.pt")
+
+
+def test_trained_model_beats_the_baselines_on_held_out_chairs(chairs):
+    ck = train_canonicaliser(chairs[:4], TrainConfig(steps=60, points=128))
+    rep = evaluate_category(ck.model, chairs[:4], chairs[4:], max_pairs=4)
+    assert rep.mean("network") < 0.05
+    assert rep.mean("network") * 2 < min(rep.mean("nearest"), rep.mean("pca"))
+
+
+def test_pair_error_is_the_best_over_symmetries():
+    pts = np.random.default_rng(0).normal(size=(100, 3))
+    turned = pts @ symmetry_group("box")[2].T
+    assert pair_error(turned, pts, symmetry_group("box")) == pytest.approx(0.0, abs=1e-12)
+    assert pair_error(turned, pts, symmetry_group("chair")) > 0.5
