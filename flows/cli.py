@@ -110,7 +110,8 @@ def cmd_corr_eval(args) -> int:
     if len(clouds) < 2:
         raise ValueError(f"dataset has {len(clouds)} {ck.category} objects: nothing to evaluate")
     print("no parametric ground truth (read meshes) or no held-out objects: ground-truth-free figures")
-    for k, v in self_consistency(ck.model, test or clouds, seed=args.seed, max_pairs=args.pairs).items():
+    pool = test if len(test) >= 2 else clouds
+    for k, v in self_consistency(ck.model, pool, seed=args.seed, max_pairs=args.pairs).items():
         print(f"  {k:<18} {v:.3f}" if isinstance(v, float) else f"  {k:<18} {v}")
     return 0
 

@@ -20,3 +20,34 @@ def test_train_and_eval_commands(tmp_path, capsys):
     assert main(["correspondence", "train", "--dataset", str(out), "--category", "sofa", "--out",
                  str(tmp_path / "x.pt")]) == 2
     assert "sofa" in capsys.readouterr().err
+
+
+def test_eval_on_a_real_mesh_folder_reports_ground_truth_free_figures(tmp_path, capsys):
+    import numpy as np
+    import trimesh
+
+    from pipeline.rotation import rotation_about_y
+
+    lib = tmp_path / "meshes" / "crate"
+    lib.mkdir(parents=True)
+    for i, ext in enumerate([(0.4, 0.2, 0.3), (0.5, 0.25, 0.3), (0.35, 0.2, 0.28), (0.45, 0.3, 0.35)]):
+        m = trimesh.creation.box(extents=ext)
+        m.vertices[m.vertices[:, 1] > 0, 0] *= 0.8  # a tapered crate: not symmetric top to bottom
+        m.export(lib / f"crate_{i}.obj")
+    seqs = tmp_path / "seqs"
+    seqs.mkdir()
+    T = 10
+    np.savez(seqs / "s.npz", joints=np.tile(np.random.default_rng(0).normal(size=(1, 52, 3)) + [0, 1, 1], (T, 1, 1)),
+             obj_rot=rotation_about_y(np.zeros(T)), obj_trans=np.tile([0, 0.1, 0], (T, 1)), fps=30, up_axis="y",
+             object="../meshes/crate/crate_0.obj")
+    recipe = write_recipe(tmp_path, objects=[{"kind": "mesh_folder", "path": "meshes"}],
+                          sources=[{"kind": "joints_npz", "path": "seqs"}])
+    out = tmp_path / "ds"
+    ingest(Recipe.load(recipe, CATEGORIES).with_output(out))
+    ckpt = tmp_path / "crate.pt"
+    assert main(["correspondence", "train", "--dataset", str(out), "--category", "crate", "--out", str(ckpt),
+                 "--steps", "20", "--held-out", "1"]) == 0
+    capsys.readouterr()
+    assert main(["correspondence", "eval", "--dataset", str(out), "--ckpt", str(ckpt), "--pairs", "2"]) == 0
+    text = capsys.readouterr().out
+    assert "ground-truth-free" in text and "cycle_consistency" in text and "nan" not in text
