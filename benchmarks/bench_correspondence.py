@@ -11,10 +11,8 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
-
 from pipeline.correspondence.clouds import cloud_of
-from pipeline.correspondence.evaluate import BASELINES, METHODS, evaluate_category
+from pipeline.correspondence.evaluate import evaluate_category, format_table
 from pipeline.correspondence.train import TrainConfig, train_canonicaliser
 from pipeline.synthetic.library import synthetic_objects
 from pipeline.synthetic.shapes import CATEGORIES
@@ -39,16 +37,14 @@ def main() -> None:
         rep = evaluate_category(ck.model, train, test, seed=1, max_pairs=args.pairs)
         rows.append((cat, train_s, rep))
         print(f"{cat}: trained in {train_s:.1f} s", flush=True)
-    head = "| category | pairs | " + " | ".join(METHODS) + " | ratio vs best baseline | canon. angle median / max (deg) | train s | infer s/pair |"
     print()
-    print(head)
-    print("|" + "---|" * (len(METHODS) + 7))
+    print("mean correspondence error, normalised units (AABB diagonal 1), best over the target's symmetries:")
+    print(format_table([rep for _, _, rep in rows]))
+    print()
+    print("| category | train s (%d instances) | inference s per pair |" % args.train)
+    print("|---|---|---|")
     for cat, train_s, rep in rows:
-        best_base = min(rep.mean(b) for b in BASELINES)
-        cells = " | ".join(f"{rep.mean(m):.4f}" for m in METHODS)
-        a = np.array(rep.canonical_angles_deg)
-        print(f"| {cat} | {rep.pairs} | {cells} | {best_base / rep.mean('network'):.1f}x | "
-              f"{np.median(a):.1f} / {a.max():.1f} | {train_s:.0f} | {rep.seconds_per_pair:.2f} |")
+        print(f"| {cat} | {train_s:.0f} | {rep.seconds_per_pair:.2f} |")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Dense correspondence between two objects of a category: canonicalise both, settle the remaining
 discrete ambiguity and refine rigidly (ICP), then account for the difference in shape with
-an affine ICP in the canonical frame (measured better than coherent point drift against the
-parametric ground truth; see the issue's closing note)."""
+an affine ICP in the canonical frame. (Non-rigid coherent point drift was measured too: against the
+parametric ground truth it made every category worse than the affine fit, by 2-8x.)"""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ class CorrespondenceResult:
     target_points: np.ndarray  # (P, 3) in the target's input frame
     target_normals: np.ndarray  # (P, 3)
     confidence: np.ndarray  # (P,) in [0, 1]
-    rotation: np.ndarray  # (3, 3) rigid source -> target rotation found before the non-rigid step
+    rotation: np.ndarray  # (3, 3) rigid source -> target rotation found before the affine step
 
 
 def _chamfer_np(a: np.ndarray, b: np.ndarray, tree_b: cKDTree) -> float:
@@ -47,14 +47,13 @@ def affine_refine(src: np.ndarray, tgt: np.ndarray, iterations: int = 20) -> tup
     differences of proportion between instances."""
     tree = cKDTree(tgt)
     A, t = np.eye(3), np.zeros(3)
-    ones = np.ones((2 * len(src) if len(src) == len(tgt) else len(src) + len(tgt), 1))
     for _ in range(iterations):
         moved = src @ A.T + t
         _, i = tree.query(moved)
         _, j = cKDTree(moved).query(tgt)
         a = np.concatenate([src, src[j]])
         b = np.concatenate([tgt[i], tgt])
-        sol, *_ = np.linalg.lstsq(np.concatenate([a, ones[: len(a)]], 1), b, rcond=None)
+        sol, *_ = np.linalg.lstsq(np.concatenate([a, np.ones((len(a), 1))], 1), b, rcond=None)
         A, t = sol[:3].T, sol[3]
     return A, t
 
