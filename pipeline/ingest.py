@@ -39,7 +39,7 @@ from .sources.smplh import SmplhUnavailable
 from .splits import held_out_objects, sequence_split
 from .synthetic.library import SyntheticObject, synthetic_objects, synthetic_sequence
 from .synthetic.motion import Infeasible
-from .synthetic.rig import hand_rotation_scalars
+from .skeleton import hand_rotation_scalars
 from .version import code_version
 
 USER_LICENCE = "user-supplied (see the source's own licence)"
@@ -174,6 +174,7 @@ def source_record(raw: RawSequence, obj: PreparedObject, query: MeshQuery, recip
     low = metrics.lowest_point(obj.vertices, raw.obj_R, raw.obj_t)
     quality = Quality({
         "penetration": metrics.penetration_joints(dist),
+        "penetration_body": metrics.penetration_body(obj.vertices, raw.obj_R, raw.obj_t, raw.joints),
         "floating": metrics.floating(low, metrics.hand_distances(dist)),
         "bone_length_error": metrics.bone_length_error(raw.joints),
         "jitter": metrics.jitter(raw.joints, raw.fps),

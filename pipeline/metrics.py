@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .skeleton import FOOT_JOINTS, HAND_JOINTS, bone_lengths
+from .skeleton import FOOT_JOINTS, HAND_JOINTS, LEFT_HAND, RIGHT_HAND, bone_lengths
 
 GROUND_CONTACT_HEIGHT = 0.05  # FACTS §2: foot height for ground contact
 SKATING_SPEED = 0.025  # FACTS §2 (GMD): metres per frame
@@ -15,14 +15,55 @@ FLOATING_HEIGHT = 0.02  # an object whose lowest point is higher is off the grou
 HOLD_DISTANCE = 0.05  # a hand joint this close to the object holds it (evaluation threshold)
 
 
-def penetration_joints(distances: np.ndarray) -> float:
-    """Public-code penetration: mean over frames x joints of |min(sdf, 0)|.
+def penetration_joints(distances: np.ndarray, drop_last: int = 0) -> float:
+    """Public-code penetration: mean over frames x joints of |min(sdf, 0)|, the joints measured
+    against the object's signed distance (negative inside).
 
-    distances: (T, J) signed distances of the joints to the object surface."""
+    distances: (T, J) signed distances of the joints to the object surface. ``drop_last`` frames at
+    the end are left out (the public code drops 4)."""
     d = np.asarray(distances, dtype=np.float64)
     if d.ndim != 2:
         raise ValueError(f"distances: expected shape (T, J), got {d.shape}")
-    return float(np.maximum(-d, 0.0).mean())
+    if drop_last > 0 and len(d) > drop_last:
+        d = d[:-drop_last]
+    return float(np.maximum(-d, 0.0).mean()) if d.size else 0.0
+
+
+def penetration_body(vertices: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, joints: np.ndarray) -> float:
+    """The paper's penetration: (1/T) sum_t sum_i |min(sdf_body_t(v_i), 0)|, the object's vertices
+    against the body, here the capsule proxy of :mod:`pipeline.body` (no SMPL mesh needed).
+
+    vertices: (V, 3) in the object's mesh frame, posed by obj_R (T, 3, 3), obj_t (T, 3);
+    joints: (T, 52, 3). Each capsule is brought into the object's frame and only the vertices
+    within its reach (a k-d tree ball around the segment) are measured."""
+    from scipy.spatial import cKDTree
+
+    from .body import CAPSULE_JOINTS, capsule_radii, segment_distance
+
+    v = np.asarray(vertices, dtype=np.float64)
+    J = np.asarray(joints, dtype=np.float64)
+    T = len(J)
+    if v.ndim != 2 or v.shape[1] != 3 or J.shape != (T, 52, 3) or np.shape(obj_R) != (T, 3, 3) \
+            or np.shape(obj_t) != (T, 3):
+        raise ValueError(f"vertices (V, 3), obj_R (T, 3, 3), obj_t (T, 3), joints (T, 52, 3) expected, got "
+                         f"{v.shape}, {np.shape(obj_R)}, {np.shape(obj_t)}, {J.shape}")
+    if T == 0:
+        return 0.0
+    r = capsule_radii(J)
+    local = np.einsum("tji,tkj->tki", obj_R, J - np.asarray(obj_t)[:, None])  # joints in the mesh frame
+    a, b = local[:, CAPSULE_JOINTS[:, 0]], local[:, CAPSULE_JOINTS[:, 1]]  # (T, K, 3)
+    mid = (a + b) / 2
+    ball = np.linalg.norm(b - a, axis=-1) / 2 + r  # (T, K)
+    tree = cKDTree(v)
+    lo, hi = v.min(0), v.max(0)
+    near = (np.linalg.norm(mid - np.clip(mid, lo, hi), axis=-1) < ball)
+    depth = np.zeros((T, len(v)))
+    for t, k in zip(*np.nonzero(near)):
+        idx = tree.query_ball_point(mid[t, k], ball[t, k])
+        if idx:
+            d = segment_distance(v[idx], a[t, k], b[t, k]) - r[k]
+            depth[t, idx] = np.maximum(depth[t, idx], -d)
+    return float(depth.sum() / T)
 
 
 def floating(lowest_point: np.ndarray, hand_distances: np.ndarray) -> float:
@@ -70,3 +111,58 @@ def lowest_point(vertices: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray) -> 
 def hand_distances(distances: np.ndarray) -> np.ndarray:
     """Columns of the hands (wrists and the 30 finger joints) of (T, 52) distances -> (T, 32)."""
     return np.asarray(distances)[:, np.concatenate([[20, 21], HAND_JOINTS])]
+
+
+def hand_contacts(distances: np.ndarray, threshold: float = HOLD_DISTANCE, per_hand: bool = True) -> np.ndarray:
+    """Frame-wise hand contact from (T, 52) joint-object distances: a hand touches when one of its
+    15 finger joints is within ``threshold``. Returns (T, 2) for left, right hand, or with
+    ``per_hand`` False the public-code variant, (T, 1): the minimum over all 30 finger joints."""
+    d = np.asarray(distances, dtype=np.float64)
+    if d.ndim != 2 or d.shape[1] != 52:
+        raise ValueError(f"distances: expected shape (T, 52), got {d.shape}")
+    if not per_hand:
+        return (d[:, HAND_JOINTS].min(1) < threshold)[:, None]
+    return np.stack([d[:, LEFT_HAND].min(1) < threshold, d[:, RIGHT_HAND].min(1) < threshold], 1)
+
+
+def precision_recall_f1(reference: np.ndarray, predicted: np.ndarray) -> tuple[float, float, float]:
+    """Micro-summed precision, recall and F1 of boolean ``predicted`` against ``reference`` (same
+    shape). No contact in both scores 1.0 (the public code's convention); precision with no
+    predicted positives and recall with no reference positives are 1.0 as well."""
+    ref, pred = np.asarray(reference, bool), np.asarray(predicted, bool)
+    if ref.shape != pred.shape:
+        raise ValueError(f"predicted: expected shape {ref.shape}, got {pred.shape}")
+    tp = int((ref & pred).sum())
+    fp = int((~ref & pred).sum())
+    fn = int((ref & ~pred).sum())
+    prec = tp / (tp + fp) if tp + fp else 1.0
+    rec = tp / (tp + fn) if tp + fn else 1.0
+    f1 = 2 * prec * rec / (prec + rec) if prec + rec else 0.0
+    return prec, rec, f1
+
+
+def hand_contact_prf(source_distances: np.ndarray, result_distances: np.ndarray,
+                     threshold: float = HOLD_DISTANCE, per_hand: bool = True) -> tuple[float, float, float]:
+    """CH_prec, CH_rec, CH_F1 of the paper's augmentation table: the result's frame-wise hand
+    contacts against the source's. Both (T, 52) distances, each to its own object."""
+    src = np.asarray(source_distances)
+    res = np.asarray(result_distances)
+    if res.shape != src.shape:
+        raise ValueError(f"result_distances: expected shape {src.shape}, got {res.shape}")
+    return precision_recall_f1(hand_contacts(src, threshold, per_hand), hand_contacts(res, threshold, per_hand))
+
+
+def contact_distance_error(source_distances: np.ndarray, result_distances: np.ndarray,
+                           source_contacts: np.ndarray) -> float:
+    """Mean |d_result - d_source| over the source's contact (frame, joint) entries, metres; 0 when
+    the source has none. All (T, J)."""
+    src, res = np.asarray(source_distances, float), np.asarray(result_distances, float)
+    mask = np.asarray(source_contacts, bool)
+    if not (src.shape == res.shape == mask.shape):
+        raise ValueError(f"distances and contacts: shapes differ: {src.shape}, {res.shape}, {mask.shape}")
+    return float(np.abs(res - src)[mask].mean()) if mask.any() else 0.0
+
+
+def contact_ratio(distances: np.ndarray, threshold: float = HOLD_DISTANCE) -> float:
+    """Paper's contact ratio: mean over frames and joints of 1(d < threshold). distances (T, J)."""
+    return float((np.asarray(distances) < threshold).mean())

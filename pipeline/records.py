@@ -171,3 +171,29 @@ def sequence_arrays(table: pa.Table) -> list[dict]:
             row["obj_t"] = trans[i]
         out.append(row)
     return out
+
+
+def records_from_table(table: pa.Table) -> list[SequenceRecord]:
+    """Inverse of :func:`sequences_table`: the rows as :class:`SequenceRecord` (float64 motion)."""
+    c = {name: table.column(name) for name in table.column_names}
+    joints, hand = to_frames(c["joints"], 156), to_frames(c["hand_rot"], 30)
+    rot, trans = to_frames(c["obj_rot6d"], 6), to_frames(c["obj_trans"], 3)
+    contacts, feet = to_frames(c["contacts"], 52), to_frames(c["foot_contacts"], 4)
+    prov, qual = c["provenance"].to_pylist(), c["quality"].to_pylist()
+    betas = c["betas"].to_pylist()
+    out = []
+    for i in range(table.num_rows):
+        q = dict(qual[i])
+        accepted, reason = q.pop("accepted"), q.pop("reject_reason")
+        out.append(SequenceRecord(
+            sequence_id=c["sequence_id"][i].as_py(), source_sequence_id=c["source_sequence_id"][i].as_py(),
+            dataset=c["dataset"][i].as_py(), split=c["split"][i].as_py(), texts=list(c["texts"][i].as_py()),
+            fps=float(c["fps"][i].as_py()), joints=joints[i].reshape(-1, 52, 3).astype(np.float64),
+            hand_rot=np.asarray(hand[i], np.float32), obj_R=rot6d_to_matrix(rot[i]),
+            obj_t=np.asarray(trans[i], np.float64), object_id=c["object_id"][i].as_py(),
+            object_category=c["object_category"][i].as_py(), contacts=np.asarray(contacts[i], bool),
+            foot_contacts=np.asarray(feet[i], bool), provenance=Provenance(**prov[i]),
+            quality=Quality(q, accepted, reason),
+            betas=None if betas[i] is None else np.asarray(betas[i], np.float32), gender=c["gender"][i].as_py(),
+        ))
+    return out

@@ -119,3 +119,44 @@ def rotation_about_axis(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
 
 Z_UP_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 """Rotation taking a z-up frame to this project's y-up frame: (x, y, z) -> (x, z, -y)."""
+
+
+# --------------------------------------------------------------------------- torch (differentiable)
+# The same conventions on torch tensors, for the optimisers (correspondence, retargeting). torch is
+# imported only when they are called.
+
+
+def rot6d_to_matrix_torch(d6):
+    """Tensor (..., 6) -> (..., 3, 3): Gram-Schmidt on the two columns, as :func:`rot6d_to_matrix`."""
+    import torch
+
+    a, b = d6[..., :3], d6[..., 3:]
+    c0 = a / a.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    b = b - (c0 * b).sum(-1, keepdim=True) * c0
+    c1 = b / b.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    c2 = torch.cross(c0, c1, dim=-1)
+    return torch.stack([c0, c1, c2], dim=-1)
+
+
+def matrix_to_rot6d_torch(R):
+    """Tensor (..., 3, 3) -> (..., 6): first column, then second column."""
+    import torch
+
+    return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
+
+
+def axis_angle_to_matrix_torch(aa):
+    """Tensor (..., 3) axis-angle -> (..., 3, 3) (Rodrigues), smooth through angle 0."""
+    import torch
+
+    theta2 = (aa * aa).sum(-1, keepdim=True)
+    theta = theta2.clamp_min(1e-12).sqrt()
+    small = theta2 < 1e-8
+    # sin(t)/t and (1 - cos t)/t^2 with their series near 0
+    a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / theta2.clamp_min(1e-12))
+    x, y, z = aa.unbind(-1)
+    zero = torch.zeros_like(x)
+    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(aa.shape[:-1] + (3, 3))
+    eye = torch.eye(3, dtype=aa.dtype, device=aa.device).expand_as(K)
+    return eye + a[..., None] * K + b[..., None] * (K @ K)

@@ -57,3 +57,25 @@ def bone_lengths(joints: np.ndarray) -> np.ndarray:
     if joints.shape[-2:] != (NUM_JOINTS, 3):
         raise ValueError(f"joints: expected shape (..., 52, 3), got {joints.shape}")
     return np.linalg.norm(joints[..., BONES[:, 0], :] - joints[..., BONES[:, 1], :], axis=-1)
+
+
+def hand_rotation_scalars(joints: np.ndarray) -> np.ndarray:
+    """The 30 hand "rotation scalars" (FACTS §1) estimated from joint positions.
+
+    joints (T, 52, 3) -> (T, 30): for each finger joint, the flexion angle between its parent bone
+    and its own bone; the third joint of each finger, whose child is not a joint, takes 0.7 of the
+    second's angle (the coupling of distal and middle flexion).
+    """
+    T = joints.shape[0]
+    out = np.zeros((T, 30))
+    for h, first in enumerate((22, 37)):
+        for f in range(5):
+            j1, j2, j3 = first + 3 * f, first + 3 * f + 1, first + 3 * f + 2
+            wrist = PARENTS[j1]
+            for k, (a, b, c) in enumerate([(wrist, j1, j2), (j1, j2, j3)]):
+                u = joints[:, b] - joints[:, a]
+                v = joints[:, c] - joints[:, b]
+                cos = np.sum(u * v, -1) / np.maximum(np.linalg.norm(u, axis=-1) * np.linalg.norm(v, axis=-1), 1e-9)
+                out[:, 15 * h + 3 * f + k] = np.arccos(np.clip(cos, -1, 1))
+            out[:, 15 * h + 3 * f + 2] = 0.7 * out[:, 15 * h + 3 * f + 1]
+    return out

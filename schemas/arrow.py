@@ -13,7 +13,7 @@ import hashlib
 
 import pyarrow as pa
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 NUM_JOINTS = 52
 JOINT_DIMS = NUM_JOINTS * 3  # 156
@@ -42,6 +42,7 @@ def _frames(width: int, value: pa.DataType = pa.float32()) -> pa.DataType:
 
 QUALITY_METRICS = (
     "penetration",
+    "penetration_body",
     "floating",
     "ch_prec",
     "ch_rec",

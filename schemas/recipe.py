@@ -167,27 +167,31 @@ class SplitSpec:
 
 @dataclass(frozen=True)
 class QualitySpec:
-    """Quality-gate thresholds (metres unless stated). An item failing any of them is rejected."""
+    """Quality-gate thresholds (metres unless stated). An item failing any of them is rejected.
+
+    ``max_penetration_increase`` compares an augmented item with its source sequence, so a source
+    that already penetrates a little does not reject every augmentation of it."""
 
     max_penetration: float = 0.02
+    max_penetration_increase: float = 0.005
     max_floating: float = 0.05  # fraction of frames
     min_ch_f1: float = 0.9
+    max_contact_distance_error: float = 0.02
     max_bone_length_error: float = 0.001
     max_foot_skating: float = 0.2  # fraction of ground-contact frames
+
+    # field -> (low, high) of its allowed range
+    RANGES = {"max_penetration": (0.0, 1.0), "max_penetration_increase": (0.0, 1.0),
+              "max_floating": (0.0, 1.0), "min_ch_f1": (0.0, 1.0), "max_contact_distance_error": (0.0, 1.0),
+              "max_bone_length_error": (0.0, 0.1), "max_foot_skating": (0.0, 1.0)}
 
     @staticmethod
     def from_dict(where: str, raw: dict) -> "QualitySpec":
         names = {f.name for f in dataclasses.fields(QualitySpec)}
         _check_keys(where, raw, names)
         d = QualitySpec()
-        return QualitySpec(
-            _float(f"{where}.max_penetration", raw.get("max_penetration", d.max_penetration), 0.0, 1.0),
-            _float(f"{where}.max_floating", raw.get("max_floating", d.max_floating), 0.0, 1.0),
-            _float(f"{where}.min_ch_f1", raw.get("min_ch_f1", d.min_ch_f1), 0.0, 1.0),
-            _float(f"{where}.max_bone_length_error",
-                   raw.get("max_bone_length_error", d.max_bone_length_error), 0.0, 0.1),
-            _float(f"{where}.max_foot_skating", raw.get("max_foot_skating", d.max_foot_skating), 0.0, 1.0),
-        )
+        return QualitySpec(**{name: _float(f"{where}.{name}", raw.get(name, getattr(d, name)), lo, hi)
+                              for name, (lo, hi) in QualitySpec.RANGES.items()})
 
 
 @dataclass(frozen=True)

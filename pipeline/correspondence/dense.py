@@ -58,22 +58,29 @@ def affine_refine(src: np.ndarray, tgt: np.ndarray, iterations: int = 20) -> tup
     return A, t
 
 
+_SAME = object()
+
+
 def correspond(model: Canonicaliser | None, src_points: np.ndarray, src_normals: np.ndarray,
-               tgt_points: np.ndarray, tgt_normals: np.ndarray, refine: bool = True) -> CorrespondenceResult:
+               tgt_points: np.ndarray, tgt_normals: np.ndarray, refine: bool = True,
+               target_model: Canonicaliser | None = _SAME) -> CorrespondenceResult:  # type: ignore[assignment]
     """Corresponding target samples for every source sample.
 
     src_points/normals (P, 3), tgt_points/normals (Q, 3): normalised clouds (AABB centred, diagonal
     1) in any orientation. ``model`` None canonicalises by the sign-fixed PCA frame alone;
     ``refine`` False stops after canonicalisation (nearest points in the canonical frame); else the
     source is fitted to the target in the canonical frame -- best cube rotation, rigid ICP, then
-    affine ICP for the difference in shape -- before taking nearest points.
+    affine ICP for the difference in shape -- before taking nearest points. ``target_model``
+    canonicalises the target when it belongs to another category than the source (the refinement
+    then settles the difference between the two categories' canonical frames).
     """
     sp, sn = _check_cloud("src_points", src_points), np.asarray(src_normals, float)
     tp, tn = _check_cloud("tgt_points", tgt_points), np.asarray(tgt_normals, float)
     if sn.shape != sp.shape or tn.shape != tp.shape:
         raise ValueError("normals: must have the same shape as their points")
     Cs = canonical_rotation(model, sp, sn) if model is not None else pca_frame(sp)
-    Ct = canonical_rotation(model, tp, tn) if model is not None else pca_frame(tp)
+    tmodel = model if target_model is _SAME else target_model
+    Ct = canonical_rotation(tmodel, tp, tn) if tmodel is not None else pca_frame(tp)
     ys = (sp - sp.mean(0)) @ Cs.T
     yt = (tp - tp.mean(0)) @ Ct.T
     R = np.eye(3)

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..rotation import rot6d_to_matrix_torch
 from .frames import cube_rotations, pca_frame
 
 
@@ -23,16 +24,6 @@ class CanonicaliserConfig:
     width: int = 128  # feature width of the point MLP (64 -> width -> 2 width)
     head: int = 128  # hidden width of the rotation head
     points: int = 512  # points per cloud fed to the network
-
-
-def rot6d_to_matrix_torch(d6: torch.Tensor) -> torch.Tensor:
-    """(N, 6) -> (N, 3, 3): Gram-Schmidt on the two columns, as pipeline.rotation.rot6d_to_matrix."""
-    a, b = d6[:, :3], d6[:, 3:]
-    c0 = a / a.norm(dim=1, keepdim=True).clamp_min(1e-8)
-    b = b - (c0 * b).sum(1, keepdim=True) * c0
-    c1 = b / b.norm(dim=1, keepdim=True).clamp_min(1e-8)
-    c2 = torch.cross(c0, c1, dim=1)
-    return torch.stack([c0, c1, c2], dim=-1)
 
 
 class Canonicaliser(nn.Module):

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..rotation import matrix_to_quat, quat_to_matrix, rotation_about_axis, rotation_about_y
-from ..skeleton import NUM_JOINTS, PROPORTIONS
+from ..skeleton import NUM_JOINTS, PROPORTIONS, hand_rotation_scalars  # noqa: F401 (re-exported)
 
 SKIN = 0.010  # metres from a finger/palm joint centre to the surface it touches
 LEFT, RIGHT = 0, 1
@@ -281,27 +281,3 @@ def free_hand_frame(elbow: np.ndarray, wrist: np.ndarray, yaw: np.ndarray, side:
     """Relaxed hand frame: fingers continue the forearm, palm towards the body's midline."""
     out = rotation_about_y(yaw) @ np.array([SIDE_SIGN[side], 0.0, 0.0])
     return frame_from(wrist - elbow, -out)
-
-
-def hand_rotation_scalars(joints: np.ndarray) -> np.ndarray:
-    """The 30 hand "rotation scalars" (FACTS §1) estimated from joint positions.
-
-    joints (T, 52, 3) -> (T, 30): for each finger joint, the flexion angle between its parent bone
-    and its own bone; the third joint of each finger, whose child is not a joint, takes 0.7 of the
-    second's angle (the coupling of distal and middle flexion).
-    """
-    from ..skeleton import PARENTS
-
-    T = joints.shape[0]
-    out = np.zeros((T, 30))
-    for h, first in enumerate((22, 37)):
-        for f in range(5):
-            j1, j2, j3 = first + 3 * f, first + 3 * f + 1, first + 3 * f + 2
-            wrist = PARENTS[j1]
-            for k, (a, b, c) in enumerate([(wrist, j1, j2), (j1, j2, j3)]):
-                u = joints[:, b] - joints[:, a]
-                v = joints[:, c] - joints[:, b]
-                cos = np.sum(u * v, -1) / np.maximum(np.linalg.norm(u, axis=-1) * np.linalg.norm(v, axis=-1), 1e-9)
-                out[:, 15 * h + 3 * f + k] = np.arccos(np.clip(cos, -1, 1))
-            out[:, 15 * h + 3 * f + 2] = 0.7 * out[:, 15 * h + 3 * f + 1]
-    return out

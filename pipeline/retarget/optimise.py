@@ -1,0 +1,372 @@
+"""The retargeting optimisation (FACTS §4, step 3), batched over (sequence, target) pairs in torch.
+
+One problem per pair, all frames at once. Variables: the target's pose per frame (6D rotation and
+translation) and the bounded human adjustments of :mod:`.kinematics`. Loss, each term averaged
+over the pair's frames:
+
+- ``con``: every source contact (frame, joint) -- the joint must sit at the source distance from
+  its mapped target point, along the target normal there (the vector form of "the distance
+  between each contact joint and its corresponding target point matches the source distance");
+- ``near``: hand joints close to the source object but not touching it keep their source
+  distance to the surface (so a hand reaches the target when it reached the source, no sooner:
+  the frame-wise hand contacts stay those of the source);
+- ``normal``: the target normal at each contact, in the world, points where the source normal did;
+- ``colli``: the body proxy against the object (joints and capsule mid-points against the target's
+  signed-distance grid, each kept at least as far out as in the source, up to its radius), and the
+  object's surface points against the capsules (no deeper than the source object was in that
+  capsule at that frame). Capsules that touch a contact joint are left to ``con``. The
+  (frame, capsule) pairs tested are culled by distance and refreshed every few iterations;
+- ``init``: the target pose stays near the initial trajectory; ``human``: the adjusted joints stay
+  near the source;
+- ``acc``: the changes to the motion (target pose minus initial, joints minus source) have small
+  acceleration and velocity;
+- ``ground``: no object point and no joint below the ground; ``support``: where the source object
+  rests on the ground the target rests on it too; ``reach``: the legs are not over-stretched.
+
+Shapes: N pairs, T frames (padded to the longest), C contacts, K capsules, P object points,
+H hull points, G the signed-distance grid's resolution.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..body import CAPSULE_JOINTS, segment_distance_torch
+from ..rotation import matrix_to_rot6d, rot6d_to_matrix, rot6d_to_matrix_torch
+from .config import RetargetConfig
+from .kinematics import Adjuster
+
+TERMS = ("con", "near", "normal", "colli", "init", "human", "acc", "ground", "support", "reach")
+VELOCITY_FACTOR = 0.1  # weight of velocity against acceleration inside ``acc``
+
+
+@dataclass
+class PairProblem:
+    """Everything the optimiser needs for one pair, numpy, in metres."""
+
+    source_joints: np.ndarray  # (T, 52, 3)
+    init_R: np.ndarray  # (T, 3, 3) initial target pose
+    init_t: np.ndarray  # (T, 3)
+    contact_frames: np.ndarray  # (C,) int
+    contact_joints: np.ndarray  # (C,) int
+    contact_points: np.ndarray  # (C, 3) mapped target points, target mesh frame
+    contact_normals: np.ndarray  # (C, 3) target normals there, target mesh frame
+    contact_distance: np.ndarray  # (C,) source joint-to-surface distance
+    contact_source_normals: np.ndarray  # (C, 3) source normals at the contacts, world
+    near_mask: np.ndarray  # (T, 52) bool: hand joint near the source object, not in contact
+    near_distance: np.ndarray  # (T, 52) its source distance
+    proxy_margin: np.ndarray  # (T, 52 + K) least distance of joints and capsule mid-points to the target
+    capsule_excluded: np.ndarray  # (T, K) bool: capsule touches a contact joint
+    capsule_allowance: np.ndarray  # (T, K) depth the source object reached into each capsule
+    radii: np.ndarray  # (K,)
+    sdf_grid: np.ndarray  # (G, G, G) target signed distances, C order over (x, y, z)
+    sdf_lo: np.ndarray  # (3,)
+    sdf_hi: np.ndarray  # (3,)
+    object_points: np.ndarray  # (P, 3) target surface points, mesh frame
+    hull: np.ndarray  # (H, 3) target convex-hull vertices, mesh frame
+    rest: np.ndarray  # (T,) bool: the source object rests on the ground
+    rest_height: np.ndarray  # (T,) the source object's lowest height
+    poles: np.ndarray  # (T, 2, 3) knee directions (kinematics.leg_poles)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.source_joints)
+
+
+@dataclass
+class PairSolution:
+    """The optimised motion of one pair and how the optimisation went."""
+
+    joints: np.ndarray  # (T, 52, 3)
+    obj_R: np.ndarray  # (T, 3, 3)
+    obj_t: np.ndarray  # (T, 3)
+    losses: dict[str, float] = field(default_factory=dict)  # unweighted terms at the end, and "total"
+    initial_losses: dict[str, float] = field(default_factory=dict)
+    iterations: int = 0
+    converged: bool = False
+    diverged: str | None = None  # why, when the optimisation diverged
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Run with ``n`` intra-op threads, restoring the previous count afterwards."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(max(1, int(n)))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def sdf_lookup(grid: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Trilinear signed distance from per-pair grids, differentiable in the points.
+
+    grid (N, G, G, G) C order over (x, y, z); lo, hi (N, 3); points (N, M, 3) in each pair's mesh
+    frame -> (N, M). Outside the grid: the value at the nearest grid point plus the distance to the
+    grid box (as :func:`pipeline.objects.sample_sdf_grid`)."""
+    N, M = points.shape[:2]
+    lo3, hi3 = lo[:, None, :], hi[:, None, :]
+    inside = torch.minimum(torch.maximum(points, lo3), hi3)
+    g = 2.0 * (inside - lo3) / (hi3 - lo3) - 1.0  # (N, M, 3) as (x, y, z)
+    vol = grid.permute(0, 3, 2, 1)[:, None]  # (N, 1, z, y, x): grid_sample reads (x, y, z) as (W, H, D)
+    val = F.grid_sample(vol, g.reshape(N, M, 1, 1, 3), mode="bilinear", padding_mode="border",
+                        align_corners=True).reshape(N, M)
+    return val + (points - inside).norm(dim=-1)
+
+
+class _Batch:
+    """The pairs of one batch as padded tensors."""
+
+    def __init__(self, problems: list[PairProblem], dtype=torch.float32):
+        self.N = N = len(problems)
+        self.T = T = max(p.num_frames for p in problems)
+        self.dtype = dtype
+        lens = np.array([p.num_frames for p in problems])
+
+        def pad(a: np.ndarray, fill_last: bool = True) -> np.ndarray:
+            a = np.asarray(a)
+            if len(a) == T:
+                return a
+            extra = np.repeat(a[-1:], T - len(a), 0) if fill_last else np.zeros((T - len(a),) + a.shape[1:], a.dtype)
+            return np.concatenate([a, extra], 0)
+
+        def stack(name: str, fill_last: bool = True, cast=dtype) -> torch.Tensor:
+            arr = np.stack([pad(getattr(p, name), fill_last) for p in problems])
+            return torch.as_tensor(arr, dtype=cast) if cast is not None else torch.as_tensor(arr)
+
+        t = lambda a: torch.as_tensor(np.asarray(a), dtype=dtype)  # noqa: E731
+        self.lengths = lens
+        self.mask = torch.as_tensor(np.arange(T)[None] < lens[:, None], dtype=dtype)  # (N, T)
+        self.frames = t(lens)  # (N,)
+        self.S = stack("source_joints")
+        self.poles = stack("poles")
+        self.R0 = stack("init_R")
+        self.t0 = stack("init_t")
+        self.r6_0 = torch.as_tensor(matrix_to_rot6d(np.stack([pad(p.init_R) for p in problems])), dtype=dtype)
+        self.margin = stack("proxy_margin")
+        self.near = stack("near_mask", fill_last=False)
+        self.near_d = stack("near_distance")
+        self.excluded = stack("capsule_excluded", cast=torch.bool)
+        self.allow = stack("capsule_allowance")
+        self.rest = stack("rest", fill_last=False, cast=torch.bool) & self.mask.bool()
+        self.rest_h = stack("rest_height")
+        self.radii = t(np.stack([p.radii for p in problems]))  # (N, K)
+        self.grid = t(np.stack([p.sdf_grid for p in problems]))
+        self.lo = t(np.stack([p.sdf_lo for p in problems]))
+        self.hi = t(np.stack([p.sdf_hi for p in problems]))
+        self.obj_pts = t(np.stack([p.object_points for p in problems]))  # (N, P, 3)
+        hmax = max(len(p.hull) for p in problems)
+        hull = np.stack([np.concatenate([p.hull, np.repeat(p.hull[:1], hmax - len(p.hull), 0)]) for p in problems])
+        self.hull = t(hull)  # padded with a repeat of a real hull point: the minimum is unchanged
+        centre = [(p.object_points.min(0) + p.object_points.max(0)) / 2 for p in problems]
+        self.obj_centre = t(np.stack(centre))  # (N, 3)
+        self.obj_radius = t([np.linalg.norm(p.object_points - c, axis=1).max() for p, c in zip(problems, centre)])
+        # contacts, flattened over the batch
+        self.cn = torch.as_tensor(np.concatenate([np.full(len(p.contact_frames), i) for i, p in enumerate(problems)]
+                                                 ).astype(np.int64))
+        cat = lambda name: np.concatenate([np.asarray(getattr(p, name)).reshape(len(p.contact_frames), -1)  # noqa: E731
+                                           for p in problems])
+        self.ct = torch.as_tensor(cat("contact_frames").ravel().astype(np.int64))
+        self.cj = torch.as_tensor(cat("contact_joints").ravel().astype(np.int64))
+        self.cp = t(cat("contact_points"))
+        self.cnrm = t(cat("contact_normals"))
+        self.cd = t(cat("contact_distance").ravel())
+        self.csn = t(cat("contact_source_normals"))
+        self.ka = torch.as_tensor(CAPSULE_JOINTS[:, 0])
+        self.kb = torch.as_tensor(CAPSULE_JOINTS[:, 1])
+
+
+class _Objective:
+    def __init__(self, b: _Batch, config: RetargetConfig):
+        self.b = b
+        self.cfg = config
+        w = config.weights
+        self.weights = {k: getattr(w, k) for k in TERMS}
+        self.adjuster = Adjuster(b.S, b.poles, config.max_root_vertical, config.max_root_horizontal,
+                                 config.max_arm_angle, config.max_finger_angle)
+        self.cands: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+
+    def pose(self, v: dict[str, torch.Tensor]):
+        R = rot6d_to_matrix_torch(v["r6"])  # (N, T, 3, 3)
+        J, stretch = self.adjuster(v)
+        return R, v["t"], J, stretch
+
+    def refresh(self, v: dict[str, torch.Tensor]) -> None:
+        """Choose the (pair, frame, capsule, object point) quadruples close enough to be tested:
+        first (pair, frame, capsule) by the object's bounding sphere, then each point by its own
+        distance to the capsule (within the capsule's radius plus ``colli_margin``)."""
+        b = self.b
+        with torch.no_grad():
+            R, tr, J, _ = self.pose(v)
+            c = (R @ b.obj_centre[:, None, :, None])[..., 0] + tr  # (N, T, 3)
+            a, bb = J[:, :, b.ka], J[:, :, b.kb]  # (N, T, K, 3)
+            d = segment_distance_torch(c[:, :, None], a, bb)  # (N, T, K)
+            reach = b.radii[:, None, :] + self.cfg.colli_margin
+            near = (d < b.obj_radius[:, None, None] + reach) & ~b.excluded & b.mask.bool()[..., None]
+            n, t, k = torch.nonzero(near, as_tuple=True)
+            keep = []
+            for s in range(0, len(n), 4096):
+                sl = slice(s, s + 4096)
+                pts = (R[n[sl], t[sl]][:, None] @ b.obj_pts[n[sl]][..., None])[..., 0] + tr[n[sl], t[sl]][:, None]
+                dd = segment_distance_torch(pts, a[n[sl], t[sl], k[sl]][:, None], bb[n[sl], t[sl], k[sl]][:, None])
+                q, p = torch.nonzero(dd < reach[n[sl], 0, k[sl]][:, None], as_tuple=True)
+                keep.append(torch.stack([n[sl][q], t[sl][q], k[sl][q], p]))
+            self.cands = tuple(torch.cat(keep, 1)) if keep else None
+
+    def terms(self, v: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Unweighted terms, each (N,)."""
+        b = self.b
+        N, T = b.N, b.T
+        m = b.mask
+        R, tr, J, stretch = self.pose(v)
+        out = {}
+        # contacts
+        x = J[b.cn, b.ct, b.cj]  # (C, 3)
+        Rc = R[b.cn, b.ct]  # (C, 3, 3)
+        n_w = (Rc @ b.cnrm[..., None])[..., 0]
+        q = (Rc @ b.cp[..., None])[..., 0] + tr[b.cn, b.ct] + n_w * b.cd[:, None]
+        zeros = torch.zeros(N, dtype=b.dtype)
+        out["con"] = zeros.index_add(0, b.cn, ((x - q) ** 2).sum(-1)) / b.frames
+        out["normal"] = zeros.index_add(0, b.cn, 1.0 - (n_w * b.csn).sum(-1)) / b.frames
+        # body proxy points against the object's signed distance
+        mids = (J[:, :, b.ka] + J[:, :, b.kb]) / 2
+        proxy = torch.cat([J, mids], 2)  # (N, T, 52 + K, 3)
+        local = torch.einsum("ntmi,ntij->ntmj", proxy - tr[:, :, None], R)  # R^T (x - t)
+        M = proxy.shape[2]
+        sdf = sdf_lookup(b.grid, b.lo, b.hi, local.reshape(N, T * M, 3)).reshape(N, T, M)
+        colli = (torch.relu(b.margin - sdf) ** 2 * m[..., None]).sum((1, 2))
+        out["near"] = (((sdf[:, :, :52] - b.near_d) ** 2) * b.near).sum((1, 2)) / b.frames
+        # object points against the capsules
+        if self.cands is not None and len(self.cands[0]):
+            n, t, k, p = self.cands
+            pts = (R[n, t] @ b.obj_pts[n, p][..., None])[..., 0] + tr[n, t]  # (Q, 3)
+            d = segment_distance_torch(pts, J[n, t, b.ka[k]], J[n, t, b.kb[k]]) - b.radii[n, k]
+            pen = torch.relu(torch.relu(-d) - b.allow[n, t, k]) ** 2
+            colli = colli + zeros.index_add(0, n, pen)
+        out["colli"] = colli / b.frames
+        # staying near the initial motion
+        out["init"] = ((((tr - b.t0) ** 2).sum(-1) + 0.1 * ((v["r6"] - b.r6_0) ** 2).sum(-1)) * m).sum(1) / b.frames
+        dJ = J - b.S
+        out["human"] = (((dJ ** 2).sum((-1, -2))) * m).sum(1) / b.frames
+        # smoothness of the changes
+        dev = torch.cat([dJ.reshape(N, T, -1), tr - b.t0, v["r6"] - b.r6_0], -1)
+        if T >= 3:
+            m3 = m[:, 2:] * m[:, 1:-1] * m[:, :-2]
+            acc = ((dev[:, 2:] - 2 * dev[:, 1:-1] + dev[:, :-2]) ** 2).sum(-1)
+            vel = ((dev[:, 1:] - dev[:, :-1]) ** 2).sum(-1)
+            out["acc"] = ((acc * m3).sum(1) + VELOCITY_FACTOR * (vel * m[:, 1:] * m[:, :-1]).sum(1)) / b.frames
+        else:
+            out["acc"] = zeros
+        # ground and support
+        low = ((R[:, :, 1:2, :] @ b.hull[:, None].transpose(-1, -2))[..., 0, :]).min(-1).values + tr[..., 1]  # (N, T)
+        below = torch.relu(-low) ** 2 + (torch.relu(-J[..., 1]) ** 2).sum(-1)
+        out["ground"] = (below * m).sum(1) / b.frames
+        out["support"] = (((low - b.rest_h) ** 2) * b.rest).sum(1) / b.frames
+        out["reach"] = ((stretch ** 2).sum(-1) * m).sum(1) / b.frames
+        return out
+
+    def total(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
+        return sum(self.weights[k] * terms[k] for k in TERMS)
+
+
+def solve(problems: list[PairProblem], config: RetargetConfig = RetargetConfig(),
+          inject_lr: float | None = None) -> list[PairSolution]:
+    """Optimise a batch of pairs together; returns one :class:`PairSolution` per problem, in order.
+
+    A pair whose loss becomes non-finite or grows past ``config.divergence_factor`` times its
+    initial value is stopped, restored to its initial trajectory and reported as diverged; the
+    others go on. ``inject_lr`` overrides the learning rate (tests use it to force divergence)."""
+    if not problems:
+        return []
+    with torch_threads(config.threads):
+        return _solve(problems, config, inject_lr)
+
+
+def _solve(problems: list[PairProblem], config: RetargetConfig, inject_lr: float | None) -> list[PairSolution]:
+    b = _Batch(problems)
+    obj = _Objective(b, config)
+    v = obj.adjuster.parameters(b.N, b.T)
+    v["r6"] = b.r6_0.clone()
+    v["t"] = b.t0.clone()
+    for x in v.values():
+        x.requires_grad_(True)
+    lr = config.lr if inject_lr is None else inject_lr
+    groups = [{"params": [v["t"]], "lr": 0.25 * lr}, {"params": [v["r6"]], "lr": 0.5 * lr},
+              {"params": [v["root"], v["arm"], v["finger"]], "lr": lr}]
+    opt = torch.optim.Adam(groups)
+    base = [g["lr"] for g in opt.param_groups]
+    alive = torch.ones(b.N, dtype=torch.bool)
+    diverged: list[str | None] = [None] * b.N
+    history: list[torch.Tensor] = []
+    obj.refresh(v)
+    with torch.no_grad():
+        first = obj.terms(v)
+        first_total = obj.total(first)
+    iters, converged = 0, False
+    for it in range(config.iterations):
+        if it and it % config.refresh_every == 0:
+            obj.refresh(v)
+        terms = obj.terms(v)
+        per_pair = obj.total(terms)
+        bad = ~torch.isfinite(per_pair.detach()) | (per_pair.detach() > config.divergence_factor * (first_total + 1e-3))
+        bad &= alive
+        if bad.any():
+            for i in torch.nonzero(bad).ravel().tolist():
+                diverged[i] = (f"optimisation diverged at iteration {it} "
+                               f"(loss {float(per_pair[i].detach()):.3g}, initially {float(first_total[i]):.3g})")
+            alive &= ~bad
+            _reset(v, opt, bad, b)
+            continue
+        loss = (per_pair * alive).sum()
+        opt.zero_grad()
+        loss.backward()
+        scale = 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * it / max(config.iterations, 1)))
+        for g, lr0 in zip(opt.param_groups, base):
+            g["lr"] = lr0 * scale
+        opt.step()
+        iters = it + 1
+        history.append(per_pair.detach())
+        if len(history) > 10 and it >= 20 and it % 10 == 0:
+            old, new = history[-11], history[-1]
+            rel = (old - new).abs() / old.abs().clamp_min(1e-12)
+            if bool((rel[alive] < config.tolerance).all()):
+                converged = True
+                break
+    with torch.no_grad():
+        obj.refresh(v)
+        final = obj.terms(v)
+        final_total = obj.total(final)
+        R, tr, J, _ = obj.pose(v)
+    out = []
+    for i, p in enumerate(problems):
+        T = p.num_frames
+        r6 = v["r6"].detach()[i, :T].double().numpy()
+        sol = PairSolution(
+            joints=J[i, :T].double().numpy(), obj_R=rot6d_to_matrix(r6), obj_t=tr[i, :T].detach().double().numpy(),
+            losses={**{k: float(final[k][i]) for k in TERMS}, "total": float(final_total[i])},
+            initial_losses={**{k: float(first[k][i]) for k in TERMS}, "total": float(first_total[i])},
+            iterations=iters, converged=converged and diverged[i] is None, diverged=diverged[i])
+        out.append(sol)
+    return out
+
+
+def _reset(v: dict[str, torch.Tensor], opt: torch.optim.Optimizer, bad: torch.Tensor, b: _Batch) -> None:
+    """Put the pairs in ``bad`` back on their initial trajectory and clear their optimiser state."""
+    with torch.no_grad():
+        for name, x in v.items():
+            if name == "r6":
+                x[bad] = b.r6_0[bad]
+            elif name == "t":
+                x[bad] = b.t0[bad]
+            else:
+                x[bad] = 0.0
+            st = opt.state.get(x, {})
+            for key in ("exp_avg", "exp_avg_sq"):
+                if key in st:
+                    st[key][bad] = 0.0
