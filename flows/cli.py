@@ -116,6 +116,57 @@ def cmd_corr_eval(args) -> int:
     return 0
 
 
+def cmd_retarget(args) -> int:
+    import time
+
+    import yaml
+
+    from pipeline.retarget import RetargetConfig, RetargetItem, correspondence_for, retarget
+    from pipeline.retarget.dataset import category_model, find, load_dataset, write_result
+    from schemas.recipe import QualitySpec
+
+    settings = {}
+    if args.settings:
+        settings = yaml.safe_load(Path(args.settings).read_text()) or {}
+        if not isinstance(settings, dict):
+            raise ValueError(f"--settings: {args.settings} must hold a mapping")
+    config = RetargetConfig.from_dict(settings.get("retarget", {}))
+    quality = QualitySpec.from_dict("quality", settings.get("quality", {}))
+    records, objects = load_dataset(args.dataset)
+    rec, src, tgt = find(records, objects, args.sequence, args.target)
+    if tgt.category != src.category:
+        print(f"note: target category {tgt.category} differs from the source's {src.category}")
+    t0 = time.perf_counter()
+    for cat, ckpt in {src.category: args.model, tgt.category: args.target_model}.items():
+        if ckpt is None:
+            print(f"training the {cat} correspondence model on the dataset's {cat} objects "
+                  f"(pass --model / --target-model to reuse one)", flush=True)
+    m_src = category_model(objects, src.category, args.model)
+    m_tgt = m_src if tgt.category == src.category else category_model(objects, tgt.category, args.target_model)
+    corr = correspondence_for(m_src.model, m_tgt.model, src, tgt)
+    item = RetargetItem(rec, src, tgt, corr, m_src.model_id)
+    t1 = time.perf_counter()
+    result = retarget([item], config, quality)[0]
+    t2 = time.perf_counter()
+    write_result(result.record, args.out)
+    q = result.record.quality
+    print(f"{rec.sequence_id} ({rec.num_frames} frames, {src.name}) -> {tgt.name}: {result.contacts} contacts")
+    if result.solution is not None:
+        s = result.solution
+        print(f"optimisation: {s.iterations} iterations, {'converged' if s.converged else 'iteration limit'}")
+        print("  term      initial     final")
+        for k in s.losses:
+            print(f"  {k:<8} {s.initial_losses[k]:>9.5f} {s.losses[k]:>9.5f}")
+    print("  metric                    source    result")
+    for k, v in q.metrics.items():
+        sv = result.source_metrics.get(k)
+        fmt = lambda x: "      --" if x is None else f"{x:>8.4f}"  # noqa: E731
+        print(f"  {k:<24} {fmt(sv)}  {fmt(v)}")
+    print(("accepted" if q.accepted else f"rejected: {q.reject_reason}")
+          + f"; correspondence {t1 - t0:.1f} s, retargeting {t2 - t1:.1f} s -> {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="light-hoi", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -146,6 +197,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--pairs", type=int, default=24)
     s.add_argument("--seed", type=int, default=1)
     s.set_defaults(func=cmd_corr_eval)
+    s = sub.add_parser("retarget", help="retarget one source sequence onto a target object")
+    s.add_argument("--dataset", required=True)
+    s.add_argument("--sequence", required=True, help="source sequence id")
+    s.add_argument("--target", required=True, help="target object id")
+    s.add_argument("--out", required=True, help="result file: .parquet (one sequence row) or .npz")
+    s.add_argument("--model", help="correspondence checkpoint of the source's category (default: train one)")
+    s.add_argument("--target-model", help="checkpoint for the target's category when it differs")
+    s.add_argument("--settings", help="YAML with 'retarget' and 'quality' mappings as in a recipe")
+    s.set_defaults(func=cmd_retarget)
     return p
 
 

@@ -49,7 +49,8 @@ class RetargetConfig:
     weights: Weights = field(default_factory=Weights)
     iterations: int = 150
     lr: float = 0.02
-    tolerance: float = 1e-5  # stop when the relative loss change over 10 iterations is below this
+    min_iterations: int = 40
+    tolerance: float = 1e-3  # a pair stops when its loss changed by less than this (relative) over 10 iterations
     contact_threshold: float = 0.03  # metres, joint to source surface (FACTS §2)
     near_distance: float = 0.12  # metres: hand joints closer than this (not in contact) keep their distance
     object_points: int = 96  # target surface points tested against the body capsules
@@ -63,7 +64,7 @@ class RetargetConfig:
     threads: int = 1  # torch threads per optimisation; fixed so results do not depend on the machine
     min_mapped_spread: float = 0.25  # mapped contact spread / source spread below this: degenerate
     min_confidence: float = 0.05  # mean correspondence confidence of contacts below this: degenerate
-    divergence_factor: float = 1e3  # loss above this times its initial value: diverged
+    divergence_factor: float = 1e3  # loss above this times max(its initial value, 1): diverged
 
     @staticmethod
     def from_dict(raw: dict[str, Any] | None, where: str = "retarget") -> "RetargetConfig":

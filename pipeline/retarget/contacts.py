@@ -75,8 +75,10 @@ def map_points(points: np.ndarray, source: PreparedObject, target: PreparedObjec
 
     ``corr`` maps each of the source's P surface samples to a target sample (computed on the
     normalised clouds of :func:`pipeline.correspondence.cloud_of`). A point takes the
-    inverse-distance-weighted mean of the images of its ``k`` nearest source samples, projected
-    back onto the target surface (where its normal is read)."""
+    inverse-distance-weighted mean over its ``k`` nearest source samples of (the sample's image +
+    the point's offset from the sample, carried by the correspondence's rigid rotation and the
+    ratio of the two normalisations), projected back onto the target surface, where its normal
+    is read. The identity correspondence maps every point to itself."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(corr.target_index) != len(source.surface_points):
         raise ValueError(f"corr: maps {len(corr.target_index)} samples, the source has "
@@ -84,11 +86,14 @@ def map_points(points: np.ndarray, source: PreparedObject, target: PreparedObjec
     if len(p) == 0:
         return MappedContacts(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
     k = min(k, len(source.surface_points))
-    d, nn = cKDTree(source.surface_points.astype(np.float64)).query(p, k=k)
+    samples = source.surface_points.astype(np.float64)
+    d, nn = cKDTree(samples).query(p, k=k)
     d, nn = d.reshape(len(p), k), nn.reshape(len(p), k)
     w = 1.0 / (d + 1e-4)
     w /= w.sum(1, keepdims=True)
+    carry = np.asarray(corr.rotation, float) * (source.norm_scale / target.norm_scale)
     images = target.surface_points.astype(np.float64)[corr.target_index[nn]]  # (C, k, 3)
+    images = images + (p[:, None, :] - samples[nn]) @ carry.T
     mean = np.einsum("ck,ckd->cd", w, images)
     snapped, normals = target_query.closest(mean)
     conf = np.einsum("ck,ck->c", w, np.asarray(corr.confidence, float)[nn])
@@ -119,3 +124,34 @@ def degenerate_reason(contacts: SourceContacts, mapped: MappedContacts, source: 
     if conf < min_confidence:
         return f"degenerate correspondence: mean confidence {conf:.3f} < {min_confidence}"
     return None
+
+
+def align_rotations(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotations (C, 3, 3) taking unit vectors a (C, 3) onto b (C, 3)."""
+    a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
+    v = np.cross(a, b)
+    c = np.sum(a * b, -1)
+    K = np.zeros(a.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    K = K - np.swapaxes(K, -1, -2)
+    R = np.eye(3) + K + (K @ K) / np.maximum(1 + c, 1e-9)[..., None, None]
+    # opposite vectors: half a turn about any axis perpendicular to a
+    flip = c < -1 + 1e-6
+    if flip.any():
+        perp = np.cross(a[flip], np.eye(3)[np.argmin(np.abs(a[flip]), -1)])
+        perp /= np.linalg.norm(perp, axis=-1, keepdims=True)
+        R[flip] = 2 * perp[..., :, None] * perp[..., None, :] - np.eye(3)
+    return R
+
+
+def contact_offsets(joints_local: np.ndarray, contacts: SourceContacts, mapped: MappedContacts,
+                    Q: np.ndarray) -> np.ndarray:
+    """Where each contact joint sits relative to its mapped target point, target mesh frame (C, 3).
+
+    The source offset (joint minus nearest surface point, source frame; joints_local (C, 3)) is
+    turned by the rigid correspondence rotation Q and then by the smallest rotation taking the
+    turned source normal onto the target normal: a joint that hovered 1 cm above a face hovers
+    1 cm above the corresponding face, one beside an edge stays beside it."""
+    off = (np.asarray(joints_local, float) - contacts.points) @ Q.T
+    return np.einsum("cij,cj->ci", align_rotations(contacts.normals @ Q.T, mapped.normals), off)

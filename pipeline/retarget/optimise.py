@@ -4,9 +4,11 @@ One problem per pair, all frames at once. Variables: the target's pose per frame
 translation) and the bounded human adjustments of :mod:`.kinematics`. Loss, each term averaged
 over the pair's frames:
 
-- ``con``: every source contact (frame, joint) -- the joint must sit at the source distance from
-  its mapped target point, along the target normal there (the vector form of "the distance
-  between each contact joint and its corresponding target point matches the source distance");
+- ``con``: every source contact (frame, joint) -- the joint must sit where it sat relative to
+  the source surface, relative to its mapped target point: its source offset turned onto the
+  target's surface there (:func:`.contacts.contact_offsets`). This is the vector form of "the
+  distance between each contact joint and its corresponding target point matches the source
+  distance", which also keeps the side the joint approached from;
 - ``near``: hand joints close to the source object but not touching it keep their source
   distance to the surface (so a hand reaches the target when it reached the source, no sooner:
   the frame-wise hand contacts stay those of the source);
@@ -44,6 +46,7 @@ from .kinematics import Adjuster
 
 TERMS = ("con", "near", "normal", "colli", "init", "human", "acc", "ground", "support", "reach")
 VELOCITY_FACTOR = 0.1  # weight of velocity against acceleration inside ``acc``
+WARMUP = 10  # iterations of linear learning-rate warm-up
 
 
 @dataclass
@@ -57,7 +60,7 @@ class PairProblem:
     contact_joints: np.ndarray  # (C,) int
     contact_points: np.ndarray  # (C, 3) mapped target points, target mesh frame
     contact_normals: np.ndarray  # (C, 3) target normals there, target mesh frame
-    contact_distance: np.ndarray  # (C,) source joint-to-surface distance
+    contact_offsets: np.ndarray  # (C, 3) where the joint sits relative to its target point, target frame
     contact_source_normals: np.ndarray  # (C, 3) source normals at the contacts, world
     near_mask: np.ndarray  # (T, 52) bool: hand joint near the source object, not in contact
     near_distance: np.ndarray  # (T, 52) its source distance
@@ -170,14 +173,16 @@ class _Batch:
         # contacts, flattened over the batch
         self.cn = torch.as_tensor(np.concatenate([np.full(len(p.contact_frames), i) for i, p in enumerate(problems)]
                                                  ).astype(np.int64))
-        cat = lambda name: np.concatenate([np.asarray(getattr(p, name)).reshape(len(p.contact_frames), -1)  # noqa: E731
-                                           for p in problems])
-        self.ct = torch.as_tensor(cat("contact_frames").ravel().astype(np.int64))
-        self.cj = torch.as_tensor(cat("contact_joints").ravel().astype(np.int64))
-        self.cp = t(cat("contact_points"))
-        self.cnrm = t(cat("contact_normals"))
-        self.cd = t(cat("contact_distance").ravel())
-        self.csn = t(cat("contact_source_normals"))
+        def cat(name: str, width: int) -> np.ndarray:
+            return np.concatenate([np.asarray(getattr(p, name), dtype=np.float64).reshape(len(p.contact_frames), width)
+                                   for p in problems])
+
+        self.ct = torch.as_tensor(cat("contact_frames", 1).ravel().astype(np.int64))
+        self.cj = torch.as_tensor(cat("contact_joints", 1).ravel().astype(np.int64))
+        self.cp = t(cat("contact_points", 3))
+        self.cnrm = t(cat("contact_normals", 3))
+        self.coff = t(cat("contact_offsets", 3))
+        self.csn = t(cat("contact_source_normals", 3))
         self.ka = torch.as_tensor(CAPSULE_JOINTS[:, 0])
         self.kb = torch.as_tensor(CAPSULE_JOINTS[:, 1])
 
@@ -230,7 +235,7 @@ class _Objective:
         x = J[b.cn, b.ct, b.cj]  # (C, 3)
         Rc = R[b.cn, b.ct]  # (C, 3, 3)
         n_w = (Rc @ b.cnrm[..., None])[..., 0]
-        q = (Rc @ b.cp[..., None])[..., 0] + tr[b.cn, b.ct] + n_w * b.cd[:, None]
+        q = (Rc @ (b.cp + b.coff)[..., None])[..., 0] + tr[b.cn, b.ct]
         zeros = torch.zeros(N, dtype=b.dtype)
         out["con"] = zeros.index_add(0, b.cn, ((x - q) ** 2).sum(-1)) / b.frames
         out["normal"] = zeros.index_add(0, b.cn, 1.0 - (n_w * b.csn).sum(-1)) / b.frames
@@ -280,7 +285,7 @@ def solve(problems: list[PairProblem], config: RetargetConfig = RetargetConfig()
     """Optimise a batch of pairs together; returns one :class:`PairSolution` per problem, in order.
 
     A pair whose loss becomes non-finite or grows past ``config.divergence_factor`` times its
-    initial value is stopped, restored to its initial trajectory and reported as diverged; the
+    initial value (or times 1, when it started below 1) is stopped, restored to its initial trajectory and reported as diverged; the
     others go on. ``inject_lr`` overrides the learning rate (tests use it to force divergence)."""
     if not problems:
         return []
@@ -301,43 +306,54 @@ def _solve(problems: list[PairProblem], config: RetargetConfig, inject_lr: float
               {"params": [v["root"], v["arm"], v["finger"]], "lr": lr}]
     opt = torch.optim.Adam(groups)
     base = [g["lr"] for g in opt.param_groups]
-    alive = torch.ones(b.N, dtype=torch.bool)
+    alive = torch.ones(b.N, dtype=torch.bool)  # still optimised (not converged, not diverged)
     diverged: list[str | None] = [None] * b.N
+    done_at = [config.iterations] * b.N
+    converged = [False] * b.N
     history: list[torch.Tensor] = []
     obj.refresh(v)
     with torch.no_grad():
         first = obj.terms(v)
         first_total = obj.total(first)
-    iters, converged = 0, False
     for it in range(config.iterations):
+        if not bool(alive.any()):
+            break
         if it and it % config.refresh_every == 0:
             obj.refresh(v)
         terms = obj.terms(v)
         per_pair = obj.total(terms)
-        bad = ~torch.isfinite(per_pair.detach()) | (per_pair.detach() > config.divergence_factor * (first_total + 1e-3))
-        bad &= alive
+        now = per_pair.detach()
+        bad = (~torch.isfinite(now) | (now > config.divergence_factor * first_total.clamp_min(1.0))) & alive
         if bad.any():
             for i in torch.nonzero(bad).ravel().tolist():
                 diverged[i] = (f"optimisation diverged at iteration {it} "
-                               f"(loss {float(per_pair[i].detach()):.3g}, initially {float(first_total[i]):.3g})")
+                               f"(loss {float(now[i]):.3g}, initially {float(first_total[i]):.3g})")
+                done_at[i] = it
             alive &= ~bad
-            _reset(v, opt, bad, b)
+            _freeze(v, opt, bad, b, restore=True)
             continue
         loss = (per_pair * alive).sum()
         opt.zero_grad()
         loss.backward()
-        scale = 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * it / max(config.iterations, 1)))
+        # a short warm-up (Adam's first steps move every parameter by about the learning rate),
+        # then cosine decay to a tenth
+        scale = min(1.0, (it + 1) / WARMUP) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * it / max(config.iterations, 1))))
         for g, lr0 in zip(opt.param_groups, base):
             g["lr"] = lr0 * scale
         opt.step()
-        iters = it + 1
-        history.append(per_pair.detach())
-        if len(history) > 10 and it >= 20 and it % 10 == 0:
-            old, new = history[-11], history[-1]
-            rel = (old - new).abs() / old.abs().clamp_min(1e-12)
-            if bool((rel[alive] < config.tolerance).all()):
-                converged = True
-                break
+        history.append(now)
+        # per-pair convergence: a pair whose loss changed by less than the tolerance over the last
+        # 10 iterations is frozen, so a result does not depend on which pairs share its batch
+        if it >= config.min_iterations and len(history) > 10:
+            old = history[-11]
+            rel = (old - now).abs() / old.abs().clamp_min(1e-12)
+            stop = alive & (rel < config.tolerance)
+            if stop.any():
+                for i in torch.nonzero(stop).ravel().tolist():
+                    converged[i] = True
+                    done_at[i] = it + 1
+                alive &= ~stop
+                _freeze(v, opt, stop, b, restore=False)
     with torch.no_grad():
         obj.refresh(v)
         final = obj.terms(v)
@@ -351,22 +367,26 @@ def _solve(problems: list[PairProblem], config: RetargetConfig, inject_lr: float
             joints=J[i, :T].double().numpy(), obj_R=rot6d_to_matrix(r6), obj_t=tr[i, :T].detach().double().numpy(),
             losses={**{k: float(final[k][i]) for k in TERMS}, "total": float(final_total[i])},
             initial_losses={**{k: float(first[k][i]) for k in TERMS}, "total": float(first_total[i])},
-            iterations=iters, converged=converged and diverged[i] is None, diverged=diverged[i])
+            iterations=done_at[i], converged=converged[i], diverged=diverged[i])
         out.append(sol)
     return out
 
 
-def _reset(v: dict[str, torch.Tensor], opt: torch.optim.Optimizer, bad: torch.Tensor, b: _Batch) -> None:
-    """Put the pairs in ``bad`` back on their initial trajectory and clear their optimiser state."""
+def _freeze(v: dict[str, torch.Tensor], opt: torch.optim.Optimizer, which: torch.Tensor, b: _Batch,
+            restore: bool) -> None:
+    """Stop optimising the pairs in ``which``: clear their optimiser state (their gradients are
+    zero from now on, so Adam leaves them where they are); ``restore`` also puts them back on their
+    initial trajectory (a diverged pair)."""
     with torch.no_grad():
         for name, x in v.items():
-            if name == "r6":
-                x[bad] = b.r6_0[bad]
-            elif name == "t":
-                x[bad] = b.t0[bad]
-            else:
-                x[bad] = 0.0
+            if restore:
+                if name == "r6":
+                    x[which] = b.r6_0[which]
+                elif name == "t":
+                    x[which] = b.t0[which]
+                else:
+                    x[which] = 0.0
             st = opt.state.get(x, {})
             for key in ("exp_avg", "exp_avg_sq"):
                 if key in st:
-                    st[key][bad] = 0.0
+                    st[key][which] = 0.0

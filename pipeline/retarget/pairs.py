@@ -26,7 +26,7 @@ from ..records import Provenance, Quality, SequenceRecord
 from ..skeleton import HAND_JOINTS, NUM_JOINTS, hand_rotation_scalars
 from ..version import code_version
 from .config import RetargetConfig
-from .contacts import SourceContacts, degenerate_reason, map_points, source_contacts
+from .contacts import SourceContacts, contact_offsets, degenerate_reason, map_points, source_contacts
 from .gate import gate_reasons
 from .kinematics import leg_poles
 from .optimise import PairProblem, PairSolution, solve
@@ -143,7 +143,9 @@ def build_problem(item: RetargetItem, contacts: SourceContacts, src_query: MeshQ
     return PairProblem(
         source_joints=S, init_R=R0, init_t=t0,
         contact_frames=contacts.frames, contact_joints=contacts.joints,
-        contact_points=mapped.points, contact_normals=mapped.normals, contact_distance=contacts.distance,
+        contact_points=mapped.points, contact_normals=mapped.normals,
+        contact_offsets=contact_offsets(to_object_frame(S, R_s, t_s)[contacts.frames, contacts.joints], contacts,
+                                        mapped, item.correspondence.rotation),
         contact_source_normals=np.einsum("cij,cj->ci", R_s[contacts.frames], contacts.normals),
         near_mask=near, near_distance=np.where(near, contacts.distances, 0.0),
         proxy_margin=np.concatenate([joint_margin, mid_margin], 1), capsule_excluded=excluded,

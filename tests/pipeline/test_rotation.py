@@ -42,3 +42,19 @@ def test_small_angles_and_yaw():
 def test_bad_shape_is_named():
     with pytest.raises(ValueError, match=r"rot6d: expected shape \(\.\.\., 6\)"):
         rot.rot6d_to_matrix(np.zeros((3, 5)))
+
+
+def test_torch_conversions_match_numpy(rs):
+    import torch
+
+    m = rs.as_matrix()
+    d6 = rot.matrix_to_rot6d(m) + np.random.default_rng(0).normal(scale=0.1, size=(len(m), 6))
+    assert np.allclose(rot.rot6d_to_matrix_torch(torch.tensor(d6)).numpy(), rot.rot6d_to_matrix(d6), atol=1e-12)
+    assert np.allclose(rot.matrix_to_rot6d_torch(torch.tensor(m)).numpy(), rot.matrix_to_rot6d(m))
+    aa = rs.as_rotvec()
+    assert np.allclose(rot.axis_angle_to_matrix_torch(torch.tensor(aa)).numpy(), m, atol=1e-12)
+    tiny = np.array([[1e-9, -2e-9, 3e-10], [0.0, 0.0, 0.0]])
+    assert np.allclose(rot.axis_angle_to_matrix_torch(torch.tensor(tiny)).numpy(), rot.axis_angle_to_matrix(tiny))
+    x = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    rot.axis_angle_to_matrix_torch(x).sum().backward()  # finite gradient through angle 0
+    assert torch.isfinite(x.grad).all()

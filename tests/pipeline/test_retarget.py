@@ -1,0 +1,178 @@
+"""Retargeting: kinematics, the SDF lookup, and whole pairs on the tiny dataset, including the
+awkward cases (no contact, degenerate correspondence, divergence)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.correspondence.dense import CorrespondenceResult
+from pipeline.objects import sample_sdf_grid
+from pipeline.retarget import RetargetConfig, RetargetItem, correspondence_for, gate_reasons, retarget
+from pipeline.retarget.config import ConfigError
+from pipeline.retarget.dataset import load_dataset
+from pipeline.retarget.kinematics import Adjuster, leg_poles
+from pipeline.retarget.optimise import sdf_lookup
+from pipeline.skeleton import bone_lengths
+from schemas.recipe import QualitySpec
+
+FAST = RetargetConfig(iterations=60)
+
+
+@pytest.fixture(scope="module")
+def data(tiny_dataset):
+    records, objects = load_dataset(tiny_dataset)
+    return records, objects
+
+
+def _identity(obj) -> CorrespondenceResult:
+    n = len(obj.surface_points)
+    return CorrespondenceResult(np.arange(n), obj.surface_points, obj.surface_normals, np.ones(n), np.eye(3))
+
+
+def _pair(data, category):
+    records, objects = data
+    rec = next(r for r in records if r.object_category == category)
+    src = objects[rec.object_id]
+    tgt = next(o for o in objects.values() if o.category == category and o.object_id != rec.object_id)
+    return rec, src, tgt
+
+
+def test_adjuster_returns_the_source_at_zero_and_keeps_bone_lengths(data):
+    rec = data[0][0]
+    S = torch.tensor(rec.joints[None], dtype=torch.float64)
+    adj = Adjuster(S, torch.tensor(leg_poles(rec.joints)[None]), 0.25, 0.15, 1.0, 0.5)
+    p = adj.parameters(1, rec.num_frames)
+    J0, _ = adj(p)
+    assert np.abs(J0[0].numpy() - rec.joints).max() < 2e-3  # knees of straight legs may move < 2 mm
+    assert np.abs(J0[0].numpy() - rec.joints)[:, [i for i in range(52) if i not in (4, 5)]].max() < 1e-9
+    g = torch.Generator().manual_seed(0)
+    p = {k: torch.randn(v.shape, generator=g, dtype=torch.float64) * 0.5 for k, v in p.items()}
+    J1, stretch = adj(p)
+    bl0, bl1 = bone_lengths(rec.joints), bone_lengths(J1[0].numpy())
+    assert np.abs(bl1 - bl0).max() < 1e-6
+    assert float(adj.root_offset(p).abs().max()) <= 0.25
+    assert (stretch >= 0).all()
+
+
+def test_sdf_lookup_matches_the_numpy_grid(data):
+    obj = next(iter(data[1].values()))
+    rng = np.random.default_rng(0)
+    lo, hi = obj.sdf_min, obj.sdf_max
+    pts = rng.uniform(lo - 0.1, hi + 0.1, size=(500, 3))
+    want = sample_sdf_grid(obj.sdf_grid, lo, hi, pts)
+    got = sdf_lookup(torch.tensor(obj.sdf_grid[None], dtype=torch.float64), torch.tensor(lo[None], dtype=torch.float64),
+                     torch.tensor(hi[None], dtype=torch.float64), torch.tensor(pts[None]))[0].numpy()
+    assert np.allclose(got, want, atol=1e-6)
+
+
+def test_identity_retarget_keeps_the_source(data):
+    rec, src, _ = _pair(data, "box")
+    res = retarget([RetargetItem(rec, src, src, _identity(src))], FAST)[0]
+    m = res.record.quality.metrics
+    assert res.accepted, res.record.quality.reject_reason
+    assert m["ch_f1"] == pytest.approx(1.0)
+    assert m["contact_distance_error"] < 2e-3
+    assert np.abs(res.record.joints - rec.joints).max() < 0.02
+    assert np.abs(res.record.obj_t - rec.obj_t).max() < 0.01
+    assert res.record.provenance.kind == "augmented" and res.record.source_sequence_id == rec.sequence_id
+
+
+@pytest.mark.parametrize("category", ["box", "mug"])
+def test_a_real_pair_keeps_contacts_bones_and_ground(data, category):
+    rec, src, tgt = _pair(data, category)
+    res = retarget([RetargetItem(rec, src, tgt, correspondence_for(None, None, src, tgt))], RetargetConfig())[0]
+    m = res.record.quality.metrics
+    assert res.accepted, res.record.quality.reject_reason
+    assert m["ch_f1"] >= 0.95 and m["bone_length_error"] < 1e-3
+    assert m["penetration"] <= res.source_metrics["penetration"] + 0.002
+    assert m["floating"] <= 0.011
+    assert res.record.object_id == tgt.object_id
+    losses = res.solution.losses
+    assert losses["total"] < res.solution.initial_losses["total"]
+    assert set(losses) >= {"con", "normal", "colli", "init", "acc", "ground", "support"}
+
+
+def test_a_pair_without_contact_is_placed_by_the_ground_rule(data):
+    rec, src, tgt = _pair(data, "box")
+    far = dataclasses.replace(rec, obj_t=rec.obj_t * 0 + rec.obj_t[:1] * 0 + np.array([20.0, 0.0, 20.0]),
+                              obj_R=np.repeat(np.eye(3)[None], rec.num_frames, 0),
+                              quality=dataclasses.replace(rec.quality, metrics={}))
+    res = retarget([RetargetItem(far, src, tgt, correspondence_for(None, None, src, tgt))], FAST)[0]
+    assert res.contacts == 0
+    low = (res.record.obj_R[:, 1, :] @ tgt.vertices.T.astype(float)).min(1) + res.record.obj_t[:, 1]
+    assert np.abs(low).max() < 2e-3  # rests on the ground throughout, as the source did
+    assert res.record.quality.metrics["floating"] == 0.0
+    assert res.record.quality.metrics["ch_f1"] == 1.0  # no hand contact in both
+    assert np.abs(res.record.joints - far.joints).max() < 0.01  # nothing to adjust for
+
+
+def test_a_degenerate_correspondence_is_rejected_with_its_reason(data):
+    rec, src, tgt = _pair(data, "box")
+    n = len(src.surface_points)
+    collapsed = CorrespondenceResult(np.zeros(n, int), tgt.surface_points[np.zeros(n, int)],
+                                     tgt.surface_normals[np.zeros(n, int)], np.ones(n), np.eye(3))
+    res = retarget([RetargetItem(rec, src, tgt, collapsed)], FAST)[0]
+    assert not res.accepted and res.solution is None
+    assert "degenerate correspondence" in res.record.quality.reject_reason
+    assert res.record.num_frames == rec.num_frames  # kept, with its metrics
+    assert res.record.quality.metrics["penetration"] is not None
+
+
+def test_a_diverging_optimisation_is_stopped_and_rejected(data):
+    rec, src, tgt = _pair(data, "box")
+    corr = correspondence_for(None, None, src, tgt)
+    ok, bad = retarget([RetargetItem(rec, src, tgt, corr)], FAST)[0], None
+    bad = retarget([RetargetItem(rec, src, tgt, corr)], FAST, inject_lr=1e4)[0]
+    assert ok.accepted
+    assert not bad.accepted and "diverged" in bad.record.quality.reject_reason
+    assert np.isfinite(bad.record.joints).all() and np.isfinite(bad.record.obj_t).all()
+
+
+def test_results_are_deterministic_and_nearly_independent_of_the_batch(data):
+    a = _pair(data, "box")
+    b = _pair(data, "bottle")
+    items = [RetargetItem(r, s, t, correspondence_for(None, None, s, t)) for r, s, t in (a, b)]
+    first, again = retarget(items, FAST), retarget(items, FAST)
+    for x, y in zip(first, again):  # same batch, same bytes
+        assert np.array_equal(x.record.joints, y.record.joints) and np.array_equal(x.record.obj_t, y.record.obj_t)
+    # another batch (padding, float32 reduction order) moves a result by well under a centimetre;
+    # flows plan batches from item keys, so a rebuild reproduces the bytes
+    alone = retarget(items[:1], FAST)[0]
+    assert np.abs(alone.record.joints - first[0].record.joints).max() < 5e-3
+    assert alone.accepted == first[0].accepted
+
+
+def test_gate_reasons_name_each_threshold():
+    spec = QualitySpec()
+    good = {"penetration": 0.001, "floating": 0.0, "ch_f1": 0.99, "contact_distance_error": 0.002,
+            "bone_length_error": 0.0, "foot_skating": 0.0}
+    assert gate_reasons(good, {"penetration": 0.0}, spec) == []
+    bad = dict(good, penetration=0.009, ch_f1=0.5, bone_length_error=0.003)
+    reasons = gate_reasons(bad, {"penetration": 0.0}, spec)
+    assert any(r.startswith("penetration increase") for r in reasons)
+    assert any(r.startswith("ch_f1 0.5") for r in reasons)
+    assert any(r.startswith("bone_length_error") for r in reasons)
+    assert gate_reasons(dict(good, ch_f1=None), {}, spec) == ["ch_f1 not measured"]
+
+
+def test_config_validation_names_the_field():
+    cfg = RetargetConfig.from_dict({"iterations": 10, "weights": {"con": 5}})
+    assert cfg.iterations == 10 and cfg.weights.con == 5.0
+    assert cfg.content_hash() != RetargetConfig().content_hash()
+    for raw, field in (({"weights": {"conn": 1}}, "retarget.weights.conn"), ({"lr": -1}, "retarget.lr"),
+                       ({"iterations": 1.5}, "retarget.iterations"), ({"speed": 1}, "retarget.speed"),
+                       ({"weights": {"acc": float("nan")}}, "retarget.weights.acc")):
+        with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+            RetargetConfig.from_dict(raw)
+
+
+def test_bad_items_are_refused_naming_the_field(data):
+    rec, src, tgt = _pair(data, "box")
+    corr = correspondence_for(None, None, src, tgt)
+    broken = dataclasses.replace(rec, joints=rec.joints[:, :50])
+    with pytest.raises(ValueError, match=r"items\[0\]\.source\.joints"):
+        retarget([RetargetItem(broken, src, tgt, corr)])
+    with pytest.raises(ValueError, match=r"items\[0\]\.source_object"):
+        retarget([RetargetItem(rec, tgt, tgt, corr)])
