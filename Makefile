@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml constraints.txt scripts/setup.sh
 
 # The main job on the embedded default data.
 demo: setup
-	$(BIN)/light-hoi ingest data_manifests/demo.yaml
+	$(BIN)/light-hoi augment data_manifests/demo.yaml
 	$(BIN)/light-hoi validate out/demo
 	$(BIN)/light-hoi info out/demo
 

@@ -23,10 +23,18 @@ split:
   by: sequence
   test_fraction: 0.2
   val_fraction: 0.0
+# per-category correspondence training (lighter than the correspondence benchmark's 400 steps)
+correspondence:
+  steps: 100
+# retargeting optimisation (pipeline.retarget.RetargetConfig); defaults elsewhere
+retarget:
+  iterations: 150
 quality:
   max_penetration: 0.02
+  max_penetration_increase: 0.005
   max_floating: 0.05
   min_ch_f1: 0.9
+  max_contact_distance_error: 0.02
   max_bone_length_error: 0.001
 shards:
   target_bytes: 134217728

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -167,6 +168,38 @@ def cmd_retarget(args) -> int:
     return 0
 
 
+def _quiet_prefect() -> None:
+    """Prefect settings for a command-line run, unless the user set them: an ephemeral server that
+    stops with the process, no analytics, quiet logs."""
+    import tempfile
+
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "ERROR")
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
+    if "PREFECT_API_URL" not in os.environ:
+        os.environ.setdefault("PREFECT_RESULTS_PERSIST_BY_DEFAULT", "false")
+        os.environ.setdefault("PREFECT_RESULTS_LOCAL_STORAGE_PATH", tempfile.mkdtemp(prefix="light-hoi-results-"))
+
+
+def cmd_augment(args) -> int:
+    from pipeline.augment import check_recipe
+
+    recipe = _recipe(args.recipe, args.out)
+    check_recipe(recipe)  # refuse a bad recipe before Prefect starts
+    _quiet_prefect()
+    from flows.augment import run_augment
+
+    print(f"augment {recipe.name} -> {recipe.output} (runner {args.runner})", flush=True)
+    r = run_augment(recipe, args.runner, args.workers, args.dask_address,
+                    say=lambda m: print(m, flush=True))
+    c = r["counts"]
+    print(f"done: {c['sequences']} sequences ({c['by_kind'].get('source', 0)} source, "
+          f"{c['augmented_accepted']} augmented accepted, {c['augmented_rejected']} rejected); "
+          f"items reused {r['reused']}, resumed {r['resumed']}, computed {r['computed']}, removed {r['removed']}; "
+          f"{r['models_trained']} models trained; {r['seconds']:.1f} s; report {r['report']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="light-hoi", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -197,6 +230,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--pairs", type=int, default=24)
     s.add_argument("--seed", type=int, default=1)
     s.set_defaults(func=cmd_corr_eval)
+    s = sub.add_parser("augment", help="build (or rebuild incrementally) the augmented dataset of a recipe")
+    s.add_argument("recipe")
+    s.add_argument("--out", help="dataset location (overrides the recipe's output)")
+    s.add_argument("--runner", choices=("threads", "processes", "dask"), default="processes")
+    s.add_argument("--workers", type=int, default=None, help="local workers (default: all cores)")
+    s.add_argument("--dask-address", help="scheduler address for --runner dask (default: a local cluster)")
+    s.set_defaults(func=cmd_augment)
     s = sub.add_parser("retarget", help="retarget one source sequence onto a target object")
     s.add_argument("--dataset", required=True)
     s.add_argument("--sequence", required=True, help="source sequence id")

@@ -112,6 +112,8 @@ class Lock:
     items: tuple[ItemEntry, ...] = ()
     rejected_inputs: tuple[RejectedInput, ...] = ()
     format_version: int = FORMAT_VERSION
+    # stage -> content key of what it was built from (e.g. "sources"), for incremental rebuilds
+    stages: dict[str, str] = field(default_factory=dict)
 
     def files_of(self, table: str) -> list[FileEntry]:
         return [f for f in self.files if f.table == table]
@@ -136,6 +138,7 @@ class Lock:
             items=tuple(ItemEntry(**e) for e in raw.get("items", [])),
             rejected_inputs=tuple(RejectedInput(**e) for e in raw.get("rejected_inputs", [])),
             format_version=version,
+            stages=dict(raw.get("stages", {})),
         )
 
 

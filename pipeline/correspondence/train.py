@@ -15,7 +15,7 @@ import hashlib
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -56,8 +56,7 @@ class Checkpoint:
     @property
     def model_id(self) -> str:
         """``corr-`` + 16 hex digits of (category, training objects, settings, code version)."""
-        key = json.dumps([self.category, sorted(self.object_ids), asdict(self.config), self.code_version])
-        return "corr-" + hashlib.sha256(key.encode()).hexdigest()[:16]
+        return model_key(self.category, self.object_ids, self.config, self.code_version)
 
     def save(self, path: str | Path) -> None:
         path = Path(path)
@@ -83,6 +82,32 @@ class Checkpoint:
         model.eval()
         return Checkpoint(model, raw["category"], list(raw["object_ids"]), config, raw["code_version"],
                           list(raw["losses"]), float(raw["seconds"]))
+
+
+def model_key(category: str, object_ids: list[str], config: TrainConfig, version: str | None = None) -> str:
+    """The id a model trained on these inputs gets (known before training): ``corr-`` + 16 hex
+    digits of (category, sorted training object ids, settings, code version)."""
+    key = json.dumps([category, sorted(object_ids), asdict(config), version or code_version()])
+    return "corr-" + hashlib.sha256(key.encode()).hexdigest()[:16]
+
+
+def train_config_from_dict(raw: dict | None, where: str = "correspondence") -> TrainConfig:
+    """A :class:`TrainConfig` from a recipe's ``correspondence`` mapping; ValueError naming the
+    bad field (``correspondence.steps``)."""
+    raw = dict(raw or {})
+    names = {f.name for f in fields(TrainConfig)} - {"model"}
+    out = {}
+    for k, v in raw.items():
+        if k not in names:
+            raise ValueError(f"{where}.{k}: unknown setting; expected one of {sorted(names)}")
+        d = getattr(TrainConfig, k)
+        if isinstance(d, int):
+            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if k == "seed" else 1):
+                raise ValueError(f"{where}.{k}: must be a positive integer, got {v!r}")
+        elif isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < float("inf"):
+            raise ValueError(f"{where}.{k}: must be a finite number > 0, got {v!r}")
+        out[k] = type(d)(v)
+    return TrainConfig(**out)
 
 
 def check_training_set(clouds: list[ObjectCloud]) -> str:

@@ -1,0 +1,144 @@
+"""The ``augment`` Prefect flow: a recipe in, a committed augmented dataset with its report out.
+
+Wiring only; the stages are :mod:`pipeline.augment`. Tasks pass small references (paths, keys,
+counts); everything that must persist is written into the dataset folder, never into Prefect's
+result store (tasks have no cache policy and do not persist results).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from prefect import flow, task
+from prefect.cache_policies import NONE
+from prefect.futures import as_completed
+
+from pipeline import augment as A
+from pipeline.report import markdown_table, summary, summary_json
+from pipeline.shards.dataset import BuildLock, Dataset
+from pipeline.shards.files import resolve
+from schemas.errors import DatasetError
+from schemas.recipe import Recipe
+
+TASK = dict(cache_policy=NONE, persist_result=False, retries=0)
+ITEMS_PER_TASK = 4
+
+
+@task(name="sources", **TASK)
+def sources_task(recipe: Recipe, out: str) -> A.SourceStage:
+    return A.build_sources(recipe, out, _previous(out))
+
+
+@task(name="correspondence-model", **TASK)
+def model_task(out: str, stage_folder: str, plan: A.ModelPlan, settings: A.Settings) -> str:
+    return A.ensure_model(out, stage_folder, plan, settings.correspondence)
+
+
+@task(name="retarget", **TASK)
+def retarget_task(out: str, stage_folder: str, items: list[A.Item], settings: A.Settings) -> list[dict]:
+    return A.run_items(out, stage_folder, items, settings)
+
+
+@task(name="commit", **TASK)
+def commit_task(recipe: Recipe, out: str, stage: A.SourceStage, plan: A.BuildPlan,
+                models: dict[str, A.ModelPlan]) -> dict:
+    _, counts = A.commit_build(recipe, out, stage, plan, models, _previous(out))
+    return counts
+
+
+@task(name="report", **TASK)
+def report_task(out: str) -> str:
+    s = summary(out)
+    folder = Path(out) / "reports"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "summary.json").write_text(summary_json(s))
+    (folder / "summary.md").write_text(f"# {s['recipe']}\n\n{markdown_table(s['quality'])}\n")
+    try:
+        from prefect.artifacts import create_markdown_artifact
+
+        create_markdown_artifact(markdown=markdown_table(s["quality"]), key="augmentation-quality",
+                                 description=f"augmentation quality of {s['recipe']}")
+    except Exception:  # noqa: BLE001 -- artifacts need an API; a report on disk is enough
+        pass
+    return str(folder)
+
+
+def _previous(out: str) -> Dataset | None:
+    try:
+        return Dataset.open(out)
+    except (DatasetError, FileNotFoundError, OSError):
+        return None
+
+
+@flow(name="augment", log_prints=False)
+def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None) -> dict:
+    """Full or incremental build of ``recipe`` at ``recipe.output``."""
+    say = say or (lambda m: None)
+    t0 = time.perf_counter()
+    out = str(recipe.output)
+    settings = A.check_recipe(recipe)
+    Path(out).mkdir(parents=True, exist_ok=True)
+    with BuildLock(out):
+        previous = _previous(out)
+        stage = sources_task(recipe, out)
+        records, objects = A.load_stage(stage.folder)
+        models = A.plan_models(records, objects, settings.correspondence)
+        items = A.plan_items(recipe, settings, records, objects, models)
+        plan = A.classify(out, items, previous)
+        need = sorted({i.source_model for i in plan.compute} | {i.target_model for i in plan.compute})
+        trained = [m for m in models.values() if m.model_id in need and m.model_id != A.PCA_MODEL
+                   and not A.model_path(out, m.model_id).is_file()]
+        say(f"plan: {len(items)} items -- reuse {len(plan.reuse)}, resume {len(plan.resume)}, "
+            f"compute {len(plan.compute)}, remove {len(plan.remove)}; "
+            f"correspondence models: train {len(trained)}, reuse {len(models) - len(trained)}")
+        futures = [model_task.submit(out, stage.folder, m, settings) for m in trained]
+        for f in futures:
+            say(f"  model {f.result()} ready")
+        chunks = A.partition(plan.compute, max(1, -(-len(plan.compute) // ITEMS_PER_TASK)))
+        futures = [retarget_task.submit(out, stage.folder, c, settings) for c in chunks]
+        done = rejected = 0
+        for f in as_completed(futures):
+            rows = f.result()
+            done += len(rows)
+            rejected += sum(1 for r in rows if r.get("accepted") is False)
+            say(f"  retargeted {done}/{len(plan.compute)} ({rejected} rejected)")
+        counts = commit_task(recipe, out, stage, plan, models)
+        report = report_task(out)
+    seconds = time.perf_counter() - t0
+    return {"counts": counts, "reused": len(plan.reuse), "resumed": len(plan.resume),
+            "computed": len(plan.compute), "removed": len(plan.remove), "models_trained": len(trained),
+            "seconds": seconds, "report": report, "output": out}
+
+
+def task_runner(kind: str, workers: int | None = None, address: str | None = None):
+    """The Prefect task runner for ``--runner``: threads, processes (default: all cores) or dask
+    (a scheduler ``address``, or a local cluster of ``workers`` single-threaded processes)."""
+    workers = workers or os.cpu_count() or 1
+    if kind == "threads":
+        from prefect.task_runners import ThreadPoolTaskRunner
+
+        return ThreadPoolTaskRunner(max_workers=workers)
+    if kind == "processes":
+        from prefect.task_runners import ProcessPoolTaskRunner
+
+        return ProcessPoolTaskRunner(max_workers=workers)
+    if kind == "dask":
+        from prefect_dask import DaskTaskRunner
+
+        if address:
+            return DaskTaskRunner(address=address)
+        return DaskTaskRunner(cluster_class="distributed.LocalCluster",
+                              cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True,
+                                              "dashboard_address": None})
+    raise ValueError(f"runner: expected threads, processes or dask, got {kind!r}")
+
+
+def run_augment(recipe: Recipe, runner: str = "processes", workers: int | None = None,
+                address: str | None = None, say: Callable[[str], None] | None = None) -> dict:
+    """Run the flow with the chosen task runner (checks the recipe before starting Prefect)."""
+    A.check_recipe(recipe)
+    resolve(str(recipe.output))
+    return augment_flow.with_options(task_runner=task_runner(runner, workers, address))(recipe, say)
