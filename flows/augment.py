@@ -7,6 +7,7 @@ result store (tasks have no cache policy and do not persist results).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from collections.abc import Callable
@@ -97,6 +98,7 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None) -> di
         futures = [model_task.submit(out, stage.folder, m, settings) for m in trained]
         for f in futures:
             say(f"  model {f.result()} ready")
+        t_rt = time.perf_counter()
         chunks = A.partition(plan.compute, max(1, -(-len(plan.compute) // ITEMS_PER_TASK)))
         futures = [retarget_task.submit(out, stage.folder, c, settings) for c in chunks]
         done = rejected = 0
@@ -105,12 +107,13 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None) -> di
             done += len(rows)
             rejected += sum(1 for r in rows if r.get("accepted") is False)
             say(f"  retargeted {done}/{len(plan.compute)} ({rejected} rejected)")
+        retarget_s = time.perf_counter() - t_rt
         counts = commit_task(recipe, out, stage, plan, models)
         report = report_task(out)
     seconds = time.perf_counter() - t0
     return {"counts": counts, "reused": len(plan.reuse), "resumed": len(plan.resume),
             "computed": len(plan.compute), "removed": len(plan.remove), "models_trained": len(trained),
-            "seconds": seconds, "report": report, "output": out}
+            "seconds": seconds, "retarget_seconds": retarget_s, "report": report, "output": out}
 
 
 def task_runner(kind: str, workers: int | None = None, address: str | None = None):
@@ -136,9 +139,42 @@ def task_runner(kind: str, workers: int | None = None, address: str | None = Non
     raise ValueError(f"runner: expected threads, processes or dask, got {kind!r}")
 
 
+@contextlib.contextmanager
+def prefect_api():
+    """One Prefect API for the whole run, shared with worker processes.
+
+    With ``PREFECT_API_URL`` set (a ``prefect server start``, or a test harness) that server is
+    used; otherwise one temporary local server is started here and stopped afterwards. Its address
+    is exported so process-pool and Dask workers report to it instead of each starting a
+    temporary server of their own (which would outlive a failed run)."""
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    url = PREFECT_API_URL.value()
+    server = None
+    if not url:
+        from prefect.server.api.server import SubprocessASGIServer
+
+        server = SubprocessASGIServer()
+        server.start()
+        url = server.api_url
+    old = os.environ.get("PREFECT_API_URL")
+    os.environ["PREFECT_API_URL"] = url
+    try:
+        with temporary_settings(updates={PREFECT_API_URL: url}):
+            yield url
+    finally:
+        if old is None:
+            os.environ.pop("PREFECT_API_URL", None)
+        else:
+            os.environ["PREFECT_API_URL"] = old
+        if server is not None:
+            server.stop()
+
+
 def run_augment(recipe: Recipe, runner: str = "processes", workers: int | None = None,
                 address: str | None = None, say: Callable[[str], None] | None = None) -> dict:
     """Run the flow with the chosen task runner (checks the recipe before starting Prefect)."""
     A.check_recipe(recipe)
     resolve(str(recipe.output))
-    return augment_flow.with_options(task_runner=task_runner(runner, workers, address))(recipe, say)
+    with prefect_api():
+        return augment_flow.with_options(task_runner=task_runner(runner, workers, address))(recipe, say)

@@ -83,7 +83,9 @@ def settings_of(recipe: Recipe) -> Settings:
     except ConfigError as exc:
         raise RecipeError(exc.field, str(exc).split(": ", 1)[1]) from None
     try:
-        corr = train_config_from_dict(recipe.correspondence)
+        # one thread per task unless the recipe says otherwise: tasks run side by side, and a
+        # fixed count keeps results independent of the machine
+        corr = train_config_from_dict({"threads": 1, **recipe.correspondence})
     except ValueError as exc:
         where, msg = str(exc).split(": ", 1)
         raise RecipeError(where, msg) from None
@@ -97,12 +99,12 @@ def library_categories(recipe: Recipe) -> set[str]:
     for spec in recipe.objects:
         if spec.kind == "synthetic":
             cats.update(spec.categories or CATEGORIES)
-        elif spec.category_map is not None:
-            import yaml
-
-            cats.update(str(v) for v in (yaml.safe_load(spec.category_map.read_text()) or {}).values())
         elif spec.path is not None and spec.path.is_dir():
-            cats.update(p.name for p in spec.path.iterdir() if p.is_dir())
+            cats.update(p.parent.name for p in spec.path.rglob("*") if p.is_file() and p.parent != spec.path)
+            if spec.category_map is not None:
+                import yaml
+
+                cats.update(str(v) for v in (yaml.safe_load(spec.category_map.read_text()) or {}).values())
     return cats
 
 
@@ -135,17 +137,19 @@ def _digest_tree(path: Path) -> str:
 
 
 def source_stage_key(recipe: Recipe) -> str:
-    """Key of the sources stage: specs, file contents under their paths, split, seed, code."""
-    content = recipe.content()
-    digests = {}
-    for spec in (*recipe.sources, *recipe.objects):
+    """Key of the sources stage: the source and library specs with every path replaced by the
+    digest of the files under it, the split, the seed and the code version."""
+    def spec(s) -> dict:
+        d = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(s).items()}
         for attr in ("path", "mesh_dir", "smplh_dir", "category_map"):
-            p = getattr(spec, attr, None)
-            if p is not None and Path(p).exists():
-                digests[str(p)] = _digest_tree(Path(p))
-    # the digests are keyed by path only to pair them up; the key is their sorted values
-    return _sha([content["sources"], content["objects"], content["split"], content["seed"],
-                 sorted(digests.values()), code_version()])[:16]
+            p = getattr(s, attr, None)
+            if p is not None:
+                d[attr] = _digest_tree(Path(p)) if Path(p).exists() else "missing"
+        return d
+
+    content = recipe.content()
+    return _sha([[spec(s) for s in recipe.sources], [spec(o) for o in recipe.objects], content["split"],
+                 content["seed"], code_version()])[:16]
 
 
 @dataclass
@@ -270,7 +274,8 @@ def ensure_model(out: str, stage_folder: str, plan: ModelPlan, config: TrainConf
     clouds = [cloud_of(objects[i]) for i in plan.object_ids]
     ck = train_canonicaliser(clouds, config)
     if ck.model_id != plan.model_id:
-        raise RuntimeError(f"model id {ck.model_id} differs from the planned {plan.model_id}")
+        raise RuntimeError(f"model id {ck.model_id} differs from the planned {plan.model_id}: "
+                           "did the code change during the build?")
     ck.save(path)
     return plan.model_id
 

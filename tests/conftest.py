@@ -53,3 +53,12 @@ def tiny_dataset(tiny_recipe_path, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("tiny") / "ds"
     ingest(Recipe.load(tiny_recipe_path, CATEGORIES).with_output(out))
     return out
+
+
+@pytest.fixture(scope="session")
+def prefect_harness():
+    """The one Prefect test harness of the session (a temporary database and server)."""
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=120):
+        yield

@@ -1,0 +1,216 @@
+"""The augment flow: full build, incremental rebuilds (each compared with a from-scratch build),
+resume after SIGKILL, Dask, a second build refused, bad recipes refused before any work."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import trimesh
+import yaml
+
+from flows.augment import run_augment
+from pipeline.augment import STAGING
+from pipeline.shards.dataset import BuildLock, BuildLocked, Dataset
+from pipeline.synthetic.shapes import CATEGORIES
+from schemas.errors import RecipeError
+from schemas.recipe import Recipe
+
+BASE = {
+    "name": "aug-test",
+    "output": "out",
+    "seed": 0,
+    "objects": [{"kind": "synthetic", "instances_per_category": 2, "categories": ["box", "bottle"]},
+                {"kind": "mesh_folder", "path": "meshes"}],
+    "sources": [{"kind": "synthetic", "num_sequences": 4}],
+    "targets_per_sequence": 2,
+    "correspondence": {"steps": 5},
+    "retarget": {"iterations": 20, "min_iterations": 10},
+    "shards": {"target_bytes": 1 << 20, "row_group_rows": 4},
+}
+
+
+def _box(path: Path, extents) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    m = trimesh.creation.box(extents=extents)
+    m.apply_translation([0, extents[1] / 2, 0])
+    m.export(path)
+
+
+def _recipe(folder: Path, **over) -> Recipe:
+    folder.mkdir(parents=True, exist_ok=True)
+    if not (folder / "meshes").exists():
+        _box(folder / "meshes" / "box" / "crate.obj", (0.46, 0.24, 0.34))
+    raw = {**BASE, **over}
+    (folder / "recipe.yaml").write_text(yaml.safe_dump(raw))
+    return Recipe.load(folder / "recipe.yaml", CATEGORIES)
+
+
+def _build(recipe: Recipe, runner: str = "threads", workers: int = 2) -> dict:
+    return run_augment(recipe, runner, workers)
+
+
+def _files(out) -> list[tuple[str, str]]:
+    return [(f.path, f.sha256) for f in Dataset.open(str(out)).lock.files]
+
+
+def _items(out) -> dict:
+    return {e.key: e for e in Dataset.open(str(out)).lock.items}
+
+
+def _scratch(tmp_path: Path, name: str, **over) -> list[tuple[str, str]]:
+    folder = tmp_path / name
+    if (tmp_path / "main" / "meshes").exists():
+        shutil.copytree(tmp_path / "main" / "meshes", folder / "meshes")
+    r = _recipe(folder, **over)
+    _build(r)
+    return _files(r.output)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory, prefect_harness):
+    tmp = tmp_path_factory.mktemp("aug")
+    recipe = _recipe(tmp / "main")
+    t0 = time.perf_counter()
+    r = _build(recipe)
+    return tmp, recipe, r, time.perf_counter() - t0
+
+
+def test_full_build_writes_dataset_lock_and_report(built):
+    tmp, recipe, r, _ = built
+    ds = Dataset.open(str(recipe.output))
+    c = r["counts"]
+    assert c["by_kind"] == {"augmented": 8, "source": 4}
+    assert c["augmented_accepted"] + c["augmented_rejected"] == 8 and r["computed"] == 8
+    assert (recipe.output / "reports" / "summary.json").is_file()
+    assert len([e for e in ds.lock.inputs if e.kind == "model"]) == 2
+    assert not (recipe.output / STAGING).exists()  # staging is gone after the commit
+    kinds = {e.kind for e in ds.lock.items}
+    assert kinds == {"source", "augmented"}
+    from pipeline.validate import validate
+
+    assert validate(str(recipe.output)).ok
+
+
+def test_incremental_rebuilds_equal_from_scratch_builds(built, tmp_path):
+    tmp, recipe, first, full_s = built
+    out = recipe.output
+    before = _items(out)
+
+    # nothing changed: nothing recomputed, the same dataset, and much faster
+    t0 = time.perf_counter()
+    r = _build(recipe)
+    assert (r["computed"], r["models_trained"], r["removed"]) == (0, 0, 0)
+    assert _items(out) == before
+    assert time.perf_counter() - t0 < 0.1 * full_s + 1.0
+
+    # one object mesh changed: exactly that object's items recomputed
+    crate = tmp / "main" / "meshes" / "box" / "crate.obj"
+    crate_ids = {o.object_id for o in _objects(out) if o.name == "crate"}
+    uses_crate = [k for k, e in before.items() if e.kind == "augmented" and e.object_id in crate_ids]
+    assert uses_crate, "the test needs items that target the crate"
+    _box(crate, (0.5, 0.26, 0.36))
+    r = _build(recipe)
+    assert r["computed"] == len(uses_crate) and r["removed"] == len(uses_crate)
+    assert _files(out) == _scratch(tmp, "scratch_mesh")
+
+    # one source sequence added: only its items computed
+    recipe = _recipe(tmp / "main", sources=[{"kind": "synthetic", "num_sequences": 5}])
+    r = _build(recipe)
+    assert r["computed"] == 2 and r["reused"] == 8 and r["models_trained"] == 0
+    assert _files(out) == _scratch(tmp, "scratch_seq", sources=[{"kind": "synthetic", "num_sequences": 5}])
+
+    # a retargeting weight changed: every item recomputed, models reused
+    rt = {**BASE["retarget"], "weights": {"colli": 150.0}}
+    recipe = _recipe(tmp / "main", sources=[{"kind": "synthetic", "num_sequences": 5}], retarget=rt)
+    r = _build(recipe)
+    assert r["computed"] == 10 and r["reused"] == 0 and r["models_trained"] == 0
+    assert _files(out) == _scratch(tmp, "scratch_weight", sources=[{"kind": "synthetic", "num_sequences": 5}],
+                                   retarget=rt)
+
+    # an object removed: its rows are gone
+    crate_ids = {o.object_id for o in _objects(out) if o.name == "crate"}
+    crate.unlink()
+    r = _build(recipe)
+    ds = Dataset.open(str(out))
+    assert not crate_ids & {e.object_id for e in ds.lock.items}
+    assert not crate_ids & {o.object_id for o in _objects(out)}
+    shutil.rmtree(tmp / "main" / "meshes")
+    (tmp / "main" / "meshes" / "box").mkdir(parents=True)
+    assert _files(out) == _scratch(tmp, "scratch_removed", sources=[{"kind": "synthetic", "num_sequences": 5}],
+                                   retarget=rt)
+
+
+def _objects(out):
+    from pipeline.records import objects_from_table
+
+    return objects_from_table(Dataset.open(str(out)).read("objects"))
+
+
+def test_sigkill_half_way_then_resume_equals_an_uninterrupted_build(built, tmp_path):
+    tmp, _, _, _ = built
+    _box(tmp_path / "meshes" / "box" / "crate.obj", (0.46, 0.24, 0.34))
+    recipe = _recipe(tmp_path, retarget={"iterations": 60, "min_iterations": 60})
+    from prefect.settings import PREFECT_API_URL
+
+    env = dict(os.environ, PREFECT_API_URL=PREFECT_API_URL.value())  # the harness's server: nothing to orphan
+    cmd = [sys.executable, "-m", "flows.cli", "augment", str(tmp_path / "recipe.yaml"), "--runner", "threads",
+           "--workers", "1"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            cwd=Path(__file__).resolve().parents[2])
+    staged = recipe.output / STAGING / "items"
+    deadline = time.time() + 240
+    while time.time() < deadline and (not staged.is_dir() or len(list(staged.glob("*.parquet"))) < 2):
+        if proc.poll() is not None:
+            pytest.fail(f"the build ended before it could be killed: {proc.stdout.read().decode()[-2000:]}")
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = len(list(staged.glob("*.parquet")))
+    assert 2 <= done < 8
+    r = _build(recipe)
+    assert r["resumed"] == done and r["computed"] == 8 - done
+    other = tmp_path / "uninterrupted"
+    shutil.copytree(tmp_path / "meshes", other / "meshes")
+    r2 = _recipe(other, retarget={"iterations": 60, "min_iterations": 60})
+    _build(r2, runner="threads", workers=1)
+    assert _files(recipe.output) == _files(r2.output)
+
+
+def test_dask_local_cluster_gives_the_same_bytes(tmp_path, prefect_harness):
+    a = _recipe(tmp_path / "a")
+    _build(a, runner="threads", workers=1)
+    b = _recipe(tmp_path / "b")
+    _build(b, runner="dask", workers=2)
+    assert _files(a.output) == _files(b.output)
+
+
+def test_a_second_build_on_the_same_output_is_refused(built):
+    _, recipe, _, _ = built
+    with BuildLock(str(recipe.output)):
+        with pytest.raises(BuildLocked, match="build"):
+            _build(recipe)
+
+
+@pytest.mark.parametrize("over, field", [
+    ({"category_map": {"sofa": ["box"]}}, "category_map.sofa"),
+    ({"category_map": {"box": ["box", "lamp"]}}, "category_map.box[1]"),
+    ({"targets_per_sequence": -1}, "targets_per_sequence"),
+    ({"sources": [{"kind": "joints_npz", "path": "nowhere"}]}, "sources[0].path"),
+    ({"quality": {"min_ch_f1": 1.5}}, "quality.min_ch_f1"),
+    ({"retarget": {"weights": {"con": -1}}}, "retarget.weights.con"),
+    ({"correspondence": {"steps": 0}}, "correspondence.steps"),
+])
+def test_bad_recipes_are_refused_before_any_work(tmp_path, over, field):
+    folder = tmp_path / "r"
+    folder.mkdir()
+    _box(folder / "meshes" / "box" / "crate.obj", (0.4, 0.2, 0.3))
+    (folder / "recipe.yaml").write_text(yaml.safe_dump({**BASE, **over}))
+    with pytest.raises(RecipeError, match=field.replace(".", r"\.").replace("[", r"\[").replace("]", r"\]")):
+        recipe = Recipe.load(folder / "recipe.yaml", CATEGORIES)
+        run_augment(recipe, "threads", 1)
+    assert not (folder / "out").exists()
