@@ -340,6 +340,13 @@ def run_items(out: str, stage_folder: str, items: list[Item], settings: Settings
 
     Rows carry no recipe hash (``provenance.recipe_hash`` is null): one row serves every recipe
     that plans the same item, and the lock names the recipe."""
+    from .torch_threads import torch_threads
+
+    with torch_threads(settings.retarget.threads):  # correspondence inference included
+        return _run_items(out, stage_folder, items, settings)
+
+
+def _run_items(out: str, stage_folder: str, items: list[Item], settings: Settings) -> list[dict]:
     records, objects = load_stage(stage_folder)
     by_id = {r.sequence_id: r for r in records}
     queries: dict[str, MeshQuery] = {}

@@ -179,8 +179,15 @@ def train_canonicaliser(clouds: list[ObjectCloud], config: TrainConfig = TrainCo
     the chamfer distance of the canonical cloud to the template and to the other canonical clouds.
     """
     category = check_training_set(clouds)
+    from ..torch_threads import torch_threads
+
+    with torch_threads(config.threads):
+        return _train(clouds, category, config, progress)
+
+
+def _train(clouds: list[ObjectCloud], category: str, config: TrainConfig,
+           progress: Callable[[int, float], None] | None) -> Checkpoint:
     torch.manual_seed(config.seed)
-    torch.set_num_threads(config.threads)
     rng = np.random.default_rng(config.seed)
     model = Canonicaliser(config.model)
     template = build_template(clouds, config.points)

@@ -31,7 +31,6 @@ H hull points, G the signed-distance grid's resolution.
 
 from __future__ import annotations
 
-import contextlib
 import math
 from dataclasses import dataclass, field
 
@@ -41,6 +40,7 @@ import torch.nn.functional as F
 
 from ..body import CAPSULE_JOINTS, segment_distance_torch
 from ..rotation import matrix_to_rot6d, rot6d_to_matrix, rot6d_to_matrix_torch
+from ..torch_threads import torch_threads
 from .config import RetargetConfig
 from .kinematics import Adjuster
 
@@ -94,17 +94,6 @@ class PairSolution:
     iterations: int = 0
     converged: bool = False
     diverged: str | None = None  # why, when the optimisation diverged
-
-
-@contextlib.contextmanager
-def torch_threads(n: int):
-    """Run with ``n`` intra-op threads, restoring the previous count afterwards."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(max(1, int(n)))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
 
 
 def sdf_lookup(grid: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, points: torch.Tensor) -> torch.Tensor:

@@ -24,7 +24,7 @@ BASE = {
     "name": "aug-test",
     "output": "out",
     "seed": 0,
-    "objects": [{"kind": "synthetic", "instances_per_category": 2, "categories": ["box", "bottle"]},
+    "objects": [{"kind": "synthetic", "instances_per_category": 3, "categories": ["box", "bottle"]},
                 {"kind": "mesh_folder", "path": "meshes"}],
     "sources": [{"kind": "synthetic", "num_sequences": 4}],
     "targets_per_sequence": 2,
