@@ -8,6 +8,7 @@ result store (tasks have no cache policy and do not persist results).
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import time
 from collections.abc import Callable
@@ -135,8 +136,11 @@ def task_runner(kind: str, workers: int | None = None, address: str | None = Non
             return DaskTaskRunner(address=address)
         return DaskTaskRunner(cluster_class="distributed.LocalCluster",
                               cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True,
-                                              "dashboard_address": None})
+                                              "dashboard_address": None, "silence_logs": logging.ERROR})
     raise ValueError(f"runner: expected threads, processes or dask, got {kind!r}")
+
+
+_SERVER = None  # this process's temporary Prefect server, started once, stopped at exit
 
 
 @contextlib.contextmanager
@@ -144,19 +148,20 @@ def prefect_api():
     """One Prefect API for the whole run, shared with worker processes.
 
     With ``PREFECT_API_URL`` set (a ``prefect server start``, or a test harness) that server is
-    used; otherwise one temporary local server is started here and stopped afterwards. Its address
-    is exported so process-pool and Dask workers report to it instead of each starting a
-    temporary server of their own (which would outlive a failed run)."""
+    used; otherwise one temporary local server is started for this process (once; it stops when
+    the process exits). Its address is exported so process-pool and Dask workers report to it
+    instead of each starting a temporary server of their own (which outlived a failed run)."""
+    global _SERVER
     from prefect.settings import PREFECT_API_URL, temporary_settings
 
     url = PREFECT_API_URL.value()
-    server = None
     if not url:
-        from prefect.server.api.server import SubprocessASGIServer
+        if _SERVER is None:
+            from prefect.server.api.server import SubprocessASGIServer
 
-        server = SubprocessASGIServer()
-        server.start()
-        url = server.api_url
+            _SERVER = SubprocessASGIServer()
+            _SERVER.start()  # registers its own stop at exit
+        url = _SERVER.api_url
     old = os.environ.get("PREFECT_API_URL")
     os.environ["PREFECT_API_URL"] = url
     try:
@@ -167,8 +172,6 @@ def prefect_api():
             os.environ.pop("PREFECT_API_URL", None)
         else:
             os.environ["PREFECT_API_URL"] = old
-        if server is not None:
-            server.stop()
 
 
 def run_augment(recipe: Recipe, runner: str = "processes", workers: int | None = None,
