@@ -45,7 +45,7 @@ from schemas.recipe import QualitySpec, Recipe
 from .contacts import MeshQuery
 from .correspondence.clouds import cloud_of
 from .correspondence.train import Checkpoint, TrainConfig, model_key, train_canonicaliser, train_config_from_dict
-from .ingest import dataset_counts, feature_stats, load_libraries, read_sources, resolve_objects, source_record
+from .ingest import dataset_counts, feature_stats, source_records
 from .objects import PreparedObject
 from .records import SequenceRecord, objects_from_table, objects_table, records_from_table, sequences_table
 from .retarget import RetargetConfig, RetargetItem, correspondence_for, retarget
@@ -53,7 +53,7 @@ from .retarget.config import ConfigError
 from .shards.dataset import Dataset, commit
 from .shards.files import resolve
 from .shards.writer import ParquetSettings, ShardWriter
-from .splits import held_out_objects, sequence_split
+from .splits import held_out_objects
 from .synthetic.shapes import CATEGORIES
 from .version import code_version
 
@@ -184,27 +184,8 @@ def build_sources(recipe: Recipe, out: str, previous: Dataset | None, progress=N
         say(f"sources: reused {seqs.num_rows} sequences and {objects.num_rows} objects from the previous build")
     else:
         rejected, repairs = [], []
-        lib = load_libraries(recipe, rejected, repairs)
-        raws = read_sources(recipe, lib, rejected, None)
-        pairs = resolve_objects(raws, lib, rejected, repairs)
-        queries: dict[str, MeshQuery] = {}
-        records, seen = [], {}
-        inputs = [InputEntry("object", oid, oid, lib.origins[oid]) for oid in lib.objects]
-        for raw, oid in pairs:
-            obj = lib.objects[oid]
-            if oid not in queries:
-                queries[oid] = MeshQuery(obj.vertices, obj.faces)
-            rec = source_record(raw, obj, queries[oid], recipe.content_hash())
-            if rec.sequence_id in seen:
-                rejected.append(RejectedInput(raw.origin, f"duplicate of {seen[rec.sequence_id]}"))
-                continue
-            seen[rec.sequence_id] = raw.origin
-            records.append(rec)
-            inputs.append(InputEntry("sequence", rec.sequence_id, rec.sequence_id, raw.origin))
-        held = held_out_objects(recipe.split, {i: (o.name, o.category) for i, o in lib.objects.items()}, recipe.seed)
-        for r in records:
-            r.split = sequence_split(recipe.split, r.source_sequence_id, r.object_id, held, recipe.seed)
-            r.provenance.recipe_hash = None  # a recipe change that leaves the sources alone must not change them
+        # rows carry no recipe hash: a recipe change that leaves the sources alone must not change them
+        lib, records, inputs = source_records(recipe, rejected, repairs, None)
         objects = objects_table(sorted(lib.objects.values(), key=lambda o: o.object_id))
         seqs = sequences_table(sorted(records, key=lambda r: r.sequence_id))
         say(f"sources: {seqs.num_rows} sequences, {objects.num_rows} objects, {len(rejected)} inputs rejected")

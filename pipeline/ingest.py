@@ -30,6 +30,7 @@ from .shards.dataset import BuildLock, commit
 from .shards.files import resolve
 from .shards.stats import STAT_FEATURES, compute, merge
 from .shards.writer import ParquetSettings, ShardWriter
+from .skeleton import hand_rotation_scalars
 from .sources.interact import read_interact_sequence, sequence_dirs
 from .sources.joints_npz import list_joints_npz, read_joints_npz
 from .sources.meshes import MeshError, list_mesh_folder, read_mesh
@@ -39,7 +40,6 @@ from .sources.smplh import SmplhUnavailable
 from .splits import held_out_objects, sequence_split
 from .synthetic.library import SyntheticObject, synthetic_objects, synthetic_sequence
 from .synthetic.motion import Infeasible
-from .skeleton import hand_rotation_scalars
 from .version import code_version
 
 USER_LICENCE = "user-supplied (see the source's own licence)"
@@ -166,7 +166,7 @@ def resolve_objects(raws: list[RawSequence], lib: Library, rejected: list[Reject
     return out
 
 
-def source_record(raw: RawSequence, obj: PreparedObject, query: MeshQuery, recipe_hash: str) -> SequenceRecord:
+def source_record(raw: RawSequence, obj: PreparedObject, query: MeshQuery, recipe_hash: str | None) -> SequenceRecord:
     """Step 4: contacts, foot contacts, hand scalars and quality metrics of one source sequence."""
     dist = joint_object_distances(query, raw.joints, raw.obj_R, raw.obj_t)
     hand_rot = raw.hand_rot if raw.hand_rot is not None else hand_rotation_scalars(raw.joints)
@@ -246,6 +246,34 @@ def write_dataset(recipe: Recipe, location: str, records: list[SequenceRecord], 
     return info, lock
 
 
+def source_records(recipe: Recipe, rejected: list[RejectedInput], repairs: list[str], recipe_hash: str | None,
+                   progress: Progress | None = None) -> tuple[Library, list[SequenceRecord], list[InputEntry]]:
+    """Steps 1-5: the recipe's libraries and source rows (with their splits) and the lock inputs.
+    Duplicated sequences are rejected with the origin of the first."""
+    lib = load_libraries(recipe, rejected, repairs)
+    raws = read_sources(recipe, lib, rejected, progress)
+    pairs = resolve_objects(raws, lib, rejected, repairs)
+    queries: dict[str, MeshQuery] = {}
+    records: list[SequenceRecord] = []
+    inputs = [InputEntry("object", oid, oid, lib.origins[oid]) for oid in lib.objects]
+    seen: dict[str, str] = {}
+    for raw, oid in pairs:
+        obj = lib.objects[oid]
+        if oid not in queries:
+            queries[oid] = MeshQuery(obj.vertices, obj.faces)
+        rec = source_record(raw, obj, queries[oid], recipe_hash)
+        if rec.sequence_id in seen:
+            rejected.append(RejectedInput(raw.origin, f"duplicate of {seen[rec.sequence_id]}"))
+            continue
+        seen[rec.sequence_id] = raw.origin
+        records.append(rec)
+        inputs.append(InputEntry("sequence", rec.sequence_id, rec.sequence_id, raw.origin))
+    held = held_out_objects(recipe.split, {i: (o.name, o.category) for i, o in lib.objects.items()}, recipe.seed)
+    for r in records:
+        r.split = sequence_split(recipe.split, r.source_sequence_id, r.object_id, held, recipe.seed)
+    return lib, records, inputs
+
+
 def ingest(recipe: Recipe, progress: Progress | None = None) -> IngestReport:
     """Build the source dataset of ``recipe`` at ``recipe.output``."""
     t0 = time.perf_counter()
@@ -254,29 +282,7 @@ def ingest(recipe: Recipe, progress: Progress | None = None) -> IngestReport:
     rejected: list[RejectedInput] = []
     repairs: list[str] = []
     with BuildLock(location):
-        lib = load_libraries(recipe, rejected, repairs)
-        say(f"objects: {len(lib.objects)} prepared, {len(rejected)} rejected")
-        raws = read_sources(recipe, lib, rejected, progress)
-        say(f"sequences: {len(raws)} read")
-        pairs = resolve_objects(raws, lib, rejected, repairs)
-        queries: dict[str, MeshQuery] = {}
-        records = []
-        inputs = [InputEntry("object", oid, oid, lib.origins[oid]) for oid in lib.objects]
-        rhash = recipe.content_hash()
-        seen: dict[str, str] = {}
-        for raw, oid in pairs:
-            obj = lib.objects[oid]
-            if oid not in queries:
-                queries[oid] = MeshQuery(obj.vertices, obj.faces)
-            rec = source_record(raw, obj, queries[oid], rhash)
-            if rec.sequence_id in seen:
-                rejected.append(RejectedInput(raw.origin, f"duplicate of {seen[rec.sequence_id]}"))
-                continue
-            seen[rec.sequence_id] = raw.origin
-            records.append(rec)
-            inputs.append(InputEntry("sequence", rec.sequence_id, rec.sequence_id, raw.origin))
-        held = held_out_objects(recipe.split, {i: (o.name, o.category) for i, o in lib.objects.items()}, recipe.seed)
-        for r in records:
-            r.split = sequence_split(recipe.split, r.source_sequence_id, r.object_id, held, recipe.seed)
+        lib, records, inputs = source_records(recipe, rejected, repairs, recipe.content_hash(), progress)
+        say(f"objects: {len(lib.objects)} prepared; sequences: {len(records)}; {len(rejected)} inputs rejected")
         info, lock = write_dataset(recipe, location, records, list(lib.objects.values()), inputs, rejected)
     return IngestReport(location, info, lock, rejected, repairs, time.perf_counter() - t0)
