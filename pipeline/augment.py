@@ -265,11 +265,13 @@ _MODELS: dict[str, Checkpoint] = {}
 
 
 def load_model(out: str, model_id: str):
+    """The model of ``models/<id>.pt`` in ``out`` (cached per process and file), or None for PCA."""
     if model_id == PCA_MODEL:
         return None
-    if model_id not in _MODELS:
-        _MODELS[model_id] = Checkpoint.load(model_path(out, model_id))
-    return _MODELS[model_id].model
+    path = str(model_path(out, model_id))
+    if path not in _MODELS:
+        _MODELS[path] = Checkpoint.load(path)
+    return _MODELS[path].model
 
 
 # --------------------------------------------------------------------------- items

@@ -33,8 +33,11 @@ def rigid_refine(src: np.ndarray, tgt: np.ndarray, iterations: int = 15) -> tupl
     """Best of the 24 cube rotations by chamfer, then ICP. Returns (R, t) with tgt ~ src @ R.T + t."""
     tree = cKDTree(tgt)
     cands = cube_rotations()
-    scores = [_chamfer_np(src @ Q.T, tgt, tree) for Q in cands]
-    R, t = cands[int(np.argmin(scores))], np.zeros(3)
+    scores = np.array([_chamfer_np(src @ Q.T, tgt, tree) for Q in cands])
+    # the first of the (near-)best: a symmetric shape ties several rotations, and rounding noise
+    # must not decide between them
+    best = int(np.flatnonzero(scores <= scores.min() * (1 + 1e-6) + 1e-12)[0])
+    R, t = cands[best], np.zeros(3)
     for _ in range(iterations):
         moved = src @ R.T + t
         _, idx = tree.query(moved)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
@@ -64,7 +65,7 @@ class Checkpoint:
         tmp = path.with_name(path.name + ".tmp")
         torch.save({"state_dict": self.model.state_dict(), "category": self.category,
                     "object_ids": self.object_ids, "config": asdict(self.config),
-                    "code_version": self.code_version, "losses": self.losses, "seconds": self.seconds,
+                    "code_version": self.code_version, "losses": self.losses,
                     "model_id": self.model_id}, tmp)
         tmp.replace(path)
 
@@ -81,7 +82,10 @@ class Checkpoint:
         model.load_state_dict(raw["state_dict"])
         model.eval()
         return Checkpoint(model, raw["category"], list(raw["object_ids"]), config, raw["code_version"],
-                          list(raw["losses"]), float(raw["seconds"]))
+                          list(raw["losses"]), float(raw.get("seconds", 0.0)))
+
+
+_INIT_LOCK = threading.Lock()
 
 
 def model_key(category: str, object_ids: list[str], config: TrainConfig, version: str | None = None) -> str:
@@ -187,9 +191,10 @@ def train_canonicaliser(clouds: list[ObjectCloud], config: TrainConfig = TrainCo
 
 def _train(clouds: list[ObjectCloud], category: str, config: TrainConfig,
            progress: Callable[[int, float], None] | None) -> Checkpoint:
-    torch.manual_seed(config.seed)
+    with _INIT_LOCK:  # torch's generator is process-wide: two trainings in two threads must not share it
+        torch.manual_seed(config.seed)
+        model = Canonicaliser(config.model)
     rng = np.random.default_rng(config.seed)
-    model = Canonicaliser(config.model)
     template = build_template(clouds, config.points)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.steps)

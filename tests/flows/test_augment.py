@@ -55,7 +55,10 @@ def _build(recipe: Recipe, runner: str = "threads", workers: int = 2) -> dict:
 
 
 def _files(out) -> list[tuple[str, str]]:
-    return [(f.path, f.sha256) for f in Dataset.open(str(out)).lock.files]
+    """Every shard and model of the dataset with its sha256 (from the lock)."""
+    lock = Dataset.open(str(out)).lock
+    return [(f.path, f.sha256) for f in lock.files] + [(e.origin, e.content_hash) for e in lock.inputs
+                                                       if e.kind == "model"]
 
 
 def _items(out) -> dict:

@@ -176,3 +176,27 @@ def test_bad_items_are_refused_naming_the_field(data):
         retarget([RetargetItem(broken, src, tgt, corr)])
     with pytest.raises(ValueError, match=r"items\[0\]\.source_object"):
         retarget([RetargetItem(rec, tgt, tgt, corr)])
+
+
+def test_torch_threads_blocks_overlapping_in_threads_keep_their_count():
+    import threading
+
+    from pipeline.torch_threads import torch_threads
+
+    before = torch.get_num_threads()
+    seen, inside, release = [], threading.Event(), threading.Event()
+
+    def worker():
+        with torch_threads(1):
+            inside.set()
+            release.wait(5)
+            seen.append(torch.get_num_threads())
+
+    t = threading.Thread(target=worker)
+    t.start()
+    inside.wait(5)
+    with torch_threads(1):
+        pass  # leaving this block must not change the count the worker runs with
+    release.set()
+    t.join()
+    assert seen == [1] and torch.get_num_threads() == before
