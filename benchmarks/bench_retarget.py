@@ -115,6 +115,7 @@ def main() -> None:
             location = str(recipe.output)
             print(f"source dataset: {args.sequences} sequences in {time.perf_counter() - t0:.1f} s", flush=True)
         records, objects = load_dataset(location)
+        records = [r for r in records if r.provenance.kind == "source"]  # an augmented dataset holds both
 
     models, train_s = {}, {}
     for cat in sorted({o.category for o in objects.values()}):
