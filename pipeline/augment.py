@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
 from schemas.arrow import OBJECT_SCHEMA, SEQUENCE_SCHEMA, schema_hash
@@ -51,7 +52,7 @@ from .records import SequenceRecord, objects_from_table, objects_table, records_
 from .retarget import RetargetConfig, RetargetItem, correspondence_for, retarget
 from .retarget.config import ConfigError
 from .shards.dataset import Dataset, commit
-from .shards.files import resolve
+from .shards.files import atomic_write, resolve
 from .shards.writer import ParquetSettings, ShardWriter
 from .splits import held_out_objects
 from .synthetic.shapes import CATEGORIES
@@ -191,15 +192,10 @@ def build_sources(recipe: Recipe, out: str, previous: Dataset | None, progress=N
         say(f"sources: {seqs.num_rows} sequences, {objects.num_rows} objects, {len(rejected)} inputs rejected")
     pq.write_table(objects, folder / "objects.parquet")
     pq.write_table(seqs, folder / "sequences.parquet")
-    _atomic_text(meta, json.dumps({"inputs": [asdict(e) for e in inputs], "rejected": [asdict(r) for r in rejected],
-                                   "repairs": repairs}, sort_keys=True))
+    atomic_write(pafs.LocalFileSystem(), str(meta),
+                 json.dumps({"inputs": [asdict(e) for e in inputs], "rejected": [asdict(r) for r in rejected],
+                             "repairs": repairs}, sort_keys=True).encode())
     return SourceStage(key, str(folder), inputs, rejected, repairs)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 _CACHE: dict[str, tuple[list[SequenceRecord], dict[str, PreparedObject]]] = {}

@@ -171,15 +171,7 @@ def source_record(raw: RawSequence, obj: PreparedObject, query: MeshQuery, recip
     dist = joint_object_distances(query, raw.joints, raw.obj_R, raw.obj_t)
     hand_rot = raw.hand_rot if raw.hand_rot is not None else hand_rotation_scalars(raw.joints)
     sid = sequence_content_id(raw.joints, raw.obj_R, raw.obj_t, obj.object_id, raw.texts)
-    low = metrics.lowest_point(obj.vertices, raw.obj_R, raw.obj_t)
-    quality = Quality({
-        "penetration": metrics.penetration_joints(dist),
-        "penetration_body": metrics.penetration_body(obj.vertices, raw.obj_R, raw.obj_t, raw.joints),
-        "floating": metrics.floating(low, metrics.hand_distances(dist)),
-        "bone_length_error": metrics.bone_length_error(raw.joints),
-        "jitter": metrics.jitter(raw.joints, raw.fps),
-        "foot_skating": metrics.foot_skating(raw.joints),
-    })
+    quality = Quality(metrics.motion_quality(dist, raw.joints, obj.vertices, raw.obj_R, raw.obj_t, raw.fps))
     return SequenceRecord(
         sequence_id=sid, source_sequence_id=sid, dataset=raw.dataset, split="train", texts=list(raw.texts),
         fps=raw.fps, joints=raw.joints, hand_rot=hand_rot, obj_R=raw.obj_R, obj_t=raw.obj_t,

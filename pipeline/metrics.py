@@ -166,3 +166,20 @@ def contact_distance_error(source_distances: np.ndarray, result_distances: np.nd
 def contact_ratio(distances: np.ndarray, threshold: float = HOLD_DISTANCE) -> float:
     """Paper's contact ratio: mean over frames and joints of 1(d < threshold). distances (T, J)."""
     return float((np.asarray(distances) < threshold).mean())
+
+
+def motion_quality(distances: np.ndarray, joints: np.ndarray, vertices: np.ndarray, obj_R: np.ndarray,
+                   obj_t: np.ndarray, fps: float) -> dict[str, float]:
+    """The quality metrics of one motion with its object: penetration (both definitions),
+    floating, bone-length error, jitter, foot skating.
+
+    distances: (T, 52) signed joint-object distances; joints (T, 52, 3); vertices (V, 3) in the
+    object's mesh frame, posed by obj_R (T, 3, 3), obj_t (T, 3)."""
+    return {
+        "penetration": penetration_joints(distances),
+        "penetration_body": penetration_body(vertices, obj_R, obj_t, joints),
+        "floating": floating(lowest_point(vertices, obj_R, obj_t), hand_distances(distances)),
+        "bone_length_error": bone_length_error(joints),
+        "jitter": jitter(joints, fps),
+        "foot_skating": foot_skating(joints),
+    }

@@ -30,7 +30,7 @@ from .contacts import SourceContacts, contact_offsets, degenerate_reason, map_po
 from .gate import gate_reasons
 from .kinematics import leg_poles
 from .optimise import PairProblem, PairSolution, solve
-from .placement import hull_points, initial_placement, resting_frames
+from .placement import centred_placement, hull_points, initial_placement, resting_frames
 
 
 @dataclass
@@ -164,15 +164,8 @@ def motion_metrics(joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, obj
     ``reference`` (the source's contacts) adds the contact metrics of an augmented motion against
     its source: CH_prec / CH_rec / CH_F1 and the contact-distance error."""
     dist = joint_object_distances(query, joints, obj_R, obj_t).astype(np.float64)
-    out: dict[str, float | None] = {
-        "penetration": metrics.penetration_joints(dist),
-        "penetration_body": metrics.penetration_body(obj.vertices, obj_R, obj_t, joints),
-        "floating": metrics.floating(metrics.lowest_point(obj.vertices, obj_R, obj_t), metrics.hand_distances(dist)),
-        "bone_length_error": metrics.bone_length_error(joints),
-        "jitter": metrics.jitter(joints, fps),
-        "foot_skating": metrics.foot_skating(joints),
-        "ch_prec": None, "ch_rec": None, "ch_f1": None, "contact_distance_error": None,
-    }
+    out: dict[str, float | None] = {**metrics.motion_quality(dist, joints, obj.vertices, obj_R, obj_t, fps),
+                                    "ch_prec": None, "ch_rec": None, "ch_f1": None, "contact_distance_error": None}
     if reference is not None:
         p, r, f = metrics.hand_contact_prf(reference.distances, dist)
         out.update(ch_prec=p, ch_rec=r, ch_f1=f,
@@ -249,7 +242,7 @@ def retarget(items: list[RetargetItem], config: RetargetConfig = RetargetConfig(
         src = item.source
         sq, tq = q(item.source_object), q(item.target_object)
         contacts = source_contacts(src.joints, src.obj_R, src.obj_t, sq, config.contact_threshold)
-        src_metrics = {k: v for k, v in src.quality.metrics.items()}
+        src_metrics = dict(src.quality.metrics)
         if src_metrics.get("penetration") is None:
             src_metrics, _ = motion_metrics(np.asarray(src.joints, float), src.obj_R, src.obj_t,
                                             item.source_object, sq, src.fps)
@@ -278,15 +271,9 @@ def _finish(item, sol: PairSolution, contacts, src_metrics, config, quality, rec
 def _rejected_early(item, contacts, src_metrics, config, quality, recipe_hash, tq, why: str) -> RetargetResult:
     """An item that is not optimised (degenerate correspondence): kept, with the target placed in
     the source pose by the ground rule, measured, and rejected with the reason."""
-    from .placement import seat_on_ground
-
     src = item.source
-    Q = item.correspondence.rotation
-    R0 = np.asarray(src.obj_R, float) @ Q.T
-    centre_s = (item.source_object.vertices.min(0) + item.source_object.vertices.max(0)) / 2
-    centre_t = (item.target_object.vertices.min(0) + item.target_object.vertices.max(0)) / 2
-    t0 = src.obj_t + np.einsum("tij,j->ti", src.obj_R, centre_s - Q.T @ centre_t)
-    t0 = seat_on_ground(R0, t0, item.source_object, item.target_object, src.obj_R, src.obj_t)
+    R0, t0 = centred_placement(src.obj_R, src.obj_t, item.source_object, item.target_object,
+                               item.correspondence.rotation)
     J = np.asarray(src.joints, dtype=np.float64)
     m, dist = motion_metrics(J, R0, t0, item.target_object, tq, src.fps, contacts)
     q = Quality(m, accepted=False, reject_reason=why)

@@ -66,22 +66,33 @@ def initial_placement(obj_R: np.ndarray, obj_t: np.ndarray, source: PreparedObje
     R_s, t_s = np.asarray(obj_R, float), np.asarray(obj_t, float)
     T = len(R_s)
     Q = np.asarray(Q, dtype=np.float64)
-    centre_s = (source.vertices.min(0) + source.vertices.max(0)) / 2.0
-    centre_t = (target.vertices.min(0) + target.vertices.max(0)) / 2.0
-    delta = np.tile(centre_s - Q.T @ centre_t, (T, 1)).astype(np.float64)
-    if contacts.count:
-        # per contact: where the target point must sit, in the source frame, minus where it would
-        off = contacts.points - mapped.points @ Q  # (C, 3) = p_src - Q^T p_tgt
-        sums = np.zeros((T, 3))
-        np.add.at(sums, contacts.frames, off)
-        counts = np.bincount(contacts.frames, minlength=T).astype(float)
-        have = counts > 0
-        per_frame = sums / np.maximum(counts, 1)[:, None]
-        delta = _fill_nearest(per_frame, have)
-        if smooth_frames > 0 and T > 1:
-            delta = gaussian_filter1d(delta, smooth_frames, axis=0, mode="nearest")
+    if not contacts.count:
+        return centred_placement(R_s, t_s, source, target, Q)
+    # per contact: where the target point must sit, in the source frame, minus where it would
+    off = contacts.points - mapped.points @ Q  # (C, 3) = p_src - Q^T p_tgt
+    sums = np.zeros((T, 3))
+    np.add.at(sums, contacts.frames, off)
+    counts = np.bincount(contacts.frames, minlength=T).astype(float)
+    have = counts > 0
+    per_frame = sums / np.maximum(counts, 1)[:, None]
+    delta = _fill_nearest(per_frame, have)
+    if smooth_frames > 0 and T > 1:
+        delta = gaussian_filter1d(delta, smooth_frames, axis=0, mode="nearest")
     R0 = R_s @ Q.T
     t0 = t_s + np.einsum("tij,tj->ti", R_s, delta)
+    return R0, seat_on_ground(R0, t0, source, target, R_s, t_s)
+
+
+def centred_placement(obj_R: np.ndarray, obj_t: np.ndarray, source: PreparedObject, target: PreparedObject,
+                      Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The target in the source pose turned by Q, its bounding-box centre on the source's, seated
+    by the ground rule: the placement without contacts. Returns R (T, 3, 3), t (T, 3)."""
+    R_s, t_s = np.asarray(obj_R, float), np.asarray(obj_t, float)
+    Q = np.asarray(Q, dtype=np.float64)
+    centre_s = (source.vertices.min(0) + source.vertices.max(0)) / 2.0
+    centre_t = (target.vertices.min(0) + target.vertices.max(0)) / 2.0
+    R0 = R_s @ Q.T
+    t0 = t_s + np.einsum("tij,j->ti", R_s, centre_s - Q.T @ centre_t)
     return R0, seat_on_ground(R0, t0, source, target, R_s, t_s)
 
 
