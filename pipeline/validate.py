@@ -23,14 +23,27 @@ PER_FRAME = {"joints": 156, "hand_rot": 30, "obj_rot6d": 6, "obj_trans": 3, "con
 
 @dataclass
 class ValidationResult:
+    """Problems found, each with its kind: ``open`` (lock/info unreadable), ``schema``,
+    ``checksum`` (a file missing, truncated or changed) or ``values``."""
+
     problems: list[str] = field(default_factory=list)
+    kinds: list[str] = field(default_factory=list)
     files_checked: int = 0
     sequences: int = 0
     objects: int = 0
+    # the tables read, when asked for (validate_files(keep_tables=True))
+    tables: dict[str, list[pa.Table]] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
         return not self.problems
+
+    def add(self, kind: str, message: str) -> None:
+        self.problems.append(message)
+        self.kinds.append(kind)
+
+    def of_kind(self, kind: str) -> list[str]:
+        return [p for p, k in zip(self.problems, self.kinds) if k == kind]
 
 
 def _check_sequences(path: str, table: pa.Table, object_ids: set[str] | None, out: list[str]) -> None:
@@ -83,42 +96,57 @@ def validate(location: str) -> ValidationResult:
     try:
         ds = Dataset.open(location)
     except DatasetError as exc:
-        result.problems.append(str(exc))
+        result.add("open", str(exc))
         return result
-    result.problems.extend(ds.warnings)
+    for w in ds.warnings:
+        result.add("open", w)
+    counts = ds.info.counts if ds.info is not None and not ds.warnings else None
+    return validate_files(ds.fs, ds.root, ds.lock, counts, result=result)
+
+
+def validate_files(fs, root: str, lock, counts: dict | None = None, keep_tables: bool = False,
+                   result: ValidationResult | None = None) -> ValidationResult:
+    """The checks of :func:`validate` on the files a lock lists (committed or not yet: a build
+    checks its shards before it commits). ``counts``: the info counts to compare with."""
+    result = result or ValidationResult()
     for table, schema in TABLES.items():
-        if ds.lock.schema_hashes.get(table) != schema_hash(schema):
-            result.problems.append(f"lock.json: {table} schema hash differs from this code's (format changed?)")
+        if lock.schema_hashes.get(table) != schema_hash(schema):
+            result.add("schema", f"lock.json: {table} schema hash differs from this code's (format changed?)")
     tables: dict[str, list[tuple[str, pa.Table]]] = {"objects": [], "sequences": []}
-    for entry in ds.lock.files:
+    for entry in lock.files:
         try:
-            t = read_shard(ds.fs, ds.root, entry)
+            t = read_shard(fs, root, entry)
         except DatasetError as exc:
-            result.problems.append(str(exc))
+            result.add("checksum", str(exc))
             continue
         result.files_checked += 1
         expected = TABLES.get(entry.table)
         if expected is None:
-            result.problems.append(f"{entry.path}: unknown table {entry.table!r}")
+            result.add("schema", f"{entry.path}: unknown table {entry.table!r}")
             continue
         if not t.schema.equals(expected, check_metadata=True):
-            result.problems.append(f"{entry.path}: schema differs from the {entry.table} schema")
+            result.add("schema", f"{entry.path}: schema differs from the {entry.table} schema")
             continue
         if t.num_rows != entry.rows:
-            result.problems.append(f"{entry.path}: {t.num_rows} rows, the lock says {entry.rows}")
+            result.add("checksum", f"{entry.path}: {t.num_rows} rows, the lock says {entry.rows}")
         tables[entry.table].append((entry.path, t))
+    values: list[str] = []
     object_ids: set[str] = set()
     for path, t in tables["objects"]:
-        _check_objects(path, t, result.problems)
+        _check_objects(path, t, values)
         object_ids.update(t.column("object_id").to_pylist())
         result.objects += t.num_rows
-    objects_complete = len(tables["objects"]) == len(ds.lock.files_of("objects"))
+    objects_complete = len(tables["objects"]) == len(lock.files_of("objects"))
     for path, t in tables["sequences"]:
         # object references are only checkable when every objects shard could be read
-        _check_sequences(path, t, object_ids if objects_complete else None, result.problems)
+        _check_sequences(path, t, object_ids if objects_complete else None, values)
         result.sequences += t.num_rows
-    if ds.info is not None and not ds.warnings:
+    if counts is not None and result.files_checked == len(lock.files):
         for key, have in (("sequences", result.sequences), ("objects", result.objects)):
-            if ds.info.counts.get(key) != have and result.files_checked == len(ds.lock.files):
-                result.problems.append(f"info.json: counts.{key} = {ds.info.counts.get(key)}, the shards hold {have}")
+            if counts.get(key) != have:
+                values.append(f"info.json: counts.{key} = {counts.get(key)}, the shards hold {have}")
+    for v in values:
+        result.add("values", v)
+    if keep_tables:
+        result.tables = {name: [t for _, t in ts] for name, ts in tables.items()}
     return result

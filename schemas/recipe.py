@@ -194,6 +194,57 @@ class QualitySpec:
                               for name, (lo, hi) in QualitySpec.RANGES.items()})
 
 
+# Build-level checks (the report's): name -> (direction, default warn, default fail, range).
+# "min" checks fail when the observed value is below the threshold, "max" when above; a
+# threshold of None disables that level. Names and meanings: pipeline.report.checks.
+CHECK_DEFAULTS: dict[str, tuple[str, float | None, float | None, tuple[float, float]]] = {
+    "acceptance_rate": ("min", 0.9, 0.5, (0.0, 1.0)),
+    "category_acceptance_rate": ("min", 0.75, None, (0.0, 1.0)),
+    "mean_penetration": ("max", 0.005, 0.02, (0.0, 1.0)),
+    "mean_penetration_increase": ("max", 0.002, 0.01, (-1.0, 1.0)),
+    "mean_floating": ("max", 0.02, 0.05, (0.0, 1.0)),
+    "mean_ch_f1": ("min", 0.95, 0.9, (0.0, 1.0)),
+    "rejected_inputs": ("max", 0.0, None, (0.0, 1e9)),
+}
+
+
+@dataclass(frozen=True)
+class CheckThreshold:
+    direction: str  # "min" | "max"
+    warn: float | None
+    fail: float | None
+
+
+@dataclass(frozen=True)
+class ChecksSpec:
+    """Thresholds of the build-level checks: ``checks: {acceptance_rate: {warn: 0.9, fail: 0.5}}``.
+    A check the recipe leaves out keeps its default; ``null`` turns a level off."""
+
+    thresholds: tuple[tuple[str, CheckThreshold], ...] = tuple(
+        (k, CheckThreshold(d, w, f)) for k, (d, w, f, _) in CHECK_DEFAULTS.items())
+
+    def get(self, name: str) -> CheckThreshold:
+        return dict(self.thresholds)[name]
+
+    @staticmethod
+    def from_dict(where: str, raw: dict) -> "ChecksSpec":
+        _check_keys(where, raw, set(CHECK_DEFAULTS))
+        out = []
+        for name, (direction, warn, fail, (lo, hi)) in CHECK_DEFAULTS.items():
+            given = raw.get(name, {})
+            _check_keys(f"{where}.{name}", given, {"warn", "fail"})
+            levels = {}
+            for level, default in (("warn", warn), ("fail", fail)):
+                v = given.get(level, default)
+                levels[level] = None if v is None else _float(f"{where}.{name}.{level}", v, lo, hi)
+            w, f = levels["warn"], levels["fail"]
+            if w is not None and f is not None and (w < f if direction == "min" else w > f):
+                raise RecipeError(f"{where}.{name}", f"warn ({w}) must be {'above' if direction == 'min' else 'below'} "
+                                  f"fail ({f}) for a {direction} check: a warning comes before a failure")
+            out.append((name, CheckThreshold(direction, w, f)))
+        return ChecksSpec(tuple(out))
+
+
 @dataclass(frozen=True)
 class ShardSpec:
     """Shard layout: roll over to a new file after about ``target_bytes``."""
@@ -225,13 +276,14 @@ class Recipe:
     split: SplitSpec = SplitSpec()
     quality: QualitySpec = QualitySpec()
     shards: ShardSpec = ShardSpec()
+    checks: ChecksSpec = ChecksSpec()
     # settings of later stages, kept verbatim and hashed into work-item keys
     correspondence: dict[str, Any] = field(default_factory=dict)
     retarget: dict[str, Any] = field(default_factory=dict)
     path: Path | None = None
 
     TOP_LEVEL = {"name", "output", "sources", "objects", "seed", "category_map",
-                 "targets_per_sequence", "split", "quality", "shards", "correspondence", "retarget"}
+                 "targets_per_sequence", "split", "quality", "shards", "checks", "correspondence", "retarget"}
 
     @staticmethod
     def from_dict(raw: dict, base: Path, known_categories: tuple[str, ...],
@@ -278,6 +330,7 @@ class Recipe:
             split=SplitSpec.from_dict("split", raw.get("split", {})),
             quality=QualitySpec.from_dict("quality", raw.get("quality", {})),
             shards=ShardSpec.from_dict("shards", raw.get("shards", {})),
+            checks=ChecksSpec.from_dict("checks", raw.get("checks") or {}),
             correspondence=dict(raw.get("correspondence", {})),
             retarget=dict(raw.get("retarget", {})),
             path=path,

@@ -1,0 +1,363 @@
+"""A build's data-quality report: gather what a build made (committed or about to be), run the
+checks, pick the worst items, render their keyframes and the object gallery, and write
+``index.html`` (self-contained: inline CSS, SVG charts, PNG pictures as data URIs), ``summary.json``,
+``checks.json`` and ``summary.md`` into a folder.
+
+Used before a commit (the augment flow reports on the shards it just wrote and commits only if no
+fail-level check fails) and after one (``light-hoi report DATASET``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from schemas.arrow import FORMAT_VERSION, TABLES, schema_hash
+from schemas.manifest import LOCK_FILE, Lock
+from schemas.recipe import ChecksSpec
+
+from ..records import records_from_table
+from ..render import Scene, fit_camera, grid_image, png_bytes, render, scene_points, world_vertices
+from ..shards.columns import to_frames
+from ..shards.files import atomic_write, join, read_bytes, resolve
+from ..skeleton import HAND_JOINTS
+from ..validate import ValidationResult, validate_files
+from . import checks as C
+from .quality import COLUMNS, EXTRA, markdown_table, quality_rows, rejection_reasons, rows_of
+
+REPORTS = "reports"
+PREVIOUS = "previous"  # reports/previous/: the lock and summary of the build before this one
+FAILED = "failed-build"  # reports/failed-build/: the report of a build whose checks failed
+# (metric, direction of "worse"): the worst accepted augmented rows by each, with pictures
+WORST = (("penetration", "max"), ("penetration_body", "max"), ("floating", "max"), ("ch_f1", "min"),
+         ("contact_distance_error", "max"))
+HISTOGRAMS = ("penetration", "penetration_body", "floating", "ch_prec", "ch_rec", "ch_f1",
+              "contact_distance_error", "foot_skating", "jitter", "bone_length_error")
+
+
+@dataclass
+class BuildFacts:
+    """Everything the report describes. sequences / objects: the build's full tables."""
+
+    sequences: pa.Table
+    objects: pa.Table
+    lock: Lock
+    lock_sha256: str
+    counts: dict
+    validation: ValidationResult
+    committed: bool
+    previous_lock: Lock | None = None
+    previous_summary: dict | None = None
+    quality_gate: dict | None = None  # the per-item thresholds (QualitySpec as a dict), if known
+
+
+def gather(location: str, lock: Lock, counts: dict, committed: bool, previous_lock: Lock | None = None,
+           previous_summary: dict | None = None, quality_gate: dict | None = None) -> BuildFacts:
+    """Read (and verify) every file ``lock`` lists at ``location``."""
+    from ..shards.files import sha256
+
+    fs, root = resolve(location)
+    val = validate_files(fs, root, lock, counts, keep_tables=True)
+    tables = {}
+    for name, schema in TABLES.items():
+        parts = val.tables.get(name, [])
+        tables[name] = pa.concat_tables(parts) if parts else schema.empty_table()
+    val.tables = {}
+    return BuildFacts(tables["sequences"], tables["objects"], lock, sha256(lock.to_json().encode()), counts, val,
+                      committed, previous_lock, previous_summary, quality_gate)
+
+
+def previous_of(location: str) -> tuple[Lock | None, dict | None]:
+    """The previous build's lock and summary as kept in ``reports/previous/`` (None when absent)."""
+    fs, root = resolve(location)
+    lock = summary = None
+    try:
+        lock = Lock.from_json(read_bytes(fs, join(root, REPORTS, PREVIOUS, LOCK_FILE)).decode())
+    except Exception:  # noqa: BLE001 -- no previous build, or one of another format: nothing to compare
+        return None, None
+    try:
+        summary = json.loads(read_bytes(fs, join(root, REPORTS, PREVIOUS, "summary.json")))
+    except Exception:  # noqa: BLE001
+        summary = None
+    return lock, summary
+
+
+# --------------------------------------------------------------------------- the numbers
+
+
+def changes(facts: BuildFacts, rows: list[dict], table: list[dict]) -> dict | None:
+    """What changed since the previous build of the same recipe: items reused / computed /
+    removed, sequences and objects added / removed, and the shift of each table metric."""
+    prev = facts.previous_lock
+    if prev is None:
+        return None
+    if prev.recipe_name != facts.lock.recipe_name:
+        return {"comparable": False, "previous_recipe": prev.recipe_name}
+    def aug(lock):
+        return {e.key: e for e in lock.items if e.kind == "augmented"}
+    def src(lock):
+        return {e.sequence_id for e in lock.items if e.kind != "augmented"}
+    new, old = aug(facts.lock), aug(prev)
+    objs_new = {e.id for e in facts.lock.inputs if e.kind == "object"}
+    objs_old = {e.id for e in prev.inputs if e.kind == "object"}
+    out = {"comparable": True, "previous_code_version": prev.code_version,
+           "recipe_changed": prev.recipe_hash != facts.lock.recipe_hash,
+           "items_reused": len(new.keys() & old.keys()), "items_computed": len(new.keys() - old.keys()),
+           "items_removed": len(old.keys() - new.keys()),
+           "accepted_before": sum(e.accepted for e in old.values()),
+           "accepted_now": sum(e.accepted for e in new.values()),
+           "sources_added": len(src(facts.lock) - src(prev)), "sources_removed": len(src(prev) - src(facts.lock)),
+           "objects_added": len(objs_new - objs_old), "objects_removed": len(objs_old - objs_new),
+           "metric_shifts": []}
+    before = {(r["category"], r["data"]): r for r in (facts.previous_summary or {}).get("quality", [])}
+    for r in table:
+        b = before.get((r["category"], r["data"]))
+        if r["category"] != "all" or b is None:
+            continue
+        for _, k in COLUMNS + tuple((e, e) for e in EXTRA[:1]):
+            if r.get(k) is not None and b.get(k) is not None:
+                out["metric_shifts"].append({"data": r["data"], "metric": k, "before": b[k], "now": r[k],
+                                             "change": r[k] - b[k]})
+    return out
+
+
+def worst_items(rows: list[dict], per_metric: int = 3) -> dict[str, list[dict]]:
+    """The ``per_metric`` worst accepted augmented rows by each :data:`WORST` metric (rows whose
+    value is the best possible, 0 or 1, are not "worst" and left out)."""
+    acc = [r for r in rows if r["kind"] == "augmented" and r["accepted"]]
+    out = {}
+    for metric, direction in WORST:
+        vals = [r for r in acc if r.get(metric) is not None and r[metric] == r[metric]]
+        perfect = 1.0 if direction == "min" else 0.0
+        vals = [r for r in vals if r[metric] != perfect]
+        vals.sort(key=lambda r: (r[metric] if direction == "min" else -r[metric], r["sequence_id"]))
+        out[metric] = [{"sequence_id": r["sequence_id"], "source_sequence_id": r["source_sequence_id"],
+                        "category": r["category"], "value": r[metric]} for r in vals[:per_metric]]
+    return out
+
+
+def summarise(facts: BuildFacts, spec: ChecksSpec) -> dict:
+    """The report's numbers as one JSON-able dict (``summary.json``)."""
+    rows = rows_of(facts.sequences)
+    table = quality_rows(rows)
+    results = C.evaluate(rows, len(facts.lock.rejected_inputs), spec,
+                         {k: facts.validation.of_kind(k) for k in ("schema", "checksum", "values")})
+    integrity = {
+        "format_version": facts.lock.format_version, "code_format_version": FORMAT_VERSION,
+        "schema_hashes": facts.lock.schema_hashes,
+        "schemas_match": all(facts.lock.schema_hashes.get(t) == schema_hash(s) for t, s in TABLES.items()),
+        "files": [{"path": f.path, "table": f.table, "rows": f.rows, "bytes": f.bytes, "sha256": f.sha256}
+                  for f in facts.lock.files],
+        "files_verified": facts.validation.files_checked, "problems": facts.validation.problems,
+    }
+    return {
+        "recipe": facts.lock.recipe_name, "recipe_hash": facts.lock.recipe_hash,
+        "code_version": facts.lock.code_version, "lock_sha256": facts.lock_sha256,
+        "committed": facts.committed, "status": C.worst(r.status for r in results),
+        "checks": [r.to_dict() for r in results], "counts": facts.counts, "quality": table,
+        "rejections": rejection_reasons(rows),
+        "rejected_items": [{"sequence_id": r["sequence_id"], "source_sequence_id": r["source_sequence_id"],
+                            "category": r["category"], "reason": r["reject_reason"]}
+                           for r in rows if not r["accepted"]],
+        "rejected_inputs": [{"origin": r.origin, "reason": r.reason} for r in facts.lock.rejected_inputs],
+        "acceptance": _acceptance(rows), "worst": worst_items(rows), "changes": changes(facts, rows, table),
+        "integrity": integrity, "quality_gate": facts.quality_gate,
+    }
+
+
+def _acceptance(rows: list[dict]) -> list[dict]:
+    """Augmented rows accepted / rejected per (source category -> target category)."""
+    src_cat = {r["sequence_id"]: r["category"] for r in rows if r["kind"] == "source"}
+    groups: dict[tuple[str, str], list[bool]] = {}
+    for r in rows:
+        if r["kind"] == "augmented":
+            groups.setdefault((src_cat.get(r["source_sequence_id"], "?"), r["category"]), []).append(bool(r["accepted"]))
+    return [{"source_category": s, "target_category": t, "items": len(v), "accepted": sum(v),
+             "rejected": len(v) - sum(v)} for (s, t), v in sorted(groups.items())]
+
+
+# --------------------------------------------------------------------------- pictures
+
+
+class Pictures:
+    """Keyframe strips and thumbnails rendered from a build's tables (PNG bytes)."""
+
+    def __init__(self, facts: BuildFacts, width: int = 200, height: int = 150):
+        self.seq = facts.sequences
+        self.ids = {sid: i for i, sid in enumerate(self.seq.column("sequence_id").to_pylist())}
+        obj = facts.objects
+        verts, faces = to_frames(obj.column("vertices"), 3), to_frames(obj.column("faces"), 3)
+        self.meshes = {oid: (np.asarray(verts[i], float), np.asarray(faces[i], np.int64))
+                       for i, oid in enumerate(obj.column("object_id").to_pylist())}
+        self.obj_rows = [(oid, n, c) for oid, n, c in zip(obj.column("object_id").to_pylist(),
+                                                          obj.column("name").to_pylist(),
+                                                          obj.column("category").to_pylist())]
+        self.size = (width, height)
+
+    def record(self, sequence_id: str):
+        return records_from_table(self.seq.take([self.ids[sequence_id]]))[0]
+
+    def _scenes(self, rec, frames) -> list[Scene]:
+        v, f = self.meshes.get(rec.object_id, (None, None))
+        return [Scene(rec.joints[t], None if v is None else world_vertices(v, rec.obj_R[t], rec.obj_t[t]), f,
+                      rec.contacts[t]) for t in frames]
+
+    def comparison(self, sequence_id: str, keyframes: int = 4) -> bytes:
+        """Source (top) and augmented (bottom) keyframes as PNG bytes; each keyframe's column
+        has one fixed camera framing both rows, so the two are seen from the same place."""
+        aug = self.record(sequence_id)
+        src = self.record(aug.source_sequence_id) if aug.source_sequence_id in self.ids else None
+        frames = keyframe_indices(src.contacts if src is not None else aug.contacts, keyframes)
+        rows = [self._scenes(r, [min(t, r.num_frames - 1) for t in frames]) for r in (src, aug) if r is not None]
+        columns = []
+        for k in range(len(frames)):
+            pts = scene_points([row[k] for row in rows])
+            cam = fit_camera(pts, *self.size)
+            extent = (pts.min(0) - 0.4, pts.max(0) + 0.4)
+            columns.append([render(row[k], cam, ground_extent=extent) for row in rows])
+        return png_bytes(grid_image([list(r) for r in zip(*columns)]))
+
+    def thumbnail(self, object_id: str, size: tuple[int, int] = (120, 100)) -> bytes:
+        v, f = self.meshes[object_id]
+        v = v - [0.0, v[:, 1].min(), 0.0]  # standing on the ground
+        scene = Scene(None, v, f)
+        return png_bytes(render(scene, fit_camera(scene_points([scene]), *size, elevation=25.0)))
+
+
+def keyframe_indices(contacts: np.ndarray, n: int = 4) -> list[int]:
+    """``n`` frames evenly spread over the frames where a hand touches (contacts (T, 52)), or
+    over the whole sequence when fewer than ``n`` frames have hand contact."""
+    c = np.asarray(contacts, bool)
+    touch = np.flatnonzero(c[:, HAND_JOINTS].any(1)) if c.ndim == 2 and len(c) else np.array([], int)
+    pool = touch if len(touch) >= n else np.arange(len(c))
+    return [int(pool[i]) for i in np.linspace(0, len(pool) - 1, n).round().astype(int)] if len(pool) else [0]
+
+
+# --------------------------------------------------------------------------- writing
+
+
+@dataclass
+class Report:
+    summary: dict
+    html: str
+    seconds: float
+
+    @property
+    def status(self) -> str:
+        return self.summary["status"]
+
+    @property
+    def failed(self) -> list[dict]:
+        return [c for c in self.summary["checks"] if c["status"] == "fail"]
+
+
+def make_report(facts: BuildFacts, spec: ChecksSpec, pictures: bool = True, gallery_per_category: int = 24) -> Report:
+    """Numbers, checks, pictures and the HTML page of ``facts``."""
+    from .page import page
+
+    t0 = time.perf_counter()
+    s = summarise(facts, spec)
+    images: dict[str, bytes] = {}
+    thumbs: dict[str, bytes] = {}
+    if pictures and facts.sequences.num_rows:
+        pics = Pictures(facts)
+        for items in s["worst"].values():
+            for it in items:
+                if it["sequence_id"] not in images:
+                    images[it["sequence_id"]] = pics.comparison(it["sequence_id"])
+        per_cat: dict[str, int] = {}
+        for oid, _, cat in sorted(pics.obj_rows, key=lambda r: (r[2], r[1], r[0])):
+            if per_cat.get(cat, 0) < gallery_per_category:
+                per_cat[cat] = per_cat.get(cat, 0) + 1
+                thumbs[oid] = pics.thumbnail(oid)
+    objects = [{"object_id": oid, "name": n, "category": c} for oid, n, c in
+               zip(facts.objects.column("object_id").to_pylist(), facts.objects.column("name").to_pylist(),
+                   facts.objects.column("category").to_pylist())]
+    metric_values = _metric_values(facts.sequences)
+    html = page(s, metric_values, images, thumbs, objects)
+    return Report(s, html, time.perf_counter() - t0)
+
+
+def _metric_values(table: pa.Table) -> dict[str, dict[str, list[float]]]:
+    """metric -> {source, augmented, accepted} -> values, for the histograms."""
+    rows = rows_of(table)
+    out = {}
+    for m in HISTOGRAMS:
+        groups = {"source": [r.get(m) for r in rows if r["kind"] == "source"],
+                  "augmented": [r.get(m) for r in rows if r["kind"] == "augmented"],
+                  "accepted": [r.get(m) for r in rows if r["kind"] == "augmented" and r["accepted"]]}
+        out[m] = {k: v for k, v in groups.items() if any(x is not None for x in v)}
+    return out
+
+
+def write_report(report: Report, folder: str) -> dict[str, str]:
+    """Write the report's files into ``folder`` (each replaced atomically); returns their paths."""
+    fs, root = resolve(folder)
+    fs.create_dir(root, recursive=True)
+    s = report.summary
+    files = {
+        "index.html": report.html.encode(),
+        "summary.json": (json.dumps(s, indent=1, sort_keys=True, default=_plain) + "\n").encode(),
+        "checks.json": (json.dumps({"status": s["status"], "committed": s["committed"], "checks": s["checks"]},
+                                   indent=1, sort_keys=True, default=_plain) + "\n").encode(),
+        "summary.md": markdown_summary(s).encode(),
+    }
+    out = {}
+    for name, data in files.items():
+        atomic_write(fs, join(root, name), data)
+        out[name] = join(root, name)
+    return out
+
+
+def _plain(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    raise TypeError(f"not JSON-able: {type(x).__name__}")
+
+
+def checks_markdown(checks: list[dict]) -> str:
+    lines = ["| check | observed | warn | fail | status | detail |", "|---|---|---|---|---|---|"]
+    for c in checks:
+        lines.append(f"| {c['name']} | {_num(c['observed'])} | {_num(c['warn'])} | {_num(c['fail'])} | "
+                     f"**{c['status']}** | {c['detail'].replace('|', '/')} |")
+    return "\n".join(lines)
+
+
+def _num(x) -> str:
+    return "—" if x is None else f"{x:.4g}"
+
+
+def markdown_summary(s: dict) -> str:
+    """The report's summary as markdown (``summary.md`` and the Prefect markdown artifact)."""
+    c = s["counts"]
+    head = (f"# {s['recipe']}: {s['status'].upper()}\n\n"
+            f"{c.get('sequences')} sequences ({c.get('by_kind', {})}), {c.get('objects')} objects, "
+            f"{c.get('frames')} frames ({c.get('hours')} h), {c.get('bytes', 0) / 1e6:.1f} MB; "
+            f"lock {s['lock_sha256'][:12]}{'' if s['committed'] else ' (not committed)'}\n\n")
+    return head + "## Checks\n\n" + checks_markdown(s["checks"]) + "\n\n## Augmentation quality\n\n" + \
+        markdown_table(s["quality"]) + "\n"
+
+
+def keep_previous(location: str) -> None:
+    """Before a commit: copy the committed lock and report summary into ``reports/previous/``,
+    for the next report's "what changed"."""
+    fs, root = resolve(location)
+    try:
+        lock = read_bytes(fs, join(root, LOCK_FILE))
+    except Exception:  # noqa: BLE001 -- first build
+        return
+    fs.create_dir(join(root, REPORTS, PREVIOUS), recursive=True)
+    atomic_write(fs, join(root, REPORTS, PREVIOUS, LOCK_FILE), lock)
+    try:
+        summary = read_bytes(fs, join(root, REPORTS, "summary.json"))
+        atomic_write(fs, join(root, REPORTS, PREVIOUS, "summary.json"), summary)
+    except Exception:  # noqa: BLE001 -- a dataset without a report: changes without metric shifts
+        try:
+            fs.delete_file(join(root, REPORTS, PREVIOUS, "summary.json"))
+        except Exception:  # noqa: BLE001 -- nothing to remove
+            pass
