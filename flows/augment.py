@@ -1,5 +1,10 @@
 """The ``augment`` Prefect flow: a recipe in, a committed augmented dataset with its report out.
 
+Stages: sources, correspondence models, retargeting, write shards, report (checks on the written
+shards), commit. A fail-level check stops the build before the commit: the previous dataset stays
+the committed one, the report goes to ``reports/failed-build/`` and the staged items are kept, so
+a rerun (with the problem fixed or a threshold changed) reuses them.
+
 Wiring only; the stages are :mod:`pipeline.augment`. Tasks pass small references (paths, keys,
 counts); everything that must persist is written into the dataset folder, never into Prefect's
 result store (tasks have no cache policy and do not persist results).
@@ -10,8 +15,10 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import shutil
 import time
 from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
 
 from prefect import flow, task
@@ -19,7 +26,7 @@ from prefect.cache_policies import NONE
 from prefect.futures import as_completed
 
 from pipeline import augment as A
-from pipeline.report import markdown_table, summary, summary_json
+from pipeline import report as R
 from pipeline.shards.dataset import BuildLock, Dataset
 from pipeline.shards.files import resolve
 from schemas.errors import DatasetError
@@ -44,28 +51,64 @@ def retarget_task(out: str, stage_folder: str, items: list[A.Item], settings: A.
     return A.run_items(out, stage_folder, items, settings)
 
 
-@task(name="commit", **TASK)
-def commit_task(recipe: Recipe, out: str, stage: A.SourceStage, plan: A.BuildPlan,
-                models: dict[str, A.ModelPlan]) -> dict:
-    _, counts = A.commit_build(recipe, out, stage, plan, models, _previous(out))
-    return counts
+@task(name="write-shards", **TASK)
+def write_task(recipe: Recipe, out: str, stage: A.SourceStage, plan: A.BuildPlan,
+               models: dict[str, A.ModelPlan]) -> A.PendingBuild:
+    return A.write_build(recipe, out, stage, plan, models, _previous(out))
 
 
 @task(name="report", **TASK)
-def report_task(out: str) -> str:
-    s = summary(out)
-    folder = Path(out) / "reports"
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "summary.json").write_text(summary_json(s))
-    (folder / "summary.md").write_text(f"# {s['recipe']}\n\n{markdown_table(s['quality'])}\n")
-    try:
-        from prefect.artifacts import create_markdown_artifact
+def report_task(recipe: Recipe, out: str, pending: A.PendingBuild) -> dict:
+    """Report on the written, uncommitted build; its files go to the staging area (moved into
+    ``reports/`` by the commit, or into ``reports/failed-build/`` when a fail-level check fails)."""
+    prev = _previous(out)
+    facts = R.gather(out, pending.lock, pending.counts, committed=False,
+                     previous_lock=prev.lock if prev else None,
+                     previous_summary=R.committed_summary(out) if prev else None,
+                     quality_gate=asdict(recipe.quality))
+    report = R.make_report(facts, recipe.checks, commit_on_pass=True)
+    folder = str(Path(out) / A.STAGING / "report")
+    R.write_report(report, folder)
+    _artifacts(report)
+    return {"status": report.status, "failed": report.failed, "folder": folder, "seconds": report.seconds}
 
-        create_markdown_artifact(markdown=markdown_table(s["quality"]), key="augmentation-quality",
-                                 description=f"augmentation quality of {s['recipe']}")
-    except Exception:  # noqa: BLE001 -- artifacts need an API; a report on disk is enough
+
+def _artifacts(report: R.Report) -> None:
+    """The report's summary as Prefect artifacts on the flow run: markdown and a checks table."""
+    try:
+        from prefect.artifacts import create_markdown_artifact, create_table_artifact
+
+        s = report.summary
+        create_markdown_artifact(markdown=R.markdown_summary(s), key="data-quality-report",
+                                 description=f"data-quality report of {s['recipe']}: {s['status']}")
+        create_table_artifact(table=[{k: c[k] for k in ("name", "observed", "warn", "fail", "status", "detail")}
+                                     for c in s["checks"]], key="data-quality-checks",
+                              description=f"checks of {s['recipe']}")
+    except Exception:  # noqa: BLE001 -- artifacts need an API; the report on disk is what counts
         pass
-    return str(folder)
+
+
+@task(name="commit", **TASK)
+def commit_task(out: str, pending: A.PendingBuild, report_folder: str) -> str:
+    """Commit the build and move its report into ``reports/`` (the previous build's lock and
+    summary kept in ``reports/previous/``)."""
+    reports = Path(out) / R.REPORTS
+    shutil.rmtree(reports / ".next", ignore_errors=True)
+    _move_report(report_folder, reports / ".next")  # the commit removes the staging area
+    R.keep_previous(out)
+    A.commit_pending(out, pending)
+    folder = _move_report(str(reports / ".next"), reports, clear=reports / R.FAILED)
+    (reports / ".next").rmdir()
+    return folder
+
+
+def _move_report(src: str, dst: Path, clear: Path | None = None) -> str:
+    dst.mkdir(parents=True, exist_ok=True)
+    for f in sorted(Path(src).iterdir()):
+        os.replace(f, dst / f.name)
+    if clear is not None:
+        shutil.rmtree(clear, ignore_errors=True)
+    return str(dst)
 
 
 def _previous(out: str) -> Dataset | None:
@@ -109,12 +152,20 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None) -> di
             rejected += sum(1 for r in rows if r.get("accepted") is False)
             say(f"  retargeted {done}/{len(plan.compute)} ({rejected} rejected)")
         retarget_s = time.perf_counter() - t_rt
-        counts = commit_task(recipe, out, stage, plan, models)
-        report = report_task(out)
+        pending = write_task(recipe, out, stage, plan, models)
+        checked = report_task(recipe, out, pending)
+        if checked["status"] == "fail":
+            A.abandon_pending(out, pending, _previous(out))
+            folder = _move_report(checked["folder"], Path(out) / R.REPORTS / R.FAILED)
+            raise R.ChecksFailed(checked["failed"], folder)
+        report = commit_task(out, pending, checked["folder"])
+        counts = pending.counts
+        say(f"report: {checked['status']} ({checked['seconds']:.1f} s)")
     seconds = time.perf_counter() - t0
     return {"counts": counts, "reused": len(plan.reuse), "resumed": len(plan.resume),
             "computed": len(plan.compute), "removed": len(plan.remove), "models_trained": len(trained),
-            "seconds": seconds, "retarget_seconds": retarget_s, "report": report, "output": out}
+            "seconds": seconds, "retarget_seconds": retarget_s, "report": report, "status": checked["status"],
+            "output": out}
 
 
 def task_runner(kind: str, workers: int | None = None, address: str | None = None):

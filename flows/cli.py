@@ -189,14 +189,51 @@ def cmd_augment(args) -> int:
     _quiet_prefect()
     from flows.augment import run_augment
 
+    from pipeline.report import ChecksFailed
+
     print(f"augment {recipe.name} -> {recipe.output} (runner {args.runner})", flush=True)
-    r = run_augment(recipe, args.runner, args.workers, args.dask_address,
-                    say=lambda m: print(m, flush=True))
+    try:
+        r = run_augment(recipe, args.runner, args.workers, args.dask_address,
+                        say=lambda m: print(m, flush=True))
+    except ChecksFailed as exc:
+        print(f"FAILED: {exc}", file=sys.stderr)
+        return 1
     c = r["counts"]
     print(f"done: {c['sequences']} sequences ({c['by_kind'].get('source', 0)} source, "
           f"{c['augmented_accepted']} augmented accepted, {c['augmented_rejected']} rejected); "
           f"items reused {r['reused']}, resumed {r['resumed']}, computed {r['computed']}, removed {r['removed']}; "
-          f"{r['models_trained']} models trained; {r['seconds']:.1f} s; report {r['report']}")
+          f"{r['models_trained']} models trained; {r['seconds']:.1f} s; checks {r['status']}; "
+          f"report {r['report']}/index.html")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from dataclasses import asdict
+
+    from pipeline.report import report_dataset
+
+    spec = gate = None
+    if args.recipe:
+        recipe = _recipe(args.recipe, None)
+        spec, gate = recipe.checks, asdict(recipe.quality)
+    report, paths = report_dataset(args.dataset, spec, gate, args.out, pictures=not args.no_pictures)
+    for c in report.summary["checks"]:
+        if c["status"] != "pass":
+            print(f"  {c['status']:<4} {c['name']}: {c['observed']} ({c['detail']})")
+    size = os.path.getsize(paths["index.html"]) if os.path.exists(paths["index.html"]) else 0
+    print(f"report {report.status}: {paths['index.html']} ({size / 1e6:.2f} MB, {report.seconds:.1f} s)")
+    return 1 if report.status == "fail" else 0
+
+
+def cmd_view(args) -> int:
+    from pipeline.viewer import from_dataset, write_animation
+
+    seq = from_dataset(args.dataset, args.sequence_id)
+    size = tuple(int(x) for x in args.size.lower().split("x"))
+    if len(size) != 2 or min(size) < 16:
+        raise ValueError(f"--size: expected WIDTHxHEIGHT of at least 16x16, got {args.size!r}")
+    path = write_animation(seq, args.out, args.fps, size)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB, {seq.num_frames} frames)")
     return 0
 
 
@@ -237,6 +274,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=None, help="local workers (default: all cores)")
     s.add_argument("--dask-address", help="scheduler address for --runner dask (default: a local cluster)")
     s.set_defaults(func=cmd_augment)
+    s = sub.add_parser("report", help="(re)make a dataset's data-quality report; exit 1 when a fail-level check fails")
+    s.add_argument("dataset")
+    s.add_argument("--recipe", help="take check thresholds and quality gates from this recipe "
+                   "(default: those of the dataset's last report)")
+    s.add_argument("--out", help="folder to write into (default: DATASET/reports)")
+    s.add_argument("--no-pictures", action="store_true", help="numbers only (no keyframes, no gallery)")
+    s.set_defaults(func=cmd_report)
+    s = sub.add_parser("view", help="animation (.gif, .mp4) or interactive page (.html) of one sequence")
+    s.add_argument("dataset")
+    s.add_argument("sequence_id", help="any row: source, augmented or generated")
+    s.add_argument("--out", required=True, help="file to write: .html, .gif or .mp4")
+    s.add_argument("--fps", type=float, default=None, help="animation frame rate (default: 15 for GIF, the sequence's for MP4)")
+    s.add_argument("--size", default="400x300", help="animation size WIDTHxHEIGHT (default 400x300)")
+    s.set_defaults(func=cmd_view)
     s = sub.add_parser("retarget", help="retarget one source sequence onto a target object")
     s.add_argument("--dataset", required=True)
     s.add_argument("--sequence", required=True, help="source sequence id")
@@ -253,8 +304,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ContractError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (ContractError, ValueError, KeyError) as exc:
+        print(f"error: {exc.args[0] if isinstance(exc, KeyError) and exc.args else exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # a clear line for known failure kinds, not a traceback
         from pipeline.shards.dataset import BuildLocked

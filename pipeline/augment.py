@@ -51,7 +51,7 @@ from .objects import PreparedObject
 from .records import SequenceRecord, objects_from_table, objects_table, records_from_table, sequences_table
 from .retarget import RetargetConfig, RetargetItem, correspondence_for, retarget
 from .retarget.config import ConfigError
-from .shards.dataset import Dataset, commit
+from .shards.dataset import Dataset, commit, remove_unlisted
 from .shards.files import atomic_write, resolve
 from .shards.writer import ParquetSettings, ShardWriter
 from .splits import held_out_objects
@@ -383,9 +383,20 @@ def partition(items: list[Item], chunks: int) -> list[list[Item]]:
     return [items[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
 
-def commit_build(recipe: Recipe, out: str, stage: SourceStage, plan: BuildPlan, models: dict[str, ModelPlan],
-                 previous: Dataset | None) -> tuple[Lock, dict]:
-    """Write every row to shards and commit the lock; remove what the new lock does not list."""
+@dataclass
+class PendingBuild:
+    """A build whose shards are written but whose lock is not committed yet."""
+
+    lock: Lock
+    counts: dict
+    stats: Stats
+
+
+def write_build(recipe: Recipe, out: str, stage: SourceStage, plan: BuildPlan, models: dict[str, ModelPlan],
+                previous: Dataset | None) -> PendingBuild:
+    """Write every row to content-addressed shards and make the lock, info counts and stats of
+    the build, without committing them: the previous dataset stays the committed one until
+    :func:`commit_pending` (after the report's checks)."""
     fs, root = resolve(out)
     objects = pq.read_table(Path(stage.folder) / "objects.parquet")
     sources = pq.read_table(Path(stage.folder) / "sequences.parquet")
@@ -430,9 +441,30 @@ def commit_build(recipe: Recipe, out: str, stage: SourceStage, plan: BuildPlan, 
     counts = dataset_counts(records, objs, files, stage.rejected)
     counts["augmented_accepted"] = sum(r.quality.accepted for r in records if r.provenance.kind == "augmented")
     counts["augmented_rejected"] = sum(not r.quality.accepted for r in records if r.provenance.kind == "augmented")
-    commit(fs, root, lock, counts, Stats("", feature_stats([r for r in records if r.quality.accepted])))
-    _clean(out, lock)
-    return lock, counts
+    return PendingBuild(lock, counts, Stats("", feature_stats([r for r in records if r.quality.accepted])))
+
+
+def commit_pending(out: str, pending: PendingBuild) -> None:
+    """Commit a written build (lock, info, stats) and remove what its lock does not list."""
+    fs, root = resolve(out)
+    commit(fs, root, pending.lock, pending.counts, pending.stats)
+    _clean(out, pending.lock)
+
+
+def abandon_pending(out: str, pending: PendingBuild, previous: Dataset | None) -> list[str]:
+    """Drop a written build that will not be committed: remove its data files that the committed
+    lock (if any) does not list. The staging area stays, so a rerun reuses the retargeted items."""
+    fs, root = resolve(out)
+    if previous is not None:
+        return remove_unlisted(fs, root, previous.lock)
+    removed = []
+    for f in pending.lock.files:
+        try:
+            fs.delete_file(f"{root}/{f.path}")
+            removed.append(f.path)
+        except FileNotFoundError:
+            pass
+    return removed
 
 
 def _aug_id_from_key(key: str) -> str:

@@ -62,3 +62,38 @@ def prefect_harness():
 
     with prefect_test_harness(server_startup_timeout=120):
         yield
+
+
+AUGMENT_RECIPE = {
+    "name": "aug-report",
+    "output": "out",
+    "seed": 0,
+    "objects": [{"kind": "synthetic", "instances_per_category": 3, "categories": ["box", "bottle"]}],
+    "sources": [{"kind": "synthetic", "num_sequences": 4}],
+    "targets_per_sequence": 2,
+    "correspondence": {"steps": 5},
+    "retarget": {"iterations": 20, "min_iterations": 10},
+    "shards": {"target_bytes": 1 << 20, "row_group_rows": 4},
+}
+
+
+def write_augment_recipe(folder: Path, **overrides) -> Path:
+    """A small augmentation recipe (box + bottle, 4 sequences x 2 targets) written to ``folder``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "recipe.yaml"
+    path.write_text(yaml.safe_dump({**AUGMENT_RECIPE, **overrides}))
+    return path
+
+
+@pytest.fixture(scope="session")
+def augmented_dataset(tmp_path_factory, prefect_harness) -> Path:
+    """The small augmentation recipe built once through the flow, with its report (read-only
+    for tests: copy the folder before changing anything). Returns the recipe's folder; the
+    dataset is ``<folder>/out``."""
+    from flows.augment import run_augment
+    from pipeline.synthetic.shapes import CATEGORIES
+    from schemas.recipe import Recipe
+
+    folder = tmp_path_factory.mktemp("augmented")
+    run_augment(Recipe.load(write_augment_recipe(folder), CATEGORIES), "threads", 2)
+    return folder

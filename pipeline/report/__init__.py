@@ -2,11 +2,12 @@
 distributions, acceptance, the worst items with pictures, the object gallery, what changed and
 integrity (:mod:`.build`), rendered into one self-contained HTML page (:mod:`.page`)."""
 
-from .build import (FAILED, PREVIOUS, REPORTS, BuildFacts, Report, gather, keep_previous, make_report,
-                    markdown_summary, previous_of, write_report)
+from .build import (FAILED, PREVIOUS, REPORTS, BuildFacts, ChecksFailed, Report, checks_markdown,
+                    committed_summary, gather, keep_previous, make_report, markdown_summary, previous_of,
+                    report_dataset, write_report)
 from .checks import CheckResult, evaluate
 from .quality import markdown_table, quality_rows, rows_of
 
-__all__ = ["FAILED", "PREVIOUS", "REPORTS", "BuildFacts", "CheckResult", "Report", "evaluate", "gather",
-           "keep_previous", "make_report", "markdown_summary", "markdown_table", "previous_of", "quality_rows",
+__all__ = ["FAILED", "PREVIOUS", "REPORTS", "BuildFacts", "CheckResult", "ChecksFailed", "Report",
+           "checks_markdown", "committed_summary", "evaluate", "gather", "keep_previous", "report_dataset", "make_report", "markdown_summary", "markdown_table", "previous_of", "quality_rows",
            "rows_of", "write_report"]

@@ -256,12 +256,16 @@ class Report:
         return [c for c in self.summary["checks"] if c["status"] == "fail"]
 
 
-def make_report(facts: BuildFacts, spec: ChecksSpec, pictures: bool = True, gallery_per_category: int = 24) -> Report:
-    """Numbers, checks, pictures and the HTML page of ``facts``."""
+def make_report(facts: BuildFacts, spec: ChecksSpec, pictures: bool = True, gallery_per_category: int = 24,
+                commit_on_pass: bool = False) -> Report:
+    """Numbers, checks, pictures and the HTML page of ``facts``. commit_on_pass: the report of a
+    build about to be committed unless a check fails (it then says "committed" when none does)."""
     from .page import page
 
     t0 = time.perf_counter()
     s = summarise(facts, spec)
+    if commit_on_pass and s["status"] != "fail":
+        s["committed"] = True
     images: dict[str, bytes] = {}
     thumbs: dict[str, bytes] = {}
     if pictures and facts.sequences.num_rows:
@@ -361,3 +365,50 @@ def keep_previous(location: str) -> None:
             fs.delete_file(join(root, REPORTS, PREVIOUS, "summary.json"))
         except Exception:  # noqa: BLE001 -- nothing to remove
             pass
+
+
+class ChecksFailed(RuntimeError):
+    """A build's fail-level checks failed: it was not committed. ``failed``: the failed checks
+    (dicts as in ``checks.json``); ``folder``: where its report was written."""
+
+    def __init__(self, failed: list[dict], folder: str):
+        self.failed, self.folder = failed, folder
+        what = "; ".join(f"{c['name']} {_num(c['observed'])} (fail {'<' if c['direction'] == 'min' else '>'} "
+                         f"{_num(c['fail'])})" for c in failed)
+        super().__init__(f"checks failed, build not committed: {what}; report in {folder}")
+
+
+def committed_summary(location: str) -> dict | None:
+    """``reports/summary.json`` of the committed dataset at ``location`` (None when absent)."""
+    fs, root = resolve(location)
+    try:
+        return json.loads(read_bytes(fs, join(root, REPORTS, "summary.json")))
+    except Exception:  # noqa: BLE001 -- no report yet
+        return None
+
+
+def spec_from_summary(summary: dict | None) -> ChecksSpec:
+    """The check thresholds a report was made with (defaults for checks it does not have)."""
+    if not summary:
+        return ChecksSpec()
+    raw = {c["name"]: {"warn": c["warn"], "fail": c["fail"]} for c in summary.get("checks", [])
+           if c["name"] in dict(ChecksSpec().thresholds)}
+    return ChecksSpec.from_dict("checks", raw)
+
+
+def report_dataset(location: str, spec: ChecksSpec | None = None, quality_gate: dict | None = None,
+                   folder: str | None = None, pictures: bool = True) -> tuple[Report, dict[str, str]]:
+    """(Re)make the report of the committed dataset at ``location`` into ``folder`` (default
+    ``<dataset>/reports``). Thresholds: ``spec``, else those of the dataset's last report, else the
+    defaults; the per-item gate drawn on the histograms likewise."""
+    from ..shards.dataset import Dataset
+
+    ds = Dataset.open(location)
+    last = committed_summary(location)
+    spec = spec or spec_from_summary(last)
+    gate = quality_gate if quality_gate is not None else (last or {}).get("quality_gate")
+    prev_lock, prev_summary = previous_of(location)
+    counts = ds.info.counts if ds.info is not None else {}
+    facts = gather(location, ds.lock, counts, True, prev_lock, prev_summary, gate)
+    report = make_report(facts, spec, pictures=pictures)
+    return report, write_report(report, folder or join(ds.root, REPORTS))

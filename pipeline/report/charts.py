@@ -30,7 +30,7 @@ def histogram_svg(title: str, groups: dict[str, list[float]], threshold: float |
     bins over the values' range (and the threshold's), y = fraction of the group's rows."""
     clean = {k: np.asarray([x for x in v if x is not None and x == x], float) for k, v in groups.items()}
     clean = {k: v for k, v in clean.items() if len(v)}
-    head = f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" role="img">' \
+    head = f'<svg width="{width}" height="{height}" role="img">' \
            f'<title>{escape(title)}</title>'
     if not clean:
         return head + f'<text x="8" y="20" font-size="12">{escape(title)}: no values</text></svg>'

@@ -22,7 +22,7 @@ th{background:#f4f6f8}td.l,th.l{text-align:left}tr.all td{font-weight:600;backgr
 .big{font-size:16px;padding:3px 12px}.grid{display:flex;flex-wrap:wrap;gap:10px}
 .card{border:1px solid #e3e6ea;border-radius:6px;padding:6px;background:#fcfcfb}.card img{display:block}
 .cap{font-size:11px;color:#555;max-width:240px;overflow-wrap:anywhere}.mono{font-family:ui-monospace,Menlo,monospace;font-size:12px}
-details{margin:6px 0}summary{cursor:pointer;color:#1f4f82}.note{color:#555;font-size:12px}
+.pic{background-repeat:no-repeat}details{margin:6px 0}summary{cursor:pointer;color:#1f4f82}.note{color:#555;font-size:12px}
 """
 
 # histogram metric -> the per-item gate threshold (schemas.recipe.QualitySpec) drawn on it
@@ -49,6 +49,22 @@ def _badge(status: str, big: bool = False) -> str:
 
 def _img(data: bytes, alt: str) -> str:
     return f'<img alt="{escape(alt)}" src="data:image/png;base64,{base64.b64encode(data).decode()}">'
+
+
+def _png_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from a PNG's IHDR chunk."""
+    return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+
+
+def _shared_pictures(images: dict[str, bytes]) -> tuple[str, dict[str, str]]:
+    """CSS rules holding each picture once, and per key the element that shows it: an item that
+    is among the worst by several metrics is embedded once however often it is shown."""
+    rules, tags = [], {}
+    for n, (key, data) in enumerate(sorted(images.items())):
+        w, h = _png_size(data)
+        rules.append(f".p{n}{{background-image:url(data:image/png;base64,{base64.b64encode(data).decode()})}}")
+        tags[key] = f'<div class="pic p{n}" role="img" aria-label="{escape(key)}" style="width:{w}px;height:{h}px"></div>'
+    return "".join(rules), tags
 
 
 def _table(head: list[str], rows: list[list[str]], left: int = 1, classes: list[str] | None = None) -> str:
@@ -135,7 +151,7 @@ def _acceptance(s: dict) -> str:
             f"</div></div>{listing}{inputs}")
 
 
-def _worst(s: dict, images: dict[str, bytes]) -> str:
+def _worst(s: dict, images: dict[str, str]) -> str:
     parts = ["<p class=note>The accepted augmented rows with the worst value of each metric. Each picture: "
              "the source sequence (top) and the augmented one (bottom) at the same keyframes (spread over the "
              "frames with hand contact), from one fixed camera; green dots are joints in contact.</p>"]
@@ -146,7 +162,7 @@ def _worst(s: dict, images: dict[str, bytes]) -> str:
             continue
         cards = []
         for it in items:
-            pic = _img(images[it["sequence_id"]], f"{metric} {it['sequence_id']}") if it["sequence_id"] in images else ""
+            pic = images.get(it["sequence_id"], "")
             cards.append(f'<div class="card">{pic}<div class="cap"><b>{escape(metric)} = {_n(it["value"])}</b> · '
                          f'{escape(it["category"])}<br><span class=mono>{escape(it["sequence_id"])}</span> from '
                          f'<span class=mono>{escape(it["source_sequence_id"])}</span></div></div>')
@@ -206,9 +222,10 @@ def _integrity(s: dict) -> str:
 
 def page(s: dict, metric_values: dict, images: dict[str, bytes], thumbs: dict[str, bytes], objects: list[dict]) -> str:
     """The whole HTML document of summary ``s`` (see :func:`pipeline.report.build.summarise`)."""
+    picture_css, pictures = _shared_pictures(images)
     body = {"checks": _checks(s), "overview": _overview(s), "quality": _quality(s),
             "distributions": _distributions(s, metric_values), "acceptance": _acceptance(s),
-            "worst": _worst(s, images), "gallery": _gallery(objects, thumbs), "changes": _changes(s),
+            "worst": _worst(s, pictures), "gallery": _gallery(objects, thumbs), "changes": _changes(s),
             "integrity": _integrity(s)}
     nav = "".join(f'<a href="#{k}">{t}</a>' for k, t in SECTIONS)
     sections = "".join(f'<section id="{k}"><h2>{t}</h2>{body[k]}</section>' for k, t in SECTIONS)
@@ -217,6 +234,6 @@ def page(s: dict, metric_values: dict, images: dict[str, bytes], thumbs: dict[st
            f"lock {escape(s['lock_sha256'][:12])} · code {escape(s['code_version'])}")
     return (f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><meta name="viewport" '
             f'content="width=device-width, initial-scale=1"><title>{escape(s["recipe"])} — data-quality report</title>'
-            f"<style>{CSS}</style></head><body><header><h1>{escape(s['recipe'])} — data-quality report "
+            f"<style>{CSS}{picture_css}</style></head><body><header><h1>{escape(s['recipe'])} — data-quality report "
             f"{_badge(s['status'], True)}</h1><div class=sub>{sub}</div></header><nav>{nav}</nav>"
             f"<main>{sections}</main></body></html>\n")

@@ -1,0 +1,172 @@
+"""The build's data-quality report, fail-level checks stopping a commit, `light-hoi report` and
+`light-hoi view`."""
+
+import json
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from conftest import write_augment_recipe, write_recipe
+from flows.augment import run_augment
+from flows.cli import main
+from pipeline.augment import STAGING
+from pipeline.report import ChecksFailed
+from pipeline.shards.dataset import Dataset
+from pipeline.synthetic.shapes import CATEGORIES
+from pipeline.validate import validate
+from schemas.recipe import Recipe
+
+SECTIONS = ("checks", "overview", "quality", "distributions", "acceptance", "worst", "gallery", "changes",
+            "integrity")
+# a check no build passes: the mean Pene increase over the source is always above -1 m
+IMPOSSIBLE = {"mean_penetration_increase": {"warn": -1.0, "fail": -1.0}}
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _shards(out: Path) -> set[str]:
+    return {f"{d.name}/{p.name}" for d in (out / "sequences", out / "objects") for p in d.iterdir()}
+
+
+def test_build_writes_a_self_contained_report(augmented_dataset):
+    reports = augmented_dataset / "out" / "reports"
+    html = (reports / "index.html").read_text()
+    for sec in SECTIONS:
+        assert f'<section id="{sec}">' in html
+    # offline: nothing is fetched -- no remote or relative resources, pictures are data URIs
+    assert not re.search(r'(src|href)="(?!data:|#)', html)
+    assert "http://" not in html and "https://" not in html and "@import" not in html
+    checks = json.loads((reports / "checks.json").read_text())
+    names = [c["name"] for c in checks["checks"]]
+    assert {"acceptance_rate", "mean_ch_f1", "schema", "checksums", "values"} <= set(names)
+    for c in checks["checks"]:
+        assert c["status"] in ("pass", "warn", "fail", "skip") and "observed" in c and "fail" in c
+    assert checks["committed"] is True and checks["status"] != "fail"
+    s = json.loads((reports / "summary.json").read_text())
+    ds = Dataset.open(str(augmented_dataset / "out"))
+    assert s["lock_sha256"] == ds.info.lock_sha256
+    assert s["counts"]["by_kind"] == {"augmented": 8, "source": 4}
+    # the paper's table: source, augmented and accepted rows, per category and overall
+    rows = {(r["category"], r["data"]) for r in s["quality"]}
+    assert {("all", "source"), ("all", "augmented"), ("box", "augmented")} <= rows
+    # one picture per distinct worst item and one thumbnail per object
+    worst = {it["sequence_id"] for items in s["worst"].values() for it in items}
+    assert html.count("data:image/png;base64,") == len(worst) + s["counts"]["objects"]
+    assert s["changes"] is None  # a first build
+
+
+def test_a_failing_check_leaves_the_previous_build_committed(augmented_dataset, tmp_path):
+    folder = _copy(augmented_dataset, tmp_path / "b")
+    out = folder / "out"
+    lock_before = (out / "lock.json").read_bytes()
+    summary_before = (out / "reports" / "summary.json").read_bytes()
+    shards_before = _shards(out)
+    bigger = {"sources": [{"kind": "synthetic", "num_sequences": 5}]}
+    recipe = Recipe.load(write_augment_recipe(folder, checks=IMPOSSIBLE, **bigger), CATEGORIES)
+    with pytest.raises(ChecksFailed, match="mean_penetration_increase") as err:
+        run_augment(recipe, "threads", 2)
+    assert Path(err.value.folder) == out / "reports" / "failed-build"
+    # not committed: the old lock, report and shards, still valid; the new build's report kept aside
+    assert (out / "lock.json").read_bytes() == lock_before
+    assert (out / "reports" / "summary.json").read_bytes() == summary_before
+    assert _shards(out) == shards_before and validate(str(out)).ok
+    failed = json.loads((out / "reports" / "failed-build" / "checks.json").read_text())
+    assert failed["status"] == "fail" and failed["committed"] is False
+    assert (out / "reports" / "failed-build" / "index.html").is_file()
+    assert len(list((out / STAGING / "items").glob("*.parquet"))) == 2  # the new source's items
+
+    # thresholds fixed: the staged items are reused, the build commits, the failed report goes
+    recipe = Recipe.load(write_augment_recipe(folder, **bigger), CATEGORIES)
+    r = run_augment(recipe, "threads", 2)
+    assert (r["resumed"], r["computed"], r["reused"]) == (2, 0, 8)
+    assert not (out / "reports" / "failed-build").exists()
+    assert (out / "reports" / "previous" / "lock.json").read_bytes() == lock_before
+    ch = json.loads((out / "reports" / "summary.json").read_text())["changes"]
+    assert ch["comparable"] and (ch["items_reused"], ch["items_computed"], ch["items_removed"]) == (8, 2, 0)
+    assert (ch["sources_added"], ch["sources_removed"]) == (1, 0)
+    assert {m["metric"] for m in ch["metric_shifts"]} >= {"penetration", "ch_f1"}
+    html = (out / "reports" / "index.html").read_text()
+    assert "augmented items reused" in html
+
+
+def test_report_command_regenerates_and_fails_on_a_failing_check(augmented_dataset, tmp_path, capsys):
+    ds = str(augmented_dataset / "out")
+    assert main(["report", ds, "--out", str(tmp_path / "r1")]) == 0
+    built = json.loads((augmented_dataset / "out" / "reports" / "checks.json").read_text())
+    again = json.loads((tmp_path / "r1" / "checks.json").read_text())
+    assert again == built  # same dataset, same thresholds (taken from its last report), same checks
+    assert "report pass" in capsys.readouterr().out or again["status"] == "warn"
+    strict = tmp_path / "strict.yaml"
+    raw = yaml.safe_load((augmented_dataset / "recipe.yaml").read_text())
+    strict.write_text(yaml.safe_dump({**raw, "checks": IMPOSSIBLE}))
+    assert main(["report", ds, "--recipe", str(strict), "--out", str(tmp_path / "r2"), "--no-pictures"]) == 1
+    out = capsys.readouterr().out
+    assert "fail mean_penetration_increase" in out and "report fail" in out
+    assert "data:image/png" not in (tmp_path / "r2" / "index.html").read_text()
+
+
+def test_bad_check_thresholds_are_refused(tmp_path):
+    from schemas.errors import RecipeError
+
+    for checks, field in (({"acceptance": {"fail": 0.5}}, r"checks\.acceptance"),
+                          ({"mean_ch_f1": {"warn": 0.8, "fail": 0.9}}, r"checks\.mean_ch_f1"),
+                          ({"mean_floating": {"fail": 2}}, r"checks\.mean_floating\.fail")):
+        with pytest.raises(RecipeError, match=field):
+            Recipe.load(write_augment_recipe(tmp_path, checks=checks), CATEGORIES)
+    r = Recipe.load(write_augment_recipe(tmp_path, checks={"acceptance_rate": {"fail": None}}), CATEGORIES)
+    assert r.checks.get("acceptance_rate").fail is None and r.checks.get("acceptance_rate").warn == 0.9
+
+
+def test_view_writes_html_gif_and_mp4(augmented_dataset, tmp_path, capsys):
+    from PIL import Image
+
+    ds = str(augmented_dataset / "out")
+    lock = Dataset.open(ds).lock
+    aug = next(e.sequence_id for e in lock.items if e.kind == "augmented")
+    src = next(e.sequence_id for e in lock.items if e.kind == "source")
+    assert main(["view", ds, aug, "--out", str(tmp_path / "a.html")]) == 0
+    page = (tmp_path / "a.html").read_text()
+    assert 'id="frame"' in page and 'id="play"' in page and aug in page and "https://" not in page
+    assert main(["view", ds, src, "--out", str(tmp_path / "s.gif"), "--fps", "10", "--size", "160x120"]) == 0
+    gif = Image.open(tmp_path / "s.gif")
+    n = Dataset.open(ds).read("sequences", columns=["sequence_id", "num_frames"]).to_pylist()
+    frames = {r["sequence_id"]: r["num_frames"] for r in n}[src]
+    assert gif.size == (160, 120) and 2 <= gif.n_frames <= len(range(0, frames, 3))
+    total = 0
+    for k in range(gif.n_frames):  # Pillow merges repeated frames into longer ones: add the durations
+        gif.seek(k)
+        total += gif.info["duration"]
+    assert total == 100 * len(range(0, frames, 3))  # 30 fps -> every 3rd frame at 10 fps
+    assert main(["view", ds, aug, "--out", str(tmp_path / "a.mp4"), "--size", "160x120"]) == 0
+    assert (tmp_path / "a.mp4").read_bytes()[4:8] == b"ftyp"
+    capsys.readouterr()
+    assert main(["view", ds, "seq-missing", "--out", str(tmp_path / "x.gif")]) == 2
+    assert "sequence_id: no sequence 'seq-missing'" in capsys.readouterr().err
+    assert main(["view", ds, aug, "--out", str(tmp_path / "x.avi")]) == 2
+    assert not (tmp_path / "x.gif").exists() and not (tmp_path / "x.avi").exists()
+
+
+def test_view_shows_a_generated_row(tiny_dataset, tmp_path):
+    """Rows of kind "generated" (a model's samples written as a dataset) view like any other."""
+    from dataclasses import replace
+
+    from pipeline.ingest import write_dataset
+    from pipeline.records import objects_from_table, records_from_table
+    from pipeline.viewer import from_dataset, html_page
+
+    ds = Dataset.open(str(tiny_dataset))
+    rec = records_from_table(ds.read("sequences"))[0]
+    gen = replace(rec, sequence_id="gen-0001", provenance=replace(rec.provenance, kind="generated"))
+    recipe = Recipe.load(write_recipe(tmp_path / "r"), CATEGORIES)
+    write_dataset(recipe, str(tmp_path / "gen"), [gen], objects_from_table(ds.read("objects")), [], [])
+    seq = from_dataset(str(tmp_path / "gen"), "gen-0001")
+    assert seq.caption[0].startswith("generated") and seq.num_frames == rec.num_frames
+    np.testing.assert_allclose(seq.joints, rec.joints, atol=1e-6)
+    assert "gen-0001" in html_page(seq)
