@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict
@@ -59,18 +58,10 @@ def write_task(recipe: Recipe, out: str, stage: A.SourceStage, plan: A.BuildPlan
 
 @task(name="report", **TASK)
 def report_task(recipe: Recipe, out: str, pending: A.PendingBuild) -> dict:
-    """Report on the written, uncommitted build; its files go to the staging area (moved into
-    ``reports/`` by the commit, or into ``reports/failed-build/`` when a fail-level check fails)."""
-    prev = _previous(out)
-    facts = R.gather(out, pending.lock, pending.counts, committed=False,
-                     previous_lock=prev.lock if prev else None,
-                     previous_summary=R.committed_summary(out) if prev else None,
-                     quality_gate=asdict(recipe.quality))
-    report = R.make_report(facts, recipe.checks, commit_on_pass=True)
-    folder = str(Path(out) / A.STAGING / "report")
-    R.write_report(report, folder)
+    """Report on the written, uncommitted build into the staging area."""
+    report = R.stage_report(out, pending.lock, pending.counts, recipe.checks, asdict(recipe.quality))
     _artifacts(report)
-    return {"status": report.status, "failed": report.failed, "folder": folder, "seconds": report.seconds}
+    return {"status": report.status, "failed": report.failed, "seconds": report.seconds}
 
 
 def _artifacts(report: R.Report) -> None:
@@ -89,26 +80,9 @@ def _artifacts(report: R.Report) -> None:
 
 
 @task(name="commit", **TASK)
-def commit_task(out: str, pending: A.PendingBuild, report_folder: str) -> str:
-    """Commit the build and move its report into ``reports/`` (the previous build's lock and
-    summary kept in ``reports/previous/``)."""
-    reports = Path(out) / R.REPORTS
-    shutil.rmtree(reports / ".next", ignore_errors=True)
-    _move_report(report_folder, reports / ".next")  # the commit removes the staging area
-    R.keep_previous(out)
-    A.commit_pending(out, pending)
-    folder = _move_report(str(reports / ".next"), reports, clear=reports / R.FAILED)
-    (reports / ".next").rmdir()
-    return folder
-
-
-def _move_report(src: str, dst: Path, clear: Path | None = None) -> str:
-    dst.mkdir(parents=True, exist_ok=True)
-    for f in sorted(Path(src).iterdir()):
-        os.replace(f, dst / f.name)
-    if clear is not None:
-        shutil.rmtree(clear, ignore_errors=True)
-    return str(dst)
+def commit_task(out: str, pending: A.PendingBuild) -> str:
+    """Commit the build and publish its report in ``reports/``."""
+    return R.publish_staged(out, lambda: A.commit_pending(out, pending))
 
 
 def _previous(out: str) -> Dataset | None:
@@ -156,9 +130,8 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None) -> di
         checked = report_task(recipe, out, pending)
         if checked["status"] == "fail":
             A.abandon_pending(out, pending, _previous(out))
-            folder = _move_report(checked["folder"], Path(out) / R.REPORTS / R.FAILED)
-            raise R.ChecksFailed(checked["failed"], folder)
-        report = commit_task(out, pending, checked["folder"])
+            raise R.ChecksFailed(checked["failed"], R.reject_staged(out))
+        report = commit_task(out, pending)
         counts = pending.counts
         say(f"report: {checked['status']} ({checked['seconds']:.1f} s)")
     seconds = time.perf_counter() - t0

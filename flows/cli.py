@@ -189,15 +189,8 @@ def cmd_augment(args) -> int:
     _quiet_prefect()
     from flows.augment import run_augment
 
-    from pipeline.report import ChecksFailed
-
     print(f"augment {recipe.name} -> {recipe.output} (runner {args.runner})", flush=True)
-    try:
-        r = run_augment(recipe, args.runner, args.workers, args.dask_address,
-                        say=lambda m: print(m, flush=True))
-    except ChecksFailed as exc:
-        print(f"FAILED: {exc}", file=sys.stderr)
-        return 1
+    r = run_augment(recipe, args.runner, args.workers, args.dask_address, say=lambda m: print(m, flush=True))
     c = r["counts"]
     print(f"done: {c['sequences']} sequences ({c['by_kind'].get('source', 0)} source, "
           f"{c['augmented_accepted']} augmented accepted, {c['augmented_rejected']} rejected); "
@@ -301,9 +294,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from pipeline.report import ChecksFailed
+
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
+    except ChecksFailed as exc:  # the build ran and its checks failed: exit 1, not a usage error
+        print(f"FAILED: {exc}", file=sys.stderr)
+        return 1
     except (ContractError, ValueError, KeyError) as exc:
         print(f"error: {exc.args[0] if isinstance(exc, KeyError) and exc.args else exc}", file=sys.stderr)
         return 2

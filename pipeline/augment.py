@@ -51,7 +51,7 @@ from .objects import PreparedObject
 from .records import SequenceRecord, objects_from_table, objects_table, records_from_table, sequences_table
 from .retarget import RetargetConfig, RetargetItem, correspondence_for, retarget
 from .retarget.config import ConfigError
-from .shards.dataset import Dataset, commit, remove_unlisted
+from .shards.dataset import Dataset, commit, discard_written
 from .shards.files import atomic_write, resolve
 from .shards.writer import ParquetSettings, ShardWriter
 from .splits import held_out_objects
@@ -452,19 +452,10 @@ def commit_pending(out: str, pending: PendingBuild) -> None:
 
 
 def abandon_pending(out: str, pending: PendingBuild, previous: Dataset | None) -> list[str]:
-    """Drop a written build that will not be committed: remove its data files that the committed
-    lock (if any) does not list. The staging area stays, so a rerun reuses the retargeted items."""
+    """Drop a written build that will not be committed (its data files the committed lock does
+    not list). The staging area stays, so a rerun reuses the retargeted items."""
     fs, root = resolve(out)
-    if previous is not None:
-        return remove_unlisted(fs, root, previous.lock)
-    removed = []
-    for f in pending.lock.files:
-        try:
-            fs.delete_file(f"{root}/{f.path}")
-            removed.append(f.path)
-        except FileNotFoundError:
-            pass
-    return removed
+    return discard_written(fs, root, pending.lock, previous.lock if previous is not None else None)
 
 
 def _aug_id_from_key(key: str) -> str:

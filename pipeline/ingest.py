@@ -19,6 +19,7 @@ import numpy as np
 
 from schemas.arrow import OBJECT_SCHEMA, SEQUENCE_SCHEMA, schema_hash
 from schemas.manifest import FileEntry, Info, InputEntry, ItemEntry, Lock, RejectedInput, Stats
+from schemas.errors import DatasetError
 from schemas.recipe import MESH_UNITS, Recipe
 
 from . import metrics
@@ -26,7 +27,7 @@ from .contacts import MeshQuery, contact_labels, foot_contacts, joint_object_dis
 from .objects import PreparedObject, prepare_object
 from .records import Provenance, Quality, SequenceRecord, objects_table, sequence_content_id, sequences_table
 from .rotation import matrix_to_rot6d
-from .shards.dataset import BuildLock, commit
+from .shards.dataset import BuildLock, Dataset, commit, discard_written
 from .shards.files import resolve
 from .shards.stats import STAT_FEATURES, compute, merge
 from .shards.writer import ParquetSettings, ShardWriter
@@ -213,7 +214,16 @@ def dataset_counts(records: list[SequenceRecord], objects: list[PreparedObject],
 
 def write_dataset(recipe: Recipe, location: str, records: list[SequenceRecord], objects: list[PreparedObject],
                   lock_inputs: list[InputEntry], rejected: list[RejectedInput]) -> tuple[Info, Lock]:
-    """Step 6: shards, then the commit (lock, info, stats). Rows sorted by id: same inputs, same bytes."""
+    """:func:`write_shards`, then the commit (lock, info, stats), with no report or checks."""
+    lock, counts, stats = write_shards(recipe, location, records, objects, lock_inputs, rejected)
+    fs, root = resolve(location)
+    return commit(fs, root, lock, counts, stats), lock
+
+
+def write_shards(recipe: Recipe, location: str, records: list[SequenceRecord], objects: list[PreparedObject],
+                 lock_inputs: list[InputEntry], rejected: list[RejectedInput]) -> tuple[Lock, dict, Stats]:
+    """Step 6: the shards, and the lock, counts and stats to commit them with. Rows sorted by id:
+    same inputs, same bytes."""
     fs, root = resolve(location)
     fs.create_dir(root, recursive=True)
     objects = sorted(objects, key=lambda o: o.object_id)
@@ -233,9 +243,7 @@ def write_dataset(recipe: Recipe, location: str, records: list[SequenceRecord], 
                               r.quality.reject_reason or "") for r in records),
         rejected_inputs=tuple(sorted(rejected, key=lambda r: (r.origin, r.reason))),
     )
-    info = commit(fs, root, lock, dataset_counts(records, objects, files, rejected),
-                  Stats("", feature_stats(records)))
-    return info, lock
+    return lock, dataset_counts(records, objects, files, rejected), Stats("", feature_stats(records))
 
 
 def source_records(recipe: Recipe, rejected: list[RejectedInput], repairs: list[str], recipe_hash: str | None,
@@ -276,5 +284,29 @@ def ingest(recipe: Recipe, progress: Progress | None = None) -> IngestReport:
     with BuildLock(location):
         lib, records, inputs = source_records(recipe, rejected, repairs, recipe.content_hash(), progress)
         say(f"objects: {len(lib.objects)} prepared; sequences: {len(records)}; {len(rejected)} inputs rejected")
-        info, lock = write_dataset(recipe, location, records, list(lib.objects.values()), inputs, rejected)
+        info, lock, status = checked_write(recipe, location, records, list(lib.objects.values()), inputs, rejected)
+        say(f"report: {status}")
     return IngestReport(location, info, lock, rejected, repairs, time.perf_counter() - t0)
+
+
+def checked_write(recipe: Recipe, location: str, records: list[SequenceRecord], objects: list[PreparedObject],
+                  lock_inputs: list[InputEntry], rejected: list[RejectedInput]) -> tuple[Info, Lock, str]:
+    """:func:`write_shards`, the report and its checks, then the commit unless a fail-level check
+    failed (:class:`pipeline.report.ChecksFailed`; the committed dataset, if any, stays)."""
+    from dataclasses import asdict
+
+    from .report import ChecksFailed, publish_staged, reject_staged, stage_report
+
+    fs, root = resolve(location)
+    try:
+        committed = Dataset.open(location).lock
+    except (DatasetError, OSError):
+        committed = None
+    lock, counts, stats = write_shards(recipe, location, records, objects, lock_inputs, rejected)
+    report = stage_report(location, lock, counts, recipe.checks, asdict(recipe.quality))
+    if report.status == "fail":
+        discard_written(fs, root, lock, committed)
+        raise ChecksFailed(report.failed, reject_staged(location))
+    done: list[Info] = []
+    publish_staged(location, lambda: done.append(commit(fs, root, lock, counts, stats)))
+    return done[0], lock, report.status

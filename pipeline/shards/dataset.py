@@ -43,6 +43,21 @@ def commit(fs: pafs.FileSystem, root: str, lock: Lock, counts: dict, stats: Stat
     return info
 
 
+def discard_written(fs: pafs.FileSystem, root: str, written: Lock, committed: Lock | None) -> list[str]:
+    """Remove the data files of a build that will not be committed: those ``written`` lists and
+    the ``committed`` lock (if any) does not."""
+    keep = {f.path for f in committed.files} if committed is not None else set()
+    removed = []
+    for f in written.files:
+        if f.path not in keep:
+            try:
+                fs.delete_file(join(root, f.path))
+                removed.append(f.path)
+            except FileNotFoundError:
+                pass
+    return removed
+
+
 def remove_unlisted(fs: pafs.FileSystem, root: str, lock: Lock) -> list[str]:
     """Delete data files (and stale temporaries) that ``lock`` does not list."""
     keep = {f.path for f in lock.files}

@@ -170,3 +170,30 @@ def test_view_shows_a_generated_row(tiny_dataset, tmp_path):
     assert seq.caption[0].startswith("generated") and seq.num_frames == rec.num_frames
     np.testing.assert_allclose(seq.joints, rec.joints, atol=1e-6)
     assert "gen-0001" in html_page(seq)
+
+
+def test_ingest_is_checked_too_and_a_failed_first_build_leaves_nothing_committed(tmp_path, capsys):
+    (tmp_path / "meshes" / "box").mkdir(parents=True)
+    (tmp_path / "meshes" / "box" / "broken.obj").write_text("v 0 0 nonsense\nf 1 2 9\n")
+    path = write_recipe(tmp_path, objects=[{"kind": "synthetic", "instances_per_category": 2, "seed": 0},
+                                           {"kind": "mesh_folder", "path": "meshes"}],
+                        sources=[{"kind": "synthetic", "num_sequences": 4, "seed": 0}],
+                        checks={"rejected_inputs": {"warn": 0, "fail": 0}})
+    assert main(["ingest", str(path)]) == 1
+    err = capsys.readouterr().err
+    assert "FAILED: checks failed, build not committed: rejected_inputs 1" in err
+    out = tmp_path / "out"
+    assert not (out / "lock.json").exists()
+    assert not list((out / "sequences").glob("*.parquet")) and not list((out / "objects").glob("*.parquet"))
+    failed = json.loads((out / "reports" / "failed-build" / "checks.json").read_text())
+    assert [c["name"] for c in failed["checks"] if c["status"] == "fail"] == ["rejected_inputs"]
+    # warn-level only: the same build commits, with its report
+    path = write_recipe(tmp_path, objects=[{"kind": "synthetic", "instances_per_category": 2, "seed": 0},
+                                           {"kind": "mesh_folder", "path": "meshes"}],
+                        sources=[{"kind": "synthetic", "num_sequences": 4, "seed": 0}])
+    assert main(["ingest", str(path)]) == 0
+    checks = json.loads((out / "reports" / "checks.json").read_text())
+    assert checks["status"] == "warn" and checks["committed"]
+    assert {c["name"]: c["status"] for c in checks["checks"]}["acceptance_rate"] == "skip"  # nothing augmented
+    assert validate(str(out)).ok and not (out / "reports" / "failed-build").exists()
+    assert not (out / STAGING).exists()

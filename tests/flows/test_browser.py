@@ -1,0 +1,154 @@
+"""The report and the interactive viewer in headless Chromium: no console errors, pictures that
+are not blank (pixel statistics), and a slider that changes the frame.
+
+Needs Debian's chromium (the set-up installs it) and playwright (a dev dependency). Without them
+the tests are skipped, unless LIGHT_HOI_REQUIRE_BROWSER=1 (CI), which turns a skip into a failure.
+Set LIGHT_HOI_SCREENSHOTS=DIR to keep the screenshots.
+"""
+
+import io
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flows.cli import main
+from pipeline.shards.dataset import Dataset
+
+CHROMIUM = os.environ.get("LIGHT_HOI_CHROMIUM", "/usr/bin/chromium")
+# for a closed network: no background connections, no QUIC, no GPU, no sandbox (root in CI)
+FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync"]
+
+
+def _unavailable() -> str | None:
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        return "playwright is not installed (pip install -e '.[dev]')"
+    if not os.access(CHROMIUM, os.X_OK):
+        return f"no Chromium at {CHROMIUM} (apt-get install chromium, or set LIGHT_HOI_CHROMIUM)"
+    return None
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    why = _unavailable()
+    if why:
+        if os.environ.get("LIGHT_HOI_REQUIRE_BROWSER") == "1":
+            pytest.fail(f"browser tests required: {why}")
+        pytest.skip(why)
+    from playwright.sync_api import sync_playwright
+
+    profile = tmp_path_factory.mktemp("chromium-profile")
+    with sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(str(profile), executable_path=CHROMIUM, args=FLAGS, headless=True,
+                                                   viewport={"width": 1280, "height": 900})
+        yield ctx
+        ctx.close()
+
+
+def _open(ctx, path: Path):
+    page = ctx.new_page()
+    errors: list[str] = []
+    page.on("console", lambda m: errors.append(f"console {m.type}: {m.text}") if m.type in ("error", "warning") else None)
+    page.on("pageerror", lambda e: errors.append(f"page error: {e}"))
+    page.on("requestfailed", lambda r: errors.append(f"request failed: {r.url}"))
+    page.goto(path.as_uri())
+    page.wait_for_load_state("load")
+    return page, errors
+
+
+def _pixels(png: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
+
+
+def _not_blank(img: np.ndarray, min_std: float = 8.0, min_fraction: float = 0.03) -> tuple[float, float]:
+    """(luminance std, fraction of pixels away from the most common colour), asserted large enough."""
+    lum = img @ np.array([0.299, 0.587, 0.114])
+    flat = img.reshape(-1, 3)
+    colours, counts = np.unique(flat, axis=0, return_counts=True)
+    background = colours[counts.argmax()]
+    away = float((np.abs(flat - background).sum(1) > 30).mean())
+    assert lum.std() > min_std and away > min_fraction, f"blank picture: std {lum.std():.1f}, {away:.1%} non-background"
+    return float(lum.std()), away
+
+
+def _changed(a: np.ndarray, b: np.ndarray) -> float:
+    """Fraction of pixels whose colour differs by more than 30 (summed over RGB)."""
+    return float((np.abs(a - b).sum(-1) > 30).mean())
+
+
+def _keep(name: str, png: bytes) -> None:
+    folder = os.environ.get("LIGHT_HOI_SCREENSHOTS")
+    if folder:
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        (Path(folder) / name).write_bytes(png)
+
+
+def test_report_renders_without_errors_and_its_pictures_are_not_blank(browser, augmented_dataset):
+    page, errors = _open(browser, augmented_dataset / "out" / "reports" / "index.html")
+    full = page.screenshot(full_page=True)
+    _keep("report.png", full)
+    _not_blank(_pixels(full))
+    # every picture decoded: thumbnails as <img>, keyframe strips as CSS backgrounds
+    sizes = page.eval_on_selector_all("img", "els => els.map(e => [e.complete, e.naturalWidth, e.naturalHeight])")
+    assert sizes and all(ok and w > 0 and h > 0 for ok, w, h in sizes)
+    strips = page.locator("div.pic")
+    assert strips.count() >= 1
+    for k in range(min(strips.count(), 3)):
+        shot = strips.nth(k).screenshot()
+        _keep(f"report-worst-{k}.png", shot)
+        _not_blank(_pixels(shot))
+        # the object is in the picture: pixels of its (shaded) orange
+        px = _pixels(shot)
+        assert ((px[..., 0] - px[..., 2] > 60) & (px[..., 0] > 90)).sum() > 30
+    thumb = page.locator("#gallery img").first.screenshot()
+    _not_blank(_pixels(thumb))
+    assert page.locator("#checks .badge").count() >= 10
+    assert not errors, errors
+    page.close()
+
+
+def test_viewer_plays_and_its_slider_changes_the_frame(browser, augmented_dataset, tmp_path):
+    ds = str(augmented_dataset / "out")
+    sid = next(e.sequence_id for e in Dataset.open(ds).lock.items if e.kind == "augmented")
+    out = tmp_path / "view.html"
+    assert main(["view", ds, sid, "--out", str(out)]) == 0
+    page, errors = _open(browser, out)
+    page.wait_for_selector("body[data-ready='1']")
+    frames = page.evaluate("window.hoiViewer.frames")
+    canvas = page.locator("#view")
+    first = canvas.screenshot()
+    _keep("viewer-first.png", first)
+    _not_blank(_pixels(first))
+    assert page.inner_text("#label").startswith(f"frame 1 / {frames}")
+
+    # the slider, as a user moves it: keyboard on the focused range input
+    slider = page.locator("#frame")
+    slider.focus()
+    page.keyboard.press("End")
+    assert page.evaluate("document.body.dataset.frame") == str(frames - 1)
+    assert page.inner_text("#label").startswith(f"frame {frames} / {frames}")
+    last = canvas.screenshot()
+    _keep("viewer-last.png", last)
+    changed = _changed(_pixels(first), _pixels(last))
+    assert changed > 0.002, f"the picture did not change with the slider ({changed:.2%} of pixels)"
+    page.keyboard.press("Home")
+    assert page.evaluate("document.body.dataset.frame") == "0"
+    again = _changed(_pixels(first), _pixels(canvas.screenshot()))
+    assert again < 0.1 * changed, f"frame 0 drawn twice differs in {again:.2%} of pixels"
+
+    # play, then pause: the frame advances while playing and stays when paused
+    page.click("#play")
+    page.wait_for_function("window.hoiViewer.frame() >= 5", timeout=5000)
+    assert page.inner_text("#play") == "Pause"
+    page.click("#play")
+    held = page.evaluate("window.hoiViewer.frame()")
+    page.wait_for_timeout(300)
+    assert page.evaluate("window.hoiViewer.frame()") == held and page.inner_text("#play") == "Play"
+    assert not errors, errors
+    page.close()

@@ -1,0 +1,145 @@
+"""Report pieces against known answers and slow, obvious code: check statuses, observed values,
+histogram counts, reject-reason keys, keyframes, the camera and the rasteriser."""
+
+import numpy as np
+import pytest
+
+from pipeline.render import Camera, Scene, fit_camera, render
+from pipeline.report.charts import histogram_counts, histogram_svg
+from pipeline.report.checks import evaluate, observe, status_of, worst
+from pipeline.report.build import keyframe_indices, worst_items
+from pipeline.report.quality import quality_rows, reason_key
+from schemas.recipe import ChecksSpec
+
+
+@pytest.mark.parametrize("observed, direction, warn, fail, status", [
+    (0.95, "min", 0.9, 0.5, "pass"), (0.7, "min", 0.9, 0.5, "warn"), (0.4, "min", 0.9, 0.5, "fail"),
+    (0.9, "min", 0.9, 0.5, "pass"),  # at the threshold: not below it
+    (0.001, "max", 0.005, 0.02, "pass"), (0.01, "max", 0.005, 0.02, "warn"), (0.03, "max", 0.005, 0.02, "fail"),
+    (0.03, "max", 0.005, None, "warn"), (0.03, "max", None, None, "pass"), (None, "max", 0.1, 0.2, "skip"),
+    (float("nan"), "min", 0.1, 0.2, "skip"),
+])
+def test_status_of_known_answers(observed, direction, warn, fail, status):
+    assert status_of(observed, direction, warn, fail) == status
+
+
+def test_worst_status_orders_by_severity():
+    assert worst([]) == "pass" and worst(["pass", "skip"]) == "skip"
+    assert worst(["warn", "pass", "skip"]) == "warn" and worst(["warn", "fail", "pass"]) == "fail"
+
+
+def _rows():
+    rng = np.random.default_rng(0)
+    rows = []
+    for i in range(6):
+        rows.append({"sequence_id": f"s{i}", "source_sequence_id": f"s{i}", "kind": "source", "category": "box",
+                     "accepted": True, "penetration": float(rng.uniform(0, 0.01)), "floating": 0.0, "ch_f1": None})
+    for i in range(20):
+        cat = "box" if i % 2 else "mug"
+        rows.append({"sequence_id": f"a{i}", "source_sequence_id": f"s{i % 6}", "kind": "augmented", "category": cat,
+                     "accepted": bool(i % 5), "penetration": float(rng.uniform(0, 0.02)),
+                     "floating": float(rng.uniform(0, 0.1)), "ch_f1": float(rng.uniform(0.8, 1))})
+    return rows
+
+
+def test_observed_values_equal_a_plain_recomputation():
+    rows = _rows()
+    obs = observe(rows, rejected_inputs=3)
+    aug = [r for r in rows if r["kind"] == "augmented"]
+    acc = [r for r in aug if r["accepted"]]
+    assert obs["acceptance_rate"][0] == pytest.approx(len(acc) / len(aug))
+    rate = {c: np.mean([r["accepted"] for r in aug if r["category"] == c]) for c in ("box", "mug")}
+    assert obs["category_acceptance_rate"][0] == pytest.approx(min(rate.values()))
+    assert obs["category_acceptance_rate"][1].startswith(min(rate, key=rate.get))
+    assert obs["mean_ch_f1"][0] == pytest.approx(np.mean([r["ch_f1"] for r in acc]))
+    src = {r["sequence_id"]: r["penetration"] for r in rows if r["kind"] == "source"}
+    inc = np.mean([r["penetration"] - src[r["source_sequence_id"]] for r in acc])
+    assert obs["mean_penetration_increase"][0] == pytest.approx(inc)
+    assert obs["rejected_inputs"][0] == 3.0
+
+
+def test_evaluate_turns_integrity_problems_into_fail_level_checks():
+    results = {c.name: c for c in evaluate(_rows(), 0, ChecksSpec(), {"checksum": ["a: corrupt"], "values": []})}
+    assert results["checksums"].status == "fail" and results["checksums"].detail == "a: corrupt"
+    assert results["values"].status == "pass" and results["schema"].status == "pass"
+    only_sources = [r for r in _rows() if r["kind"] == "source"]
+    results = {c.name: c for c in evaluate(only_sources, 0, ChecksSpec(), {})}
+    assert results["acceptance_rate"].status == "skip" and results["acceptance_rate"].observed is None
+
+
+def test_histogram_counts_match_numpy():
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=1000)
+    ours = histogram_counts(v, 17, -1.5, 2.0)
+    inside = v[(v >= -1.5) & (v <= 2.0)]
+    ref, _ = np.histogram(inside, bins=17, range=(-1.5, 2.0))
+    ref[0] += int((v < -1.5).sum())  # outside values are clipped into the end bins
+    ref[-1] += int((v > 2.0).sum())
+    np.testing.assert_array_equal(ours, ref)
+    assert ours.sum() == len(v)
+    svg = histogram_svg("x", {"source": list(v), "augmented": [None, float("nan")]}, threshold=2.5)
+    assert svg.startswith("<svg") and "gate 2.5" in svg and "source (1000)" in svg and "augmented" not in svg
+
+
+def test_reason_keys_and_quality_rows():
+    assert reason_key("floating 0.054 > 0.05") == "floating"
+    assert reason_key("degenerate correspondence: mean confidence < 0.05") == "degenerate correspondence"
+    rows = _rows()
+    table = {(r["category"], r["data"]): r for r in quality_rows(rows)}
+    acc = [r for r in rows if r["kind"] == "augmented" and r["accepted"]]
+    assert table[("all", "accepted")]["count"] == len(acc)
+    assert table[("all", "accepted")]["floating"] == pytest.approx(np.mean([r["floating"] for r in acc]))
+    assert table[("all", "source")]["ch_f1"] is None  # the source is the reference
+
+
+def test_worst_items_are_the_extremes_of_accepted_rows():
+    rows = _rows()
+    w = worst_items(rows, per_metric=2)
+    acc = [r for r in rows if r["kind"] == "augmented" and r["accepted"]]
+    assert [it["value"] for it in w["ch_f1"]] == sorted(r["ch_f1"] for r in acc)[:2]
+    assert [it["value"] for it in w["floating"]] == sorted((r["floating"] for r in acc), reverse=True)[:2]
+
+
+def test_keyframes_spread_over_the_hand_contact_frames():
+    c = np.zeros((100, 52), bool)
+    c[40:61, 25] = True  # a left-hand joint touches in frames 40..60
+    assert keyframe_indices(c, 4) == [40, 47, 53, 60]
+    assert keyframe_indices(np.zeros((9, 52), bool), 3) == [0, 4, 8]  # no contact: the whole sequence
+
+
+def test_camera_projects_the_target_to_the_centre_and_sees_what_it_frames():
+    cam = Camera((0.0, 1.0, 5.0), (0.0, 1.0, 0.0), 40.0, 320, 240)
+    px, depth = cam.project(np.array([[0.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 2.0, 0.0]]))
+    np.testing.assert_allclose(px[0], [160, 120]) and np.testing.assert_allclose(depth, 5.0)
+    focal = 120 / np.tan(np.radians(20))
+    np.testing.assert_allclose(px[1], [160 + focal / 5, 120])  # +x is to the right
+    np.testing.assert_allclose(px[2], [160, 120 - focal / 5])  # +y is up
+    pts = np.random.default_rng(2).uniform([-1, 0, -2], [3, 2, 1], size=(200, 3))
+    for az in (0, 35, 120, 250):
+        cam = fit_camera(pts, 200, 120, azimuth=az)
+        px, depth = cam.project(pts)
+        assert (depth > 0).all() and (px >= 0).all() and (px[:, 0] <= 200).all() and (px[:, 1] <= 120).all()
+
+
+def test_render_draws_the_object_and_the_skeleton():
+    from pipeline.render import OBJECT, scene_points
+
+    import trimesh
+
+    box = trimesh.creation.box(extents=(0.4, 0.4, 0.4))
+    verts = np.asarray(box.vertices) + [0.8, 0.2, 0.0]
+    joints = np.zeros((52, 3))
+    joints[:, 1] = np.linspace(0.0, 1.7, 52)  # a vertical line of joints
+    for scene, want_object, want_body in ((Scene(None, verts, box.faces), True, False),
+                                          (Scene(joints, None, None), False, True),
+                                          (Scene(joints, verts, box.faces), True, True)):
+        cam = fit_camera(scene_points([scene]), 160, 120)
+        img = np.asarray(render(scene, cam)).astype(int)
+        orange = (np.abs(img - np.asarray(OBJECT) * (img[..., :1] / max(OBJECT[0], 1))).sum(-1) < 40) & \
+                 (img[..., 0] - img[..., 2] > 60)
+        r, g, b = img[..., 0], img[..., 1], img[..., 2]
+        bones = (b - r > 80) | ((r - g > 90) & (np.abs(g - b) < 25))  # the left (blue) and right (red) bones
+        assert (orange.sum() > 100) == want_object
+        assert (bones.sum() > 20) == want_body
+    with pytest.raises(ValueError, match=r"scene\.joints: expected shape \(52, 3\)"):
+        render(Scene(np.zeros((22, 3))), cam)
