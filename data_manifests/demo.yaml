@@ -39,3 +39,12 @@ quality:
 shards:
   target_bytes: 134217728
   row_group_rows: 64
+# build-level checks of the report (warn / fail); a failing fail-level check stops the commit
+checks:
+  acceptance_rate: {warn: 0.9, fail: 0.5}
+  category_acceptance_rate: {warn: 0.75, fail: null}
+  mean_penetration: {warn: 0.005, fail: 0.02}
+  mean_penetration_increase: {warn: 0.002, fail: 0.01}
+  mean_floating: {warn: 0.02, fail: 0.05}
+  mean_ch_f1: {warn: 0.95, fail: 0.9}
+  rejected_inputs: {warn: 0, fail: null}

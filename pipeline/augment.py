@@ -16,8 +16,11 @@ times):
   the source row's content id and split, the target's content id, both models' ids, the
   retargeting settings, the quality thresholds and the code version. Each finished item is written
   to ``.staging/items/<key>.parquet`` at once, so a killed build resumes where it stopped.
-- **commit**: every row (sources, reused items from the previous dataset, new items) sorted by id,
-  written to content-addressed shards, then the lock (the commit point), info and stats.
+- **write**: every row (sources, reused items from the previous dataset, new items) sorted by id,
+  written to content-addressed shards; the lock, info counts and stats made but not committed.
+- **report** (:mod:`pipeline.report`): checks on the written shards.
+- **commit**: the lock (the commit point), info and stats -- unless a fail-level check failed, in
+  which case the written shards are dropped and the staged items kept.
 
 Items are retargeted one pair per optimisation (batch size 1): a result then depends only on its
 own inputs, so an incremental build equals a from-scratch build byte for byte.

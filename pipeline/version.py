@@ -1,5 +1,7 @@
 """The code version recorded in datasets and hashed into work-item keys: the package version and a
-digest of the source of the packages whose code shapes the data (schemas, pipeline)."""
+digest of the source of the packages whose code shapes the data (schemas, pipeline), leaving out
+the modules that only look at data (reports, pictures, the viewer, validation): changing how a
+build is reported must not recompute its items."""
 
 from __future__ import annotations
 
@@ -9,18 +11,27 @@ from importlib import metadata
 from pathlib import Path
 
 _PACKAGES = ("schemas", "pipeline")
+# read-only modules: they shape no row, model or shard (paths relative to the repository root)
+_LOOK_ONLY = ("pipeline/report/", "pipeline/render.py", "pipeline/viewer.py", "pipeline/validate.py")
+
+
+def source_digest(root: Path) -> str:
+    """sha256 over the data-shaping sources under ``root`` (their paths and bytes)."""
+    h = hashlib.sha256()
+    for pkg in _PACKAGES:
+        for f in sorted((root / pkg).rglob("*.py")):
+            rel = f.relative_to(root).as_posix()
+            if not rel.startswith(_LOOK_ONLY):
+                h.update(rel.encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
 
 
 @lru_cache(maxsize=1)
 def code_version() -> str:
     """``<version>+<12 hex digits>``, stable across machines for the same source."""
-    root = Path(__file__).resolve().parent.parent
-    h = hashlib.sha256()
-    for pkg in _PACKAGES:
-        for f in sorted((root / pkg).rglob("*.py")):
-            h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    digest = source_digest(Path(__file__).resolve().parent.parent)
     try:
         version = metadata.version("light-hoi")
     except metadata.PackageNotFoundError:
         version = "0+unknown"
-    return f"{version}+{h.hexdigest()[:12]}"
+    return f"{version}+{digest[:12]}"

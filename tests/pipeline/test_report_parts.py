@@ -143,3 +143,17 @@ def test_render_draws_the_object_and_the_skeleton():
         assert (bones.sum() > 20) == want_body
     with pytest.raises(ValueError, match=r"scene\.joints: expected shape \(52, 3\)"):
         render(Scene(np.zeros((22, 3))), cam)
+
+
+def test_code_version_ignores_modules_that_only_look_at_data(tmp_path):
+    from pipeline.version import source_digest
+
+    for rel in ("schemas/a.py", "pipeline/augment.py", "pipeline/report/page.py", "pipeline/viewer.py"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text("x = 1\n")
+    base = source_digest(tmp_path)
+    (tmp_path / "pipeline/report/page.py").write_text("x = 2\n")
+    (tmp_path / "pipeline/viewer.py").write_text("x = 2\n")
+    assert source_digest(tmp_path) == base  # a report change recomputes nothing
+    (tmp_path / "pipeline/augment.py").write_text("x = 2\n")
+    assert source_digest(tmp_path) != base
