@@ -31,8 +31,6 @@ class ValidationResult:
     files_checked: int = 0
     sequences: int = 0
     objects: int = 0
-    # the tables read, when asked for (validate_files(keep_tables=True))
-    tables: dict[str, list[pa.Table]] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -104,16 +102,21 @@ def validate(location: str) -> ValidationResult:
     return validate_files(ds.fs, ds.root, ds.lock, counts, result=result)
 
 
-def validate_files(fs, root: str, lock, counts: dict | None = None, keep_tables: bool = False,
+def validate_files(fs, root: str, lock, counts: dict | None = None, on_table=None,
                    result: ValidationResult | None = None) -> ValidationResult:
     """The checks of :func:`validate` on the files a lock lists (committed or not yet: a build
-    checks its shards before it commits). ``counts``: the info counts to compare with."""
+    checks its shards before it commits), one shard in memory at a time (objects first, for the
+    reference check). ``counts``: the info counts to compare with. ``on_table(entry, table)`` is
+    called with every shard that reads back with the right schema."""
     result = result or ValidationResult()
     for table, schema in TABLES.items():
         if lock.schema_hashes.get(table) != schema_hash(schema):
             result.add("schema", f"lock.json: {table} schema hash differs from this code's (format changed?)")
-    tables: dict[str, list[tuple[str, pa.Table]]] = {"objects": [], "sequences": []}
-    for entry in lock.files:
+    values: list[str] = []
+    object_ids: set[str] = set()
+    objects_read = 0
+    entries = sorted(lock.files, key=lambda e: (e.table != "objects", e.path))
+    for entry in entries:
         try:
             t = read_shard(fs, root, entry)
         except DatasetError as exc:
@@ -129,24 +132,23 @@ def validate_files(fs, root: str, lock, counts: dict | None = None, keep_tables:
             continue
         if t.num_rows != entry.rows:
             result.add("checksum", f"{entry.path}: {t.num_rows} rows, the lock says {entry.rows}")
-        tables[entry.table].append((entry.path, t))
-    values: list[str] = []
-    object_ids: set[str] = set()
-    for path, t in tables["objects"]:
-        _check_objects(path, t, values)
-        object_ids.update(t.column("object_id").to_pylist())
-        result.objects += t.num_rows
-    objects_complete = len(tables["objects"]) == len(lock.files_of("objects"))
-    for path, t in tables["sequences"]:
-        # object references are only checkable when every objects shard could be read
-        _check_sequences(path, t, object_ids if objects_complete else None, values)
-        result.sequences += t.num_rows
+        if entry.table == "objects":
+            _check_objects(entry.path, t, values)
+            object_ids.update(t.column("object_id").to_pylist())
+            result.objects += t.num_rows
+            objects_read += 1
+        else:
+            # object references are only checkable when every objects shard could be read
+            complete = objects_read == len(lock.files_of("objects"))
+            _check_sequences(entry.path, t, object_ids if complete else None, values)
+            result.sequences += t.num_rows
+        if on_table is not None:
+            on_table(entry, t)
+        del t
     if counts is not None and result.files_checked == len(lock.files):
         for key, have in (("sequences", result.sequences), ("objects", result.objects)):
             if counts.get(key) != have:
                 values.append(f"info.json: counts.{key} = {counts.get(key)}, the shards hold {have}")
     for v in values:
         result.add("values", v)
-    if keep_tables:
-        result.tables = {name: [t for _, t in ts] for name, ts in tables.items()}
     return result

@@ -30,7 +30,7 @@ from ..shards.files import atomic_write, join, read_bytes, resolve
 from ..skeleton import HAND_JOINTS
 from ..validate import ValidationResult, validate_files
 from . import checks as C
-from .quality import COLUMNS, EXTRA, markdown_table, quality_rows, rejection_reasons, rows_of
+from .quality import COLUMNS, markdown_table, quality_rows, rejection_reasons, rows_of
 
 REPORTS = "reports"
 PREVIOUS = "previous"  # reports/previous/: the lock and summary of the build before this one
@@ -38,13 +38,22 @@ FAILED = "failed-build"  # reports/failed-build/: the report of a build whose ch
 # (metric, direction of "worse"): the worst accepted augmented rows by each, with pictures
 WORST = (("penetration", "max"), ("penetration_body", "max"), ("floating", "max"), ("ch_f1", "min"),
          ("contact_distance_error", "max"))
+SHIFTS = tuple(k for _, k in COLUMNS) + ("contact_distance_error",)  # metrics compared with the last build
 HISTOGRAMS = ("penetration", "penetration_body", "floating", "ch_prec", "ch_rec", "ch_f1",
               "contact_distance_error", "foot_skating", "jitter", "bone_length_error")
 
 
+# what the report keeps of each row: no per-frame column (those are read again only for pictures)
+ROW_COLUMNS = ("sequence_id", "source_sequence_id", "dataset", "split", "num_frames", "object_id",
+               "object_category", "provenance", "quality")
+OBJECT_COLUMNS = ("object_id", "name", "category", "vertices", "faces")
+
+
 @dataclass
 class BuildFacts:
-    """Everything the report describes. sequences / objects: the build's full tables."""
+    """Everything the report describes. sequences: the build's rows without their per-frame
+    columns; objects: id, name, category and mesh of every object; shard_of: sequence id -> the
+    lock entry of its shard (to read a row's motion for a picture); fs / root: where the files are."""
 
     sequences: pa.Table
     objects: pa.Table
@@ -56,22 +65,35 @@ class BuildFacts:
     previous_lock: Lock | None = None
     previous_summary: dict | None = None
     quality_gate: dict | None = None  # the per-item thresholds (QualitySpec as a dict), if known
+    shard_of: dict | None = None
+    fs: object = None
+    root: str = ""
 
 
 def gather(location: str, lock: Lock, counts: dict, committed: bool, previous_lock: Lock | None = None,
            previous_summary: dict | None = None, quality_gate: dict | None = None) -> BuildFacts:
-    """Read (and verify) every file ``lock`` lists at ``location``."""
+    """Verify every file ``lock`` lists at ``location`` (one shard in memory at a time) and keep
+    what the report needs."""
     from ..shards.files import sha256
 
     fs, root = resolve(location)
-    val = validate_files(fs, root, lock, counts, keep_tables=True)
+    parts: dict[str, list[pa.Table]] = {"sequences": [], "objects": []}
+    shard_of: dict[str, object] = {}
+
+    def keep(entry, table: pa.Table) -> None:
+        if entry.table == "sequences":
+            parts["sequences"].append(table.select(list(ROW_COLUMNS)))
+            shard_of.update(dict.fromkeys(table.column("sequence_id").to_pylist(), entry))
+        elif entry.table == "objects":
+            parts["objects"].append(table.select(list(OBJECT_COLUMNS)))
+
+    val = validate_files(fs, root, lock, counts, on_table=keep)
     tables = {}
-    for name, schema in TABLES.items():
-        parts = val.tables.get(name, [])
-        tables[name] = pa.concat_tables(parts) if parts else schema.empty_table()
-    val.tables = {}
+    for name, cols in (("sequences", ROW_COLUMNS), ("objects", OBJECT_COLUMNS)):
+        schema = pa.schema([TABLES[name].field(c) for c in cols])
+        tables[name] = pa.concat_tables(parts[name]) if parts[name] else schema.empty_table()
     return BuildFacts(tables["sequences"], tables["objects"], lock, sha256(lock.to_json().encode()), counts, val,
-                      committed, previous_lock, previous_summary, quality_gate)
+                      committed, previous_lock, previous_summary, quality_gate, shard_of, fs, root)
 
 
 def previous_of(location: str) -> tuple[Lock | None, dict | None]:
@@ -121,7 +143,7 @@ def changes(facts: BuildFacts, rows: list[dict], table: list[dict]) -> dict | No
         b = before.get((r["category"], r["data"]))
         if r["category"] != "all" or b is None:
             continue
-        for _, k in COLUMNS + tuple((e, e) for e in EXTRA[:1]):
+        for k in SHIFTS:
             if r.get(k) is not None and b.get(k) is not None:
                 out["metric_shifts"].append({"data": r["data"], "metric": k, "before": b[k], "now": r[k],
                                              "change": r[k] - b[k]})
@@ -190,8 +212,8 @@ class Pictures:
     """Keyframe strips and thumbnails rendered from a build's tables (PNG bytes)."""
 
     def __init__(self, facts: BuildFacts, width: int = 200, height: int = 150):
-        self.seq = facts.sequences
-        self.ids = {sid: i for i, sid in enumerate(self.seq.column("sequence_id").to_pylist())}
+        self.facts = facts
+        self.ids = set(facts.sequences.column("sequence_id").to_pylist())
         obj = facts.objects
         verts, faces = to_frames(obj.column("vertices"), 3), to_frames(obj.column("faces"), 3)
         self.meshes = {oid: (np.asarray(verts[i], float), np.asarray(faces[i], np.int64))
@@ -200,9 +222,28 @@ class Pictures:
                                                           obj.column("name").to_pylist(),
                                                           obj.column("category").to_pylist())]
         self.size = (width, height)
+        self._records: dict[str, object] = {}
+
+    def load(self, sequence_ids) -> None:
+        """Read the full rows of ``sequence_ids`` (each shard once, the rows filtered)."""
+        import pyarrow.compute as pc
+
+        from ..shards.reader import read_shard
+
+        want = sorted(set(sequence_ids) - set(self._records))
+        by_shard: dict[str, list[str]] = {}
+        for sid in want:
+            by_shard.setdefault(self.facts.shard_of[sid].path, []).append(sid)
+        entries = {e.path: e for e in self.facts.lock.files}
+        for path, ids in sorted(by_shard.items()):
+            t = read_shard(self.facts.fs, self.facts.root, entries[path], verify=False)  # verified by gather
+            t = t.filter(pc.is_in(t.column("sequence_id"), pa.array(ids)))
+            for rec in records_from_table(t):
+                self._records[rec.sequence_id] = rec
 
     def record(self, sequence_id: str):
-        return records_from_table(self.seq.take([self.ids[sequence_id]]))[0]
+        self.load([sequence_id])
+        return self._records[sequence_id]
 
     def _scenes(self, rec, frames) -> list[Scene]:
         v, f = self.meshes.get(rec.object_id, (None, None))
@@ -272,6 +313,10 @@ def make_report(facts: BuildFacts, spec: ChecksSpec, pictures: bool = True, gall
     thumbs: dict[str, bytes] = {}
     if pictures and facts.sequences.num_rows:
         pics = Pictures(facts)
+        worst = {it["sequence_id"] for items in s["worst"].values() for it in items}
+        src_of = dict(zip(facts.sequences.column("sequence_id").to_pylist(),
+                          facts.sequences.column("source_sequence_id").to_pylist()))
+        pics.load(worst | {src_of[w] for w in worst if src_of[w] in pics.ids})
         for items in s["worst"].values():
             for it in items:
                 if it["sequence_id"] not in images:

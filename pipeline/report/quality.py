@@ -4,7 +4,6 @@ acceptance and rejection reasons."""
 
 from __future__ import annotations
 
-import json
 import re
 from collections import Counter, defaultdict
 

@@ -197,3 +197,19 @@ def test_ingest_is_checked_too_and_a_failed_first_build_leaves_nothing_committed
     assert {c["name"]: c["status"] for c in checks["checks"]}["acceptance_rate"] == "skip"  # nothing augmented
     assert validate(str(out)).ok and not (out / "reports" / "failed-build").exists()
     assert not (out / STAGING).exists()
+
+
+def test_the_report_is_attached_to_the_flow_run_as_artifacts(augmented_dataset):
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
+
+    keys = ["data-quality-report", "data-quality-checks"]
+    with get_client(sync_client=True) as client:
+        arts = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=keys)))
+    md = [a for a in arts if a.key == keys[0] and "# aug-report" in a.data]
+    tables = [a for a in arts if a.key == keys[1]]
+    assert md and md[0].type == "markdown" and md[0].flow_run_id is not None
+    assert "| mean_ch_f1 |" in md[0].data and "| all | accepted |" in md[0].data
+    assert tables and tables[0].type == "table"
+    rows = json.loads(tables[0].data) if isinstance(tables[0].data, str) else tables[0].data
+    assert {"acceptance_rate", "checksums"} <= {r["name"] for r in rows}

@@ -157,3 +157,29 @@ def test_code_version_ignores_modules_that_only_look_at_data(tmp_path):
     assert source_digest(tmp_path) == base  # a report change recomputes nothing
     (tmp_path / "pipeline/augment.py").write_text("x = 2\n")
     assert source_digest(tmp_path) != base
+
+
+def test_viewer_sequence_validates_shapes_and_the_page_embeds_the_motion():
+    import base64
+    import json
+    import re
+
+    from pipeline.viewer import ViewerSequence, html_page, write_animation
+
+    T = 5
+    joints = np.random.default_rng(3).normal(size=(T, 52, 3))
+    joints[..., 1] += 1.0
+    with pytest.raises(ValueError, match=r"joints: expected shape \(T, 52, 3\)"):
+        ViewerSequence(joints[:, :22], None, None, None, None)
+    with pytest.raises(ValueError, match=r"obj_R: expected shape \(5, 3, 3\)"):
+        ViewerSequence(joints, np.eye(3), np.zeros((T, 3)), np.zeros((4, 3)), np.zeros((2, 3), int))
+    with pytest.raises(ValueError, match=r"contacts: expected shape \(5, 52\)"):
+        ViewerSequence(joints, None, None, None, None, contacts=np.zeros((T, 22), bool))
+    seq = ViewerSequence(joints, None, None, None, None, title="no object")  # a person alone is fine
+    page = html_page(seq)
+    data = json.loads(re.search(r'<script id="data" type="application/json">(.*?)</script>', page, re.S).group(1))
+    np.testing.assert_array_equal(np.frombuffer(base64.b64decode(data["joints"]), np.float32).reshape(T, 52, 3),
+                                  joints.astype(np.float32))
+    assert data["T"] == T and data["verts"] is None and 'max="4"' in page
+    with pytest.raises(ValueError, match=r"out: expected a file ending in one of \.html, \.gif, \.mp4"):
+        write_animation(seq, "/tmp/x.webm")
