@@ -76,16 +76,17 @@ class Camera:
 
 
 def fit_camera(points: np.ndarray, width: int = 320, height: int = 240, azimuth: float = 35.0,
-               elevation: float = 22.0, fov: float = 35.0, margin: float = 1.08) -> Camera:
+               elevation: float = 22.0, fov: float = 35.0, margin: float = 1.08, min_radius: float = 0.25) -> Camera:
     """A camera that sees every one of ``points`` (P, 3), from ``azimuth`` degrees about y
-    (0 = looking along -z from +z) and ``elevation`` degrees above the horizon."""
+    (0 = looking along -z from +z) and ``elevation`` degrees above the horizon; it frames at
+    least a sphere of ``min_radius`` metres (so a near-still scene is not blown up)."""
     pts = np.asarray(points, float).reshape(-1, 3)
     pts = pts[np.isfinite(pts).all(1)]
     if len(pts) == 0:
         raise ValueError("points: nothing finite to frame")
     lo, hi = pts.min(0), pts.max(0)
     centre = (lo + hi) / 2
-    radius = max(float(np.linalg.norm(hi - lo)) / 2, 0.25)
+    radius = max(float(np.linalg.norm(hi - lo)) / 2, min_radius)
     a, e = np.radians(azimuth), np.radians(elevation)
     direction = np.array([np.cos(e) * np.sin(a), np.sin(e), np.cos(e) * np.cos(a)])
     half = np.radians(fov) / 2

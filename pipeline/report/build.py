@@ -269,7 +269,9 @@ class Pictures:
         v, f = self.meshes[object_id]
         v = v - [0.0, v[:, 1].min(), 0.0]  # standing on the ground
         scene = Scene(None, v, f)
-        return png_bytes(render(scene, fit_camera(scene_points([scene]), *size, elevation=25.0)))
+        pts = scene_points([scene])
+        cam = fit_camera(pts, *size, elevation=25.0, min_radius=0.05)
+        return png_bytes(render(scene, cam, ground_extent=(pts.min(0) - 0.1, pts.max(0) + 0.1)))
 
 
 def keyframe_indices(contacts: np.ndarray, n: int = 4) -> list[int]:
@@ -326,9 +328,12 @@ def make_report(facts: BuildFacts, spec: ChecksSpec, pictures: bool = True, gall
             if per_cat.get(cat, 0) < gallery_per_category:
                 per_cat[cat] = per_cat.get(cat, 0) + 1
                 thumbs[oid] = pics.thumbnail(oid)
-    objects = [{"object_id": oid, "name": n, "category": c} for oid, n, c in
-               zip(facts.objects.column("object_id").to_pylist(), facts.objects.column("name").to_pylist(),
-                   facts.objects.column("category").to_pylist())]
+    verts = to_frames(facts.objects.column("vertices"), 3)
+    objects = [{"object_id": oid, "name": n, "category": c,
+                "size": [round(float(x), 3) for x in np.ptp(np.asarray(verts[i]), axis=0)] if len(verts[i]) else None}
+               for i, (oid, n, c) in enumerate(zip(facts.objects.column("object_id").to_pylist(),
+                                                   facts.objects.column("name").to_pylist(),
+                                                   facts.objects.column("category").to_pylist()))]
     metric_values = _metric_values(facts.sequences)
     html = page(s, metric_values, images, thumbs, objects)
     return Report(s, html, time.perf_counter() - t0)

@@ -69,12 +69,13 @@ def _shared_pictures(images: dict[str, bytes]) -> tuple[str, dict[str, str]]:
 
 def _table(head: list[str], rows: list[list[str]], left: int = 1, classes: list[str] | None = None) -> str:
     th = "".join(f'<th class="l">{h}</th>' if i < left else f"<th>{h}</th>" for i, h in enumerate(head))
+    th = f"<tr>{th}</tr>" if any(head) else ""
     body = []
     for k, r in enumerate(rows):
         cls = f' class="{classes[k]}"' if classes and classes[k] else ""
         body.append(f"<tr{cls}>" + "".join(f'<td class="l">{c}</td>' if i < left else f"<td>{c}</td>"
                                            for i, c in enumerate(r)) + "</tr>")
-    return f"<table><tr>{th}</tr>{''.join(body)}</table>"
+    return f"<table>{th}{''.join(body)}</table>"
 
 
 def _checks(s: dict) -> str:
@@ -176,10 +177,14 @@ def _gallery(objects: list[dict], thumbs: dict[str, bytes]) -> str:
         objs = sorted((o for o in objects if o["category"] == cat), key=lambda o: (o["name"], o["object_id"]))
         shown = [o for o in objs if o["object_id"] in thumbs]
         cards = "".join(f'<div class="card">{_img(thumbs[o["object_id"]], o["name"])}<div class="cap">'
-                        f'{escape(o["name"])}</div></div>' for o in shown)
+                        f'{escape(o["name"])}<br>{_size(o.get("size"))}</div></div>' for o in shown)
         more = f'<p class=note>and {len(objs) - len(shown)} more</p>' if len(objs) > len(shown) else ""
         parts.append(f"<h3>{escape(cat)} ({len(objs)})</h3><div class=grid>{cards}</div>{more}")
     return "".join(parts) or "<p>No objects.</p>"
+
+
+def _size(size) -> str:
+    return "" if not size else "×".join(f"{x:.2f}" for x in size) + " m"
 
 
 def _changes(s: dict) -> str:
