@@ -48,3 +48,4 @@ checks:
   mean_floating: {warn: 0.02, fail: 0.05}
   mean_ch_f1: {warn: 0.95, fail: 0.9}
   rejected_inputs: {warn: 0, fail: null}
+  tilted_rate: {warn: 0.02, fail: null}   # objects standing otherwise than the source's (> 45 degrees)

@@ -14,7 +14,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .checks import ChecksSpec
 from .errors import RecipeError
+from .fields import check_keys as _check_keys
+from .fields import parse_float as _float
 
 SOURCE_KINDS = ("synthetic", "joints_npz", "interact", "omomo")
 OBJECT_KINDS = ("synthetic", "mesh_folder")
@@ -22,29 +25,11 @@ SPLIT_MODES = ("sequence", "object", "category")
 MESH_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
 
 
-def _check_keys(where: str, raw: dict, allowed: set[str]) -> None:
-    if not isinstance(raw, dict):
-        raise RecipeError(where, f"must be a mapping, got {type(raw).__name__}")
-    unknown = sorted(set(raw) - allowed)
-    if unknown:
-        raise RecipeError(f"{where}.{unknown[0]}" if where else unknown[0],
-                          f"unknown field; expected one of {sorted(allowed)}")
-
-
 def _int(where: str, value: Any, minimum: int = 0) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise RecipeError(where, f"must be an integer, got {value!r}")
     if value < minimum:
         raise RecipeError(where, f"must be >= {minimum}, got {value}")
-    return value
-
-
-def _float(where: str, value: Any, lo: float | None = None, hi: float | None = None) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise RecipeError(where, f"must be a number, got {value!r}")
-    value = float(value)
-    if (lo is not None and value < lo) or (hi is not None and value > hi):
-        raise RecipeError(where, f"must be in [{lo}, {hi}], got {value}")
     return value
 
 
@@ -192,57 +177,6 @@ class QualitySpec:
         d = QualitySpec()
         return QualitySpec(**{name: _float(f"{where}.{name}", raw.get(name, getattr(d, name)), lo, hi)
                               for name, (lo, hi) in QualitySpec.RANGES.items()})
-
-
-# Build-level checks (the report's): name -> (direction, default warn, default fail, range).
-# "min" checks fail when the observed value is below the threshold, "max" when above; a
-# threshold of None disables that level. Names and meanings: pipeline.report.checks.
-CHECK_DEFAULTS: dict[str, tuple[str, float | None, float | None, tuple[float, float]]] = {
-    "acceptance_rate": ("min", 0.9, 0.5, (0.0, 1.0)),
-    "category_acceptance_rate": ("min", 0.75, None, (0.0, 1.0)),
-    "mean_penetration": ("max", 0.005, 0.02, (0.0, 1.0)),
-    "mean_penetration_increase": ("max", 0.002, 0.01, (-1.0, 1.0)),
-    "mean_floating": ("max", 0.02, 0.05, (0.0, 1.0)),
-    "mean_ch_f1": ("min", 0.95, 0.9, (0.0, 1.0)),
-    "rejected_inputs": ("max", 0.0, None, (0.0, 1e9)),
-}
-
-
-@dataclass(frozen=True)
-class CheckThreshold:
-    direction: str  # "min" | "max"
-    warn: float | None
-    fail: float | None
-
-
-@dataclass(frozen=True)
-class ChecksSpec:
-    """Thresholds of the build-level checks: ``checks: {acceptance_rate: {warn: 0.9, fail: 0.5}}``.
-    A check the recipe leaves out keeps its default; ``null`` turns a level off."""
-
-    thresholds: tuple[tuple[str, CheckThreshold], ...] = tuple(
-        (k, CheckThreshold(d, w, f)) for k, (d, w, f, _) in CHECK_DEFAULTS.items())
-
-    def get(self, name: str) -> CheckThreshold:
-        return dict(self.thresholds)[name]
-
-    @staticmethod
-    def from_dict(where: str, raw: dict) -> "ChecksSpec":
-        _check_keys(where, raw, set(CHECK_DEFAULTS))
-        out = []
-        for name, (direction, warn, fail, (lo, hi)) in CHECK_DEFAULTS.items():
-            given = raw.get(name, {})
-            _check_keys(f"{where}.{name}", given, {"warn", "fail"})
-            levels = {}
-            for level, default in (("warn", warn), ("fail", fail)):
-                v = given.get(level, default)
-                levels[level] = None if v is None else _float(f"{where}.{name}.{level}", v, lo, hi)
-            w, f = levels["warn"], levels["fail"]
-            if w is not None and f is not None and (w < f if direction == "min" else w > f):
-                raise RecipeError(f"{where}.{name}", f"warn ({w}) must be {'above' if direction == 'min' else 'below'} "
-                                  f"fail ({f}) for a {direction} check: a warning comes before a failure")
-            out.append((name, CheckThreshold(direction, w, f)))
-        return ChecksSpec(tuple(out))
 
 
 @dataclass(frozen=True)

@@ -21,9 +21,10 @@ import pyarrow as pa
 
 from schemas.arrow import FORMAT_VERSION, TABLES, schema_hash
 from schemas.manifest import LOCK_FILE, Lock
-from schemas.recipe import ChecksSpec
+from schemas.checks import ChecksSpec
 
 from ..records import records_from_table
+from ..rotation import rot6d_to_matrix
 from ..render import Scene, fit_camera, grid_image, png_bytes, render, scene_points, world_vertices
 from ..shards.columns import to_frames
 from ..shards.files import atomic_write, join, read_bytes, resolve
@@ -37,10 +38,11 @@ PREVIOUS = "previous"  # reports/previous/: the lock and summary of the build be
 FAILED = "failed-build"  # reports/failed-build/: the report of a build whose checks failed
 # (metric, direction of "worse"): the worst accepted augmented rows by each, with pictures
 WORST = (("penetration", "max"), ("penetration_body", "max"), ("floating", "max"), ("ch_f1", "min"),
-         ("contact_distance_error", "max"))
+         ("contact_distance_error", "max"), ("tilt", "max"))
 SHIFTS = tuple(k for _, k in COLUMNS) + ("contact_distance_error",)  # metrics compared with the last build
 HISTOGRAMS = ("penetration", "penetration_body", "floating", "ch_prec", "ch_rec", "ch_f1",
-              "contact_distance_error", "foot_skating", "jitter", "bone_length_error")
+              "contact_distance_error", "foot_skating", "jitter", "bone_length_error", "tilt")
+ROT_STRIDE = 5  # frames between the object rotations kept per row for the tilt check
 
 
 # what the report keeps of each row: no per-frame column (those are read again only for pictures)
@@ -68,6 +70,7 @@ class BuildFacts:
     shard_of: dict | None = None
     fs: object = None
     root: str = ""
+    rotations: dict | None = None  # sequence id -> (T / ROT_STRIDE, 3, 3) object rotations
 
 
 def gather(location: str, lock: Lock, counts: dict, committed: bool, previous_lock: Lock | None = None,
@@ -80,10 +83,15 @@ def gather(location: str, lock: Lock, counts: dict, committed: bool, previous_lo
     parts: dict[str, list[pa.Table]] = {"sequences": [], "objects": []}
     shard_of: dict[str, object] = {}
 
+    rotations: dict[str, np.ndarray] = {}
+
     def keep(entry, table: pa.Table) -> None:
         if entry.table == "sequences":
             parts["sequences"].append(table.select(list(ROW_COLUMNS)))
-            shard_of.update(dict.fromkeys(table.column("sequence_id").to_pylist(), entry))
+            ids = table.column("sequence_id").to_pylist()
+            shard_of.update(dict.fromkeys(ids, entry))
+            for sid, r6 in zip(ids, to_frames(table.column("obj_rot6d"), 6)):
+                rotations[sid] = rot6d_to_matrix(np.asarray(r6[::ROT_STRIDE], float)).astype(np.float32)
         elif entry.table == "objects":
             parts["objects"].append(table.select(list(OBJECT_COLUMNS)))
 
@@ -93,7 +101,7 @@ def gather(location: str, lock: Lock, counts: dict, committed: bool, previous_lo
         schema = pa.schema([TABLES[name].field(c) for c in cols])
         tables[name] = pa.concat_tables(parts[name]) if parts[name] else schema.empty_table()
     return BuildFacts(tables["sequences"], tables["objects"], lock, sha256(lock.to_json().encode()), counts, val,
-                      committed, previous_lock, previous_summary, quality_gate, shard_of, fs, root)
+                      committed, previous_lock, previous_summary, quality_gate, shard_of, fs, root, rotations)
 
 
 def previous_of(location: str) -> tuple[Lock | None, dict | None]:
@@ -167,7 +175,7 @@ def worst_items(rows: list[dict], per_metric: int = 3) -> dict[str, list[dict]]:
 
 def summarise(facts: BuildFacts, spec: ChecksSpec) -> dict:
     """The report's numbers as one JSON-able dict (``summary.json``)."""
-    rows = rows_of(facts.sequences)
+    rows = with_tilt(rows_of(facts.sequences), facts.rotations or {})
     table = quality_rows(rows)
     results = C.evaluate(rows, len(facts.lock.rejected_inputs), spec,
                          {k: facts.validation.of_kind(k) for k in ("schema", "checksum", "values")})
@@ -192,6 +200,16 @@ def summarise(facts: BuildFacts, spec: ChecksSpec) -> dict:
         "acceptance": _acceptance(rows), "worst": worst_items(rows), "changes": changes(facts, rows, table),
         "integrity": integrity, "quality_gate": facts.quality_gate,
     }
+
+
+def with_tilt(rows: list[dict], rotations: dict[str, np.ndarray]) -> list[dict]:
+    """``rows`` with ``tilt`` (degrees, :func:`pipeline.report.checks.tilt_degrees`) on each
+    augmented row whose source row is in the build."""
+    for r in rows:
+        src = r["source_sequence_id"]
+        if r["kind"] == "augmented" and src in rotations and r["sequence_id"] in rotations:
+            r["tilt"] = C.tilt_degrees(rotations[src], rotations[r["sequence_id"]])
+    return rows
 
 
 def _acceptance(rows: list[dict]) -> list[dict]:
@@ -334,14 +352,13 @@ def make_report(facts: BuildFacts, spec: ChecksSpec, pictures: bool = True, gall
                for i, (oid, n, c) in enumerate(zip(facts.objects.column("object_id").to_pylist(),
                                                    facts.objects.column("name").to_pylist(),
                                                    facts.objects.column("category").to_pylist()))]
-    metric_values = _metric_values(facts.sequences)
+    metric_values = _metric_values(with_tilt(rows_of(facts.sequences), facts.rotations or {}))
     html = page(s, metric_values, images, thumbs, objects)
     return Report(s, html, time.perf_counter() - t0)
 
 
-def _metric_values(table: pa.Table) -> dict[str, dict[str, list[float]]]:
+def _metric_values(rows: list[dict]) -> dict[str, dict[str, list[float]]]:
     """metric -> {source, augmented, accepted} -> values, for the histograms."""
-    rows = rows_of(table)
     out = {}
     for m in HISTOGRAMS:
         groups = {"source": [r.get(m) for r in rows if r["kind"] == "source"],

@@ -11,6 +11,12 @@ Thresholded checks (over the augmented rows; "accepted" = passed the per-item qu
   sequence's Pene.
 - ``mean_floating``, ``mean_ch_f1``: means over the accepted augmented rows.
 - ``rejected_inputs``: input files the build could not use (count).
+- ``tilted_rate``: accepted augmented rows whose object stands otherwise than the source's: the
+  row's ``tilt`` (:func:`tilt_degrees`, the mean angle between the two objects' vertical lines)
+  above :data:`TILT_LIMIT` degrees -- a chair's sitting motion put on a stool lying on its side
+  keeps its contacts but is no sitting motion. Mesh frames are y up (DESIGN §3); an object whose
+  canonical frame swaps its vertical axis for a symmetric one (a cube) is counted although it
+  looks the same, which the report's pictures of the worst rows show.
 
 Integrity checks, always fail-level: ``schema`` (the shards' and the lock's schemas are this
 code's), ``checksums`` (every file the lock lists reads back with its size and sha256),
@@ -24,9 +30,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from schemas.recipe import ChecksSpec
+from schemas.checks import ChecksSpec
 
 STATUSES = ("pass", "skip", "warn", "fail")  # in order of severity
+TILT_LIMIT = 45.0  # degrees between the source's and the augmented object's vertical lines
 
 DESCRIPTIONS = {
     "acceptance_rate": "accepted augmented rows / augmented rows",
@@ -36,6 +43,7 @@ DESCRIPTIONS = {
     "mean_floating": "mean Floating of accepted augmented rows",
     "mean_ch_f1": "mean CH_F1 of accepted augmented rows",
     "rejected_inputs": "input files rejected by the build",
+    "tilted_rate": f"accepted augmented rows with the object tilted > {TILT_LIMIT:g}° against the source's",
     "schema": "schema problems (lock and shards against this code's schemas)",
     "checksums": "files missing, truncated or differing from the lock's sha256",
     "values": "value problems (NaN, frame counts, bone lengths, rotations, references)",
@@ -83,7 +91,8 @@ def observe(rows: list[dict], rejected_inputs: int) -> dict[str, tuple[float | N
     """Observed value and a detail line of every thresholded check.
 
     rows: per-sequence dicts with sequence_id, source_sequence_id, kind, category, accepted and the
-    quality metrics (as :func:`pipeline.report.quality.rows_of` makes them)."""
+    quality metrics (as :func:`pipeline.report.quality.rows_of` makes them), and for augmented rows
+    ``tilt`` (degrees, :func:`tilt_degrees`) when known."""
     aug = [r for r in rows if r["kind"] == "augmented"]
     acc = [r for r in aug if r["accepted"]]
     out: dict[str, tuple[float | None, str]] = {}
@@ -107,7 +116,28 @@ def observe(rows: list[dict], rejected_inputs: int) -> dict[str, tuple[float | N
            and src[r["source_sequence_id"]].get("penetration") is not None]
     out["mean_penetration_increase"] = ((float(np.mean(inc)), f"over {len(inc)} rows") if inc else (None, none))
     out["rejected_inputs"] = (float(rejected_inputs), f"{rejected_inputs} files")
+    tilts = [r["tilt"] for r in acc if r.get("tilt") is not None]
+    if tilts:
+        n = sum(t > TILT_LIMIT for t in tilts)
+        out["tilted_rate"] = (n / len(tilts), f"{n} of {len(tilts)} rows")
+    else:
+        out["tilted_rate"] = (None, none if not acc else "no source rows to compare with")
     return out
+
+
+def tilt_degrees(source_R: np.ndarray, augmented_R: np.ndarray) -> float:
+    """Mean angle (degrees, 0 to 90) between the two objects' vertical lines: the world
+    directions of their mesh +y axes (the second column of each frame's rotation), taken as lines,
+    so an object turned upside down (a box flipped by a symmetric canonical frame) counts 0 and
+    one lying on its side 90; a turn about the vertical counts 0.
+
+    source_R, augmented_R: (T, 3, 3) rotations; the frames both have are compared."""
+    n = min(len(source_R), len(augmented_R))
+    if n == 0:
+        return float("nan")
+    a, b = np.asarray(source_R[:n], float)[:, :, 1], np.asarray(augmented_R[:n], float)[:, :, 1]
+    cos = np.abs(np.sum(a * b, axis=1)) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
+    return float(np.degrees(np.arccos(np.clip(cos, 0.0, 1.0))).mean())
 
 
 def evaluate(rows: list[dict], rejected_inputs: int, spec: ChecksSpec,

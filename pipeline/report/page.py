@@ -7,6 +7,7 @@ import base64
 from html import escape
 
 from .charts import histogram_svg
+from .checks import TILT_LIMIT
 from .quality import COLUMNS
 
 CSS = """
@@ -125,8 +126,8 @@ def _quality(s: dict) -> str:
 
 def _distributions(s: dict, values: dict) -> str:
     gate = s.get("quality_gate") or {}
-    charts = [histogram_svg(m, groups, gate.get(GATES[m]) if m in GATES else None)
-              for m, groups in values.items() if groups]
+    limits = {m: gate.get(k) for m, k in GATES.items()} | {"tilt": TILT_LIMIT}
+    charts = [histogram_svg(m, groups, limits.get(m)) for m, groups in values.items() if groups]
     return '<div class="grid">' + "".join(f'<div class="card">{c}</div>' for c in charts) + "</div>"
 
 
@@ -153,9 +154,10 @@ def _acceptance(s: dict) -> str:
 
 
 def _worst(s: dict, images: dict[str, str]) -> str:
-    parts = ["<p class=note>The accepted augmented rows with the worst value of each metric. Each picture: "
-             "the source sequence (top) and the augmented one (bottom) at the same keyframes (spread over the "
-             "frames with hand contact), from one fixed camera; green dots are joints in contact.</p>"]
+    parts = ["<p class=note>The accepted augmented rows with the worst value of each metric (tilt: mean angle "
+             "in degrees between the source's and the augmented object's vertical axes, as lines). Each picture: the source "
+             "sequence (top) and the augmented one (bottom) at the same keyframes (spread over the frames with "
+             "hand contact), each column from one fixed camera; green dots are joints in contact.</p>"]
     for metric, items in s["worst"].items():
         parts.append(f"<h3>{escape(metric)}</h3>")
         if not items:

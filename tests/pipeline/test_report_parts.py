@@ -9,7 +9,7 @@ from pipeline.report.charts import histogram_counts, histogram_svg
 from pipeline.report.checks import evaluate, observe, status_of, worst
 from pipeline.report.build import keyframe_indices, worst_items
 from pipeline.report.quality import quality_rows, reason_key
-from schemas.recipe import ChecksSpec
+from schemas.checks import ChecksSpec
 
 
 @pytest.mark.parametrize("observed, direction, warn, fail, status", [
@@ -183,3 +183,24 @@ def test_viewer_sequence_validates_shapes_and_the_page_embeds_the_motion():
     assert data["T"] == T and data["verts"] is None and 'max="4"' in page
     with pytest.raises(ValueError, match=r"out: expected a file ending in one of \.html, \.gif, \.mp4"):
         write_animation(seq, "/tmp/x.webm")
+
+
+def test_tilt_is_the_angle_between_vertical_lines():
+    from pipeline.report.checks import TILT_LIMIT, tilt_degrees
+    from pipeline.rotation import rotation_about_axis, rotation_about_y
+
+    T = 30
+    src = rotation_about_y(np.linspace(0, 2, T))  # the source object turns about the vertical
+    x, z = np.array([1.0, 0, 0]), np.array([0, 0, 1.0])
+    assert tilt_degrees(src, rotation_about_y(np.linspace(1, 3, T))) == pytest.approx(0, abs=1e-5)
+    flipped = rotation_about_axis(x, np.full(T, np.pi)) @ src  # upside down: the same vertical line
+    assert tilt_degrees(src, flipped) == pytest.approx(0, abs=1e-5)
+    side = rotation_about_axis(z, np.full(T, np.pi / 2)) @ src  # lying on its side
+    assert tilt_degrees(src, side) == pytest.approx(90, abs=1e-5)
+    leaning = rotation_about_axis(x, np.full(T, np.radians(30)))
+    assert tilt_degrees(np.tile(np.eye(3), (T, 1, 1)), leaning) == pytest.approx(30, abs=1e-5)
+    assert tilt_degrees(src[:10], side) == pytest.approx(90, abs=1e-5)  # the frames both have
+    rows = [{"sequence_id": "s", "source_sequence_id": "s", "kind": "source", "category": "c", "accepted": True}] + [
+        {"sequence_id": f"a{i}", "source_sequence_id": "s", "kind": "augmented", "category": "c", "accepted": True,
+         "tilt": t} for i, t in enumerate([3.0, 10.0, TILT_LIMIT + 1, 88.0])]
+    assert observe(rows, 0)["tilted_rate"] == (0.5, "2 of 4 rows")
