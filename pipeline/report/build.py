@@ -10,14 +10,12 @@ fail-level check fails) and after one (``light-hoi report DATASET``).
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.fs as pafs
 
 from schemas.arrow import FORMAT_VERSION, TABLES, schema_hash
 from schemas.manifest import LOCK_FILE, Lock
@@ -488,20 +486,13 @@ def report_dataset(location: str, spec: ChecksSpec | None = None, quality_gate: 
 STAGED = (".staging", "report")  # <dataset>/.staging/report: the report of a build not yet committed
 
 
-def _local(location: str) -> Path:
-    fs, root = resolve(location)
-    if fs.type_name != "local":
-        raise ValueError(f"output: a checked commit needs a local dataset folder, got {location}")
-    return Path(root)
-
-
 def stage_report(location: str, lock: Lock, counts: dict, spec: ChecksSpec, quality_gate: dict | None,
                  pictures: bool = True) -> Report:
     """Report on a written, uncommitted build (its lock not yet in place) into the staging area;
     "what changed" compares with the dataset committed there now, if any."""
     from ..shards.dataset import Dataset
 
-    root = _local(location)
+    fs, root = resolve(location)
     try:
         prev = Dataset.open(location).lock
     except Exception:  # noqa: BLE001 -- no committed dataset (first build), or one this code cannot read
@@ -509,40 +500,50 @@ def stage_report(location: str, lock: Lock, counts: dict, spec: ChecksSpec, qual
     facts = gather(location, lock, counts, committed=False, previous_lock=prev,
                    previous_summary=committed_summary(location) if prev else None, quality_gate=quality_gate)
     report = make_report(facts, spec, pictures=pictures, commit_on_pass=True)
-    write_report(report, str(root.joinpath(*STAGED)))
+    write_report(report, join(root, *STAGED))
     return report
 
 
-def _move_files(src: Path, dst: Path) -> None:
-    dst.mkdir(parents=True, exist_ok=True)
-    for f in sorted(src.iterdir()):
-        os.replace(f, dst / f.name)
-    src.rmdir()
+def _move_files(fs, src: str, dst: str) -> None:
+    """Move every file of folder ``src`` into folder ``dst`` (replacing), then remove ``src``."""
+    fs.create_dir(dst, recursive=True)
+    for info in fs.get_file_info(pafs.FileSelector(src, recursive=False)):
+        if info.type == pafs.FileType.File:
+            target = join(dst, info.base_name)
+            if fs.get_file_info(target).type == pafs.FileType.File:
+                fs.delete_file(target)  # not every filesystem's move replaces
+            fs.move(info.path, target)
+    fs.delete_dir(src)
+
+
+def _remove_dir(fs, path: str) -> None:
+    if fs.get_file_info(path).type == pafs.FileType.Directory:
+        fs.delete_dir(path)
 
 
 def publish_staged(location: str, commit) -> str:
     """Commit through ``commit()`` and put the staged report in ``reports/``: the previous build's
     lock and summary go to ``reports/previous/``, a failed build's report is removed."""
-    root = _local(location)
-    reports = root / REPORTS
-    nxt = reports / ".next"
-    shutil.rmtree(nxt, ignore_errors=True)
-    _move_files(root.joinpath(*STAGED), nxt)  # the commit clears the staging area
+    fs, root = resolve(location)
+    reports = join(root, REPORTS)
+    nxt = join(reports, ".next")
+    _remove_dir(fs, nxt)
+    _move_files(fs, join(root, *STAGED), nxt)  # the commit clears the staging area
     keep_previous(location)
     commit()
-    _move_files(nxt, reports)
-    shutil.rmtree(reports / FAILED, ignore_errors=True)
-    try:
-        root.joinpath(STAGED[0]).rmdir()  # an ingest leaves nothing else staged
-    except OSError:
-        pass
-    return str(reports)
+    _move_files(fs, nxt, reports)
+    _remove_dir(fs, join(reports, FAILED))
+    staging = join(root, STAGED[0])
+    if fs.get_file_info(staging).type == pafs.FileType.Directory and \
+            not fs.get_file_info(pafs.FileSelector(staging)):
+        fs.delete_dir(staging)  # an ingest leaves nothing else staged
+    return reports
 
 
 def reject_staged(location: str) -> str:
     """Move the staged report of a build that will not be committed to ``reports/failed-build/``."""
-    root = _local(location)
-    dst = root / REPORTS / FAILED
-    shutil.rmtree(dst, ignore_errors=True)
-    _move_files(root.joinpath(*STAGED), dst)
-    return str(dst)
+    fs, root = resolve(location)
+    dst = join(root, REPORTS, FAILED)
+    _remove_dir(fs, dst)
+    _move_files(fs, join(root, *STAGED), dst)
+    return dst
