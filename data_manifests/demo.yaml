@@ -36,6 +36,7 @@ quality:
   min_ch_f1: 0.9
   max_contact_distance_error: 0.02
   max_bone_length_error: 0.001
+  max_tilt: 45                 # degrees: the target object may not stand otherwise than the source's
 shards:
   target_bytes: 134217728
   row_group_rows: 64

@@ -183,3 +183,18 @@ def motion_quality(distances: np.ndarray, joints: np.ndarray, vertices: np.ndarr
         "jitter": jitter(joints, fps),
         "foot_skating": foot_skating(joints),
     }
+
+
+def tilt_degrees(source_R: np.ndarray, augmented_R: np.ndarray) -> float:
+    """Mean angle (degrees, 0 to 90) between the two objects' vertical lines: the world
+    directions of their mesh +y axes (the second column of each frame's rotation), taken as lines,
+    so an object turned upside down (a box flipped by a symmetric canonical frame) counts 0 and
+    one lying on its side 90; a turn about the vertical counts 0.
+
+    source_R, augmented_R: (T, 3, 3) rotations; the frames both have are compared."""
+    n = min(len(source_R), len(augmented_R))
+    if n == 0:
+        return float("nan")
+    a, b = np.asarray(source_R[:n], float)[:, :, 1], np.asarray(augmented_R[:n], float)[:, :, 1]
+    cos = np.abs(np.sum(a * b, axis=1)) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
+    return float(np.degrees(np.arccos(np.clip(cos, 0.0, 1.0))).mean())

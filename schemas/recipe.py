@@ -164,11 +164,15 @@ class QualitySpec:
     max_contact_distance_error: float = 0.02
     max_bone_length_error: float = 0.001
     max_foot_skating: float = 0.2  # fraction of ground-contact frames
+    # degrees between the source's and the augmented object's vertical lines (mesh +y, as lines);
+    # 90 turns it off
+    max_tilt: float = 45.0
 
     # field -> (low, high) of its allowed range
     RANGES = {"max_penetration": (0.0, 1.0), "max_penetration_increase": (0.0, 1.0),
               "max_floating": (0.0, 1.0), "min_ch_f1": (0.0, 1.0), "max_contact_distance_error": (0.0, 1.0),
-              "max_bone_length_error": (0.0, 0.1), "max_foot_skating": (0.0, 1.0)}
+              "max_bone_length_error": (0.0, 0.1), "max_foot_skating": (0.0, 1.0),
+              "max_tilt": (0.0, 90.0)}
 
     @staticmethod
     def from_dict(where: str, raw: dict) -> "QualitySpec":

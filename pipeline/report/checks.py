@@ -12,7 +12,7 @@ Thresholded checks (over the augmented rows; "accepted" = passed the per-item qu
 - ``mean_floating``, ``mean_ch_f1``: means over the accepted augmented rows.
 - ``rejected_inputs``: input files the build could not use (count).
 - ``tilted_rate``: accepted augmented rows whose object stands otherwise than the source's: the
-  row's ``tilt`` (:func:`tilt_degrees`, the mean angle between the two objects' vertical lines)
+  row's ``tilt`` (:func:`pipeline.metrics.tilt_degrees`, the mean angle between the two objects' vertical lines)
   above :data:`TILT_LIMIT` degrees -- a chair's sitting motion put on a stool lying on its side
   keeps its contacts but is no sitting motion. Mesh frames are y up (DESIGN §3); an object whose
   canonical frame swaps its vertical axis for a symmetric one (a cube) is counted although it
@@ -32,8 +32,12 @@ import numpy as np
 
 from schemas.checks import ChecksSpec
 
+from ..metrics import tilt_degrees  # noqa: F401 -- the one home of the metric; re-exported
+
 STATUSES = ("pass", "skip", "warn", "fail")  # in order of severity
 TILT_LIMIT = 45.0  # degrees between the source's and the augmented object's vertical lines
+# (the default of the per-item gate's quality.max_tilt too: rows over it are rejected by a build
+# gating on it; the check counts accepted rows over it, which a looser gate or an older build lets in)
 
 DESCRIPTIONS = {
     "acceptance_rate": "accepted augmented rows / augmented rows",
@@ -123,21 +127,6 @@ def observe(rows: list[dict], rejected_inputs: int) -> dict[str, tuple[float | N
     else:
         out["tilted_rate"] = (None, none if not acc else "no source rows to compare with")
     return out
-
-
-def tilt_degrees(source_R: np.ndarray, augmented_R: np.ndarray) -> float:
-    """Mean angle (degrees, 0 to 90) between the two objects' vertical lines: the world
-    directions of their mesh +y axes (the second column of each frame's rotation), taken as lines,
-    so an object turned upside down (a box flipped by a symmetric canonical frame) counts 0 and
-    one lying on its side 90; a turn about the vertical counts 0.
-
-    source_R, augmented_R: (T, 3, 3) rotations; the frames both have are compared."""
-    n = min(len(source_R), len(augmented_R))
-    if n == 0:
-        return float("nan")
-    a, b = np.asarray(source_R[:n], float)[:, :, 1], np.asarray(augmented_R[:n], float)[:, :, 1]
-    cos = np.abs(np.sum(a * b, axis=1)) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
-    return float(np.degrees(np.arccos(np.clip(cos, 0.0, 1.0))).mean())
 
 
 def evaluate(rows: list[dict], rejected_inputs: int, spec: ChecksSpec,

@@ -13,7 +13,8 @@ def gate_reasons(metrics: dict[str, float | None], source: dict[str, float | Non
                  spec: QualitySpec) -> list[str]:
     """Every threshold an augmented item's ``metrics`` break, as readable reasons (empty: accepted).
 
-    ``source`` are the source sequence's metrics (for the penetration increase)."""
+    ``source`` are the source sequence's metrics (for the penetration increase). ``tilt``
+    (:func:`pipeline.metrics.tilt_degrees`, degrees) is gated when present and ``max_tilt`` < 90."""
     out = []
 
     def over(name: str, value: float | None, limit: float, label: str | None = None) -> None:
@@ -35,4 +36,6 @@ def gate_reasons(metrics: dict[str, float | None], source: dict[str, float | Non
     over("contact_distance_error", metrics.get("contact_distance_error"), spec.max_contact_distance_error)
     over("bone_length_error", metrics.get("bone_length_error"), spec.max_bone_length_error)
     over("foot_skating", metrics.get("foot_skating"), spec.max_foot_skating)
+    if metrics.get("tilt") is not None and spec.max_tilt < 90.0:
+        over("tilt", metrics["tilt"], spec.max_tilt)
     return out

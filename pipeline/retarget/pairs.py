@@ -262,6 +262,7 @@ def _finish(item, sol: PairSolution, contacts, src_metrics, config, quality, rec
     J = sol.joints
     m, dist = motion_metrics(J, sol.obj_R, sol.obj_t, item.target_object, tq, item.source.fps, contacts)
     reasons = [sol.diverged] if sol.diverged else []
+    m["tilt"] = metrics.tilt_degrees(item.source.obj_R, sol.obj_R)  # gated here; not a stored column
     reasons += gate_reasons(m, src_metrics, quality)
     q = Quality(m, accepted=not reasons, reject_reason="; ".join(reasons) or None)
     rec = _record(item, config, J, sol.obj_R, sol.obj_t, dist, q, recipe_hash)

@@ -155,6 +155,9 @@ def test_gate_reasons_name_each_threshold():
     assert any(r.startswith("ch_f1 0.5") for r in reasons)
     assert any(r.startswith("bone_length_error") for r in reasons)
     assert gate_reasons(dict(good, ch_f1=None), {}, spec) == ["ch_f1 not measured"]
+    # an object standing otherwise than the source's (a stool on its side under a sitting motion)
+    assert gate_reasons(dict(good, tilt=60.0), {"penetration": 0.0}, spec) == ["tilt 60 > 45"]
+    assert gate_reasons(dict(good, tilt=60.0), {"penetration": 0.0}, QualitySpec(max_tilt=90.0)) == []
 
 
 def test_config_validation_names_the_field():
