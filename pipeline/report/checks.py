@@ -1,5 +1,5 @@
 """Build-level checks: each an observed value, its warn / fail thresholds (from the recipe's
-``checks``, :class:`schemas.recipe.ChecksSpec`) and a status pass / warn / fail (or skip, when
+``checks``, :class:`schemas.checks.ChecksSpec`) and a status pass / warn / fail (or skip, when
 the build has nothing to measure, such as acceptance in a build without augmentation).
 
 Thresholded checks (over the augmented rows; "accepted" = passed the per-item quality gate):
@@ -12,8 +12,8 @@ Thresholded checks (over the augmented rows; "accepted" = passed the per-item qu
 - ``mean_floating``, ``mean_ch_f1``: means over the accepted augmented rows.
 - ``rejected_inputs``: input files the build could not use (count).
 - ``tilted_rate``: accepted augmented rows whose object stands otherwise than the source's: the
-  row's ``tilt`` (:func:`pipeline.metrics.tilt_degrees`, the mean angle between the two objects' vertical lines)
-  above :data:`TILT_LIMIT` degrees -- a chair's sitting motion put on a stool lying on its side
+  row's ``tilt`` (:func:`pipeline.metrics.tilt_degrees`, the mean angle between the two
+  objects' vertical lines) above :data:`TILT_LIMIT` degrees -- a chair's sitting motion put on a stool lying on its side
   keeps its contacts but is no sitting motion. Mesh frames are y up (DESIGN §3); an object whose
   canonical frame swaps its vertical axis for a symmetric one (a cube) is counted although it
   looks the same, which the report's pictures of the worst rows show.
