@@ -107,6 +107,12 @@ def from_dataset(location: str, sequence_id: str) -> ViewerSequence:
                           caption)
 
 
+def _motion_points(seq: ViewerSequence, frames: int = 24) -> np.ndarray:
+    """Points bounding the whole motion (``frames`` frames spread over it), for one fixed camera."""
+    T = seq.num_frames
+    return scene_points([seq.scene(t) for t in np.linspace(0, T - 1, min(T, frames)).round().astype(int)])
+
+
 def _b64(a: np.ndarray, dtype) -> str:
     return base64.b64encode(np.ascontiguousarray(a, dtype=dtype).tobytes()).decode()
 
@@ -114,7 +120,7 @@ def _b64(a: np.ndarray, dtype) -> str:
 def html_page(seq: ViewerSequence, width: int = 720, height: int = 540) -> str:
     """The interactive viewer of ``seq`` as one self-contained HTML document."""
     T = seq.num_frames
-    all_pts = scene_points([seq.scene(t) for t in np.linspace(0, T - 1, min(T, 24)).round().astype(int)])
+    all_pts = _motion_points(seq)
     cam = fit_camera(all_pts, width, height)
     lo, hi = all_pts.min(0) - 0.5, all_pts.max(0) + 0.5
     has_obj = seq.vertices is not None
@@ -149,7 +155,7 @@ def frames(seq: ViewerSequence, size: tuple[int, int] = (400, 300), step: int = 
     """Rendered frames (Pillow images) of every ``step``-th frame, from one camera fitted to the
     whole motion."""
     T = seq.num_frames
-    pts = scene_points([seq.scene(t) for t in np.linspace(0, T - 1, min(T, 24)).round().astype(int)])
+    pts = _motion_points(seq)
     cam = fit_camera(pts, *size)
     extent = (pts.min(0) - 0.5, pts.max(0) + 0.5)
     for t in range(0, T, max(1, step)):

@@ -21,6 +21,7 @@ from schemas.arrow import FORMAT_VERSION, TABLES, schema_hash
 from schemas.manifest import LOCK_FILE, Lock
 from schemas.checks import ChecksSpec
 
+from ..metrics import tilt_degrees
 from ..records import records_from_table
 from ..rotation import rot6d_to_matrix
 from ..render import Scene, fit_camera, grid_image, png_bytes, render, scene_points, world_vertices
@@ -171,9 +172,15 @@ def worst_items(rows: list[dict], per_metric: int = 3) -> dict[str, list[dict]]:
     return out
 
 
-def summarise(facts: BuildFacts, spec: ChecksSpec) -> dict:
-    """The report's numbers as one JSON-able dict (``summary.json``)."""
-    rows = with_tilt(rows_of(facts.sequences), facts.rotations or {})
+def report_rows(facts: BuildFacts) -> list[dict]:
+    """Per-row dicts of the build (:func:`pipeline.report.quality.rows_of`) with their tilt."""
+    return with_tilt(rows_of(facts.sequences), facts.rotations or {})
+
+
+def summarise(facts: BuildFacts, spec: ChecksSpec, rows: list[dict] | None = None) -> dict:
+    """The report's numbers as one JSON-able dict (``summary.json``); ``rows``: those of
+    :func:`report_rows`, when already made."""
+    rows = report_rows(facts) if rows is None else rows
     table = quality_rows(rows)
     results = C.evaluate(rows, len(facts.lock.rejected_inputs), spec,
                          {k: facts.validation.of_kind(k) for k in ("schema", "checksum", "values")})
@@ -201,12 +208,12 @@ def summarise(facts: BuildFacts, spec: ChecksSpec) -> dict:
 
 
 def with_tilt(rows: list[dict], rotations: dict[str, np.ndarray]) -> list[dict]:
-    """``rows`` with ``tilt`` (degrees, :func:`pipeline.report.checks.tilt_degrees`) on each
+    """``rows`` with ``tilt`` (degrees, :func:`pipeline.metrics.tilt_degrees`) on each
     augmented row whose source row is in the build."""
     for r in rows:
         src = r["source_sequence_id"]
         if r["kind"] == "augmented" and src in rotations and r["sequence_id"] in rotations:
-            r["tilt"] = C.tilt_degrees(rotations[src], rotations[r["sequence_id"]])
+            r["tilt"] = tilt_degrees(rotations[src], rotations[r["sequence_id"]])
     return rows
 
 
@@ -324,7 +331,8 @@ def make_report(facts: BuildFacts, spec: ChecksSpec, pictures: bool = True, gall
     from .page import page
 
     t0 = time.perf_counter()
-    s = summarise(facts, spec)
+    rows = report_rows(facts)
+    s = summarise(facts, spec, rows)
     if commit_on_pass and s["status"] != "fail":
         s["committed"] = True
     images: dict[str, bytes] = {}
@@ -350,7 +358,7 @@ def make_report(facts: BuildFacts, spec: ChecksSpec, pictures: bool = True, gall
                for i, (oid, n, c) in enumerate(zip(facts.objects.column("object_id").to_pylist(),
                                                    facts.objects.column("name").to_pylist(),
                                                    facts.objects.column("category").to_pylist()))]
-    metric_values = _metric_values(with_tilt(rows_of(facts.sequences), facts.rotations or {}))
+    metric_values = _metric_values(rows)
     html = page(s, metric_values, images, thumbs, objects)
     return Report(s, html, time.perf_counter() - t0)
 

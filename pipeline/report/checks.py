@@ -32,8 +32,6 @@ import numpy as np
 
 from schemas.checks import ChecksSpec
 
-from ..metrics import tilt_degrees  # noqa: F401 -- the one home of the metric; re-exported
-
 STATUSES = ("pass", "skip", "warn", "fail")  # in order of severity
 TILT_LIMIT = 45.0  # degrees between the source's and the augmented object's vertical lines
 # (the default of the per-item gate's quality.max_tilt too: rows over it are rejected by a build
@@ -96,7 +94,7 @@ def observe(rows: list[dict], rejected_inputs: int) -> dict[str, tuple[float | N
 
     rows: per-sequence dicts with sequence_id, source_sequence_id, kind, category, accepted and the
     quality metrics (as :func:`pipeline.report.quality.rows_of` makes them), and for augmented rows
-    ``tilt`` (degrees, :func:`tilt_degrees`) when known."""
+    ``tilt`` (degrees, :func:`pipeline.metrics.tilt_degrees`) when known."""
     aug = [r for r in rows if r["kind"] == "augmented"]
     acc = [r for r in aug if r["accepted"]]
     out: dict[str, tuple[float | None, str]] = {}

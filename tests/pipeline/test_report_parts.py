@@ -186,7 +186,8 @@ def test_viewer_sequence_validates_shapes_and_the_page_embeds_the_motion():
 
 
 def test_tilt_is_the_angle_between_vertical_lines():
-    from pipeline.report.checks import TILT_LIMIT, tilt_degrees
+    from pipeline.metrics import tilt_degrees
+    from pipeline.report.checks import TILT_LIMIT
     from pipeline.rotation import rotation_about_axis, rotation_about_y
 
     T = 30
