@@ -13,7 +13,7 @@ from schemas.arrow import OBJECT_SCHEMA, QUALITY_METRICS, SEQUENCE_SCHEMA
 
 from .objects import PreparedObject
 from .rotation import matrix_to_rot6d, rot6d_to_matrix
-from .shards.columns import fixed_array, frames_array, list_array, to_fixed, to_frames
+from .shards.columns import fixed_array, frames_array, list_array, to_fixed, to_frames, to_lists
 
 
 @dataclass
@@ -132,9 +132,9 @@ def objects_from_table(table: pa.Table) -> list[PreparedObject]:
     d = {name: table.column(name) for name in table.column_names}
     verts, faces = to_frames(d["vertices"], 3), to_frames(d["faces"], 3)
     pts, nrm = to_frames(d["surface_points"], 3), to_frames(d["surface_normals"], 3)
-    params = d["surface_params"].combine_chunks() if table.num_rows else None
+    params = to_frames(d["surface_params"], 4)
     res = d["sdf_resolution"].to_numpy()
-    grids = d["sdf_grid"].to_pylist()
+    grids = to_lists(d["sdf_grid"])
     lo, hi = to_fixed(d["sdf_min"], 3), to_fixed(d["sdf_max"], 3)
     centre, bps = to_fixed(d["norm_center"], 3), to_fixed(d["bps"], 6145)
     out = []
@@ -145,10 +145,10 @@ def objects_from_table(table: pa.Table) -> list[PreparedObject]:
             source=d["source"][i].as_py(), licence=d["licence"][i].as_py(),
             vertices=verts[i].astype(np.float32), faces=faces[i].astype(np.int32),
             surface_points=pts[i].astype(np.float32), surface_normals=nrm[i].astype(np.float32),
-            surface_params=None if not params[i].is_valid else to_frames(params.slice(i, 1), 4)[0].astype(np.float32),
+            surface_params=None if params[i] is None else params[i].astype(np.float32),
             norm_center=centre[i].astype(np.float32), norm_scale=float(d["norm_scale"][i].as_py()),
             sdf_min=lo[i].astype(np.float32), sdf_max=hi[i].astype(np.float32),
-            sdf_grid=np.asarray(grids[i], np.float32).reshape(g, g, g), bps=bps[i].astype(np.float32),
+            sdf_grid=np.array(grids[i], np.float32).reshape(g, g, g), bps=bps[i].astype(np.float32),
             shape_params=d["shape_params"][i].as_py(),
         ))
     return out
@@ -180,7 +180,7 @@ def records_from_table(table: pa.Table) -> list[SequenceRecord]:
     rot, trans = to_frames(c["obj_rot6d"], 6), to_frames(c["obj_trans"], 3)
     contacts, feet = to_frames(c["contacts"], 52), to_frames(c["foot_contacts"], 4)
     prov, qual = c["provenance"].to_pylist(), c["quality"].to_pylist()
-    betas = c["betas"].to_pylist()
+    betas = to_lists(c["betas"])
     out = []
     for i in range(table.num_rows):
         q = dict(qual[i])
@@ -194,6 +194,6 @@ def records_from_table(table: pa.Table) -> list[SequenceRecord]:
             object_category=c["object_category"][i].as_py(), contacts=np.asarray(contacts[i], bool),
             foot_contacts=np.asarray(feet[i], bool), provenance=Provenance(**prov[i]),
             quality=Quality(q, accepted, reason),
-            betas=None if betas[i] is None else np.asarray(betas[i], np.float32), gender=c["gender"][i].as_py(),
+            betas=None if betas[i] is None else np.array(betas[i], np.float32), gender=c["gender"][i].as_py(),
         ))
     return out
