@@ -1,4 +1,7 @@
 from conftest import write_recipe
+from pipeline.correspondence import Checkpoint, cloud_of
+from pipeline.correspondence.evaluate import evaluate_category, format_table
+from pipeline.synthetic.library import synthetic_objects
 from flows.cli import main
 from pipeline.ingest import ingest
 from pipeline.synthetic.shapes import CATEGORIES
@@ -17,6 +20,14 @@ def test_train_and_eval_commands(tmp_path, capsys):
     assert main(["correspondence", "eval", "--dataset", str(out), "--ckpt", str(ckpt), "--pairs", "3"]) == 0
     text = capsys.readouterr().out
     assert "| mug | 3 |" in text and "network" in text and "canonical angle" in text
+    # the same instances generated afresh, as the benchmark sees them, give the same table row
+    fresh = [cloud_of(o.prepared) for o in synthetic_objects(4, 0, ("mug",))]
+    ck = Checkpoint.load(ckpt)
+    assert [c.object_id for c in fresh[:3]] == ck.object_ids
+    rep = evaluate_category(ck.model, fresh[:3], fresh[3:], seed=1, max_pairs=3)
+    row = format_table([rep]).splitlines()[-1]
+    assert row in text.splitlines()
+    assert rep.mean("network") < 0.1  # a 20-step model; an unrelated map scores ~0.3
     assert main(["correspondence", "train", "--dataset", str(out), "--category", "sofa", "--out",
                  str(tmp_path / "x.pt")]) == 2
     assert "sofa" in capsys.readouterr().err
