@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .frames import _check_cloud, cube_rotations, kabsch, pca_frame
+from .frames import _check_cloud, cube_rotations, kabsch, pca_frame, rotation_angle
 from .model import Canonicaliser, canonical_rotation, subsample_index
 
 
@@ -45,20 +45,68 @@ def rigid_refine(src: np.ndarray, tgt: np.ndarray, iterations: int = 15) -> tupl
     return R, t
 
 
-def affine_refine(src: np.ndarray, tgt: np.ndarray, iterations: int = 20) -> tuple[np.ndarray, np.ndarray]:
+def affine_refine(src: np.ndarray, tgt: np.ndarray, iterations: int = 20, keep: float = 1.0
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """Affine ICP (A, t) with tgt ~ src @ A.T + t, on nearest pairs in both directions: absorbs
-    differences of proportion between instances."""
+    differences of proportion between instances. ``keep`` < 1 fits only that fraction of each
+    direction's closest pairs (a trimmed fit: parts one shape has and the other lacks, such as a
+    chair's back against a stool, do not pull the fit)."""
+    if not 0 < keep <= 1:
+        raise ValueError(f"keep: must be in (0, 1], got {keep}")
     tree = cKDTree(tgt)
     A, t = np.eye(3), np.zeros(3)
     for _ in range(iterations):
         moved = src @ A.T + t
-        _, i = tree.query(moved)
-        _, j = cKDTree(moved).query(tgt)
-        a = np.concatenate([src, src[j]])
-        b = np.concatenate([tgt[i], tgt])
+        di, i = tree.query(moved)
+        dj, j = cKDTree(moved).query(tgt)
+        si, sj = _closest(di, keep), _closest(dj, keep)
+        a = np.concatenate([src[si], src[j[sj]]])
+        b = np.concatenate([tgt[i[si]], tgt[sj]])
         sol, *_ = np.linalg.lstsq(np.concatenate([a, np.ones((len(a), 1))], 1), b, rcond=None)
         A, t = sol[:3].T, sol[3]
     return A, t
+
+
+def _closest(d: np.ndarray, keep: float) -> np.ndarray:
+    """Indices of the ``keep`` fraction of smallest distances d (all of them, in order, for 1)."""
+    if keep >= 1:
+        return np.arange(len(d))
+    return np.argsort(d, kind="stable")[: max(1, int(round(keep * len(d))))]
+
+
+def trimmed_chamfer(a: np.ndarray, b: np.ndarray, keep: float) -> float:
+    """Chamfer distance (squared, both directions) over the ``keep`` fraction of closest pairs of
+    each direction. a (P, 3), b (Q, 3)."""
+    da, db = cKDTree(b).query(a)[0], cKDTree(a).query(b)[0]
+    return float(np.mean(da[_closest(da, keep)] ** 2) + np.mean(db[_closest(db, keep)] ** 2))
+
+
+def partial_refine(src: np.ndarray, tgt: np.ndarray, keep: float = 0.8, iterations: int = 15,
+                   distinct_deg: float = 5.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Fit for two shapes of different categories, whose canonical frames need not meet: rigid ICP
+    from every one of the 24 cube rotations, a trimmed affine fit (``keep``) after each distinct
+    result, and the one whose trimmed chamfer is lowest. Returns (R, t, A, ta): tgt ~ (src @ R.T +
+    t) @ A.T + ta. src (P, 3), tgt (Q, 3) in the canonical frames.
+
+    Choosing after the affine fit compares the candidates once their proportions are matched;
+    the trimmed measures let a part with no counterpart (a chair's back) count against none."""
+    tree = cKDTree(tgt)
+    rigid: list[tuple[np.ndarray, np.ndarray]] = []
+    for Q in cube_rotations():
+        R, t = Q, np.zeros(3)
+        for _ in range(iterations):
+            _, idx = tree.query(src @ R.T + t)
+            R, t = kabsch(src, tgt[idx])
+        if all(np.degrees(rotation_angle(R.T @ R2)) > distinct_deg for R2, _ in rigid):
+            rigid.append((R, t))
+    best, best_score = None, np.inf
+    for R, t in rigid:
+        moved = src @ R.T + t
+        A, ta = affine_refine(moved, tgt, keep=keep)
+        score = trimmed_chamfer(moved @ A.T + ta, tgt, keep)
+        if score < best_score - 1e-12:  # the first of equals: rounding noise must not decide
+            best, best_score = (R, t, A, ta), score
+    return best
 
 
 _SAME = object()
@@ -66,7 +114,8 @@ _SAME = object()
 
 def correspond(model: Canonicaliser | None, src_points: np.ndarray, src_normals: np.ndarray,
                tgt_points: np.ndarray, tgt_normals: np.ndarray, refine: bool = True,
-               target_model: Canonicaliser | None = _SAME) -> CorrespondenceResult:  # type: ignore[assignment]
+               target_model: Canonicaliser | None = _SAME,  # type: ignore[assignment]
+               partial: bool = False) -> CorrespondenceResult:
     """Corresponding target samples for every source sample.
 
     src_points/normals (P, 3), tgt_points/normals (Q, 3): normalised clouds (AABB centred, diagonal
@@ -74,8 +123,10 @@ def correspond(model: Canonicaliser | None, src_points: np.ndarray, src_normals:
     ``refine`` False stops after canonicalisation (nearest points in the canonical frame); else the
     source is fitted to the target in the canonical frame -- best cube rotation, rigid ICP, then
     affine ICP for the difference in shape -- before taking nearest points. ``target_model``
-    canonicalises the target when it belongs to another category than the source (the refinement
-    then settles the difference between the two categories' canonical frames).
+    canonicalises the target when it belongs to another category than the source. ``partial``
+    (for objects of two categories: frames that need not meet, parts one object lacks) searches
+    every cube rotation with trimmed fits (:func:`partial_refine`) instead of taking the best
+    rotation by plain chamfer before refining.
     """
     sp, sn = _check_cloud("src_points", src_points), np.asarray(src_normals, float)
     tp, tn = _check_cloud("tgt_points", tgt_points), np.asarray(tgt_normals, float)
@@ -89,9 +140,13 @@ def correspond(model: Canonicaliser | None, src_points: np.ndarray, src_normals:
     R = np.eye(3)
     if refine:
         sub_s, sub_t = subsample_index(len(ys), 1024), subsample_index(len(yt), 1024)
-        R, t = rigid_refine(ys[sub_s], yt[sub_t])
-        ys = ys @ R.T + t
-        A, ta = affine_refine(ys[sub_s], yt[sub_t])
+        if partial:
+            R, t, A, ta = partial_refine(ys[sub_s], yt[sub_t])
+            ys = ys @ R.T + t
+        else:
+            R, t = rigid_refine(ys[sub_s], yt[sub_t])
+            ys = ys @ R.T + t
+            A, ta = affine_refine(ys[sub_s], yt[sub_t])
         ys = ys @ A.T + ta
     dist, idx = cKDTree(yt).query(ys)
     rot_total = Ct.T @ R @ Cs  # source input frame -> target input frame (rigid part)

@@ -10,8 +10,9 @@ over the pair's frames:
   distance between each contact joint and its corresponding target point matches the source
   distance", which also keeps the side the joint approached from;
 - ``near``: hand joints close to the source object but not touching it keep their source
-  distance to the surface (so a hand reaches the target when it reached the source, no sooner:
-  the frame-wise hand contacts stay those of the source);
+  distance to the surface, and hand joints farther than ``near_distance`` stay at least that far
+  from the target (so a hand reaches the target when it reached the source, no sooner: the
+  frame-wise hand contacts stay those of the source, also when the target is larger);
 - ``normal``: the target normal at each contact, in the world, points where the source normal did;
 - ``colli``: the body proxy against the object (joints and capsule mid-points against the target's
   signed-distance grid, each kept at least as far out as in the source, up to its radius), and the
@@ -64,6 +65,7 @@ class PairProblem:
     contact_source_normals: np.ndarray  # (C, 3) source normals at the contacts, world
     near_mask: np.ndarray  # (T, 52) bool: hand joint near the source object, not in contact
     near_distance: np.ndarray  # (T, 52) its source distance
+    clear_mask: np.ndarray  # (T, 52) bool: hand joint farther than the near distance from the source object
     proxy_margin: np.ndarray  # (T, 52 + K) least distance of joints and capsule mid-points to the target
     capsule_excluded: np.ndarray  # (T, K) bool: capsule touches a contact joint
     capsule_allowance: np.ndarray  # (T, K) depth the source object reached into each capsule
@@ -144,6 +146,7 @@ class _Batch:
         self.margin = stack("proxy_margin")
         self.near = stack("near_mask", fill_last=False)
         self.near_d = stack("near_distance")
+        self.clear = stack("clear_mask", fill_last=False)
         self.excluded = stack("capsule_excluded", cast=torch.bool)
         self.allow = stack("capsule_allowance")
         self.rest = stack("rest", fill_last=False, cast=torch.bool) & self.mask.bool()
@@ -235,7 +238,9 @@ class _Objective:
         M = proxy.shape[2]
         sdf = sdf_lookup(b.grid, b.lo, b.hi, local.reshape(N, T * M, 3)).reshape(N, T, M)
         colli = (torch.relu(b.margin - sdf) ** 2 * m[..., None]).sum((1, 2))
-        out["near"] = (((sdf[:, :, :52] - b.near_d) ** 2) * b.near).sum((1, 2)) / b.frames
+        hand_sdf = sdf[:, :, :52]
+        out["near"] = (((hand_sdf - b.near_d) ** 2) * b.near
+                       + torch.relu(self.cfg.near_distance - hand_sdf) ** 2 * b.clear).sum((1, 2)) / b.frames
         # object points against the capsules
         if self.cands is not None and len(self.cands[0]):
             n, t, k, p = self.cands

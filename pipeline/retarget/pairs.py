@@ -65,9 +65,11 @@ def correspondence_for(model_source: Canonicaliser | None, model_target: Canonic
                        source: PreparedObject, target: PreparedObject) -> CorrespondenceResult:
     """Dense correspondence of the source's samples onto the target's. Each object is
     canonicalised by its own category's model (None: the sign-fixed PCA frame); the refinement then
-    settles the remaining discrete ambiguity, so two categories' canonical frames need not agree."""
+    settles the remaining discrete ambiguity. Objects of two categories are fitted as partial
+    shapes (every cube rotation, trimmed fits), so the two canonical frames need not agree."""
     s, t = cloud_of(source), cloud_of(target)
-    return correspond(model_source, s.points, s.normals, t.points, t.normals, target_model=model_target)
+    return correspond(model_source, s.points, s.normals, t.points, t.normals, target_model=model_target,
+                      partial=source.category != target.category)
 
 
 def augmented_id(item: RetargetItem, config: RetargetConfig) -> str:
@@ -137,6 +139,7 @@ def build_problem(item: RetargetItem, contacts: SourceContacts, src_query: MeshQ
     hand = np.zeros(NUM_JOINTS, dtype=bool)
     hand[[20, 21, *HAND_JOINTS]] = True
     near = hand[None] & ~cmask & (contacts.distances < config.near_distance)
+    clear = hand[None] & ~cmask & ~near
     src_pts = farthest_points(so.surface_points, config.object_points)
     allowance = capsule_depths(np.einsum("tij,pj->tpi", R_s, src_pts) + t_s[:, None], S, radii)
     rest, rest_h = resting_frames(so, R_s, t_s)
@@ -147,7 +150,7 @@ def build_problem(item: RetargetItem, contacts: SourceContacts, src_query: MeshQ
         contact_offsets=contact_offsets(to_object_frame(S, R_s, t_s)[contacts.frames, contacts.joints], contacts,
                                         mapped, item.correspondence.rotation),
         contact_source_normals=np.einsum("cij,cj->ci", R_s[contacts.frames], contacts.normals),
-        near_mask=near, near_distance=np.where(near, contacts.distances, 0.0),
+        near_mask=near, near_distance=np.where(near, contacts.distances, 0.0), clear_mask=clear,
         proxy_margin=np.concatenate([joint_margin, mid_margin], 1), capsule_excluded=excluded,
         capsule_allowance=allowance, radii=radii,
         sdf_grid=to.sdf_grid, sdf_lo=to.sdf_min, sdf_hi=to.sdf_max,

@@ -5,6 +5,7 @@ import torch
 from pipeline.correspondence import Checkpoint, TrainConfig, cloud_of, correspond, train_canonicaliser
 from pipeline.correspondence.chamfer import chamfer
 from pipeline.correspondence.clouds import random_rotations
+from pipeline.correspondence.dense import affine_refine, partial_refine, rigid_refine, trimmed_chamfer
 from pipeline.correspondence.evaluate import evaluate_category, ground_truth, pair_error
 from pipeline.correspondence.frames import cube_rotations, pca_frame, rotation_angle, symmetry_group
 from pipeline.correspondence.model import Canonicaliser, CanonicaliserConfig, canonical_rotation
@@ -120,3 +121,48 @@ def test_pair_error_is_the_best_over_symmetries():
     turned = pts @ symmetry_group("box")[2].T
     assert pair_error(turned, pts, symmetry_group("box")) == pytest.approx(0.0, abs=1e-12)
     assert pair_error(turned, pts, symmetry_group("chair")) > 0.5
+
+
+def _partial_chair(chairs):
+    """A chair's cloud without its top 15% (most of the back): a shape with a part missing."""
+    c = chairs[0].points
+    return c, c[c[:, 1] < np.quantile(c[:, 1], 0.85)]
+
+
+def test_trimmed_affine_fit_is_not_pulled_by_a_missing_part(chairs):
+    full, part = _partial_chair(chairs)
+    A, t = np.diag([1.1, 0.9, 1.05]), np.array([0.02, -0.01, 0.03])
+    src = part @ A.T + t  # the part, stretched and moved: the fit should undo exactly that
+    errors = {}
+    for keep in (1.0, 0.8):
+        A2, t2 = affine_refine(src, full, keep=keep)
+        errors[keep] = np.linalg.norm(src @ A2.T + t2 - part, axis=1).mean()
+    assert errors[0.8] < 0.012 and errors[0.8] < errors[1.0] / 3
+    with pytest.raises(ValueError, match="keep"):
+        affine_refine(src, full, keep=0.0)
+
+
+def test_partial_refine_finds_any_turn_of_a_partial_shape(chairs):
+    full, part = _partial_chair(chairs)
+    for R in random_rotations(np.random.default_rng(0), 4):
+        src = (part @ np.diag([1.1, 0.9, 1.05]).T) @ R.T
+        Rp, tp, A, ta = partial_refine(src, full)
+        assert np.linalg.norm((src @ Rp.T + tp) @ A.T + ta - part, axis=1).mean() < 0.01
+    # the plain route (best cube rotation by chamfer, then ICP) misses most of these turns
+    misses = 0
+    for R in random_rotations(np.random.default_rng(0), 4):
+        src = (part @ np.diag([1.1, 0.9, 1.05]).T) @ R.T
+        Rr, tr = rigid_refine(src, full)
+        A, ta = affine_refine(src @ Rr.T + tr, full)
+        misses += np.linalg.norm((src @ Rr.T + tr) @ A.T + ta - part, axis=1).mean() > 0.01
+    assert misses >= 2
+
+
+def test_trimmed_chamfer_against_a_slow_reference():
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(40, 3)), rng.normal(size=(30, 3))
+    d = np.linalg.norm(a[:, None] - b[None], axis=-1)
+    da, db = np.sort(d.min(1)), np.sort(d.min(0))
+    want = np.mean(da[:20] ** 2) + np.mean(db[:15] ** 2)
+    assert np.isclose(trimmed_chamfer(a, b, 0.5), want)
+    assert np.isclose(trimmed_chamfer(a, b, 1.0), np.mean(da ** 2) + np.mean(db ** 2))

@@ -203,3 +203,49 @@ def test_torch_threads_blocks_overlapping_in_threads_keep_their_count():
     release.set()
     t.join()
     assert seen == [1] and torch.get_num_threads() == before
+
+
+def test_near_term_keeps_near_hands_at_their_distance_and_far_hands_clear(data):
+    """The ``near`` term against a numpy reference: hand joints near the source object keep their
+    source distance, those farther than ``near_distance`` are held at least that far from the target
+    (a larger target must not gain hand contacts the source did not have)."""
+    from pipeline.contacts import MeshQuery
+    from pipeline.retarget.contacts import source_contacts
+    from pipeline.retarget.optimise import _Batch, _Objective
+    from pipeline.retarget.pairs import build_problem
+    from pipeline.skeleton import HAND_JOINTS
+
+    rec, src, tgt = _pair(data, "box")
+    sq, tq = MeshQuery(src.vertices, src.faces), MeshQuery(tgt.vertices, tgt.faces)
+    item = RetargetItem(rec, src, tgt, correspondence_for(None, None, src, tgt))
+    contacts = source_contacts(rec.joints, rec.obj_R, rec.obj_t, sq)
+    problem, why = build_problem(item, contacts, sq, tq, FAST)
+    assert why is None
+    hand = np.zeros(52, bool)
+    hand[[20, 21, *HAND_JOINTS]] = True
+    d_src = contacts.distances
+    far = hand[None] & ~contacts.mask() & (d_src >= FAST.near_distance)
+    assert far.any() and problem.near_mask.any()
+    np.testing.assert_array_equal(problem.clear_mask, far)
+    b = _Batch([problem], dtype=torch.float64)
+    obj = _Objective(b, FAST)
+    v = obj.adjuster.parameters(1, b.T)
+    v["r6"], v["t"] = b.r6_0.clone(), b.t0.clone()
+    # as placed, then with the object's centre put on a far hand joint in every frame that has one
+    centre = (tgt.vertices.min(0) + tgt.vertices.max(0)) / 2.0
+    onto = b.t0.clone()
+    for f in np.flatnonzero(far.any(1)):
+        j = np.flatnonzero(far[f])[0]
+        onto[0, f] = torch.as_tensor(rec.joints[f, j] - problem.init_R[f] @ centre)
+    for moved in (False, True):
+        v["t"] = onto if moved else b.t0.clone()
+        got = float(obj.terms(v)["near"][0])
+        R, t, J, _ = (x.detach().numpy()[0] if torch.is_tensor(x) else x for x in obj.pose(v))
+        local = np.einsum("tji,tmj->tmi", R, J - t[:, None])  # R^T (x - t)
+        d = sample_sdf_grid(tgt.sdf_grid, tgt.sdf_min, tgt.sdf_max, local)
+        want = (np.where(problem.near_mask, (d - problem.near_distance) ** 2, 0)
+                + np.where(far, np.maximum(FAST.near_distance - d, 0) ** 2, 0)).sum() / rec.num_frames
+        assert got == pytest.approx(want, rel=1e-5, abs=1e-9)
+        if moved:
+            clear_part = np.where(far, np.maximum(FAST.near_distance - d, 0) ** 2, 0).sum()
+            assert clear_part > 0  # the shifted object reached hands that were far
