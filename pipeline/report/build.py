@@ -30,7 +30,7 @@ from ..shards.files import atomic_write, join, read_bytes, resolve
 from ..skeleton import HAND_JOINTS
 from ..validate import ValidationResult, validate_files
 from . import checks as C
-from .quality import COLUMNS, markdown_table, quality_rows, rejection_reasons, rows_of
+from .quality import COLUMNS, markdown_table, mean_present, quality_rows, rejection_reasons, rows_of
 
 REPORTS = "reports"
 PREVIOUS = "previous"  # reports/previous/: the lock and summary of the build before this one
@@ -218,14 +218,22 @@ def with_tilt(rows: list[dict], rotations: dict[str, np.ndarray]) -> list[dict]:
 
 
 def _acceptance(rows: list[dict]) -> list[dict]:
-    """Augmented rows accepted / rejected per (source category -> target category)."""
+    """Augmented rows accepted / rejected per (source category -> target category), with the
+    accepted rows' mean CH_F1, contact-distance error and tilt (so a cross-category pair can be
+    compared with the same-category ones)."""
     src_cat = {r["sequence_id"]: r["category"] for r in rows if r["kind"] == "source"}
-    groups: dict[tuple[str, str], list[bool]] = {}
+    groups: dict[tuple[str, str], list[dict]] = {}
     for r in rows:
         if r["kind"] == "augmented":
-            groups.setdefault((src_cat.get(r["source_sequence_id"], "?"), r["category"]), []).append(bool(r["accepted"]))
-    return [{"source_category": s, "target_category": t, "items": len(v), "accepted": sum(v),
-             "rejected": len(v) - sum(v)} for (s, t), v in sorted(groups.items())]
+            groups.setdefault((src_cat.get(r["source_sequence_id"], "?"), r["category"]), []).append(r)
+    out = []
+    for (s, t), g in sorted(groups.items()):
+        acc = [r for r in g if r["accepted"]]
+        out.append({"source_category": s, "target_category": t, "items": len(g), "accepted": len(acc),
+                    "rejected": len(g) - len(acc), "ch_f1": mean_present([r.get("ch_f1") for r in acc]),
+                    "contact_distance_error": mean_present([r.get("contact_distance_error") for r in acc]),
+                    "tilt": mean_present([r.get("tilt") for r in acc])})
+    return out
 
 
 # --------------------------------------------------------------------------- pictures
@@ -418,8 +426,15 @@ def markdown_summary(s: dict) -> str:
             f"{c.get('sequences')} sequences ({c.get('by_kind', {})}), {c.get('objects')} objects, "
             f"{c.get('frames')} frames ({c.get('hours')} h), {c.get('bytes', 0) / 1e6:.1f} MB; "
             f"lock {s['lock_sha256'][:12]}{'' if s['committed'] else ' (not committed)'}\n\n")
+    pairs = ""
+    if s["acceptance"]:
+        pairs = ("\n## By category pair (accepted rows' means)\n\n| source | target | items | accepted | CH_F1 | "
+                 "contact dist err (mm) | tilt (deg) |\n|---|---|---|---|---|---|---|\n"
+                 + "".join(f"| {a['source_category']} | {a['target_category']} | {a['items']} | {a['accepted']} | "
+                           f"{_num(a['ch_f1'])} | {_num(None if a['contact_distance_error'] is None else a['contact_distance_error'] * 1e3)} | "
+                           f"{_num(a['tilt'])} |\n" for a in s["acceptance"]))
     return head + "## Checks\n\n" + checks_markdown(s["checks"]) + "\n\n## Augmentation quality\n\n" + \
-        markdown_table(s["quality"]) + "\n"
+        markdown_table(s["quality"]) + "\n" + pairs
 
 
 def keep_previous(location: str) -> None:

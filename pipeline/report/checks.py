@@ -32,6 +32,8 @@ import numpy as np
 
 from schemas.checks import ChecksSpec
 
+from .quality import mean_present
+
 STATUSES = ("pass", "skip", "warn", "fail")  # in order of severity
 TILT_LIMIT = 45.0  # degrees between the source's and the augmented object's vertical lines
 # (the default of the per-item gate's quality.max_tilt too: rows over it are rejected by a build
@@ -84,11 +86,6 @@ def worst(statuses) -> str:
     return max(statuses, key=STATUSES.index, default="pass")
 
 
-def _mean(rows: list[dict], key: str) -> float | None:
-    v = [r[key] for r in rows if r.get(key) is not None and r[key] == r[key]]
-    return float(np.mean(v)) if v else None
-
-
 def observe(rows: list[dict], rejected_inputs: int) -> dict[str, tuple[float | None, str]]:
     """Observed value and a detail line of every thresholded check.
 
@@ -110,7 +107,7 @@ def observe(rows: list[dict], rejected_inputs: int) -> dict[str, tuple[float | N
     else:
         out["category_acceptance_rate"] = (None, none)
     for name, key in (("mean_penetration", "penetration"), ("mean_floating", "floating"), ("mean_ch_f1", "ch_f1")):
-        m = _mean(acc, key)
+        m = mean_present([r.get(key) for r in acc])
         out[name] = (m, f"over {len(acc)} rows" if m is not None else none)
     src = {r["sequence_id"]: r for r in rows if r["kind"] == "source"}
     inc = [r["penetration"] - src[r["source_sequence_id"]]["penetration"] for r in acc

@@ -132,9 +132,13 @@ def _distributions(s: dict, values: dict) -> str:
 
 
 def _acceptance(s: dict) -> str:
-    acc = _table(["source category", "target category", "items", "accepted", "rejected"],
+    fmt = lambda v, scale=1.0, d=4: "—" if v is None else f"{v * scale:.{d}f}"  # noqa: E731
+    acc = _table(["source category", "target category", "items", "accepted", "rejected", "CH_F1",
+                  "contact err (mm)", "tilt (°)"],
                  [[escape(a["source_category"]), escape(a["target_category"]), _n(a["items"]), _n(a["accepted"]),
-                   _n(a["rejected"])] for a in s["acceptance"]], left=2)
+                   _n(a["rejected"]), fmt(a.get("ch_f1")), fmt(a.get("contact_distance_error"), 1e3, 2),
+                   fmt(a.get("tilt"), 1.0, 1)] for a in s["acceptance"]], left=2)
+    acc += "<p class=note>CH_F1, contact error and tilt: means over the pair's accepted rows.</p>"
     reasons = _table(["reason", "rows"], [[escape(k), _n(v)] for k, v in s["rejections"].items()]) \
         if s["rejections"] else "<p>No rejected rows.</p>"
     items = s["rejected_items"]

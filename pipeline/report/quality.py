@@ -17,7 +17,8 @@ EXTRA = ("contact_distance_error", "bone_length_error", "jitter", "foot_skating"
 KINDS = ("source", "augmented", "accepted")  # "accepted": augmented rows that passed the gate
 
 
-def _mean(values: list) -> float | None:
+def mean_present(values: list) -> float | None:
+    """Mean of the values that are neither None nor NaN; None when there are none."""
     v = [x for x in values if x is not None and x == x]
     return float(np.mean(v)) if v else None
 
@@ -43,9 +44,9 @@ def quality_rows(rows: list[dict]) -> list[dict]:
             row = {"category": cat, "data": kind, "count": len(g),
                    "accepted": float(np.mean([x["accepted"] for x in g]))}
             for _, k in COLUMNS:
-                row[k] = None if kind == "source" and k.startswith("ch_") else _mean([x.get(k) for x in g])
+                row[k] = None if kind == "source" and k.startswith("ch_") else mean_present([x.get(k) for x in g])
             for k in EXTRA:
-                row[k] = _mean([x.get(k) for x in g])
+                row[k] = mean_present([x.get(k) for x in g])
             out.append(row)
     return out
 

@@ -7,7 +7,7 @@ import pytest
 from pipeline.render import Camera, Scene, fit_camera, render
 from pipeline.report.charts import histogram_counts, histogram_svg
 from pipeline.report.checks import evaluate, observe, status_of, worst
-from pipeline.report.build import keyframe_indices, worst_items
+from pipeline.report.build import _acceptance, keyframe_indices, worst_items
 from pipeline.report.quality import quality_rows, reason_key
 from schemas.checks import ChecksSpec
 
@@ -205,3 +205,22 @@ def test_tilt_is_the_angle_between_vertical_lines():
         {"sequence_id": f"a{i}", "source_sequence_id": "s", "kind": "augmented", "category": "c", "accepted": True,
          "tilt": t} for i, t in enumerate([3.0, 10.0, TILT_LIMIT + 1, 88.0])]
     assert observe(rows, 0)["tilted_rate"] == (0.5, "2 of 4 rows")
+
+
+def test_acceptance_by_category_pair_gives_the_accepted_rows_means():
+    src = [{"sequence_id": "s1", "kind": "source", "category": "chair", "accepted": True},
+           {"sequence_id": "s2", "kind": "source", "category": "stool", "accepted": True}]
+    aug = [("s1", "stool", True, 0.9, 0.01, 10.0), ("s1", "stool", True, 1.0, 0.03, None),
+           ("s1", "stool", False, 0.2, 0.5, 80.0), ("s1", "chair", True, 0.95, 0.002, 1.0),
+           ("s2", "chair", False, 0.5, 0.1, 60.0)]
+    rows = src + [{"sequence_id": f"a{i}", "source_sequence_id": s, "kind": "augmented", "category": c,
+                   "accepted": a, "ch_f1": f, "contact_distance_error": e, "tilt": t}
+                  for i, (s, c, a, f, e, t) in enumerate(aug)]
+    got = {(a["source_category"], a["target_category"]): a for a in _acceptance(rows)}
+    assert set(got) == {("chair", "stool"), ("chair", "chair"), ("stool", "chair")}
+    cs = got[("chair", "stool")]
+    assert (cs["items"], cs["accepted"], cs["rejected"]) == (3, 2, 1)
+    assert cs["ch_f1"] == pytest.approx(0.95) and cs["contact_distance_error"] == pytest.approx(0.02)
+    assert cs["tilt"] == pytest.approx(10.0)  # the row without a tilt is left out, the rejected one too
+    none = got[("stool", "chair")]
+    assert none["accepted"] == 0 and none["ch_f1"] is None and none["tilt"] is None
