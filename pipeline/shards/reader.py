@@ -81,3 +81,16 @@ def iter_shard_batches(fs: pafs.FileSystem, root: str, entry: FileEntry, columns
         yield from pf.iter_batches(batch_size=batch_size, columns=columns)
     except (pa.ArrowException, OSError) as exc:
         raise DatasetError(entry.path, f"unreadable Parquet: {exc}") from None
+
+
+def open_shard(fs: pafs.FileSystem, root: str, entry: FileEntry, verify: bool = True) -> pq.ParquetFile:
+    """The shard as a ``ParquetFile`` for random access by row group, over the very bytes whose
+    sha256 and size were checked against the lock (on a local disk a memory map of the immutable
+    file, so opening costs one pass of hashing and no copy)."""
+    data = _fetch(fs, root, entry)
+    if verify:
+        _check_digest(entry, hashlib.sha256(memoryview(data)).hexdigest())
+    try:
+        return pq.ParquetFile(pa.BufferReader(data))
+    except (pa.ArrowException, OSError) as exc:
+        raise DatasetError(entry.path, f"unreadable Parquet: {exc}") from None

@@ -1,0 +1,327 @@
+"""Training windows streamed from a built dataset's verified shards.
+
+The frame (FACTS §1): 195 numbers = body (the first 22 joints, 66) | hand (the 30 finger joints,
+90, then the 30 hand rotation scalars) | object (6D rotation, 6, then translation, 3), split into
+the three tokens of LIGHT (66 / 120 / 9). Frames are z-normalised with the dataset's
+``stats.json``.
+
+Streaming: opening a :class:`WindowDataset` reads only the light columns of every sequences shard
+(ids, lengths, split, category, kind, acceptance) and the objects' BPS vectors; the per-frame
+columns are read one row group at a time when a window needs them, from shards verified against
+the lock (sha256 and size) when first opened in a process. An epoch is a deterministic plan from
+(seed, epoch): the selected rows grouped by row group, the groups shuffled, then the rows shuffled
+within buffers of a few groups, so a worker reads each row group about once per epoch. A window's
+position in the plan is the sampler state: resuming at (epoch, position) continues exactly.
+
+Shapes: L window length, 195 frame width, 52 joints.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+import pyarrow.compute as pc
+import torch
+
+from pipeline.shards.columns import to_fixed, to_frames, to_lists
+from pipeline.shards.dataset import Dataset
+from pipeline.shards.reader import open_shard, read_shard
+from schemas.errors import DatasetError
+
+FRAME = 195
+BODY, HAND, OBJECT = slice(0, 66), slice(66, 186), slice(186, 195)
+MODALITIES = {"body": BODY, "hand": HAND, "object": OBJECT}
+GENDERS = ("neutral", "male", "female")  # the one-hot order of the body-shape vector
+BETAS = 10  # betas kept in the body-shape vector (FACTS §5: 10 betas + gender one-hot = 13)
+STD_FLOOR = 1e-3  # features whose spread is below this are scaled by it (constant features)
+_INDEX_COLUMNS = ["sequence_id", "num_frames", "split", "object_category", "object_id", "provenance", "quality"]
+_WINDOW_COLUMNS = ["joints", "hand_rot", "obj_rot6d", "obj_trans", "contacts", "texts", "betas", "gender", "object_id"]
+
+
+def frame_features(joints: np.ndarray, hand_rot: np.ndarray, obj_rot6d: np.ndarray, obj_trans: np.ndarray) -> np.ndarray:
+    """The 195-number frames (T, 195) of a motion: joints (T, 52, 3) or (T, 156), hand_rot (T, 30),
+    obj_rot6d (T, 6), obj_trans (T, 3)."""
+    J = np.asarray(joints, dtype=np.float32).reshape(len(joints), 52 * 3)
+    parts = [J[:, :66], J[:, 66:], np.asarray(hand_rot, np.float32), np.asarray(obj_rot6d, np.float32),
+             np.asarray(obj_trans, np.float32)]
+    for name, p, w in zip(("joints", "joints", "hand_rot", "obj_rot6d", "obj_trans"), parts, (66, 90, 30, 6, 3)):
+        if p.shape != (len(J), w):
+            raise ValueError(f"{name}: expected {len(J)} frames of width {w}, got {p.shape}")
+    return np.concatenate(parts, 1)
+
+
+@dataclass(frozen=True)
+class Normaliser:
+    """z-normalisation of frames: (x - mean) / std, per feature (195,)."""
+
+    mean: np.ndarray  # (195,)
+    std: np.ndarray  # (195,), at least STD_FLOOR
+
+    @staticmethod
+    def from_stats(stats) -> "Normaliser":
+        """From a dataset's :class:`schemas.manifest.Stats` (features joints, hand_rot, obj_rot6d,
+        obj_trans)."""
+        from pipeline.shards.stats import std
+
+        feats = stats.features
+        missing = [k for k in ("joints", "hand_rot", "obj_rot6d", "obj_trans") if k not in feats]
+        if missing:
+            raise DatasetError("stats.json", f"features {missing} missing")
+        mean = frame_features(np.array(feats["joints"].mean)[None], np.array(feats["hand_rot"].mean)[None],
+                              np.array(feats["obj_rot6d"].mean)[None], np.array(feats["obj_trans"].mean)[None])[0]
+        sd = frame_features(std(feats["joints"])[None], std(feats["hand_rot"])[None],
+                            std(feats["obj_rot6d"])[None], std(feats["obj_trans"])[None])[0]
+        return Normaliser(mean.astype(np.float32), np.maximum(sd, STD_FLOOR).astype(np.float32))
+
+    def normalise(self, x):
+        """(..., 195) -> (..., 195); numpy or torch."""
+        m, s = (self.mean, self.std) if isinstance(x, np.ndarray) else (torch.as_tensor(self.mean).to(x),
+                                                                         torch.as_tensor(self.std).to(x))
+        return (x - m) / s
+
+    def denormalise(self, x):
+        m, s = (self.mean, self.std) if isinstance(x, np.ndarray) else (torch.as_tensor(self.mean).to(x),
+                                                                         torch.as_tensor(self.std).to(x))
+        return x * s + m
+
+
+@dataclass(frozen=True)
+class WindowConfig:
+    length: int = 300  # frames per window (FACTS §5: 300-frame crops)
+    split: str | None = "train"  # None: every split
+    categories: tuple[str, ...] = ()  # object categories to keep; empty: all
+    kinds: str = "source+augmented"  # "source" | "source+augmented" (accepted augmented rows only)
+    augmented_share: float | None = None  # share of an epoch's windows from augmented rows; None: as built
+    seed: int = 0
+    shuffle_groups: int = 4  # row groups whose rows are mixed together in the epoch order
+    rank: int = 0  # this process's part of the plan (DDP), of ``world_size`` disjoint parts
+    world_size: int = 1
+
+    def __post_init__(self):
+        if not isinstance(self.length, int) or isinstance(self.length, bool) or self.length < 2:
+            raise ValueError(f"data.length: must be an integer >= 2, got {self.length!r}")
+        if self.kinds not in ("source", "source+augmented"):
+            raise ValueError(f"data.kinds: must be 'source' or 'source+augmented', got {self.kinds!r}")
+        if self.augmented_share is not None and not 0 <= self.augmented_share < 1:
+            raise ValueError(f"data.augmented_share: must be in [0, 1), got {self.augmented_share!r}")
+        if self.augmented_share is not None and self.kinds == "source":
+            raise ValueError("data.augmented_share: needs kinds 'source+augmented'")
+        if self.shuffle_groups < 1:
+            raise ValueError(f"data.shuffle_groups: must be >= 1, got {self.shuffle_groups!r}")
+        if not 0 <= self.rank < self.world_size:
+            raise ValueError(f"data.rank: must be in [0, {self.world_size}), got {self.rank!r}")
+
+
+@dataclass(frozen=True)
+class RowRef:
+    """Where one eligible sequence row lives."""
+
+    file: int  # index into the lock's sequences files
+    group: int  # row group in that file
+    row: int  # row within the group
+    sequence_id: str
+    num_frames: int
+    augmented: bool
+
+
+@dataclass
+class _Plan:
+    epoch: int
+    rows: list[RowRef] = field(default_factory=list)
+    starts: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    caption_seeds: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+
+class WindowDataset(torch.utils.data.Dataset):
+    """Fixed-length training windows of a dataset (map-style, indexed by position in the epoch's
+    plan). Each item: ``x`` (L, 195) normalised frames, zero after the sequence's end; ``mask``
+    (L,) bool, real frames; ``contacts`` (L, 52) bool; ``bps`` (6145,); ``body_shape`` (13,) betas
+    and gender one-hot; ``caption`` str (one of the row's texts, drawn per epoch); ``sequence_id``,
+    ``start``, ``frames`` (real frames in the window)."""
+
+    def __init__(self, location: str | os.PathLike, config: WindowConfig = WindowConfig()):
+        self.location = str(location)
+        self.config = config
+        ds = Dataset.open(self.location)
+        if ds.stats is None:
+            raise DatasetError("stats.json", f"missing in {self.location}: a dataset needs its statistics to train on")
+        if ds.stats.lock_sha256 != ds.lock_sha256:
+            raise DatasetError("stats.json", "stale: written for another lock (the build was interrupted while committing)")
+        self.lock_sha256 = ds.lock_sha256
+        self.normaliser = Normaliser.from_stats(ds.stats)
+        self._files = ds.files("sequences")
+        self.rows = self._index(ds)
+        self.bps = self._bps(ds)
+        self._plan: _Plan | None = None
+        self._open: dict[int, object] = {}
+        self._groups: OrderedDict[tuple[int, int], dict] = OrderedDict()
+        self._pid = os.getpid()
+
+    # ------------------------------------------------------------------ index
+
+    def _index(self, ds: Dataset) -> list[RowRef]:
+        cfg = self.config
+        rows: list[RowRef] = []
+        for f, entry in enumerate(self._files):
+            pf = open_shard(ds.fs, ds.root, entry)
+            t = pf.read(columns=_INDEX_COLUMNS)
+            kind = pc.struct_field(t.column("provenance"), "kind").to_pylist()
+            accepted = pc.struct_field(t.column("quality"), "accepted").to_pylist()
+            ids, frames = t.column("sequence_id").to_pylist(), t.column("num_frames").to_pylist()
+            split, cat = t.column("split").to_pylist(), t.column("object_category").to_pylist()
+            sizes = [pf.metadata.row_group(g).num_rows for g in range(pf.metadata.num_row_groups)]
+            group_of = np.repeat(np.arange(len(sizes)), sizes)
+            first = np.concatenate([[0], np.cumsum(sizes)])
+            for i in range(t.num_rows):
+                wanted_kind = kind[i] == "source" or (kind[i] == "augmented" and cfg.kinds == "source+augmented")
+                if not (accepted[i] and wanted_kind):
+                    continue  # rejected rows (and generated ones) are never training data
+                if cfg.split is not None and split[i] != cfg.split:
+                    continue
+                if cfg.categories and cat[i] not in cfg.categories:
+                    continue
+                g = int(group_of[i])
+                rows.append(RowRef(f, g, i - int(first[g]), ids[i], int(frames[i]), kind[i] == "augmented"))
+        if not rows:
+            raise ValueError(f"data: no accepted {cfg.kinds} rows in {self.location} with split {cfg.split!r}"
+                             + (f" and categories {list(cfg.categories)}" if cfg.categories else ""))
+        longest = max(r.num_frames for r in rows)
+        if cfg.length > longest:
+            raise ValueError(f"data.length: {cfg.length} frames is longer than every selected sequence "
+                             f"(the longest has {longest})")
+        return rows
+
+    def _bps(self, ds: Dataset) -> dict[str, np.ndarray]:
+        out = {}
+        for entry in ds.files("objects"):
+            t = read_shard(ds.fs, ds.root, entry, columns=["object_id", "bps"])
+            for oid, v in zip(t.column("object_id").to_pylist(), to_fixed(t.column("bps"), 6145)):
+                out[oid] = v.astype(np.float32)
+        return out
+
+    # ------------------------------------------------------------------ epochs
+
+    def set_epoch(self, epoch: int) -> None:
+        """Make the plan of ``epoch`` (deterministic from the seed and the epoch)."""
+        if self._plan is not None and self._plan.epoch == epoch:
+            return
+        cfg = self.config
+        rng = np.random.default_rng([cfg.seed, epoch])
+        src = [r for r in self.rows if not r.augmented]
+        aug = [r for r in self.rows if r.augmented]
+        if cfg.augmented_share is not None:
+            want = int(round(cfg.augmented_share / (1 - cfg.augmented_share) * len(src)))
+            pick = rng.permutation(len(aug))[: min(want, len(aug))]
+            aug = [aug[i] for i in sorted(pick)]
+        chosen = src + aug
+        groups: dict[tuple[int, int], list[RowRef]] = {}
+        for r in chosen:
+            groups.setdefault((r.file, r.group), []).append(r)
+        keys = sorted(groups)
+        keys = [keys[i] for i in rng.permutation(len(keys))]
+        buffers = [keys[i:i + cfg.shuffle_groups] for i in range(0, len(keys), cfg.shuffle_groups)]
+        order: list[RowRef] = []
+        for b, buf in enumerate(buffers):
+            if b % cfg.world_size != cfg.rank:
+                continue  # another rank's part: ranks read disjoint row groups
+            rows = [r for k in buf for r in groups[k]]
+            order.extend(rows[i] for i in rng.permutation(len(rows)))
+        L = cfg.length
+        starts = np.array([rng.integers(0, r.num_frames - L + 1) if r.num_frames > L else 0 for r in order], np.int64)
+        self._plan = _Plan(epoch, order, starts, rng.integers(0, 2**31 - 1, len(order)))
+
+    def __len__(self) -> int:
+        if self._plan is None:
+            self.set_epoch(0)
+        return len(self._plan.rows)
+
+    # ------------------------------------------------------------------ reading
+
+    def _group(self, file: int, group: int) -> dict:
+        if os.getpid() != self._pid:  # a DataLoader worker: its own open files and cache
+            self._open, self._groups, self._pid = {}, OrderedDict(), os.getpid()
+        key = (file, group)
+        if key in self._groups:
+            self._groups.move_to_end(key)
+            return self._groups[key]
+        if file not in self._open:
+            ds = Dataset.open(self.location)
+            if ds.lock_sha256 != self.lock_sha256:
+                raise DatasetError("lock.json", "changed since the training data was indexed (a new build committed)")
+            self._open[file] = open_shard(ds.fs, ds.root, self._files[file])
+        t = self._open[file].read_row_group(group, columns=_WINDOW_COLUMNS)
+        c = {n: t.column(n) for n in _WINDOW_COLUMNS}
+        frames = [frame_features(j.reshape(-1, 52, 3), h, r, tr) for j, h, r, tr in
+                  zip(to_frames(c["joints"], 156), to_frames(c["hand_rot"], 30), to_frames(c["obj_rot6d"], 6),
+                      to_frames(c["obj_trans"], 3))]
+        data = {"x": [self.normaliser.normalise(f) for f in frames], "contacts": to_frames(c["contacts"], 52),
+                "texts": c["texts"].to_pylist(), "betas": to_lists(c["betas"]), "gender": c["gender"].to_pylist(),
+                "object_id": c["object_id"].to_pylist()}
+        self._groups[key] = data
+        while len(self._groups) > self.config.shuffle_groups:
+            self._groups.popitem(last=False)
+        return data
+
+    def __getitem__(self, position: int) -> dict:
+        if self._plan is None:
+            self.set_epoch(0)
+        ref = self._plan.rows[position]
+        g = self._group(ref.file, ref.group)
+        L, s = self.config.length, int(self._plan.starts[position])
+        x = g["x"][ref.row][s:s + L]
+        n = len(x)
+        out_x = np.zeros((L, FRAME), np.float32)
+        out_x[:n] = x
+        contacts = np.zeros((L, 52), bool)
+        contacts[:n] = g["contacts"][ref.row][s:s + L]
+        mask = np.arange(L) < n
+        texts = g["texts"][ref.row] or [""]
+        caption = texts[int(self._plan.caption_seeds[position]) % len(texts)]
+        return {"x": torch.from_numpy(out_x), "mask": torch.from_numpy(mask), "contacts": torch.from_numpy(contacts),
+                "bps": torch.from_numpy(self.bps[g["object_id"][ref.row]]),
+                "body_shape": torch.from_numpy(body_shape(g["betas"][ref.row], g["gender"][ref.row])),
+                "caption": caption, "sequence_id": ref.sequence_id, "start": s, "frames": n}
+
+
+def body_shape(betas: np.ndarray | None, gender: str | None) -> np.ndarray:
+    """(13,) float32: the first 10 betas (zeros where none are given) and the gender one-hot in
+    GENDERS order (neutral when unknown)."""
+    out = np.zeros(BETAS + len(GENDERS), np.float32)
+    if betas is not None:
+        b = np.asarray(betas, np.float32)[:BETAS]
+        out[: len(b)] = b
+    out[BETAS + (GENDERS.index(gender) if gender in GENDERS else 0)] = 1.0
+    return out
+
+
+class ResumableSampler(torch.utils.data.Sampler):
+    """Positions of the current epoch's plan from ``position`` on. ``state_dict`` /
+    ``load_state_dict`` hold (epoch, position); the trainer advances ``position`` by the windows
+    it consumed, so a resumed run continues with the next unseen window."""
+
+    def __init__(self, dataset: WindowDataset, epoch: int = 0, position: int = 0):
+        self.dataset = dataset
+        self.epoch, self.position = epoch, position
+
+    def __iter__(self):
+        self.dataset.set_epoch(self.epoch)
+        return iter(range(self.position, len(self.dataset)))
+
+    def __len__(self) -> int:
+        self.dataset.set_epoch(self.epoch)
+        return max(len(self.dataset) - self.position, 0)
+
+    def advance(self, windows: int) -> None:
+        """Count ``windows`` as consumed; at the end of the plan, move to the next epoch."""
+        self.position += windows
+        if self.position >= len(self.dataset):
+            self.epoch, self.position = self.epoch + 1, 0
+
+    def state_dict(self) -> dict:
+        return {"epoch": self.epoch, "position": self.position}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.epoch, self.position = int(state["epoch"]), int(state["position"])
