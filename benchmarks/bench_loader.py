@@ -1,0 +1,96 @@
+"""Streaming benchmark of the training windows (light_model.data): windows per second of the
+loader with 0 and 2 DataLoader workers, against the windows per second a ``tiny`` model consumes in
+a training step (forward, backward, AdamW; random text features), each in a fresh process, with
+its peak resident memory.
+
+    python benchmarks/bench_loader.py --dataset out/demo [--dataset out/demo-10x] [--length 300]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+
+
+def loader_run(dataset: str, length: int, batch: int, workers: int, batches: int) -> dict:
+    import torch
+
+    from light_model.data import ResumableSampler, WindowConfig, WindowDataset
+
+    t0 = time.perf_counter()
+    ds = WindowDataset(dataset, WindowConfig(length=length, split=None))
+    opened = time.perf_counter() - t0
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch, sampler=ResumableSampler(ds), num_workers=workers)
+    n, t0 = 0, time.perf_counter()
+    for i, b in enumerate(loader):
+        n += len(b["x"])
+        if i + 1 >= batches:
+            break
+    secs = time.perf_counter() - t0
+    return {"rows": len(ds.rows), "open_s": opened, "windows": n, "windows_per_s": n / secs}
+
+
+def model_run(length: int, batch: int, steps: int, name: str) -> dict:
+    import torch
+
+    from light_model.model import DiffusionForcingTransformer, count_parameters, preset
+
+    torch.manual_seed(0)
+    m = DiffusionForcingTransformer(preset(name)).train()
+    opt = torch.optim.AdamW(m.parameters(), lr=1e-4)
+    c = m.config
+    inp = dict(x=torch.randn(batch, length, 195), levels=torch.randint(0, 501, (batch, 3)),
+               frame_mask=torch.ones(batch, length, dtype=torch.bool), text=torch.randn(batch, 12, c.text_dim),
+               text_mask=torch.ones(batch, 12, dtype=torch.bool), bps=torch.randn(batch, c.bps_dim),
+               body_shape=torch.randn(batch, 13))
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        loss = ((m(**inp) - inp["x"]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        times.append(time.perf_counter() - t0)
+    step = sorted(times[1:])[len(times[1:]) // 2]  # median, the first (warm-up) left out
+    return {"params": count_parameters(m), "step_s": step, "windows_per_s": batch / step}
+
+
+def _child(kind: str, args: list[str]) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", kind, *args], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dataset", action="append", default=[])
+    ap.add_argument("--length", type=int, default=300)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--batches", type=int, default=30)
+    ap.add_argument("--child", nargs="+")
+    args = ap.parse_args()
+    if args.child:
+        kind, *rest = args.child
+        res = loader_run(rest[0], *map(int, rest[1:])) if kind == "loader" else model_run(int(rest[0]), int(rest[1]),
+                                                                                           int(rest[2]), rest[3])
+        res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        res["worker_rss_mb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        print(json.dumps(res))
+        return
+    print("| what | rows | windows/s | peak RSS, main process (MB) | note |\n|---|---|---|---|---|")
+    for name, steps in (("tiny", 6), ("paper", 3)):
+        r = _child("model", [str(args.length), str(args.batch), str(steps), name])
+        print(f"| {name} model, training step, batch {args.batch} x {args.length} | -- | {r['windows_per_s']:.1f} | "
+              f"{r['peak_rss_mb']:.0f} | {r['params'] / 1e6:.1f} M parameters, {r['step_s']:.2f} s per step |", flush=True)
+    for d in args.dataset:
+        for workers in (0, 2):
+            r = _child("loader", [d, str(args.length), str(args.batch), str(workers), str(args.batches)])
+            print(f"| loader {d}, {workers} workers | {r['rows']} | {r['windows_per_s']:.0f} | {r['peak_rss_mb']:.0f} | "
+                  f"largest worker {r['worker_rss_mb']:.0f} MB; opened in {r['open_s']:.1f} s, {r['windows']} windows |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
