@@ -3,7 +3,7 @@ loader with 0 and 2 DataLoader workers, against the windows per second a ``tiny`
 a training step (forward, backward, AdamW; random text features), each in a fresh process, with
 its peak resident memory.
 
-    python benchmarks/bench_loader.py --dataset out/demo [--dataset out/demo-10x] [--length 300]
+    python benchmarks/bench_loader.py --dataset out/demo [--dataset out/demo-10x] [--length 240]
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def _child(kind: str, args: list[str]) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dataset", action="append", default=[])
-    ap.add_argument("--length", type=int, default=300)
+    ap.add_argument("--length", type=int, default=240)  # the demo's sequences are 130-269 frames
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--batches", type=int, default=30)
     ap.add_argument("--child", nargs="+")
@@ -78,6 +78,10 @@ def main() -> None:
                                                                                            int(rest[2]), rest[3])
         res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         res["worker_rss_mb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        # resident anonymous memory at the end (the peak RSS also counts the pages of memory-mapped
+        # shards that were hashed: file-backed, reclaimable, as large as the shards read)
+        status = dict(line.split(":", 1) for line in open("/proc/self/status") if ":" in line)
+        res["anon_mb"] = int(status.get("RssAnon", "0 kB").split()[0]) / 1024
         print(json.dumps(res))
         return
     print("| what | rows | windows/s | peak RSS, main process (MB) | note |\n|---|---|---|---|---|")
@@ -89,7 +93,7 @@ def main() -> None:
         for workers in (0, 2):
             r = _child("loader", [d, str(args.length), str(args.batch), str(workers), str(args.batches)])
             print(f"| loader {d}, {workers} workers | {r['rows']} | {r['windows_per_s']:.0f} | {r['peak_rss_mb']:.0f} | "
-                  f"largest worker {r['worker_rss_mb']:.0f} MB; opened in {r['open_s']:.1f} s, {r['windows']} windows |", flush=True)
+                  f"anonymous {r['anon_mb']:.0f} MB at the end; largest worker {r['worker_rss_mb']:.0f} MB; opened in {r['open_s']:.1f} s, {r['windows']} windows |", flush=True)
 
 
 if __name__ == "__main__":
