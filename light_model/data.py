@@ -38,7 +38,8 @@ GENDERS = ("neutral", "male", "female")  # the one-hot order of the body-shape v
 BETAS = 10  # betas kept in the body-shape vector (FACTS §5: 10 betas + gender one-hot = 13)
 STD_FLOOR = 1e-3  # features whose spread is below this are scaled by it (constant features)
 _INDEX_COLUMNS = ["sequence_id", "num_frames", "split", "object_category", "object_id", "provenance", "quality"]
-_WINDOW_COLUMNS = ["joints", "hand_rot", "obj_rot6d", "obj_trans", "contacts", "texts", "betas", "gender", "object_id"]
+_WINDOW_COLUMNS = ["joints", "hand_rot", "obj_rot6d", "obj_trans", "contacts", "foot_contacts", "texts", "betas",
+                   "gender", "object_id"]
 
 
 def frame_features(joints: np.ndarray, hand_rot: np.ndarray, obj_rot6d: np.ndarray, obj_trans: np.ndarray) -> np.ndarray:
@@ -138,7 +139,8 @@ class _Plan:
 class WindowDataset(torch.utils.data.Dataset):
     """Fixed-length training windows of a dataset (map-style, indexed by position in the epoch's
     plan). Each item: ``x`` (L, 195) normalised frames, zero after the sequence's end; ``mask``
-    (L,) bool, real frames; ``contacts`` (L, 52) bool; ``bps`` (6145,); ``body_shape`` (13,) betas
+    (L,) bool, real frames; ``contacts`` (L, 52) bool; ``foot_contacts`` (L, 4) bool (left ankle,
+    left foot, right ankle, right foot on the ground: joints 7, 10, 8, 11); ``bps`` (6145,); ``body_shape`` (13,) betas
     and gender one-hot; ``caption`` str (one of the row's texts, drawn per epoch); ``sequence_id``,
     ``start``, ``frames`` (real frames in the window)."""
 
@@ -258,6 +260,7 @@ class WindowDataset(torch.utils.data.Dataset):
                   zip(to_frames(c["joints"], 156), to_frames(c["hand_rot"], 30), to_frames(c["obj_rot6d"], 6),
                       to_frames(c["obj_trans"], 3))]
         data = {"x": [self.normaliser.normalise(f) for f in frames], "contacts": to_frames(c["contacts"], 52),
+                "foot_contacts": to_frames(c["foot_contacts"], 4),
                 "texts": c["texts"].to_pylist(), "betas": to_lists(c["betas"]), "gender": c["gender"].to_pylist(),
                 "object_id": c["object_id"].to_pylist()}
         self._groups[key] = data
@@ -277,10 +280,13 @@ class WindowDataset(torch.utils.data.Dataset):
         out_x[:n] = x
         contacts = np.zeros((L, 52), bool)
         contacts[:n] = g["contacts"][ref.row][s:s + L]
+        feet = np.zeros((L, 4), bool)
+        feet[:n] = g["foot_contacts"][ref.row][s:s + L]
         mask = np.arange(L) < n
         texts = g["texts"][ref.row] or [""]
         caption = texts[int(self._plan.caption_seeds[position]) % len(texts)]
         return {"x": torch.from_numpy(out_x), "mask": torch.from_numpy(mask), "contacts": torch.from_numpy(contacts),
+                "foot_contacts": torch.from_numpy(feet),
                 "bps": torch.from_numpy(self.bps[g["object_id"][ref.row]]),
                 "body_shape": torch.from_numpy(body_shape(g["betas"][ref.row], g["gender"][ref.row])),
                 "caption": caption, "sequence_id": ref.sequence_id, "start": s, "frames": n}

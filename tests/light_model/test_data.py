@@ -63,6 +63,8 @@ def test_windows_are_the_rows_they_come_from(tiny_dataset, records):
         np.testing.assert_allclose(ds.normaliser.denormalise(item["x"][:n].numpy()), want, atol=2e-4)
         assert not item["x"][n:].any() and not item["contacts"][n:].any()
         np.testing.assert_array_equal(item["contacts"][:n].numpy(), rec.contacts[s:s + n])
+        np.testing.assert_array_equal(item["foot_contacts"][:n].numpy(), rec.foot_contacts[s:s + n])
+        assert not item["foot_contacts"][n:].any()
         np.testing.assert_array_equal(item["bps"].numpy(), objects[rec.object_id])
         np.testing.assert_array_equal(item["body_shape"].numpy(), body_shape(rec.betas, rec.gender))
         assert item["caption"] in rec.texts
