@@ -77,15 +77,20 @@ class Normaliser:
                             std(feats["obj_rot6d"])[None], std(feats["obj_trans"])[None])[0]
         return Normaliser(mean.astype(np.float32), np.maximum(sd, STD_FLOOR).astype(np.float32))
 
+    def _like(self, x):
+        """mean and std as x's kind (numpy, or torch in x's dtype and device)."""
+        if isinstance(x, np.ndarray):
+            return self.mean, self.std
+        return torch.as_tensor(self.mean).to(x), torch.as_tensor(self.std).to(x)
+
     def normalise(self, x):
         """(..., 195) -> (..., 195); numpy or torch."""
-        m, s = (self.mean, self.std) if isinstance(x, np.ndarray) else (torch.as_tensor(self.mean).to(x),
-                                                                         torch.as_tensor(self.std).to(x))
+        m, s = self._like(x)
         return (x - m) / s
 
     def denormalise(self, x):
-        m, s = (self.mean, self.std) if isinstance(x, np.ndarray) else (torch.as_tensor(self.mean).to(x),
-                                                                         torch.as_tensor(self.std).to(x))
+        """The inverse of :meth:`normalise`."""
+        m, s = self._like(x)
         return x * s + m
 
 

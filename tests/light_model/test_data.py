@@ -50,7 +50,6 @@ def test_normaliser_is_the_mean_and_spread_of_the_dataset_frames(tiny_dataset, r
 
 def test_windows_are_the_rows_they_come_from(tiny_dataset, records):
     ds = WindowDataset(tiny_dataset, WindowConfig(length=120, split=None))
-    objects = {o: v for o, v in ds.bps.items()}
     assert len(ds) == len(records)  # one window per selected row per epoch
     seen = set()
     for i in range(len(ds)):
@@ -65,7 +64,7 @@ def test_windows_are_the_rows_they_come_from(tiny_dataset, records):
         np.testing.assert_array_equal(item["contacts"][:n].numpy(), rec.contacts[s:s + n])
         np.testing.assert_array_equal(item["foot_contacts"][:n].numpy(), rec.foot_contacts[s:s + n])
         assert not item["foot_contacts"][n:].any()
-        np.testing.assert_array_equal(item["bps"].numpy(), objects[rec.object_id])
+        np.testing.assert_array_equal(item["bps"].numpy(), ds.bps[rec.object_id])
         np.testing.assert_array_equal(item["body_shape"].numpy(), body_shape(rec.betas, rec.gender))
         assert item["caption"] in rec.texts
         seen.add(rec.sequence_id)
