@@ -230,6 +230,28 @@ def cmd_view(args) -> int:
     return 0
 
 
+def cmd_train(args) -> int:
+    import yaml
+
+    from light_model.train import train, train_config
+
+    overrides = {}
+    if args.config:
+        with open(args.config) as f:
+            overrides = yaml.safe_load(f) or {}
+        if not isinstance(overrides, dict):
+            raise ValueError(f"--config: {args.config} must hold a mapping of sections (model, data, optim, ...)")
+    preset = args.preset or overrides.get("preset")
+    config = None
+    if preset is not None or overrides or not args.resume:
+        config = train_config(preset or "tiny", overrides)
+    say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
+    progress = not args.quiet and not args.verbose and sys.stderr.isatty()
+    train(args.dataset, args.out, config, resume=args.resume, steps=args.steps, say=say, progress=progress,
+          run={"workers": args.workers} if args.workers is not None else None)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="light-hoi", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -290,6 +312,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--target-model", help="checkpoint for the target's category when it differs")
     s.add_argument("--settings", help="YAML with 'retarget' and 'quality' mappings as in a recipe")
     s.set_defaults(func=cmd_retarget)
+    s = sub.add_parser("train", help="train the diffusion-forcing model on a dataset (torchrun for several processes)")
+    s.add_argument("--dataset", required=True)
+    s.add_argument("--out", required=True, help="run folder: config.yaml, metrics.jsonl, checkpoint.pt")
+    s.add_argument("--preset", choices=("tiny", "paper"), help="model and recipe (default tiny; with --resume, the run's)")
+    s.add_argument("--config", help="YAML of overrides by section: seed, model, data, schedule, optim, loss, text, run")
+    s.add_argument("--steps", type=int, help="stop after this many steps in all (default: the preset's optim.steps)")
+    s.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    s.add_argument("--workers", type=int, help="DataLoader worker processes (default: the config's run.workers)")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    g.add_argument("--verbose", action="store_true", help="a line per logged step instead of the progress bar")
+    s.set_defaults(func=cmd_train)
     return p
 
 

@@ -103,6 +103,8 @@ class WindowConfig:
     augmented_share: float | None = None  # share of an epoch's windows from augmented rows; None: as built
     seed: int = 0
     shuffle_groups: int = 4  # row groups whose rows are mixed together in the epoch order
+    start: str = "random"  # where a window starts in a longer sequence: "random" (per epoch) or "first" frame
+    object_points: int = 256  # surface points of the window's object in its own frame (for the contact loss)
     rank: int = 0  # this process's part of the plan (DDP), of ``world_size`` disjoint parts
     world_size: int = 1
 
@@ -117,6 +119,10 @@ class WindowConfig:
             raise ValueError("data.augmented_share: needs kinds 'source+augmented'")
         if self.shuffle_groups < 1:
             raise ValueError(f"data.shuffle_groups: must be >= 1, got {self.shuffle_groups!r}")
+        if self.start not in ("random", "first"):
+            raise ValueError(f"data.start: must be 'random' or 'first', got {self.start!r}")
+        if not isinstance(self.object_points, int) or self.object_points < 1:
+            raise ValueError(f"data.object_points: must be a positive integer, got {self.object_points!r}")
         if not 0 <= self.rank < self.world_size:
             raise ValueError(f"data.rank: must be in [0, {self.world_size}), got {self.rank!r}")
 
@@ -145,7 +151,8 @@ class WindowDataset(torch.utils.data.Dataset):
     """Fixed-length training windows of a dataset (map-style, indexed by position in the epoch's
     plan). Each item: ``x`` (L, 195) normalised frames, zero after the sequence's end; ``mask``
     (L,) bool, real frames; ``contacts`` (L, 52) bool; ``foot_contacts`` (L, 4) bool (left ankle,
-    left foot, right ankle, right foot on the ground: joints 7, 10, 8, 11); ``bps`` (6145,); ``body_shape`` (13,) betas
+    left foot, right ankle, right foot on the ground: joints 7, 10, 8, 11); ``bps`` (6145,); ``object_points`` (P, 3) surface points of the
+    object in its own frame; ``body_shape`` (13,) betas
     and gender one-hot; ``caption`` str (one of the row's texts, drawn per epoch); ``sequence_id``,
     ``start``, ``frames`` (real frames in the window)."""
 
@@ -161,7 +168,7 @@ class WindowDataset(torch.utils.data.Dataset):
         self.normaliser = Normaliser.from_stats(ds.stats)
         self._files = ds.files("sequences")
         self.rows = self._index(ds)
-        self.bps = self._bps(ds)
+        self.bps, self.points = self._objects(ds)
         self._plan: _Plan | None = None
         self._open: dict[int, object] = {}
         self._groups: OrderedDict[tuple[int, int], dict] = OrderedDict()
@@ -201,13 +208,35 @@ class WindowDataset(torch.utils.data.Dataset):
                              f"(the longest has {longest})")
         return rows
 
-    def _bps(self, ds: Dataset) -> dict[str, np.ndarray]:
-        out = {}
+    def _objects(self, ds: Dataset) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """Per object id: the BPS vector (6145,) and the first ``object_points`` of its area-uniform
+        surface samples (P, 3), a uniform subsample (the samples are stored in random order)."""
+        bps, points = {}, {}
+        P = self.config.object_points
         for entry in ds.files("objects"):
-            t = read_shard(ds.fs, ds.root, entry, columns=["object_id", "bps"])
-            for oid, v in zip(t.column("object_id").to_pylist(), to_fixed(t.column("bps"), 6145)):
-                out[oid] = v.astype(np.float32)
-        return out
+            t = read_shard(ds.fs, ds.root, entry, columns=["object_id", "bps", "surface_points"])
+            for oid, v, pts in zip(t.column("object_id").to_pylist(), to_fixed(t.column("bps"), 6145),
+                                   to_frames(t.column("surface_points"), 3)):
+                bps[oid] = v.astype(np.float32)
+                if len(pts) < P:
+                    raise DatasetError("objects", f"object {oid!r} has {len(pts)} surface points, "
+                                       f"fewer than data.object_points = {P}")
+                points[oid] = np.array(pts[:P], dtype=np.float32)  # a writable copy
+        return bps, points
+
+    def captions(self) -> list[str]:
+        """Every distinct caption of the selected rows, sorted (to encode them once, in a fixed order)."""
+        ds = Dataset.open(self.location)
+        wanted: dict[int, set[str]] = {}
+        for r in self.rows:
+            wanted.setdefault(r.file, set()).add(r.sequence_id)
+        out: set[str] = set()
+        for f, ids in wanted.items():
+            t = open_shard(ds.fs, ds.root, self._files[f]).read(columns=["sequence_id", "texts"])
+            for sid, texts in zip(t.column("sequence_id").to_pylist(), t.column("texts").to_pylist()):
+                if sid in ids:
+                    out.update(texts or [""])
+        return sorted(out)
 
     # ------------------------------------------------------------------ epochs
 
@@ -238,6 +267,8 @@ class WindowDataset(torch.utils.data.Dataset):
             order.extend(rows[i] for i in rng.permutation(len(rows)))
         L = cfg.length
         starts = np.array([rng.integers(0, r.num_frames - L + 1) if r.num_frames > L else 0 for r in order], np.int64)
+        if cfg.start == "first":
+            starts[:] = 0
         self._plan = _Plan(epoch, order, starts, rng.integers(0, 2**31 - 1, len(order)))
 
     def __len__(self) -> int:
@@ -293,6 +324,7 @@ class WindowDataset(torch.utils.data.Dataset):
         return {"x": torch.from_numpy(out_x), "mask": torch.from_numpy(mask), "contacts": torch.from_numpy(contacts),
                 "foot_contacts": torch.from_numpy(feet),
                 "bps": torch.from_numpy(self.bps[g["object_id"][ref.row]]),
+                "object_points": torch.from_numpy(self.points[g["object_id"][ref.row]]),
                 "body_shape": torch.from_numpy(body_shape(g["betas"][ref.row], g["gender"][ref.row])),
                 "caption": caption, "sequence_id": ref.sequence_id, "start": s, "frames": n}
 
@@ -336,3 +368,42 @@ class ResumableSampler(torch.utils.data.Sampler):
 
     def load_state_dict(self, state: dict) -> None:
         self.epoch, self.position = int(state["epoch"]), int(state["position"])
+
+
+class ResumableBatchSampler(torch.utils.data.Sampler):
+    """Full batches of ``batch_size`` positions of the sampler's epoch, from its position on (the
+    windows left over at an epoch's end, fewer than a batch, are skipped that epoch; the shuffle
+    differs per epoch). ``advance`` counts one batch as consumed and moves to the next epoch when
+    no full batch is left, so the state held in a checkpoint is the next batch to train on."""
+
+    def __init__(self, sampler: ResumableSampler, batch_size: int):
+        if not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size: must be a positive integer, got {batch_size!r}")
+        self.sampler, self.batch_size = sampler, batch_size
+
+    def batches_per_epoch(self) -> int:
+        self.sampler.dataset.set_epoch(self.sampler.epoch)
+        return len(self.sampler.dataset) // self.batch_size
+
+    def __iter__(self):
+        B, s = self.batch_size, self.sampler
+        s.dataset.set_epoch(s.epoch)
+        for p in range(s.position, len(s.dataset) - B + 1, B):
+            yield list(range(p, p + B))
+
+    def __len__(self) -> int:
+        self.sampler.dataset.set_epoch(self.sampler.epoch)
+        return max((len(self.sampler.dataset) - self.sampler.position) // self.batch_size, 0)
+
+    def advance(self) -> None:
+        s, B = self.sampler, self.batch_size
+        s.position += B
+        s.dataset.set_epoch(s.epoch)
+        if s.position + B > len(s.dataset):
+            s.epoch, s.position = s.epoch + 1, 0
+
+    def state_dict(self) -> dict:
+        return self.sampler.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.sampler.load_state_dict(state)

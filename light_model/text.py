@@ -46,13 +46,20 @@ class TextEncoder:
 
     def __init__(self, source: str = PACKAGED, max_tokens: int = 64, device: str | torch.device = "cpu"):
         from transformers import AutoModel, AutoTokenizer
+        from transformers.utils import logging as hf_logging
 
         if not isinstance(max_tokens, int) or max_tokens < 2:
             raise ValueError(f"text.max_tokens: must be an integer >= 2, got {max_tokens!r}")
         self.source, self.max_tokens, self.device = source, max_tokens, torch.device(device)
         folder = encoder_folder(source)
-        self.tokenizer = AutoTokenizer.from_pretrained(str(folder), local_files_only=True)
-        self.model = AutoModel.from_pretrained(str(folder), local_files_only=True).to(self.device).eval()
+        bar = hf_logging.is_progress_bar_enabled()
+        hf_logging.disable_progress_bar()  # no "Loading weights" bar on every command
+        try:
+            self.tokenizer = AutoTokenizer.from_pretrained(str(folder), local_files_only=True)
+            self.model = AutoModel.from_pretrained(str(folder), local_files_only=True).to(self.device).eval()
+        finally:
+            if bar:
+                hf_logging.enable_progress_bar()
         for p in self.model.parameters():
             p.requires_grad_(False)
         self.dim = int(self.model.config.hidden_size)

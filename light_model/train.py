@@ -1,0 +1,772 @@
+"""Training LIGHT's diffusion-forcing transformer on a built dataset.
+
+One step (FACTS §5, paper "Methodology" and appendix A.1): a batch of windows; for every sample one
+noise level per modality (body, hand, object; or human, object with merged tokens), drawn uniformly
+from 1..K and shared by all frames of the window, padded frames at K; the text dropped (all text
+tokens masked: the model then sees only its always-present null token and the geometry) with
+probability ``loss.text_dropout`` for classifier-free guidance; the network predicts x0 and the loss
+is
+
+- ``weighting = "paper"``: L_DF (masked MSE over all 195 features) + λ_fs L_fs + λ_v L_v +
+  λ_cont L_cont (paper appendix A.1: λ 1, 0.02, 0.1);
+- ``weighting = "public"``: the public code's per-modality form, (1·L_body + 1·L_hand + 0.6·L_object
+  + 0.3·L_cont + 0.8·L_fs / 2) / 1.6, L_m the masked MSE over modality m's features.
+
+The regularisers are the paper's formulas in metres on the denormalised frames; a frame difference
+counts only where both frames are real. The paper writes them as sums over frames and joints; with
+``reduction = "mean"`` (default) each is divided by its number of terms over the batch, so that the
+weights do not grow with the window length and the terms stay on the scale of L_DF (summed, they
+start about 10^4 times larger than L_DF on the demo data and swamp it); ``"sum"`` is the literal
+formula, per sample, averaged over the batch. L_fs: ground-truth foot contacts (joints 7, 10, 8, 11) times the squared difference of
+predicted and true foot velocities. L_v: the same for all 52 joints, the object translation and the
+6D rotation (λ_pv = λ_otv = λ_orv = 1). L_cont: for the joints in ground-truth contact, the squared
+distance from the predicted joint to the object's surface points placed by the true object pose.
+
+AdamW; linear warm-up from ``warmup_start``·lr, then cosine decay to ``min_lr`` at ``decay_steps``
+(independent of where a run stops, so stopping and resuming changes nothing); gradient clipping;
+an EMA of the weights; bf16 autocast on a GPU. Randomness of a step (noise levels, noise, text
+dropout, dropout) is drawn from (seed, step, rank), and the data order from (data seed, epoch), so a
+resumed run is the uninterrupted run, bit for bit, on the same machine. Several processes through
+``torchrun`` (DDP: gloo on CPU, nccl on GPU) each read their own part of the shards; the checkpoint
+holds every rank's sampler state.
+
+A run folder holds ``config.yaml``, ``metrics.jsonl`` (one JSON object per logged step and per
+validation) and ``checkpoint.pt`` (weights, EMA, optimiser, LR schedule, sampler states, config,
+the dataset's lock sha256 and normalisation, the text encoder, the code version), rewritten
+atomically.
+
+Shapes: N batch, L window frames, M tokens per frame, 195 frame width, P object points.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from light_model.data import (FRAME, Normaliser, ResumableBatchSampler, ResumableSampler, WindowConfig,
+                              WindowDataset)
+from light_model.model import PRESETS, DiffusionForcingTransformer, ModelConfig, count_parameters
+from light_model.schedule import NoiseSchedule, ScheduleConfig
+from light_model.text import PACKAGED, TextEncoder
+
+CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_FORMAT = 1
+FOOT_JOINTS = (7, 10, 8, 11)  # the order of the foot_contacts labels
+
+
+# ---------------------------------------------------------------------------------------- config
+
+
+def _positive_int(name: str, v) -> None:
+    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+        raise ValueError(f"{name}: must be a positive integer, got {v!r}")
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    steps: int = 2000  # where the run stops (the LR schedule does not depend on it)
+    batch_size: int = 32  # windows per process and step
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    warmup_steps: int = 100
+    warmup_start: float = 0.05  # the warm-up starts at this fraction of lr
+    decay_steps: int = 2000  # the cosine reaches min_lr here
+    min_lr: float = 1e-6
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    precision: str = "auto"  # "auto" (bf16 autocast on a GPU, fp32 on the CPU), "fp32", "bf16"
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "decay_steps"):
+            _positive_int(f"optim.{name}", getattr(self, name))
+        if not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
+            raise ValueError(f"optim.warmup_steps: must be an integer >= 0, got {self.warmup_steps!r}")
+        if not self.lr > 0 or not 0 <= self.min_lr <= self.lr:
+            raise ValueError(f"optim.lr, optim.min_lr: need lr > 0 and 0 <= min_lr <= lr, got {self.lr}, {self.min_lr}")
+        if not 0 < self.warmup_start <= 1:
+            raise ValueError(f"optim.warmup_start: must be in (0, 1], got {self.warmup_start!r}")
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"optim.ema_decay: must be in [0, 1), got {self.ema_decay!r}")
+        if not self.grad_clip > 0 or self.weight_decay < 0:
+            raise ValueError("optim.grad_clip must be > 0 and optim.weight_decay >= 0")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"optim.precision: must be 'auto', 'fp32' or 'bf16', got {self.precision!r}")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    weighting: str = "paper"  # or "public" (see the module docstring)
+    fs: float = 1.0  # λ_fs
+    v: float = 0.02  # λ_v
+    cont: float = 0.1  # λ_cont
+    reduction: str = "mean"  # of the regularisers' terms: "mean" over them, or "sum" (the paper's formulas)
+    text_dropout: float = 0.1
+
+    def __post_init__(self):
+        if self.weighting not in ("paper", "public"):
+            raise ValueError(f"loss.weighting: must be 'paper' or 'public', got {self.weighting!r}")
+        if self.reduction not in ("mean", "sum"):
+            raise ValueError(f"loss.reduction: must be 'mean' or 'sum', got {self.reduction!r}")
+        if min(self.fs, self.v, self.cont) < 0:
+            raise ValueError("loss.fs, loss.v, loss.cont: weights must be >= 0")
+        if not 0 <= self.text_dropout < 1:
+            raise ValueError(f"loss.text_dropout: must be in [0, 1), got {self.text_dropout!r}")
+
+
+@dataclass(frozen=True)
+class TextConfig:
+    encoder: str = PACKAGED  # "minilm" (packaged) or a local Hugging Face model folder (DistilBERT)
+    max_tokens: int = 64
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What to log and keep; none of it changes the weights."""
+
+    log_every: int = 10
+    val_every: int = 100
+    val_windows: int = 64  # fixed validation windows (the first of the validation split's plan)
+    val_levels: tuple[int, ...] = (50, 250, 450)  # every modality at each of these levels
+    val_split: str = "auto"  # "auto": val if it has rows, else test; or a split name; "none"
+    ckpt_every: int = 500
+    workers: int = 0  # DataLoader worker processes
+    device: str = "auto"  # "auto" (the rank's GPU when there is one), "cpu", "cuda"
+
+    def __post_init__(self):
+        for name in ("log_every", "val_every", "val_windows", "ckpt_every"):
+            _positive_int(f"run.{name}", getattr(self, name))
+        if not isinstance(self.workers, int) or self.workers < 0:
+            raise ValueError(f"run.workers: must be an integer >= 0, got {self.workers!r}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"run.device: must be 'auto', 'cpu' or 'cuda', got {self.device!r}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    preset: str = "tiny"
+    seed: int = 0  # noise levels, noise, text dropout, dropout (the data order has data.seed)
+    model: ModelConfig = field(default_factory=lambda: PRESETS["tiny"])
+    data: WindowConfig = WindowConfig(length=120)
+    schedule: ScheduleConfig = ScheduleConfig()
+    optim: OptimConfig = OptimConfig()
+    loss: LossConfig = LossConfig()
+    text: TextConfig = TextConfig()
+    run: RunConfig = RunConfig()
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["data"].pop("rank"), d["data"].pop("world_size")  # set per process at run time
+        return d
+
+    def weights_dict(self) -> dict:
+        """The settings that decide the weights: all but where the run stops and the run section."""
+        d = self.to_dict()
+        d.pop("run"), d["optim"].pop("steps")
+        return d
+
+
+_SECTIONS = {"model": ModelConfig, "data": WindowConfig, "schedule": ScheduleConfig, "optim": OptimConfig,
+             "loss": LossConfig, "text": TextConfig, "run": RunConfig}
+
+TRAIN_PRESETS = {
+    # learns on 2 CPU cores in minutes (demo sequences are 130-269 frames: 120-frame windows)
+    "tiny": TrainConfig(),
+    # the paper's model and the public code's recipe (FACTS §5), for GPUs
+    "paper": TrainConfig(
+        preset="paper", model=PRESETS["paper"], data=WindowConfig(length=300),
+        optim=OptimConfig(steps=350_000, batch_size=64, lr=1e-4, warmup_steps=2500, decay_steps=350_000,
+                          ema_decay=0.9999),
+        run=RunConfig(log_every=50, val_every=5000, val_windows=256, ckpt_every=5000)),
+}
+
+
+def train_config(preset: str = "tiny", overrides: dict | None = None) -> TrainConfig:
+    """A preset (``tiny`` | ``paper``) with ``overrides`` ({section: {field: value}} as in a YAML
+    config; ``seed`` at the top). ValueError naming an unknown section or field."""
+    if preset not in TRAIN_PRESETS:
+        raise ValueError(f"preset: must be one of {sorted(TRAIN_PRESETS)}, got {preset!r}")
+    cfg = TRAIN_PRESETS[preset]
+    overrides = dict(overrides or {})
+    if "preset" in overrides and overrides.pop("preset") != preset:
+        raise ValueError(f"preset: the config names another preset than {preset!r}")
+    top = {}
+    for key, value in overrides.items():
+        if key == "seed":
+            top["seed"] = value
+            continue
+        if key not in _SECTIONS:
+            raise ValueError(f"config: unknown section {key!r} (sections: seed, {', '.join(_SECTIONS)})")
+        if not isinstance(value, dict):
+            raise ValueError(f"config.{key}: expected a mapping of fields")
+        known = {f.name for f in fields(_SECTIONS[key])} - ({"rank", "world_size"} if key == "data" else set())
+        unknown = sorted(set(value) - known)
+        if unknown:
+            raise ValueError(f"config.{key}: unknown field(s) {unknown} (fields: {sorted(known)})")
+        value = {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}
+        try:
+            top[key] = replace(getattr(cfg, key), **value)
+        except TypeError as exc:
+            raise ValueError(f"config.{key}: {exc}") from None
+    if "seed" in top and (not isinstance(top["seed"], int) or isinstance(top["seed"], bool)):
+        raise ValueError(f"seed: must be an integer, got {top['seed']!r}")
+    return replace(cfg, **top)
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    """The inverse of :meth:`TrainConfig.to_dict`."""
+    d = dict(d)
+    return train_config(d.pop("preset", "tiny"), d)
+
+
+def config_differences(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """``section.field: a != b`` for every leaf where two config dicts differ."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += config_differences(va, vb, f"{prefix}{k}.")
+        elif (list(va) if isinstance(va, (list, tuple)) else va) != (list(vb) if isinstance(vb, (list, tuple)) else vb):
+            out.append(f"{prefix}{k}: {va!r} != {vb!r}")
+    return out
+
+
+# ---------------------------------------------------------------------------------------- losses
+
+
+def rot6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
+    """(..., 6) -> (..., 3, 3): Gram-Schmidt on the two stored columns (pipeline.rotation's
+    convention, world = R p + t)."""
+    a, b = d6[..., :3], d6[..., 3:]
+    c0 = a / a.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    b = b - (c0 * b).sum(-1, keepdim=True) * c0
+    c1 = b / b.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    return torch.stack([c0, c1, torch.cross(c0, c1, dim=-1)], -1)
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, cols: slice) -> torch.Tensor:
+    """Mean of (pred - target)^2 over the real frames (mask (N, L)) and the columns ``cols`` of
+    (N, L, 195) frames."""
+    err = (pred[..., cols] - target[..., cols]).pow(2).sum(-1)  # (N, L)
+    width = len(range(FRAME)[cols])
+    return (err * mask).sum() / (mask.sum() * width).clamp_min(1)
+
+
+def velocity_error(pred: torch.Tensor, target: torch.Tensor, pair_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per sample: the sum over t >= 1 and the item axes of ||(p_t - p_{t-1}) - (g_t - g_{t-1})||^2
+    weighted by pair_mask, and the number of terms (the mask's sum). pred, target (N, L, ..., C);
+    pair_mask (N, L - 1, ...) 0/1 weight of each (t - 1, t) pair and item. Returns ((N,), (N,))."""
+    d = (pred[:, 1:] - pred[:, :-1]) - (target[:, 1:] - target[:, :-1])
+    e = d.pow(2).sum(-1) * pair_mask
+    return e.reshape(len(e), -1).sum(1), pair_mask.reshape(len(e), -1).sum(1)
+
+
+def contact_error(joints: torch.Tensor, contacts: torch.Tensor, obj_R: torch.Tensor, obj_t: torch.Tensor,
+                  points: torch.Tensor) -> torch.Tensor:
+    """Per sample: sum over the (frame, joint) pairs in contact of the squared distance from the
+    joint to the nearest object surface point, the points placed by the object's pose.
+    joints (N, L, 52, 3) metres; contacts (N, L, 52) bool (real frames only); obj_R (N, L, 3, 3),
+    obj_t (N, L, 3) the object pose; points (N, P, 3) in the object's frame. Returns the sums (N,)
+    and the numbers of terms (N,)."""
+    out = joints.new_zeros(len(joints))
+    count = contacts.reshape(len(contacts), -1).sum(1).to(joints.dtype)
+    for n in range(len(joints)):
+        t, j = torch.nonzero(contacts[n], as_tuple=True)
+        if len(t) == 0:
+            continue
+        local = ((joints[n, t, j] - obj_t[n, t])[:, None, :] @ obj_R[n, t]).squeeze(1)  # R^T (p - t), (K, 3)
+        d = torch.cdist(local, points[n]).amin(1)  # (K,)
+        out[n] = d.pow(2).sum()
+    return out, count
+
+
+def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normaliser, config: LossConfig
+           ) -> dict[str, torch.Tensor]:
+    """The training loss and its parts. pred, x0 (N, L, 195) normalised frames (prediction and
+    truth); batch: ``mask`` (N, L), ``contacts`` (N, L, 52), ``foot_contacts`` (N, L, 4),
+    ``object_points`` (N, P, 3). Returns ``loss`` and the parts: body, hand, object, x0 (masked
+    MSEs, normalised units), fs, v, cont (metres², reduced as ``config.reduction`` says)."""
+    from light_model.data import BODY, HAND, OBJECT
+
+    mask = batch["mask"].to(pred.dtype)
+    parts = {"body": masked_mse(pred, x0, mask, BODY), "hand": masked_mse(pred, x0, mask, HAND),
+             "object": masked_mse(pred, x0, mask, OBJECT), "x0": masked_mse(pred, x0, mask, slice(0, FRAME))}
+    p, g = normaliser.denormalise(pred.float()), normaliser.denormalise(x0.float())
+    N, L = p.shape[:2]
+    pj, gj = p[..., :156].reshape(N, L, 52, 3), g[..., :156].reshape(N, L, 52, 3)
+    pair = mask[:, 1:] * mask[:, :-1]  # (N, L - 1)
+    feet = list(FOOT_JOINTS)
+    c = config
+
+    def reduce(*terms: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        if c.reduction == "sum":
+            return sum(t for t, _ in terms).mean()
+        return sum(t.sum() / n.sum().clamp_min(1) for t, n in terms)
+
+    fs = velocity_error(pj[:, :, feet], gj[:, :, feet], pair[..., None] * batch["foot_contacts"][:, 1:].to(pair))
+    v = (velocity_error(pj, gj, pair[..., None].expand(N, L - 1, 52)),
+         velocity_error(p[..., 192:195], g[..., 192:195], pair), velocity_error(p[..., 186:192], g[..., 186:192], pair))
+    contacts = batch["contacts"] & batch["mask"][..., None]
+    cont = contact_error(pj, contacts, rot6d_to_matrix(g[..., 186:192]), g[..., 192:195], batch["object_points"].float())
+    parts.update(fs=reduce(fs), v=reduce(*v), cont=reduce(cont))
+    if c.weighting == "paper":
+        loss = parts["x0"] + c.fs * parts["fs"] + c.v * parts["v"] + c.cont * parts["cont"]
+    else:
+        loss = (parts["body"] + parts["hand"] + 0.6 * parts["object"] + 0.3 * parts["cont"] + 0.8 * parts["fs"] / 2) / 1.6
+    return {"loss": loss, **parts}
+
+
+# ---------------------------------------------------------------------------------------- steps
+
+
+def lr_factor(step: int, o: OptimConfig) -> float:
+    """The learning rate of optimiser step ``step`` (0-based) as a fraction of ``o.lr``."""
+    if step < o.warmup_steps:
+        return o.warmup_start + (1 - o.warmup_start) * step / o.warmup_steps
+    progress = min((step - o.warmup_steps) / max(o.decay_steps - o.warmup_steps, 1), 1.0)
+    return (o.min_lr + (o.lr - o.min_lr) * 0.5 * (1 + math.cos(math.pi * progress))) / o.lr
+
+
+def step_generator(seed: int, step: int, rank: int) -> torch.Generator:
+    """The random stream of one training step of one rank."""
+    state = np.random.SeedSequence([seed, step, rank]).generate_state(1, np.uint64)[0]
+    return torch.Generator().manual_seed(int(state) & ((1 << 63) - 1))
+
+
+def feature_levels(levels: torch.Tensor, slices: tuple[tuple[int, int], ...]) -> torch.Tensor:
+    """Token levels (N, L, M) -> the level of every frame feature (N, L, 195)."""
+    widths = torch.tensor([b - a for a, b in slices], device=levels.device)
+    return torch.repeat_interleave(levels, widths, dim=-1)
+
+
+def noisy_input(x0: torch.Tensor, mask: torch.Tensor, schedule: NoiseSchedule, tokens: int,
+                slices: tuple[tuple[int, int], ...], gen: torch.Generator, low: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    """One level per modality per sample from ``low``..K (constant over time), padded frames at K.
+    x0 (N, L, 195), mask (N, L). Returns (x_t (N, L, 195), levels (N, L, M))."""
+    N, L, _ = x0.shape
+    K = schedule.levels
+    lv = torch.randint(low, K + 1, (N, 1, tokens), generator=gen).expand(N, L, tokens)
+    lv = torch.where(mask[..., None].cpu(), lv, torch.full_like(lv, K)).to(x0.device)
+    noise = torch.randn(x0.shape, generator=gen).to(x0.device)
+    return schedule.add_noise(x0, noise, feature_levels(lv, slices)), lv
+
+
+# ---------------------------------------------------------------------------------------- trainer
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    step: int
+    seconds: float
+    last: dict  # the last logged training metrics
+    validation: dict | None  # the last validation
+
+
+class _Distributed:
+    """This process's place in a torchrun launch (a world of one without it)."""
+
+    def __init__(self, device_pref: str):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        cuda = torch.cuda.is_available() and device_pref != "cpu"
+        if device_pref == "cuda" and not torch.cuda.is_available():
+            raise ValueError("run.device: 'cuda' asked for, but torch sees no GPU")
+        self.device = torch.device(f"cuda:{local}" if cuda else "cpu")
+        self.owned = False
+        if self.world > 1 and not torch.distributed.is_initialized():
+            torch.distributed.init_process_group("nccl" if cuda else "gloo")
+            self.owned = True
+
+    def gather(self, obj) -> list:
+        if self.world == 1:
+            return [obj]
+        out = [None] * self.world
+        torch.distributed.all_gather_object(out, obj)
+        return out
+
+    def close(self) -> None:
+        if self.owned:
+            torch.distributed.destroy_process_group()
+
+
+class Trainer:
+    """Build with :meth:`create` (a new run) or :meth:`resume`; then :meth:`run`."""
+
+    def __init__(self, dataset: str | os.PathLike, run_dir: str | os.PathLike, config: TrainConfig,
+                 checkpoint: dict | None, say: Callable[[str], None], progress: bool):
+        self.config, self.say, self.progress = config, say, progress
+        self.run_dir = Path(run_dir)
+        self.dist = _Distributed(config.run.device)
+        d = self.dist
+        self.train_data = WindowDataset(dataset, replace(config.data, rank=d.rank, world_size=d.world))
+        self.dataset_location = str(dataset)
+        if checkpoint is not None and checkpoint["dataset"]["lock_sha256"] != self.train_data.lock_sha256:
+            raise ValueError(f"--resume: the dataset changed since this run began (lock sha256 "
+                             f"{checkpoint['dataset']['lock_sha256'][:12]} in the checkpoint, "
+                             f"{self.train_data.lock_sha256[:12]} now)")
+        self.batches = ResumableBatchSampler(ResumableSampler(self.train_data), config.optim.batch_size)
+        if self.batches.batches_per_epoch() == 0:
+            raise ValueError(f"optim.batch_size: {config.optim.batch_size} is more than the {len(self.train_data)} "
+                             f"windows of an epoch" + (f" of rank {d.rank} of {d.world}" if d.world > 1 else ""))
+        self.val_data = self._val_data(dataset)
+        self.text = TextEncoder(config.text.encoder, config.text.max_tokens)
+        caps = self.train_data.captions() + (self.val_data.captions() if self.val_data is not None else [])
+        self.text.encode(sorted(set(caps)))  # every caption once, in a fixed order (resume gives the same bits)
+        if config.model.text_dim != self.text.dim:
+            config = replace(config, model=replace(config.model, text_dim=self.text.dim))
+            self.config = config
+        if config.model.levels != config.schedule.levels:
+            raise ValueError(f"model.levels ({config.model.levels}) must equal schedule.levels ({config.schedule.levels})")
+        self.schedule = NoiseSchedule(config.schedule)
+        self.normaliser = self.train_data.normaliser
+        torch.manual_seed(config.seed)
+        self.model = DiffusionForcingTransformer(config.model).to(d.device)
+        self.ema = DiffusionForcingTransformer(config.model).to(d.device).eval()
+        self.ema.load_state_dict(self.model.state_dict())
+        for p in self.ema.parameters():
+            p.requires_grad_(False)
+        o = config.optim
+        self.optimiser = torch.optim.AdamW(self.model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
+        self.lr_schedule = torch.optim.lr_scheduler.LambdaLR(self.optimiser, lambda s: lr_factor(s, o))
+        self.step = 0
+        if checkpoint is not None:
+            self._load(checkpoint)
+        self.net = self.model
+        if d.world > 1:
+            self.net = torch.nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[d.device.index] if d.device.type == "cuda" else None)
+        self.autocast = (o.precision == "bf16" or (o.precision == "auto" and d.device.type == "cuda"))
+        self._val_batches = None
+
+    # --------------------------------------------------------------------------- construction
+
+    @staticmethod
+    def create(dataset, run_dir, config: TrainConfig, say=print, progress=False) -> "Trainer":
+        run_dir = Path(run_dir)
+        if (run_dir / CHECKPOINT).exists():
+            raise ValueError(f"--out: {run_dir} already holds a run (give --resume to continue it, or another folder)")
+        t = Trainer(dataset, run_dir, config, None, say, progress)
+        if t.dist.rank == 0:  # written only once everything above was accepted
+            run_dir.mkdir(parents=True, exist_ok=True)
+            _write_text(run_dir / "config.yaml", _yaml(t.config.to_dict()))
+            (run_dir / "metrics.jsonl").write_text("")
+        return t
+
+    @staticmethod
+    def resume(dataset, run_dir, config: TrainConfig | None = None, steps: int | None = None, say=print,
+               progress=False, run: dict | None = None) -> "Trainer":
+        """Continue the run in ``run_dir``; ``config`` (when given) must decide the weights as the
+        checkpoint's does (only ``optim.steps`` and the run section may differ); ``run``: overrides
+        of the run section (workers, intervals)."""
+        path = Path(run_dir) / CHECKPOINT
+        if not path.is_file():
+            raise ValueError(f"--resume: no {CHECKPOINT} in {run_dir}")
+        ckpt = load_checkpoint(path)
+        saved = config_from_dict(ckpt["config"])
+        if config is not None:
+            cmp = replace(config, model=replace(config.model, text_dim=saved.model.text_dim))
+            diff = config_differences(saved.weights_dict(), cmp.weights_dict())
+            if diff:
+                raise ValueError(f"--resume: the checkpoint was trained with another configuration ({'; '.join(diff[:4])}"
+                                 f"{'; ...' if len(diff) > 4 else ''})")
+            saved = replace(cmp, run=config.run)
+        saved = _with(saved, steps, run)
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        if len(ckpt["samplers"]) != world:
+            raise ValueError(f"--resume: the run was trained with {len(ckpt['samplers'])} processes, this launch has {world}")
+        t = Trainer(dataset, run_dir, saved, ckpt, say, progress)
+        if t.dist.rank == 0:
+            _truncate_log(Path(run_dir) / "metrics.jsonl", t.step)
+        return t
+
+    def _val_data(self, dataset) -> WindowDataset | None:
+        split = self.config.run.val_split
+        if split == "none" or self.dist.rank != 0:
+            return None
+        cfg = replace(self.config.data, kinds="source", augmented_share=None, rank=0, world_size=1)
+        for name in (("val", "test") if split == "auto" else (split,)):
+            try:
+                return WindowDataset(dataset, replace(cfg, split=name))
+            except ValueError as exc:
+                if split != "auto":
+                    raise ValueError(f"run.val_split: {exc}") from None
+        self.say("validation: off (the dataset has no val or test rows)")
+        return None
+
+    def _load(self, ckpt: dict) -> None:
+        self.model.load_state_dict(ckpt["model"])
+        self.ema.load_state_dict(ckpt["ema"])
+        self.optimiser.load_state_dict(ckpt["optimiser"])
+        self.lr_schedule.load_state_dict(ckpt["lr_schedule"])
+        self.batches.load_state_dict(ckpt["samplers"][self.dist.rank])
+        self.step = int(ckpt["step"])
+
+    # --------------------------------------------------------------------------- one step
+
+    def _inputs(self, batch: dict) -> dict:
+        dev = self.dist.device
+        text, text_mask = self.text.encode(list(batch["caption"]))  # cached: computed at the start
+        keys = ("x", "mask", "contacts", "foot_contacts", "bps", "body_shape", "object_points")
+        out = {k: batch[k].to(dev) for k in keys}
+        out.update(text=text.to(dev), text_mask=text_mask.to(dev))
+        return out
+
+    def train_step(self, batch: dict) -> dict[str, float]:
+        c, m = self.config, self.model
+        gen = step_generator(c.seed, self.step, self.dist.rank)
+        torch.manual_seed(int(torch.randint(0, 2**62, (1,), generator=gen)))  # dropout
+        b = self._inputs(batch)
+        x_t, levels = noisy_input(b["x"], b["mask"], self.schedule, m.tokens_per_frame, m.config.slices, gen)
+        drop = (torch.rand(len(x_t), generator=gen) < c.loss.text_dropout).to(x_t.device)
+        text_mask = b["text_mask"] & ~drop[:, None]
+        text = b["text"] * text_mask[..., None]
+        self.net.train()
+        with torch.autocast(self.dist.device.type, dtype=torch.bfloat16, enabled=self.autocast):
+            pred = self.net(x_t, levels, b["mask"], text, text_mask, b["bps"], b["body_shape"])
+        parts = losses(pred.float(), b["x"], b, self.normaliser, c.loss)
+        self.optimiser.zero_grad(set_to_none=True)
+        parts["loss"].backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(m.parameters(), c.optim.grad_clip)
+        self.optimiser.step()
+        self.lr_schedule.step()
+        self._update_ema()
+        self.step += 1
+        out = {k: float(v.detach()) for k, v in parts.items()}
+        out["grad_norm"] = float(grad_norm)
+        return out
+
+    @torch.no_grad()
+    def _update_ema(self) -> None:
+        decay = min(self.config.optim.ema_decay, (1 + self.step) / (10 + self.step))
+        for e, p in zip(self.ema.parameters(), self.model.parameters()):
+            e.lerp_(p.detach(), 1 - decay)
+
+    # --------------------------------------------------------------------------- validation
+
+    def _validation_batches(self) -> list[dict]:
+        if self._val_batches is None:
+            ds = self.val_data
+            ds.set_epoch(0)
+            n = min(self.config.run.val_windows, len(ds))
+            B = self.config.optim.batch_size
+            coll = torch.utils.data.default_collate
+            self._val_batches = [coll([ds[i] for i in range(s, min(s + B, n))]) for s in range(0, n, B)]
+        return self._val_batches
+
+    @torch.no_grad()
+    def validate(self, model: torch.nn.Module | None = None) -> dict[str, float] | None:
+        """Masked x0 errors of ``model`` (default: the training weights) per modality on the fixed
+        validation windows, every modality at each of ``run.val_levels``, fixed noise, text given.
+        Returns {body, hand, object, x0} averaged over the levels and ``x0@level`` per level."""
+        if self.val_data is None:
+            return None
+        from light_model.data import MODALITIES
+
+        model = model or self.model
+        was = model.training
+        model.eval()
+        sums: dict[str, float] = {}
+        counts: dict[str, float] = {}
+        cols = {**MODALITIES, "x0": slice(0, FRAME)}
+        for bi, batch in enumerate(self._validation_batches()):
+            b = self._inputs(batch)
+            maskf = b["mask"].float()
+            for level in self.config.run.val_levels:
+                gen = torch.Generator().manual_seed(1_000_003 * bi + level)
+                noise = torch.randn(b["x"].shape, generator=gen).to(b["x"].device)
+                lv = torch.full((len(b["x"]), model.tokens_per_frame), level, device=b["x"].device)
+                lv_t = torch.where(b["mask"][..., None], lv[:, None], self.schedule.levels)
+                x_t = self.schedule.add_noise(b["x"], noise, feature_levels(lv_t, model.config.slices))
+                with torch.autocast(self.dist.device.type, dtype=torch.bfloat16, enabled=self.autocast):
+                    pred = model(x_t, lv_t, b["mask"], b["text"], b["text_mask"], b["bps"], b["body_shape"]).float()
+                for name, sl in cols.items():
+                    err = float(((pred[..., sl] - b["x"][..., sl]).pow(2).sum(-1) * maskf).sum())
+                    n = float(maskf.sum()) * len(range(FRAME)[sl])
+                    for key in (name, f"{name}@{level}"):
+                        sums[key] = sums.get(key, 0.0) + err
+                        counts[key] = counts.get(key, 0.0) + n
+        model.train(was)
+        return {k: sums[k] / counts[k] for k in sums if k in cols or k.startswith("x0@")}
+
+    # --------------------------------------------------------------------------- the loop
+
+    def _loader(self):
+        self.train_data.set_epoch(self.batches.sampler.epoch)  # before workers fork with the dataset
+        return torch.utils.data.DataLoader(self.train_data, batch_sampler=self.batches,
+                                           num_workers=self.config.run.workers,
+                                           persistent_workers=False)
+
+    def run(self, on_batch: Callable[[int, dict], None] | None = None) -> TrainResult:
+        """Train from the current step to ``optim.steps``; ``on_batch(step, batch)`` sees every
+        batch before it is trained on (tests, diagnostics)."""
+        c, d = self.config, self.dist
+        start, t0 = self.step, time.perf_counter()
+        if d.rank == 0:
+            self.say(f"train {c.preset}: {count_parameters(self.model) / 1e6:.2f} M parameters, "
+                     f"{len(self.train_data)} windows per epoch of {c.data.length} frames"
+                     f"{f' on each of {d.world} processes' if d.world > 1 else ''}, batch {c.optim.batch_size}, "
+                     f"steps {self.step} -> {c.optim.steps}, device {d.device}")
+        last_val = None
+        if self.step == 0 and d.rank == 0:
+            last_val = self._log_validation()
+        bar = _progress(self.step, c.optim.steps) if (self.progress and d.rank == 0) else None
+        window: list[dict] = []
+        tick, windows = time.perf_counter(), 0
+        last: dict = {}
+        while self.step < c.optim.steps:
+            for batch in self._loader():
+                if on_batch is not None:
+                    on_batch(self.step, batch)
+                metrics = self.train_step(batch)
+                self.batches.advance()
+                window.append(metrics)
+                windows += len(batch["x"]) * d.world
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{metrics['loss']:.4f}")
+                if self.step % c.run.log_every == 0 or self.step == c.optim.steps:
+                    rate = windows / max(time.perf_counter() - tick, 1e-9)
+                    last = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
+                    last.update(lr=self.lr_schedule.get_last_lr()[0], windows_per_s=rate,
+                                epoch=self.batches.sampler.epoch)
+                    if d.rank == 0:
+                        self._log({"step": self.step, "kind": "train", **last})
+                        if bar is not None:
+                            bar.set_postfix(loss=f"{last['loss']:.4f}", win_s=f"{rate:.0f}")
+                    window, tick, windows = [], time.perf_counter(), 0
+                if d.rank == 0 and (self.step % c.run.val_every == 0 or self.step == c.optim.steps):
+                    last_val = self._log_validation()
+                if self.step % c.run.ckpt_every == 0 or self.step == c.optim.steps:
+                    self.save()
+                if self.step >= c.optim.steps:
+                    break
+        if bar is not None:
+            bar.close()
+        seconds = time.perf_counter() - t0
+        if d.rank == 0:
+            self.say(f"trained {self.step - start} steps in {seconds:.1f} s; last loss {last.get('loss', float('nan')):.4f}"
+                     + (f", validation x0 {last_val['x0']:.4f} (EMA {last_val['ema_x0']:.4f})" if last_val else "")
+                     + f"; checkpoint {self.run_dir / CHECKPOINT}")
+        return TrainResult(self.run_dir, self.step, seconds, last, last_val)
+
+    def _log_validation(self) -> dict | None:
+        v = self.validate()
+        if v is None:
+            return None
+        ema = self.validate(self.ema)
+        v.update({f"ema_{k}": x for k, x in ema.items() if "@" not in k})
+        self._log({"step": self.step, "kind": "validation", **v})
+        return v
+
+    def _log(self, record: dict) -> None:
+        with open(self.run_dir / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+        if not self.progress:
+            keys = [k for k in ("loss", "x0", "body", "hand", "object", "fs", "v", "cont", "windows_per_s", "ema_x0")
+                    if k in record]
+            self.say(f"step {record['step']:>7} {record['kind']:<10} " + " ".join(f"{k} {record[k]:.4g}" for k in keys))
+
+    # --------------------------------------------------------------------------- checkpoints
+
+    def save(self) -> None:
+        """Write ``checkpoint.pt`` (rank 0, atomically); every rank gives its sampler state."""
+        samplers = self.dist.gather(self.batches.state_dict())
+        if self.dist.rank != 0:
+            return
+        from pipeline.version import code_version
+
+        ckpt = {"format": CHECKPOINT_FORMAT, "step": self.step, "model": self.model.state_dict(),
+                "ema": self.ema.state_dict(), "optimiser": self.optimiser.state_dict(),
+                "lr_schedule": self.lr_schedule.state_dict(), "samplers": samplers,
+                "config": self.config.to_dict(),
+                "dataset": {"location": self.dataset_location, "lock_sha256": self.train_data.lock_sha256},
+                "normaliser": {"mean": self.normaliser.mean.tolist(), "std": self.normaliser.std.tolist()},
+                "text": {"encoder": self.config.text.encoder, "dim": self.text.dim},
+                "code_version": code_version(), "torch": torch.__version__}
+        tmp = self.run_dir / (CHECKPOINT + ".tmp")
+        torch.save(ckpt, tmp)
+        os.replace(tmp, self.run_dir / CHECKPOINT)
+
+    def close(self) -> None:
+        self.dist.close()
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    """A checkpoint written by :meth:`Trainer.save` (ValueError when it is not one)."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # a truncated or foreign file
+        raise ValueError(f"checkpoint {path}: unreadable ({type(exc).__name__}: {exc})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint {path}: not a light_model checkpoint of format {CHECKPOINT_FORMAT}")
+    return ckpt
+
+
+def _with(config: TrainConfig, steps: int | None, run: dict | None) -> TrainConfig:
+    if steps is not None:
+        config = replace(config, optim=replace(config.optim, steps=steps))
+    if run:
+        unknown = sorted(set(run) - {f.name for f in fields(RunConfig)})
+        if unknown:
+            raise ValueError(f"config.run: unknown field(s) {unknown}")
+        config = replace(config, run=replace(config.run, **run))
+    return config
+
+
+def train(dataset, run_dir, config: TrainConfig | None = None, *, resume: bool = False, steps: int | None = None,
+          run: dict | None = None, say: Callable[[str], None] = print, progress: bool = False,
+          on_batch: Callable[[int, dict], None] | None = None) -> TrainResult:
+    """Train (or with ``resume`` continue) the run in ``run_dir`` on the dataset at ``dataset``.
+    ``steps`` overrides ``optim.steps``, ``run`` fields of the run section."""
+    if resume:
+        t = Trainer.resume(dataset, run_dir, config, steps, say, progress, run)
+    else:
+        t = Trainer.create(dataset, run_dir, _with(config or train_config(), steps, run), say, progress)
+    try:
+        return t.run(on_batch)
+    finally:
+        t.close()
+
+
+# ---------------------------------------------------------------------------------------- files
+
+
+def _yaml(d: dict) -> str:
+    import yaml
+
+    def plain(v):
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return list(v) if isinstance(v, tuple) else v
+
+    return yaml.safe_dump(plain(d), sort_keys=False)
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Drop the records logged after ``step`` (a run killed after its last checkpoint)."""
+    if not path.exists():
+        return
+    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
+    _write_text(path, "".join(ln + "\n" for ln in keep))
+
+
+def _progress(start: int, total: int):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=start, unit="step", file=sys.stderr, dynamic_ncols=True)

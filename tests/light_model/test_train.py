@@ -1,0 +1,350 @@
+"""The trainer: its losses against slow, obvious code and known answers, the noise levels, the LR
+schedule, learning (overfitting 4 windows), exact resume (in process and after SIGKILL mid-epoch),
+two DDP processes, and bad input through the command line."""
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from conftest import ROOT, write_recipe
+from light_model.data import FRAME, Normaliser
+from light_model.schedule import NoiseSchedule, ScheduleConfig
+from light_model.train import (CHECKPOINT, FOOT_JOINTS, LossConfig, OptimConfig, config_from_dict, contact_error,
+                               feature_levels, load_checkpoint, losses, lr_factor, noisy_input, rot6d_to_matrix,
+                               train, train_config, velocity_error)
+from pipeline.rotation import matrix_to_rot6d, rotation_about_y
+
+IDENTITY = Normaliser(np.zeros(FRAME, np.float32), np.ones(FRAME, np.float32))
+QUIET = {"log_every": 1, "val_windows": 8, "ckpt_every": 1000}
+
+
+def _cli(*args, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "flows.cli", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=600, **kw)
+
+
+def _frames(joints, rot6d, trans) -> torch.Tensor:
+    """(N, L, 195) frames of joints (N, L, 52, 3), object rot6d (N, L, 6), translation (N, L, 3)."""
+    N, L = joints.shape[:2]
+    x = torch.zeros(N, L, FRAME)
+    x[..., :156] = joints.reshape(N, L, 156)
+    x[..., 186:192], x[..., 192:195] = rot6d, trans
+    return x
+
+
+# ------------------------------------------------------------------------------ losses
+
+
+def test_velocity_error_is_the_formula():
+    g = torch.Generator().manual_seed(0)
+    p, t = torch.randn(2, 6, 4, 3, generator=g), torch.randn(2, 6, 4, 3, generator=g)
+    m = (torch.rand(2, 5, 4, generator=g) > 0.3).float()
+    total, count = velocity_error(p, t, m)
+    want = torch.zeros(2)
+    for n in range(2):
+        for s in range(1, 6):
+            for j in range(4):
+                d = (p[n, s, j] - p[n, s - 1, j]) - (t[n, s, j] - t[n, s - 1, j])
+                want[n] += m[n, s - 1, j] * (d ** 2).sum()
+    torch.testing.assert_close(total, want)
+    torch.testing.assert_close(count, m.reshape(2, -1).sum(1))
+
+
+def test_contact_error_measures_to_the_posed_object():
+    R = torch.from_numpy(rotation_about_y(np.array([np.pi / 2]))[0]).float()  # x -> -z
+    t = torch.tensor([1.0, 0.5, -2.0])
+    points = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]])  # (1, 2, 3) in the object frame
+    joints = torch.zeros(1, 3, 52, 3)
+    on_second = R @ points[0, 1] + t
+    joints[0, 0, 5] = on_second + torch.tensor([0.0, 0.1, 0.0])  # 0.1 above the second point
+    joints[0, 1, 7] = t + torch.tensor([0.0, 0.0, 0.2])  # 0.2 from the first (nearer than the second: 1.02)
+    joints[0, 2, 9] = on_second + 5.0  # far, but not in contact: not counted
+    contacts = torch.zeros(1, 3, 52, dtype=torch.bool)
+    contacts[0, 0, 5] = contacts[0, 1, 7] = True
+    total, count = contact_error(joints, contacts, R.expand(1, 3, 3, 3), t.expand(1, 3, 3), points)
+    torch.testing.assert_close(total, torch.tensor([0.1 ** 2 + 0.2 ** 2]))
+    assert count.tolist() == [2.0]
+
+
+def test_rot6d_to_matrix_agrees_with_the_pipeline():
+    R = rotation_about_y(np.linspace(0, 3, 5))
+    torch.testing.assert_close(rot6d_to_matrix(torch.from_numpy(matrix_to_rot6d(R))), torch.from_numpy(R))
+
+
+def test_losses_count_real_frames_only_and_weight_as_the_paper():
+    g = torch.Generator().manual_seed(1)
+    N, L = 2, 7
+    x0 = _frames(torch.randn(N, L, 52, 3, generator=g), torch.from_numpy(matrix_to_rot6d(
+        rotation_about_y(np.zeros((N, L))))).float(), torch.randn(N, L, 3, generator=g))
+    pred = x0 + 0.1 * torch.randn(N, L, FRAME, generator=g)
+    mask = torch.ones(N, L, dtype=torch.bool)
+    mask[1, 4:] = False
+    pred[1, 4:] = 1e6  # padded frames: never counted
+    contacts = torch.zeros(N, L, 52, dtype=torch.bool)
+    contacts[:, :, 20] = True
+    feet = torch.zeros(N, L, 4, dtype=torch.bool)
+    feet[0, 3:] = True
+    batch = {"mask": mask, "contacts": contacts, "foot_contacts": feet,
+             "object_points": torch.randn(N, 16, 3, generator=g)}
+    out = losses(pred, x0, batch, IDENTITY, LossConfig())
+    assert all(np.isfinite(float(v)) for v in out.values())
+    real = mask[..., None].expand(N, L, FRAME)
+    torch.testing.assert_close(out["x0"], ((pred - x0)[real] ** 2).mean())
+    torch.testing.assert_close(out["object"], ((pred - x0)[..., 186:][mask] ** 2).mean())
+    # foot term by hand: sample 0, frames 3..6 in contact, pairs (2,3)..(5,6)
+    pj, gj = pred[0, :, :156].reshape(L, 52, 3), x0[0, :, :156].reshape(L, 52, 3)
+    terms = [((pj[t, f] - pj[t - 1, f]) - (gj[t, f] - gj[t - 1, f])).pow(2).sum()
+             for t in range(3, L) for f in FOOT_JOINTS]
+    torch.testing.assert_close(out["fs"], torch.stack(terms).mean())
+    c = LossConfig()
+    torch.testing.assert_close(out["loss"], out["x0"] + c.fs * out["fs"] + c.v * out["v"] + c.cont * out["cont"])
+    public = losses(pred, x0, batch, IDENTITY, replace(c, weighting="public"))
+    torch.testing.assert_close(public["loss"], (out["body"] + out["hand"] + 0.6 * out["object"] + 0.3 * out["cont"]
+                                                + 0.4 * out["fs"]) / 1.6)
+    summed = losses(pred, x0, batch, IDENTITY, replace(c, reduction="sum"))
+    torch.testing.assert_close(summed["fs"], torch.stack(terms).sum() / N)  # per sample sums, batch mean
+    # a perfect prediction costs only the contact term (the joints are not on the random points)
+    zero = losses(x0, x0, batch, IDENTITY, c)
+    assert float(zero["x0"]) == 0 and float(zero["fs"]) == 0 and float(zero["v"]) == 0 and float(zero["cont"]) > 0
+    torch.testing.assert_close(zero["loss"], c.cont * zero["cont"])
+
+
+def test_noise_levels_are_per_modality_constant_in_time_and_maximal_on_padding():
+    sched = NoiseSchedule(ScheduleConfig(levels=50))
+    slices = ((0, 66), (66, 186), (186, 195))
+    x0 = torch.randn(64, 9, FRAME)
+    mask = torch.ones(64, 9, dtype=torch.bool)
+    mask[:, 6:] = False
+    gen = torch.Generator().manual_seed(3)
+    x_t, lv = noisy_input(x0, mask, sched, 3, slices, gen)
+    assert lv.shape == (64, 9, 3) and int(lv.min()) >= 1 and int(lv.max()) <= 50
+    assert (lv[:, 6:] == 50).all() and (lv[:, :6] == lv[:, :1]).all()  # constant over the real frames
+    assert len({tuple(r) for r in lv[:, 0].tolist()}) > 40  # the modalities' levels are drawn independently
+    gen = torch.Generator().manual_seed(3)
+    torch.randint(1, 51, (64, 1, 3), generator=gen)
+    noise = torch.randn(x0.shape, generator=gen)
+    ab = torch.as_tensor(sched.alpha_bar, dtype=torch.float32)[feature_levels(lv, slices)]
+    torch.testing.assert_close(x_t, ab.sqrt() * x0 + (1 - ab).sqrt() * noise)
+    assert feature_levels(lv, slices)[0, 0, 65] == lv[0, 0, 0] and feature_levels(lv, slices)[0, 0, 186] == lv[0, 0, 2]
+
+
+def test_lr_warms_up_then_decays_to_the_floor():
+    o = OptimConfig(lr=1e-3, warmup_steps=10, warmup_start=0.05, decay_steps=110, min_lr=1e-5)
+    assert lr_factor(0, o) == pytest.approx(0.05) and lr_factor(5, o) == pytest.approx(0.525)
+    assert lr_factor(10, o) == pytest.approx(1.0) and lr_factor(60, o) == pytest.approx((1e-5 + (1e-3 - 1e-5) / 2) / 1e-3)
+    assert lr_factor(110, o) == pytest.approx(0.01) and lr_factor(500, o) == pytest.approx(0.01)
+
+
+def test_config_overrides_are_checked():
+    cfg = train_config("tiny", {"seed": 3, "model": {"width": 32}, "data": {"categories": ["box"]},
+                                "run": {"val_levels": [10, 20]}})
+    assert cfg.model.width == 32 and cfg.data.categories == ("box",) and cfg.run.val_levels == (10, 20)
+    assert config_from_dict(cfg.to_dict()) == cfg
+    assert train_config("paper").model.layers == 8 and train_config("paper").data.length == 300
+    for bad, match in [({"modle": {}}, "unknown section 'modle'"), ({"optim": {"lr_": 1}}, r"config.optim: unknown field\(s\) \['lr_'\]"),
+                       ({"optim": {"batch_size": 0}}, "optim.batch_size: must be a positive integer"),
+                       ({"loss": {"weighting": "snr"}}, "loss.weighting"), ({"model": {"heads": 3}}, "model.width")]:
+        with pytest.raises(ValueError, match=match):
+            train_config("tiny", bad)
+
+
+# ------------------------------------------------------------------------------ training runs
+
+
+@pytest.fixture(scope="module")
+def four_sequences(tmp_path_factory) -> Path:
+    from pipeline.ingest import ingest
+    from pipeline.synthetic.shapes import CATEGORIES
+    from schemas.recipe import Recipe
+
+    folder = tmp_path_factory.mktemp("four")
+    recipe = write_recipe(folder, sources=[{"kind": "synthetic", "num_sequences": 4, "seed": 0}],
+                          split={"by": "sequence", "test_fraction": 0.0})
+    ingest(Recipe.load(recipe, CATEGORIES).with_output(folder / "ds"))
+    return folder / "ds"
+
+
+def _records(run: Path) -> list[dict]:
+    return [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_overfits_four_windows(four_sequences, tmp_path):
+    steps = 300
+    cfg = train_config("tiny", {"data": {"length": 64, "start": "first"}, "loss": {"text_dropout": 0.0},
+                                "optim": {"batch_size": 4, "lr": 3e-3, "warmup_steps": 10, "decay_steps": steps},
+                                "run": {"log_every": 10, "val_split": "none", "ckpt_every": steps}})
+    r = train(four_sequences, tmp_path / "run", cfg, steps=steps, say=lambda m: None)
+    logs = [x for x in _records(tmp_path / "run") if x["kind"] == "train"]
+    first, final = logs[0]["loss"], logs[-1]["loss"]
+    assert r.step == steps and final < 0.04 and final < 0.03 * first, (first, final)
+
+
+def _short(**over) -> dict:
+    """A tiny config that runs a step in a few hundredths of a second."""
+    cfg = {"model": {"width": 32, "ff": 64}, "data": {"length": 40, "shuffle_groups": 1},
+           "optim": {"batch_size": 4, "warmup_steps": 2, "decay_steps": 20}, "run": dict(QUIET)}
+    for k, v in over.items():
+        cfg.setdefault(k, {}).update(v)
+    return cfg
+
+
+def _same_weights(a: Path, b: Path) -> None:
+    ca, cb = load_checkpoint(a / CHECKPOINT), load_checkpoint(b / CHECKPOINT)
+    assert ca["step"] == cb["step"] and ca["samplers"] == cb["samplers"]
+    for part in ("model", "ema"):
+        for k in ca[part]:
+            assert torch.equal(ca[part][k], cb[part][k]), (part, k)
+    sa, sb = ca["optimiser"]["state"], cb["optimiser"]["state"]
+    assert all(torch.equal(sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"]) for i in sa)
+
+
+def _train_logs(run: Path) -> list[dict]:
+    return [{k: v for k, v in x.items() if k != "windows_per_s"} for x in _records(run) if x["kind"] == "train"]
+
+
+def test_resume_continues_exactly(tiny_dataset, tmp_path):
+    cfg = train_config("tiny", _short())
+    quiet = lambda m: None  # noqa: E731
+    train(tiny_dataset, tmp_path / "whole", cfg, steps=10, say=quiet)
+    half = train(tiny_dataset, tmp_path / "half", cfg, steps=5, say=quiet)
+    assert half.step == 5
+    state = load_checkpoint(tmp_path / "half" / CHECKPOINT)["samplers"][0]
+    assert state["position"] > 0  # stopped inside an epoch
+    # resumed with other workers (the run section may change): the same windows, the same bits
+    train(tiny_dataset, tmp_path / "half", None, resume=True, steps=10, run={"workers": 1}, say=quiet)
+    _same_weights(tmp_path / "whole", tmp_path / "half")
+    assert _train_logs(tmp_path / "whole") == _train_logs(tmp_path / "half")
+
+
+def test_a_run_killed_mid_epoch_resumes_exactly(tiny_dataset, tmp_path):
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text(yaml.safe_dump(_short(run={"ckpt_every": 3, "log_every": 3, "val_every": 1000})))
+    common = ["--dataset", str(tiny_dataset), "--config", str(cfg), "--steps", "60", "--quiet"]
+    whole = _cli("train", "--out", str(tmp_path / "whole"), *common)
+    assert whole.returncode == 0, whole.stderr
+    run = tmp_path / "killed"
+    child = subprocess.Popen([sys.executable, "-m", "flows.cli", "train", "--out", str(run), *common], cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 300
+    while time.time() < deadline and child.poll() is None:
+        if (run / CHECKPOINT).exists():
+            c = load_checkpoint(run / CHECKPOINT)
+            if c["step"] >= 6 and c["samplers"][0]["position"] > 0:  # a checkpoint inside an epoch
+                break
+        time.sleep(0.02)
+    assert child.poll() is None, "the run ended before it could be killed"
+    child.send_signal(signal.SIGKILL)
+    assert child.wait(60) == -signal.SIGKILL
+    ckpt = load_checkpoint(run / CHECKPOINT)
+    assert 6 <= ckpt["step"] < 60 and ckpt["samplers"][0]["position"] > 0, ckpt["samplers"]
+    again = _cli("train", "--out", str(run), "--dataset", str(tiny_dataset), "--resume", "--quiet")
+    assert again.returncode == 0, again.stderr
+    _same_weights(tmp_path / "whole", run)
+    assert _train_logs(tmp_path / "whole") == _train_logs(run)  # steps logged after the checkpoint are dropped
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_ddp_processes_agree_and_read_disjoint_windows(tiny_dataset, tmp_path):
+    script = tmp_path / "ddp.py"
+    script.write_text(
+        "import json, os, sys, torch\n"
+        "from light_model.train import Trainer, train_config\n"
+        "cfg = train_config('tiny', json.loads(sys.argv[3]))\n"
+        "seen = []\n"
+        "t = Trainer.create(sys.argv[1], sys.argv[2], cfg, say=lambda m: None)\n"
+        "t.run(on_batch=lambda step, b: seen.extend((t.batches.sampler.epoch, s) for s in b['sequence_id']))\n"
+        "torch.save({'model': t.model.state_dict(), 'seen': seen}, os.path.join(sys.argv[2], f\"rank-{t.dist.rank}.pt\"))\n"
+        "t.close()\n")
+    over = _short(data={"length": 40, "shuffle_groups": 1}, optim={"batch_size": 2, "steps": 4})
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc-per-node", "2",
+                        "--master-addr", "127.0.0.1", "--master-port", str(_free_port()), str(script),
+                        str(tiny_dataset), str(tmp_path / "run"), json.dumps(over)],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    ranks = [torch.load(tmp_path / "run" / f"rank-{i}.pt", weights_only=False) for i in (0, 1)]
+    for k in ranks[0]["model"]:
+        assert torch.equal(ranks[0]["model"][k], ranks[1]["model"][k]), k
+    assert len(ranks[0]["seen"]) == len(ranks[1]["seen"]) == 8
+    for epoch in {e for e, _ in ranks[0]["seen"]}:  # each epoch's windows are split between the ranks
+        part = [{s for e, s in x["seen"] if e == epoch} for x in ranks]
+        assert part[0] and not part[0] & part[1], epoch
+    ckpt = load_checkpoint(tmp_path / "run" / CHECKPOINT)
+    assert len(ckpt["samplers"]) == 2 and ckpt["step"] == 4
+    assert torch.equal(ckpt["model"][next(iter(ckpt["model"]))], ranks[0]["model"][next(iter(ckpt["model"]))])
+
+
+# ------------------------------------------------------------------------------ bad input
+
+
+def test_bad_input_is_one_line_and_writes_nothing(tiny_dataset, tmp_path, capsys):
+    from flows.cli import main
+
+    def run_cli(*args):
+        code = main(["train", *args])
+        out, err = capsys.readouterr()
+        return subprocess.CompletedProcess(args, code, out, err)
+
+    def _one_line_error(r, match):
+        lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+        assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: ") and match in lines[0], r.stderr
+
+    def copy(name):
+        d = tmp_path / name
+        shutil.copytree(tiny_dataset, d)
+        return d
+
+    def cfg(**over):
+        p = tmp_path / f"cfg-{len(list(tmp_path.glob('cfg-*')))}.yaml"
+        p.write_text(yaml.safe_dump(over))
+        return str(p)
+
+    no_stats = copy("no-stats")
+    (no_stats / "stats.json").unlink()
+    newer = copy("newer")
+    lock = json.loads((newer / "lock.json").read_text())
+    lock["format_version"] = 99
+    (newer / "lock.json").write_text(json.dumps(lock))
+    cases = [
+        (["--dataset", str(no_stats)], "stats.json"),
+        (["--dataset", str(newer)], "format"),
+        (["--dataset", str(tiny_dataset), "--config", cfg(data={"length": 100000})], "longer than every selected sequence"),
+        (["--dataset", str(tiny_dataset), "--config", cfg(data={"categories": ["sofa"]})], "no accepted"),
+        (["--dataset", str(tiny_dataset), "--config", cfg(data={"split": "val"})], "split 'val'"),
+        (["--dataset", str(tiny_dataset), "--config", cfg(optim={"batch_size": 1000})], "optim.batch_size"),
+        (["--dataset", str(tiny_dataset), "--config", cfg(optim={"momentum": 0.9})], "config.optim: unknown field"),
+        (["--dataset", str(tmp_path / "nowhere")], "nowhere"),
+    ]
+    for i, (args, match) in enumerate(cases):
+        out = tmp_path / f"run-{i}"
+        _one_line_error(run_cli("--out", str(out), "--steps", "1", *args), match)
+        assert not out.exists(), args
+    # a run, then --resume with another model configuration, and a second run into the same folder
+    run = tmp_path / "run"
+    ok = run_cli("--dataset", str(tiny_dataset), "--out", str(run), "--steps", "2", "--quiet",
+              "--config", cfg(**_short()))
+    assert ok.returncode == 0 and ok.stdout == "" and ok.stderr == "", ok.stderr
+    before = (run / CHECKPOINT).read_bytes()
+    _one_line_error(run_cli("--dataset", str(tiny_dataset), "--out", str(run), "--resume", "--steps", "4",
+                         "--config", cfg(**_short(model={"width": 64}))), "model.width: 32 != 64")
+    _one_line_error(run_cli("--dataset", str(tiny_dataset), "--out", str(run), "--steps", "4"), "--resume")
+    _one_line_error(run_cli("--dataset", str(tiny_dataset), "--out", str(tmp_path / "none"), "--resume"),
+                    "no checkpoint.pt")
+    assert (run / CHECKPOINT).read_bytes() == before
