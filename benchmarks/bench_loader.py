@@ -1,7 +1,7 @@
 """Streaming benchmark of the training windows (light_model.data): windows per second of the
-loader with 0 and 2 DataLoader workers, against the windows per second a ``tiny`` model consumes in
-a training step (forward, backward, AdamW; random text features), each in a fresh process, with
-its peak resident memory.
+loader with 0 and 2 DataLoader workers, against the windows per second the trainer consumes in a
+``tiny`` and a ``paper`` training step (light_model.train's own step: noise, forward, the full loss,
+backward, AdamW, EMA), each in a fresh process, with its peak resident memory.
 
     python benchmarks/bench_loader.py --dataset out/demo [--dataset out/demo-10x] [--length 240]
 """
@@ -34,29 +34,26 @@ def loader_run(dataset: str, length: int, batch: int, workers: int, batches: int
     return {"rows": len(ds.rows), "open_s": opened, "windows": n, "windows_per_s": n / secs}
 
 
-def model_run(length: int, batch: int, steps: int, name: str) -> dict:
-    import torch
+def model_run(dataset: str, length: int, batch: int, steps: int, name: str) -> dict:
+    """The trainer's own step (light_model.train: noise, forward, the full loss, backward, AdamW,
+    EMA) on batches of the dataset; median seconds per step, the first (warm-up) left out."""
+    import tempfile
 
-    from light_model.model import DiffusionForcingTransformer, count_parameters, preset
+    from light_model.model import count_parameters
+    from light_model.train import Trainer, train_config
 
-    torch.manual_seed(0)
-    m = DiffusionForcingTransformer(preset(name)).train()
-    opt = torch.optim.AdamW(m.parameters(), lr=1e-4)
-    c = m.config
-    inp = dict(x=torch.randn(batch, length, 195), levels=torch.randint(0, 501, (batch, 3)),
-               frame_mask=torch.ones(batch, length, dtype=torch.bool), text=torch.randn(batch, 12, c.text_dim),
-               text_mask=torch.ones(batch, 12, dtype=torch.bool), bps=torch.randn(batch, c.bps_dim),
-               body_shape=torch.randn(batch, 13))
+    cfg = train_config(name, {"data": {"length": length, "split": None}, "optim": {"batch_size": batch},
+                              "run": {"val_split": "none"}})
+    t = Trainer.create(dataset, tempfile.mkdtemp(prefix="bench-train-"), cfg, say=lambda m: None)
     times = []
-    for _ in range(steps):
+    for i, b in enumerate(t._loader()):
         t0 = time.perf_counter()
-        loss = ((m(**inp) - inp["x"]) ** 2).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+        t.train_step(b)
         times.append(time.perf_counter() - t0)
-    step = sorted(times[1:])[len(times[1:]) // 2]  # median, the first (warm-up) left out
-    return {"params": count_parameters(m), "step_s": step, "windows_per_s": batch / step}
+        if i + 1 >= steps:
+            break
+    step = sorted(times[1:])[len(times[1:]) // 2]
+    return {"params": count_parameters(t.model), "step_s": step, "windows_per_s": batch / step}
 
 
 def _child(kind: str, args: list[str]) -> dict:
@@ -74,8 +71,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.child:
         kind, *rest = args.child
-        res = loader_run(rest[0], *map(int, rest[1:])) if kind == "loader" else model_run(int(rest[0]), int(rest[1]),
-                                                                                           int(rest[2]), rest[3])
+        res = (loader_run(rest[0], *map(int, rest[1:])) if kind == "loader"
+               else model_run(rest[0], int(rest[1]), int(rest[2]), int(rest[3]), rest[4]))
         res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         res["worker_rss_mb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
         # resident anonymous memory at the end (the peak RSS also counts the pages of memory-mapped
@@ -86,7 +83,7 @@ def main() -> None:
         return
     print("| what | rows | windows/s | peak RSS, main process (MB) | note |\n|---|---|---|---|---|")
     for name, steps in (("tiny", 6), ("paper", 3)):
-        r = _child("model", [str(args.length), str(args.batch), str(steps), name])
+        r = _child("model", [args.dataset[0], str(args.length), str(args.batch), str(steps), name])
         print(f"| {name} model, training step, batch {args.batch} x {args.length} | -- | {r['windows_per_s']:.1f} | "
               f"{r['peak_rss_mb']:.0f} | {r['params'] / 1e6:.1f} M parameters, {r['step_s']:.2f} s per step |", flush=True)
     for d in args.dataset:

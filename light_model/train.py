@@ -31,7 +31,7 @@ resumed run is the uninterrupted run, bit for bit, on the same machine. Several 
 holds every rank's sampler state.
 
 A run folder holds ``config.yaml``, ``metrics.jsonl`` (one JSON object per logged step and per
-validation) and ``checkpoint.pt`` (weights, EMA, optimiser, LR schedule, sampler states, config,
+validation; the same scalars in ``tensorboard/`` when tensorboard is installed) and ``checkpoint.pt`` (weights, EMA, optimiser, LR schedule, sampler states, config,
 the dataset's lock sha256 and normalisation, the text encoder, the code version), rewritten
 atomically.
 
@@ -73,13 +73,13 @@ def _positive_int(name: str, v) -> None:
 
 @dataclass(frozen=True)
 class OptimConfig:
-    steps: int = 2000  # where the run stops (the LR schedule does not depend on it)
+    steps: int = 1500  # where the run stops (the LR schedule does not depend on it)
     batch_size: int = 32  # windows per process and step
     lr: float = 1e-3
     weight_decay: float = 0.0
     warmup_steps: int = 100
     warmup_start: float = 0.05  # the warm-up starts at this fraction of lr
-    decay_steps: int = 2000  # the cosine reaches min_lr here
+    decay_steps: int = 1500  # the cosine reaches min_lr here
     min_lr: float = 1e-6
     grad_clip: float = 1.0
     ema_decay: float = 0.999
@@ -137,7 +137,7 @@ class RunConfig:
     val_windows: int = 64  # fixed validation windows (the first of the validation split's plan)
     val_levels: tuple[int, ...] = (50, 250, 450)  # every modality at each of these levels
     val_split: str = "auto"  # "auto": val if it has rows, else test; or a split name; "none"
-    ckpt_every: int = 500
+    ckpt_every: int = 250
     workers: int = 0  # DataLoader worker processes
     device: str = "auto"  # "auto" (the rank's GPU when there is one), "cpu", "cuda"
 
@@ -447,6 +447,7 @@ class Trainer:
                 self.model, device_ids=[d.device.index] if d.device.type == "cuda" else None)
         self.autocast = (o.precision == "bf16" or (o.precision == "auto" and d.device.type == "cuda"))
         self._val_batches = None
+        self._board = None  # TensorBoard writer (rank 0, when tensorboard is installed), opened by run()
 
     # --------------------------------------------------------------------------- construction
 
@@ -617,6 +618,9 @@ class Trainer:
                      f"{f' on each of {d.world} processes' if d.world > 1 else ''}, batch {c.optim.batch_size}, "
                      f"steps {self.step} -> {c.optim.steps}, device {d.device}")
         last_val = None
+        self._t0 = t0
+        if d.rank == 0 and self._board is None:
+            self._board = tensorboard_writer(self.run_dir)
         if self.step == 0 and d.rank == 0:
             last_val = self._log_validation()
         bar = _progress(self.step, c.optim.steps) if (self.progress and d.rank == 0) else None
@@ -640,7 +644,7 @@ class Trainer:
                     last.update(lr=self.lr_schedule.get_last_lr()[0], windows_per_s=rate,
                                 epoch=self.batches.sampler.epoch)
                     if d.rank == 0:
-                        self._log({"step": self.step, "kind": "train", **last})
+                        self._log({"step": self.step, "kind": "train", **last, "seconds": time.perf_counter() - t0})
                         if bar is not None:
                             bar.set_postfix(loss=f"{last['loss']:.4f}", win_s=f"{rate:.0f}")
                     window, tick, windows = [], time.perf_counter(), 0
@@ -652,6 +656,8 @@ class Trainer:
                     break
         if bar is not None:
             bar.close()
+        if self._board is not None:
+            self._board.flush()
         seconds = time.perf_counter() - t0
         if d.rank == 0:
             self.say(f"trained {self.step - start} steps in {seconds:.1f} s; last loss {last.get('loss', float('nan')):.4f}"
@@ -665,12 +671,16 @@ class Trainer:
             return None
         ema = self.validate(self.ema)
         v.update({f"ema_{k}": x for k, x in ema.items() if "@" not in k})
-        self._log({"step": self.step, "kind": "validation", **v})
+        self._log({"step": self.step, "kind": "validation", **v, "seconds": time.perf_counter() - self._t0})
         return v
 
     def _log(self, record: dict) -> None:
         with open(self.run_dir / "metrics.jsonl", "a") as f:
             f.write(json.dumps(record) + "\n")
+        if self._board is not None:
+            for k, v in record.items():
+                if k not in ("step", "kind", "seconds") and isinstance(v, (int, float)):
+                    self._board.add_scalar(f"{record['kind']}/{k}", v, record["step"])
         if not self.progress:
             keys = [k for k in ("loss", "x0", "body", "hand", "object", "fs", "v", "cont", "windows_per_s", "ema_x0")
                     if k in record]
@@ -698,6 +708,9 @@ class Trainer:
         os.replace(tmp, self.run_dir / CHECKPOINT)
 
     def close(self) -> None:
+        if self._board is not None:
+            self._board.close()
+            self._board = None
         self.dist.close()
 
 
@@ -764,6 +777,16 @@ def _truncate_log(path: Path, step: int) -> None:
         return
     keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
     _write_text(path, "".join(ln + "\n" for ln in keep))
+
+
+def tensorboard_writer(run_dir: Path):
+    """A TensorBoard SummaryWriter on ``run_dir/tensorboard`` when the tensorboard package is
+    installed, else None (the JSONL log is always written)."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(run_dir / "tensorboard"))
 
 
 def _progress(start: int, total: int):

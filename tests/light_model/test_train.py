@@ -180,7 +180,27 @@ def _records(run: Path) -> list[dict]:
     return [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
 
 
-def test_overfits_four_windows(four_sequences, tmp_path):
+class _Board:
+    """Stands in for TensorBoard's SummaryWriter (the package is not a dependency)."""
+
+    def __init__(self):
+        self.scalars, self.closed = [], False
+
+    def add_scalar(self, tag, value, step):
+        self.scalars.append((tag, value, step))
+
+    def flush(self):
+        pass
+
+    def close(self):
+        self.closed = True
+
+
+def test_overfits_four_windows(four_sequences, tmp_path, monkeypatch):
+    import light_model.train as train_module
+
+    board = _Board()
+    monkeypatch.setattr(train_module, "tensorboard_writer", lambda run_dir: board)
     steps = 300
     cfg = train_config("tiny", {"data": {"length": 64, "start": "first"}, "loss": {"text_dropout": 0.0},
                                 "optim": {"batch_size": 4, "lr": 3e-3, "warmup_steps": 10, "decay_steps": steps},
@@ -189,6 +209,9 @@ def test_overfits_four_windows(four_sequences, tmp_path):
     logs = [x for x in _records(tmp_path / "run") if x["kind"] == "train"]
     first, final = logs[0]["loss"], logs[-1]["loss"]
     assert r.step == steps and final < 0.04 and final < 0.03 * first, (first, final)
+    # the same scalars went to TensorBoard
+    assert [(t, v, s) for t, v, s in board.scalars if t == "train/loss"] == [("train/loss", x["loss"], x["step"]) for x in logs]
+    assert board.closed
 
 
 def _short(**over) -> dict:
@@ -211,7 +234,7 @@ def _same_weights(a: Path, b: Path) -> None:
 
 
 def _train_logs(run: Path) -> list[dict]:
-    return [{k: v for k, v in x.items() if k != "windows_per_s"} for x in _records(run) if x["kind"] == "train"]
+    return [{k: v for k, v in x.items() if k not in ("windows_per_s", "seconds")} for x in _records(run) if x["kind"] == "train"]
 
 
 def test_resume_continues_exactly(tiny_dataset, tmp_path):
