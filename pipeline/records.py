@@ -31,6 +31,7 @@ class Provenance:
     correspondence_model_id: str | None = None
     recipe_hash: str | None = None
     code_version: str | None = None
+    generation: str | None = None  # generated rows: JSON of checkpoint, sampler settings, seed
 
 
 @dataclass

@@ -13,7 +13,7 @@ import hashlib
 
 import pyarrow as pa
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 
 NUM_JOINTS = 52
 JOINT_DIMS = NUM_JOINTS * 3  # 156
@@ -61,6 +61,8 @@ PROVENANCE_TYPE = pa.struct(
         pa.field("correspondence_model_id", pa.string()),
         pa.field("recipe_hash", pa.string()),
         pa.field("code_version", pa.string()),
+        # generated rows: JSON of the checkpoint (path, sha256, step), the sampler settings and the seed
+        pa.field("generation", pa.string()),
     ]
 )
 

@@ -1,0 +1,202 @@
+"""The sampler and LIGHT's guidance: the identities of Algorithm 1 (ω2 = 0 and δ = 0 give the text-CFG
+sampler), the shortcuts giving the same output (truncated pass 1, bounded states, batched calls),
+the evaluation counts, the tasks (controllable, inpainting, unconditional), the six partitions,
+DDIM with eta 1 against DDPM on a Gaussian with a known denoiser, and bad input."""
+
+from dataclasses import replace
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from light_model.guidance import GuidanceConfig, combine, guided_steps, pass1_depth, preset
+from light_model.model import DiffusionForcingTransformer
+from light_model.model import preset as model_preset
+from light_model.sample import Condition, Sampler, SamplerConfig, known_tokens_for
+from light_model.schedule import NoiseSchedule, ScheduleConfig
+
+K = 40
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    m = DiffusionForcingTransformer(model_preset("tiny", width=32, ff=64, levels=K, text_dim=8)).eval()
+    for p in m.parameters():  # a random network whose output depends on every input (no zero-init paths)
+        p.data.normal_(0, 0.2)
+    return m
+
+
+@pytest.fixture(scope="module")
+def schedule():
+    return NoiseSchedule(ScheduleConfig(levels=K))
+
+
+def _cond(N=3, T=10, text=True, seed=0) -> Condition:
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.ones(N, T, dtype=torch.bool)
+    mask[-1, T - 3:] = False  # one shorter sample
+    tm = torch.ones(N, 4, dtype=torch.bool) if text else torch.zeros(N, 4, dtype=torch.bool)
+    return Condition(torch.randn(N, 4, 8, generator=g), tm, torch.randn(N, 6145, generator=g),
+                     torch.randn(N, 13, generator=g), mask)
+
+
+def _run(model, schedule, cond, seeds=0, **kw) -> "SampleOutput":  # noqa: F821
+    g = kw.pop("guidance", {})
+    cfg = SamplerConfig(guidance=GuidanceConfig(**{"delta": 12, **g}), **kw)
+    return Sampler(model, schedule, cfg).sample(cond, seeds)
+
+
+def test_zero_pace_weight_and_zero_delta_give_the_text_cfg_sampler(model, schedule):
+    cond = _cond()
+    cfg = _run(model, schedule, cond, guidance={"mode": "cfg"}).x0
+    w0 = _run(model, schedule, cond, guidance={"pace_weight": 0.0}).x0
+    d0 = _run(model, schedule, cond, guidance={"delta": 0}).x0
+    light = _run(model, schedule, cond).x0
+    torch.testing.assert_close(w0, cfg, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(d0, cfg, atol=1e-5, rtol=1e-5)
+    assert (light - cfg).abs().max() > 5e-4  # the guidance does something otherwise (50x the tolerance)
+
+
+def test_a_seed_fixes_each_sample_whatever_its_batch(model, schedule):
+    cond = _cond()
+    a, b = _run(model, schedule, cond, seeds=[5, 6, 7]).x0, _run(model, schedule, cond, seeds=[5, 6, 7]).x0
+    assert torch.equal(a, b)
+    other = _run(model, schedule, cond, seeds=[5, 9, 7]).x0
+    assert torch.equal(other[0], a[0]) or torch.allclose(other[0], a[0], atol=1e-5)
+    assert (other[1] - a[1]).abs().max() > 1e-2
+    alone = Condition(*(t[1:2] for t in (cond.text, cond.text_mask, cond.bps, cond.body_shape, cond.frame_mask)))
+    torch.testing.assert_close(_run(model, schedule, alone, seeds=[6]).x0[0], a[1], atol=1e-5, rtol=1e-5)
+    assert not a[2, 7:].any()  # padded frames are zero
+
+
+def test_truncated_pass_one_and_bounded_states_give_the_full_algorithm(model, schedule):
+    cond = _cond()
+    window = {"stop": 6, "every": 2, "delta": 12}
+    full = _run(model, schedule, cond, guidance=window, truncate=False, keep_read_only=False)
+    fast = _run(model, schedule, cond, guidance=window)
+    assert torch.equal(full.x0, fast.x0)
+    S = K
+    guided = len(range(0, 7, 2))  # steps 0, 2, 4, 6
+    assert full.evaluations == 2 * S + 2 * S + guided and full.states_kept == S + 1
+    deepest = 6 + 12  # step 6 reads the state 12 levels cleaner
+    assert fast.pass1_steps == deepest and fast.evaluations == 2 * deepest + 2 * S + guided
+    assert fast.states_kept == guided
+
+
+def test_one_batched_call_per_step_equals_separate_calls(model, schedule):
+    cond = _cond()
+    batched = _run(model, schedule, cond)
+    separate = _run(model, schedule, cond, batched=False)
+    torch.testing.assert_close(batched.x0, separate.x0, atol=1e-5, rtol=1e-5)
+    assert batched.evaluations == separate.evaluations and separate.calls == separate.evaluations
+    assert batched.calls == batched.pass1_steps + K  # one call per step of each pass
+
+
+@pytest.mark.parametrize("m1", [("body",), ("hand",), ("object",), ("body", "hand"), ("body", "object"),
+                                ("hand", "object")])
+def test_each_partition_runs_and_guides_only_its_m2(model, schedule, m1):
+    m2 = tuple(m for m in ("body", "hand", "object") if m not in m1)
+    cond = _cond()
+    out = _run(model, schedule, cond, guidance={"m1": m1, "m2": m2}).x0
+    assert out.shape == (3, 10, 195) and torch.isfinite(out).all()
+    # one guided step by hand: the pace term reaches the m2 columns only
+    x = torch.randn(2, 5, 195)
+    cols = torch.zeros(195, dtype=torch.bool)
+    for m in m2:
+        a, b = {"body": (0, 66), "hand": (66, 186), "object": (186, 195)}[m]
+        cols[a:b] = True
+    c, u, s = torch.randn_like(x), torch.randn_like(x), torch.randn_like(x)
+    g = GuidanceConfig(m1=m1, m2=m2)
+    got = combine(c, u, s, cols, g)
+    torch.testing.assert_close(got[..., ~cols], (c + 0.5 * (c - u))[..., ~cols])
+    torch.testing.assert_close(got[..., cols], (c + 0.5 * (c - u) + 3.0 * (s - c))[..., cols])
+    public = combine(c, u, s, cols, replace(g, arithmetic="public"))
+    torch.testing.assert_close(public[..., cols], (c + 2 * 0.5 * (c - u) + 3.0 * (s - c))[..., cols])
+
+
+def test_controllable_and_inpainting_keep_what_is_given(model, schedule):
+    cond = _cond()
+    given = torch.randn(3, 10, 195)
+    obj = known_tokens_for(model.config.slices, 10, 3, modalities=("object",))
+    out = _run(model, schedule, replace(cond, known=obj, known_x=given)).x0
+    real = cond.frame_mask
+    assert torch.equal(out[..., 186:][real], given[..., 186:][real])
+    free = _run(model, schedule, cond).x0
+    assert (out[..., :186] - free[..., :186]).abs().max() > 1e-4  # the human follows the given object
+    frames = torch.zeros(3, 10, dtype=torch.bool)
+    frames[:, :2] = frames[:, -1] = True
+    ends = known_tokens_for(model.config.slices, 10, 3, frames=frames)
+    out = _run(model, schedule, replace(cond, known=ends, known_x=given)).x0
+    keep = frames & real
+    assert torch.equal(out[keep], given[keep]) and (out[~frames & real] - given[~frames & real]).abs().min() > 0
+    # unconditional: no text tokens, no text guidance (one evaluation per uniform step)
+    unc = _run(model, schedule, _cond(text=False), guidance={"mode": "cfg"})
+    assert unc.evaluations == K and torch.isfinite(unc.x0).all()
+
+
+def test_evaluation_counts_of_the_paper_and_the_public_window():
+    sched = NoiseSchedule(ScheduleConfig(levels=500))
+    grid = sched.step_levels(None)
+    S = 500
+    paper = guided_steps(grid, preset("paper"))
+    assert sum(j is not None for j in paper) == 251 and pass1_depth(paper) == 500  # k - 250 >= 0 for k = 500..250
+    inter = guided_steps(grid, preset("interact"))
+    assert [i for i, j in enumerate(inter) if j is not None] == list(range(0, 31, 3))
+    assert pass1_depth(inter) == 130  # step 30 (level 470) reads level 370 = grid index 130
+    assert (2 * pass1_depth(inter) + 2 * S + 11) / (2 * S) == pytest.approx(1.271)
+    # strided grid: the read state is the first grid level at or below k - delta
+    g10 = sched.step_levels(10)  # 500, 450, ..., 0
+    reads = guided_steps(g10, GuidanceConfig(delta=120))
+    assert reads[0] == 3 and g10[3] == 350 and reads[3] == 6 and reads[8] is None
+
+
+class _Gaussian(torch.nn.Module):
+    """The exact denoiser E[x0 | x_k] for data x0 ~ N(mu, s^2) per column."""
+
+    def __init__(self, schedule, mu, s):
+        super().__init__()
+        self.config = SimpleNamespace(slices=((0, 66), (66, 186), (186, 195)))
+        self.ab, self.mu, self.s2 = torch.as_tensor(schedule.alpha_bar, dtype=torch.float64), mu, s * s
+
+    def forward(self, x, levels, *rest):
+        widths = torch.tensor([66, 120, 9])
+        a = self.ab[torch.repeat_interleave(levels, widths, dim=-1)].to(x.dtype)
+        return (a.sqrt() * self.s2 * x + (1 - a) * self.mu) / (a * self.s2 + 1 - a)
+
+
+def test_ddim_with_eta_one_over_all_levels_matches_ddpm_in_distribution():
+    sched = NoiseSchedule(ScheduleConfig(levels=500))  # all 500 levels (fewer shrink the variance)
+    mu, s = 0.7, 0.4
+    den = _Gaussian(sched, mu, s)
+    N = 100
+    cond = Condition(torch.zeros(N, 1, 8), torch.zeros(N, 1, dtype=torch.bool), torch.zeros(N, 6145),
+                     torch.zeros(N, 13), torch.ones(N, 1, dtype=torch.bool))
+    outs = {}
+    for name, kw in {"ddim1": dict(method="ddim", eta=1.0), "ddpm": dict(method="ddpm"),
+                     "ddim0": dict(method="ddim", eta=0.0)}.items():
+        cfg = SamplerConfig(guidance=GuidanceConfig(mode="none"), **kw)
+        outs[name] = Sampler(den, sched, cfg).sample(cond, list(range(N))).x0.double().flatten()  # 19,500 values
+    for name, x in outs.items():
+        assert float(x.mean()) == pytest.approx(mu, abs=0.01), name
+        assert float(x.std()) == pytest.approx(s, rel=0.03), name
+    assert float(outs["ddim1"].std()) == pytest.approx(float(outs["ddpm"].std()), rel=0.005)
+    assert float(outs["ddim1"].mean()) == pytest.approx(float(outs["ddpm"].mean()), abs=0.002)
+    assert not torch.allclose(outs["ddim1"], outs["ddim0"])  # eta changes the path
+
+
+def test_bad_settings_are_named(model, schedule):
+    with pytest.raises(ValueError, match="must split"):
+        GuidanceConfig(m1=("body",), m2=("object",))
+    with pytest.raises(ValueError, match="must split"):
+        GuidanceConfig(m1=("body", "hand", "object"), m2=())
+    with pytest.raises(ValueError, match=r"guidance.delta: must be in \[0, 40\]"):
+        Sampler(model, schedule, SamplerConfig(guidance=GuidanceConfig(delta=41)))
+    with pytest.raises(ValueError, match="guidance.delta"):
+        GuidanceConfig(delta=-1)
+    with pytest.raises(ValueError, match="seeds: expected 3"):
+        Sampler(model, schedule, SamplerConfig(guidance=GuidanceConfig(delta=10))).sample(_cond(), [1, 2])
+    with pytest.raises(ValueError, match="guidance preset"):
+        preset("humanml")
+    with pytest.raises(ValueError, match="known modalities"):
+        known_tokens_for(model.config.slices, 4, 1, modalities=("face",))
