@@ -252,6 +252,43 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_sample(args) -> int:
+    from dataclasses import replace
+
+    from light_model.generate import generate, load_run, resolve_object
+    from light_model.guidance import GuidanceConfig, preset
+    from light_model.sample import SamplerConfig
+
+    if args.text is not None and args.prompts:
+        raise ValueError("--text, --prompts: give one of them")
+    if args.text is None and not args.prompts and not args.unconditional:
+        raise ValueError("--text, --prompts: give a prompt (or --unconditional)")
+    if args.prompts:
+        with open(args.prompts) as f:
+            prompts = [ln.strip() for ln in f if ln.strip()]
+        if not prompts:
+            raise ValueError(f"--prompts: {args.prompts} holds no prompt")
+    else:
+        prompts = [] if args.text is None else [args.text]
+    g = preset(args.preset) if args.preset else GuidanceConfig()
+    g = replace(g, mode=args.guidance)
+    over = {k: getattr(args, k) for k in ("delta", "text_weight", "pace_weight") if getattr(args, k) is not None}
+    if args.m1:
+        m1 = tuple(m.strip() for m in args.m1.split(","))
+        over.update(m1=m1, m2=tuple(m for m in ("body", "hand", "object") if m not in m1))
+    if over:
+        g = replace(g, **over)
+    sampler = SamplerConfig(steps=args.steps, eta=args.eta, guidance=g)
+    run = load_run(args.ckpt, args.weights)
+    obj, origin = resolve_object(args.object, args.dataset or run.dataset, args.category)
+    say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
+    r = generate(run, prompts, obj, origin, args.num, args.out, sampler, frames=args.frames, seed=args.seed,
+                 batch=args.batch, unconditional=args.unconditional, say=say)
+    say(f"wrote {r.samples} samples to {r.location} in {r.seconds:.1f} s "
+        f"({r.evaluations} network evaluations per sample over the batches; guidance {g.mode})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="light-hoi", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -324,6 +361,31 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--quiet", action="store_true", help="print nothing but errors")
     g.add_argument("--verbose", action="store_true", help="a line per logged step instead of the progress bar")
     s.set_defaults(func=cmd_train)
+    s = sub.add_parser("sample", help="generate HOI samples from a trained run into a new dataset (kind generated)")
+    s.add_argument("--ckpt", required=True, help="run folder (or its checkpoint.pt)")
+    s.add_argument("--text", help="one prompt")
+    s.add_argument("--prompts", help="a file of prompts, one per line")
+    s.add_argument("--unconditional", action="store_true", help="no text (the text-dropped model)")
+    s.add_argument("--object", required=True, help="an object id of the dataset, or a mesh file")
+    s.add_argument("--category", help="category of a mesh given by path (default 'unknown')")
+    s.add_argument("--dataset", help="where object ids are looked up (default: the run's training dataset)")
+    s.add_argument("--num", type=int, default=1, help="samples per prompt")
+    s.add_argument("--out", required=True, help="new dataset folder")
+    s.add_argument("--guidance", choices=("light", "cfg", "none"), default="light")
+    s.add_argument("--preset", choices=("paper", "omomo", "behave", "interact"),
+                   help="guidance settings (default: the paper's)")
+    s.add_argument("--delta", type=int, help="δ, levels")
+    s.add_argument("--text-weight", type=float, help="ω1")
+    s.add_argument("--pace-weight", type=float, help="ω2")
+    s.add_argument("--m1", help="modalities fed their cleaner pass-1 state, e.g. body,hand (m2: the rest)")
+    s.add_argument("--steps", type=int, help="denoising steps (default: every level)")
+    s.add_argument("--eta", type=float, default=0.0)
+    s.add_argument("--frames", type=int, help="frames per sample (default: the run's window length)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--batch", type=int, default=64)
+    s.add_argument("--weights", choices=("ema", "model"), default="ema")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_sample)
     return p
 
 

@@ -20,7 +20,7 @@ import numpy as np
 from schemas.arrow import OBJECT_SCHEMA, SEQUENCE_SCHEMA, schema_hash
 from schemas.manifest import FileEntry, Info, InputEntry, ItemEntry, Lock, RejectedInput, Stats
 from schemas.errors import DatasetError
-from schemas.recipe import MESH_UNITS, Recipe
+from schemas.recipe import MESH_UNITS, Recipe, ShardSpec
 
 from . import metrics
 from .contacts import MeshQuery, contact_labels, foot_contacts, joint_object_distances
@@ -224,19 +224,29 @@ def write_shards(recipe: Recipe, location: str, records: list[SequenceRecord], o
                  lock_inputs: list[InputEntry], rejected: list[RejectedInput]) -> tuple[Lock, dict, Stats]:
     """Step 6: the shards, and the lock, counts and stats to commit them with. Rows sorted by id:
     same inputs, same bytes."""
+    return write_tables(location, recipe.name, recipe.content_hash(), recipe.shards, records, objects,
+                        lock_inputs, rejected)
+
+
+def write_tables(location: str, name: str, recipe_hash: str, shards: ShardSpec, records: list[SequenceRecord],
+                 objects: list[PreparedObject], lock_inputs: list[InputEntry], rejected: list[RejectedInput]
+                 ) -> tuple[Lock, dict, Stats]:
+    """The shards of ``records`` and ``objects`` under ``location`` (nothing committed yet), and the
+    lock, counts and stats to commit them with (:func:`pipeline.shards.dataset.commit`); ``name``
+    and ``recipe_hash`` say what built them (a recipe, or a sampling run's settings)."""
     fs, root = resolve(location)
     fs.create_dir(root, recursive=True)
     objects = sorted(objects, key=lambda o: o.object_id)
     records = sorted(records, key=lambda r: r.sequence_id)
     files = []
-    for name, schema, table in (("objects", OBJECT_SCHEMA, objects_table(objects)),
-                                ("sequences", SEQUENCE_SCHEMA, sequences_table(records))):
-        w = ShardWriter(fs, root, name, schema, recipe.shards.target_bytes,
-                        ParquetSettings(row_group_rows=recipe.shards.row_group_rows))
+    for table_name, schema, table in (("objects", OBJECT_SCHEMA, objects_table(objects)),
+                                      ("sequences", SEQUENCE_SCHEMA, sequences_table(records))):
+        w = ShardWriter(fs, root, table_name, schema, shards.target_bytes,
+                        ParquetSettings(row_group_rows=shards.row_group_rows))
         w.write(table)
         files.extend(w.close())
     lock = Lock(
-        recipe_name=recipe.name, recipe_hash=recipe.content_hash(), code_version=code_version(),
+        recipe_name=name, recipe_hash=recipe_hash, code_version=code_version(),
         schema_hashes={"sequences": schema_hash(SEQUENCE_SCHEMA), "objects": schema_hash(OBJECT_SCHEMA)},
         files=tuple(files), inputs=tuple(sorted(lock_inputs, key=lambda e: (e.kind, e.id))),
         items=tuple(ItemEntry(r.sequence_id, r.provenance.kind, r.sequence_id, r.object_id, r.quality.accepted,

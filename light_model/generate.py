@@ -1,0 +1,210 @@
+"""Generated samples as a dataset: a trained run, prompts and an object in; a committed dataset of
+``kind = generated`` rows out, with the lock, checksums and stats of any build, so ``validate``, the
+report, the viewer and the metrics read samples unchanged.
+
+Each row carries its prompt in ``texts``, its contacts and quality metrics measured on the
+generated motion exactly as for source rows, and in ``provenance.generation`` (JSON) the
+checkpoint (path, sha256, step, weights), the sampler settings, the task, the frame count and the
+sample's own seed, so any sample can be made again alone.
+
+Shapes: T frames, 195 frame width, 52 joints.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from light_model.data import Normaliser, body_shape
+from light_model.model import DiffusionForcingTransformer
+from light_model.sample import Condition, Sampler, SamplerConfig
+from light_model.schedule import NoiseSchedule
+from light_model.text import TextEncoder
+from light_model.train import CHECKPOINT, config_from_dict, load_checkpoint
+from pipeline import metrics
+from pipeline.contacts import MeshQuery, contact_labels, foot_contacts, joint_object_distances
+from pipeline.objects import PreparedObject
+from pipeline.records import Provenance, Quality, SequenceRecord, sequence_content_id
+from pipeline.rotation import rot6d_to_matrix
+from pipeline.version import code_version
+from schemas.manifest import InputEntry
+from schemas.recipe import ShardSpec
+
+GENERATED_SPLIT = "test"  # generated rows are evaluation data, never training data
+GENERATED_DATASET = "generated"
+
+
+@dataclass
+class LoadedRun:
+    """A trained run ready to sample: the network (EMA or training weights), its schedule,
+    normaliser and training configuration, and what identifies the checkpoint."""
+
+    model: DiffusionForcingTransformer
+    schedule: NoiseSchedule
+    normaliser: Normaliser
+    config: object  # light_model.train.TrainConfig
+    path: Path
+    sha256: str
+    step: int
+    weights: str
+    dataset: str  # the training dataset's location (where object ids are looked up by default)
+
+
+def load_run(run_dir: str | os.PathLike, weights: str = "ema", device: str | torch.device = "cpu") -> LoadedRun:
+    """The run in ``run_dir`` (a folder with checkpoint.pt, or the file itself). ValueError when it
+    is not a checkpoint of this code's format or its configuration does not build."""
+    if weights not in ("ema", "model"):
+        raise ValueError(f"--weights: must be 'ema' or 'model', got {weights!r}")
+    path = Path(run_dir)
+    path = path / CHECKPOINT if path.is_dir() else path
+    if not path.is_file():
+        raise ValueError(f"--ckpt: no checkpoint at {path}")
+    ckpt = load_checkpoint(path)
+    try:
+        config = config_from_dict(ckpt["config"])
+        model = DiffusionForcingTransformer(config.model)
+        model.load_state_dict(ckpt[weights])
+    except (KeyError, RuntimeError, TypeError) as exc:
+        raise ValueError(f"checkpoint {path}: incompatible with this code ({type(exc).__name__}: {str(exc)[:200]})") from None
+    norm = Normaliser(np.asarray(ckpt["normaliser"]["mean"], np.float32), np.asarray(ckpt["normaliser"]["std"], np.float32))
+    sha = hashlib.sha256(path.read_bytes()).hexdigest()
+    return LoadedRun(model.to(device).eval(), NoiseSchedule(config.schedule), norm, config, path, sha,
+                     int(ckpt["step"]), weights, str(ckpt["dataset"]["location"]))
+
+
+def resolve_object(spec: str, dataset: str | None, category: str | None = None) -> tuple[PreparedObject, str]:
+    """The object ``spec`` names: a mesh file (prepared as any ingested mesh: SDF, samples, BPS) or
+    an object id of ``dataset``. Returns it and its origin. ValueError naming what is wrong."""
+    from pipeline.ingest import USER_LICENCE
+    from pipeline.objects import prepare_object
+    from pipeline.sources.meshes import MeshError, read_mesh
+
+    if os.path.isfile(spec):
+        try:
+            mesh = read_mesh(spec)
+            obj = prepare_object(mesh.vertices, mesh.faces, name=Path(spec).stem, category=category or "unknown",
+                                 source="mesh_file", licence=USER_LICENCE)
+        except (MeshError, ValueError) as exc:
+            raise ValueError(f"--object {spec}: the mesh failed preparation ({exc})") from None
+        return obj, spec
+    import pyarrow.compute as pc
+
+    from pipeline.records import objects_from_table
+    from pipeline.shards.dataset import Dataset
+
+    if dataset is None:
+        raise ValueError(f"--object {spec!r}: not a mesh file, and no dataset to look its id up in")
+    table = Dataset.open(dataset).read("objects")
+    hit = table.filter(pc.equal(table.column("object_id"), spec))
+    if hit.num_rows == 0:
+        ids = table.column("object_id").to_pylist()
+        raise ValueError(f"--object {spec!r}: no such object id in {dataset} ({len(ids)} objects, e.g. {ids[:2]}) "
+                         "and no such mesh file")
+    return objects_from_table(hit)[0], f"{dataset}#{spec}"
+
+
+def frames_to_record(frames: np.ndarray, obj: PreparedObject, query: MeshQuery, text: str, fps: float,
+                     generation: dict, recipe_hash: str) -> SequenceRecord:
+    """A generated row from denormalised frames (T, 195): joints, hand scalars (clipped at 0, they
+    are norms), the 6D rotation made a rotation (Gram-Schmidt), translation; contacts and quality
+    measured as for a source row."""
+    T = len(frames)
+    joints = frames[:, :156].reshape(T, 52, 3).astype(np.float32)
+    hand_rot = np.maximum(frames[:, 156:186], 0).astype(np.float32)
+    R = rot6d_to_matrix(frames[:, 186:192].astype(np.float64)).astype(np.float32)
+    t = frames[:, 192:195].astype(np.float32)
+    dist = joint_object_distances(query, joints, R, t)
+    quality = Quality(metrics.motion_quality(dist, joints, obj.vertices, R, t, fps))
+    texts = [text]
+    sid = sequence_content_id(joints, R, t, obj.object_id, texts + [json.dumps(generation, sort_keys=True)])
+    return SequenceRecord(
+        sequence_id=sid, source_sequence_id=sid, dataset=GENERATED_DATASET, split=GENERATED_SPLIT, texts=texts,
+        fps=fps, joints=joints, hand_rot=hand_rot, obj_R=R, obj_t=t, object_id=obj.object_id,
+        object_category=obj.category, contacts=contact_labels(dist), foot_contacts=foot_contacts(joints, fps),
+        provenance=Provenance("generated", source_object_id=obj.object_id, recipe_hash=recipe_hash,
+                              code_version=code_version(), generation=json.dumps(generation, sort_keys=True)),
+        quality=quality)
+
+
+@dataclass
+class GenerateResult:
+    location: str
+    samples: int
+    seconds: float
+    evaluations: int  # network evaluations per sample, summed over the batches
+    info: object
+
+
+def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_origin: str, num: int,
+             out: str | os.PathLike, sampler: SamplerConfig = SamplerConfig(), *, frames: int | None = None,
+             seed: int = 0, batch: int = 64, fps: float = 30.0, unconditional: bool = False,
+             say: Callable[[str], None] = print) -> GenerateResult:
+    """``num`` samples per prompt (or ``num`` unconditional ones) of ``frames`` frames (default: the
+    run's window length) with ``obj``, written as a committed dataset at ``out``. Sample i (over
+    prompts, then repeats) has seed ``seed + i``. Everything is checked before anything is written;
+    ``out`` must not hold anything yet."""
+    import time
+
+    from pipeline.ingest import write_tables
+    from pipeline.shards.dataset import commit
+    from pipeline.shards.files import resolve
+
+    t0 = time.perf_counter()
+    if unconditional:
+        prompts = [""]
+    if not unconditional and (not prompts or any(not isinstance(p, str) or not p.strip() for p in prompts)):
+        raise ValueError("--text / --prompts: every prompt must be a non-empty text")
+    if not isinstance(num, int) or num < 1:
+        raise ValueError(f"--num: must be a positive integer, got {num!r}")
+    T = frames or run.config.data.length
+    if not isinstance(T, int) or T < 2:
+        raise ValueError(f"--frames: must be an integer >= 2, got {T!r}")
+    out = str(out)
+    fs, root = resolve(out)
+    if os.path.exists(out) and os.listdir(out):
+        raise ValueError(f"--out: {out} exists and is not empty (samples go to a new folder)")
+    sampler_obj = Sampler(run.model, run.schedule, sampler)  # checks the guidance against the schedule
+    enc = TextEncoder(run.config.text.encoder, run.config.text.max_tokens)
+    if enc.dim != run.model.config.text_dim:
+        raise ValueError(f"text encoder {run.config.text.encoder!r} gives width {enc.dim}, the model takes "
+                         f"{run.model.config.text_dim}")
+    for i, p in enumerate(prompts):
+        n = len(enc.tokenizer(p, truncation=False)["input_ids"]) if p else 0
+        if n > enc.max_tokens:
+            say(f"warning: prompt {i + 1} has {n} tokens; the encoder takes {enc.max_tokens}, the rest is cut")
+    settings = {"checkpoint": str(run.path), "checkpoint_sha256": run.sha256, "step": run.step, "weights": run.weights,
+                "sampler": sampler.to_dict(), "frames": T, "task": "unconditional" if unconditional else "text"}
+    recipe_hash = hashlib.sha256(json.dumps({**settings, "object": obj.object_id, "seed": seed, "num": num,
+                                             "prompts": prompts}, sort_keys=True).encode()).hexdigest()
+    jobs = [(p, i * num + r) for i, p in enumerate(prompts) for r in range(num)]
+    query = MeshQuery(obj.vertices, obj.faces)
+    dev = next(run.model.parameters()).device
+    bps = torch.from_numpy(obj.bps.astype(np.float32)).to(dev)
+    shape = torch.from_numpy(body_shape(None, None)).to(dev)
+    records, evaluations = [], 0
+    for s in range(0, len(jobs), batch):
+        part = jobs[s:s + batch]
+        n = len(part)
+        if unconditional:
+            text, mask = torch.zeros(n, 1, enc.dim), torch.zeros(n, 1, dtype=torch.bool)
+        else:
+            text, mask = enc.encode([p for p, _ in part])
+        cond = Condition(text.to(dev), mask.to(dev), bps.expand(n, -1), shape.expand(n, -1),
+                         torch.ones(n, T, dtype=torch.bool, device=dev))
+        res = sampler_obj.sample(cond, [seed + j for _, j in part])
+        evaluations += res.evaluations
+        x = run.normaliser.denormalise(res.x0.float().cpu().numpy())
+        for (p, j), xi in zip(part, x):
+            records.append(frames_to_record(xi, obj, query, p, fps, {**settings, "seed": seed + j}, recipe_hash))
+        say(f"sampled {min(s + batch, len(jobs))}/{len(jobs)}")
+    lock, counts, stats = write_tables(out, "samples", recipe_hash, ShardSpec(), records, [obj],
+                                       [InputEntry("object", obj.object_id, obj.object_id, object_origin)], [])
+    info = commit(fs, root, lock, counts, stats)
+    return GenerateResult(out, len(records), time.perf_counter() - t0, evaluations, info)
