@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from schemas.arrow import TABLES, schema_hash
 from schemas.errors import DatasetError
@@ -48,6 +49,8 @@ def _check_sequences(path: str, table: pa.Table, object_ids: set[str] | None, ou
     nf = table.column("num_frames").to_numpy()
     ids = table.column("sequence_id").to_pylist()
     cols = {name: to_frames(table.column(name), w) for name, w in PER_FRAME.items()}
+    kinds = (pc.struct_field(table.column("provenance"), "kind").to_pylist() if "provenance" in table.column_names
+             else [None] * len(ids))
     for i, sid in enumerate(ids):
         where = f"{path}: sequence {sid}"
         for name, rows in cols.items():
@@ -57,7 +60,9 @@ def _check_sequences(path: str, table: pa.Table, object_ids: set[str] | None, ou
             if not np.isfinite(cols[name][i]).all():
                 out.append(f"{where}: {name} contains NaN or inf")
         j = cols["joints"][i].reshape(-1, 52, 3)
-        if np.isfinite(j).all() and len(j) > 1:
+        # a skeleton must keep its bones; a generated one is a model's output, whose bone-length
+        # error is a quality metric (quality.bone_length_error, in the report), not a broken file
+        if np.isfinite(j).all() and len(j) > 1 and kinds[i] != "generated":
             bl = bone_lengths(j)
             dev = float(np.abs(bl - bl.mean(0)).max())
             if dev > BONE_TOLERANCE:

@@ -1,0 +1,126 @@
+"""`light-hoi sample`: samples of a trained run written as a dataset that validate, info, the
+report and the viewer read unchanged; a sample re-made alone from its recorded seed; a mesh given by
+path; and bad input, each one line and nothing written."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from flows.cli import main
+from light_model.train import train, train_config
+from pipeline.records import records_from_table
+from pipeline.shards.dataset import Dataset
+from pipeline.validate import validate
+
+STEPS = "4"
+
+
+@pytest.fixture(scope="module")
+def run(tiny_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "run"
+    cfg = train_config("tiny", {"model": {"width": 32, "ff": 64}, "data": {"length": 24},
+                                "optim": {"batch_size": 4, "warmup_steps": 1},
+                                "run": {"val_split": "none", "ckpt_every": 100}})
+    train(tiny_dataset, out, cfg, steps=2, say=lambda m: None)
+    return out
+
+
+@pytest.fixture(scope="module")
+def box_id(tiny_dataset):
+    t = Dataset.open(tiny_dataset).read("objects", columns=["object_id", "category"])
+    return next(o for o, c in zip(t.column("object_id").to_pylist(), t.column("category").to_pylist()) if c == "box")
+
+
+def _sample(capsys, *args):
+    code = main(["sample", *args])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_samples_are_a_dataset_the_tools_read(run, box_id, tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "samples"
+    code, stdout, err = _sample(capsys, "--ckpt", str(run), "--text", "a person lifts a box", "--object", box_id,
+                                "--num", "3", "--steps", STEPS, "--frames", "20", "--preset", "interact",
+                                "--seed", "7", "--out", str(out))
+    assert code == 0, err
+    assert "wrote 3 samples" in stdout
+    assert validate(str(out)).ok
+    ds = Dataset.open(out)
+    recs = records_from_table(ds.read("sequences"))
+    assert len(recs) == 3 and all(r.provenance.kind == "generated" and r.num_frames == 20 for r in recs)
+    assert all(r.texts == ["a person lifts a box"] and r.object_id == box_id and r.split == "test" for r in recs)
+    gens = [json.loads(r.provenance.generation) for r in recs]
+    assert sorted(g["seed"] for g in gens) == [7, 8, 9]
+    g = gens[0]
+    assert g["step"] == 2 and g["weights"] == "ema" and len(g["checkpoint_sha256"]) == 64
+    assert g["sampler"]["guidance"]["delta"] == 100 and g["sampler"]["steps"] == 4
+    # rotations are rotations; contacts and quality measured as for source rows
+    for r in recs:
+        np.testing.assert_allclose(np.einsum("tij,tkj->tik", r.obj_R, r.obj_R), np.broadcast_to(np.eye(3), (20, 3, 3)),
+                                   atol=1e-5)
+        assert r.contacts.shape == (20, 52) and r.quality.metrics["jitter"] is not None
+    assert ds.stats is not None and ds.stats.lock_sha256 == ds.lock_sha256
+    assert main(["info", str(out)]) == 0 and "generated" in capsys.readouterr()[0]
+    assert main(["report", str(out), "--no-pictures"]) == 0
+    capsys.readouterr()
+    assert main(["view", str(out), recs[0].sequence_id, "--out", str(tmp_path / "v.html")]) == 0
+    # the sample with seed 8, re-made alone, is the same motion
+    again = tmp_path / "again"
+    code, _, err = _sample(capsys, "--ckpt", str(run), "--text", "a person lifts a box", "--object", box_id,
+                           "--num", "1", "--steps", STEPS, "--frames", "20", "--preset", "interact",
+                           "--seed", "8", "--out", str(again))
+    assert code == 0, err
+    alone = records_from_table(Dataset.open(again).read("sequences"))[0]
+    twin = next(r for r, g in zip(recs, gens) if g["seed"] == 8)
+    np.testing.assert_allclose(alone.joints, twin.joints, atol=1e-4)
+
+
+def test_a_mesh_given_by_path_is_prepared(run, tmp_path, capsys):
+    mesh = tmp_path / "crate.obj"
+    trimesh.creation.box((0.4, 0.3, 0.5)).export(mesh)
+    out = tmp_path / "samples"
+    code, _, err = _sample(capsys, "--ckpt", str(run), "--unconditional", "--object", str(mesh), "--category", "box",
+                           "--num", "2", "--steps", STEPS, "--guidance", "cfg", "--out", str(out))
+    assert code == 0, err
+    objs = Dataset.open(out).read("objects", columns=["name", "category"])
+    assert objs.column("name").to_pylist() == ["crate"] and objs.column("category").to_pylist() == ["box"]
+    recs = records_from_table(Dataset.open(out).read("sequences"))
+    assert [r.texts for r in recs] == [[""], [""]] and validate(str(out)).ok
+
+
+def test_bad_input_is_one_line_and_writes_nothing(run, box_id, tmp_path, capsys):
+    sheet = tmp_path / "sheet.obj"
+    sheet.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3\nf 2 4 3\n")
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": 1}, foreign)
+    base = ["--ckpt", str(run), "--num", "1", "--steps", STEPS]
+    cases = [
+        (["--text", "lift", "--object", "obj-0000000000000000"], "no such object id"),
+        (["--text", "lift", "--object", str(sheet)], "failed preparation"),
+        (["--text", "lift", "--object", box_id, "--ckpt", str(foreign)], "not a light_model checkpoint"),
+        (["--text", "  ", "--object", box_id], "non-empty"),
+        (["--object", box_id], "give a prompt"),
+        (["--text", "lift", "--object", box_id, "--m1", "body,hand,object"], "must split"),
+        (["--text", "lift", "--object", box_id, "--m1", "body,face"], "must split"),
+        (["--text", "lift", "--object", box_id, "--delta", "501"], "guidance.delta: must be in [0, 500]"),
+        (["--text", "lift", "--object", box_id, "--delta", "-1"], "guidance.delta"),
+    ]
+    for i, (args, match) in enumerate(cases):
+        out = tmp_path / f"out-{i}"
+        code, _, err = _sample(capsys, *base, *args, "--out", str(out))
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert code == 2 and len(lines) == 1 and match in lines[0], (args, err)
+        assert not out.exists()
+    # an existing, non-empty output is refused and left as it was
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "keep.txt").write_text("mine")
+    code, _, err = _sample(capsys, *base, "--text", "lift", "--object", box_id, "--out", str(busy))
+    assert code == 2 and "not empty" in err and [p.name for p in busy.iterdir()] == ["keep.txt"]
+    # a prompt longer than the encoder takes is cut, with a warning, and sampled
+    long = " ".join(["lift the box"] * 40)
+    code, stdout, err = _sample(capsys, *base, "--text", long, "--object", box_id, "--out", str(tmp_path / "long"))
+    assert code == 0 and "warning: prompt 1 has" in stdout and "the rest is cut" in stdout
