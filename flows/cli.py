@@ -280,10 +280,20 @@ def cmd_sample(args) -> int:
         g = replace(g, **over)
     sampler = SamplerConfig(steps=args.steps, eta=args.eta, guidance=g)
     run = load_run(args.ckpt, args.weights)
-    obj, origin = resolve_object(args.object, args.dataset or run.dataset, args.category)
+    dataset = args.dataset or run.dataset
+    source = None
+    if args.given or args.from_sequence:
+        if not (args.given and args.from_sequence):
+            raise ValueError("--given, --from-sequence: give both (what to hold, and the sequence to take it from)")
+        from light_model.generate import find_sequence
+
+        source = find_sequence(dataset, args.from_sequence)
+    if args.object is None and source is None:
+        raise ValueError("--object: give an object id or a mesh file (or --from-sequence)")
+    obj, origin = resolve_object(args.object or source.object_id, dataset, args.category)
     say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
     r = generate(run, prompts, obj, origin, args.num, args.out, sampler, frames=args.frames, seed=args.seed,
-                 batch=args.batch, unconditional=args.unconditional, say=say)
+                 batch=args.batch, unconditional=args.unconditional, given=args.given, source=source, say=say)
     say(f"wrote {r.samples} samples to {r.location} in {r.seconds:.1f} s "
         f"({r.evaluations} network evaluations per sample over the batches; guidance {g.mode})")
     return 0
@@ -366,7 +376,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--text", help="one prompt")
     s.add_argument("--prompts", help="a file of prompts, one per line")
     s.add_argument("--unconditional", action="store_true", help="no text (the text-dropped model)")
-    s.add_argument("--object", required=True, help="an object id of the dataset, or a mesh file")
+    s.add_argument("--object", help="an object id of the dataset, or a mesh file (default with --from-sequence: its object)")
+    s.add_argument("--given", help="hold part of --from-sequence clean: object, human, first:K or last:K (frames)")
+    s.add_argument("--from-sequence", help="the sequence id (in --dataset) that --given takes from")
     s.add_argument("--category", help="category of a mesh given by path (default 'unknown')")
     s.add_argument("--dataset", help="where object ids are looked up (default: the run's training dataset)")
     s.add_argument("--num", type=int, default=1, help="samples per prompt")

@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from light_model.data import Normaliser, body_shape
+from light_model.data import Normaliser, body_shape, frame_features
 from light_model.model import DiffusionForcingTransformer
 from light_model.sample import Condition, Sampler, SamplerConfig
 from light_model.schedule import NoiseSchedule
@@ -32,7 +32,7 @@ from pipeline import metrics
 from pipeline.contacts import MeshQuery, contact_labels, foot_contacts, joint_object_distances
 from pipeline.objects import PreparedObject
 from pipeline.records import Provenance, Quality, SequenceRecord, sequence_content_id
-from pipeline.rotation import rot6d_to_matrix
+from pipeline.rotation import matrix_to_rot6d, rot6d_to_matrix
 from pipeline.version import code_version
 from schemas.manifest import InputEntry
 from schemas.recipe import ShardSpec
@@ -133,6 +133,38 @@ def frames_to_record(frames: np.ndarray, obj: PreparedObject, query: MeshQuery, 
         quality=quality)
 
 
+def given_tokens(given: str, slices: tuple[tuple[int, int], ...], T: int, N: int) -> torch.Tensor:
+    """(N, T, M) bool tokens held clean for ``given``: "object", "human" (body and hand),
+    "first:K" or "last:K" (every token of the first / last K frames)."""
+    from light_model.sample import known_tokens_for
+
+    if given in ("object", "human"):
+        return known_tokens_for(slices, T, N, modalities=("object",) if given == "object" else ("body", "hand"))
+    where, _, k = given.partition(":")
+    if where not in ("first", "last") or not k.isdigit() or not 0 < int(k) < T:
+        raise ValueError(f"--given: expected object, human, first:K or last:K with 0 < K < {T} frames, got {given!r}")
+    frames = torch.zeros(N, T, dtype=torch.bool)
+    if where == "first":
+        frames[:, : int(k)] = True
+    else:
+        frames[:, T - int(k):] = True
+    return known_tokens_for(slices, T, N, frames=frames)
+
+
+def find_sequence(dataset: str, sequence_id: str) -> SequenceRecord:
+    """The row ``sequence_id`` of ``dataset`` (ValueError when there is none)."""
+    import pyarrow.compute as pc
+
+    from pipeline.records import records_from_table
+    from pipeline.shards.dataset import Dataset
+
+    t = Dataset.open(dataset).read("sequences")
+    hit = t.filter(pc.equal(t.column("sequence_id"), sequence_id))
+    if hit.num_rows == 0:
+        raise ValueError(f"--from-sequence {sequence_id!r}: no such sequence in {dataset}")
+    return records_from_table(hit)[0]
+
+
 @dataclass
 class GenerateResult:
     location: str
@@ -145,11 +177,14 @@ class GenerateResult:
 def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_origin: str, num: int,
              out: str | os.PathLike, sampler: SamplerConfig = SamplerConfig(), *, frames: int | None = None,
              seed: int = 0, batch: int = 64, fps: float = 30.0, unconditional: bool = False,
+             given: str | None = None, source: SequenceRecord | None = None,
              say: Callable[[str], None] = print) -> GenerateResult:
     """``num`` samples per prompt (or ``num`` unconditional ones) of ``frames`` frames (default: the
     run's window length) with ``obj``, written as a committed dataset at ``out``. Sample i (over
-    prompts, then repeats) has seed ``seed + i``. Everything is checked before anything is written;
-    ``out`` must not hold anything yet."""
+    prompts, then repeats) has seed ``seed + i``. ``given`` ("object", "human", "first:K",
+    "last:K") holds that part of the ``source`` sequence clean (controllable generation,
+    inpainting); the samples then have the source's length when it is shorter. Everything is
+    checked before anything is written; ``out`` must not hold anything yet."""
     import time
 
     from pipeline.ingest import write_tables
@@ -166,6 +201,14 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
     T = frames or run.config.data.length
     if not isinstance(T, int) or T < 2:
         raise ValueError(f"--frames: must be an integer >= 2, got {T!r}")
+    known_x = None
+    if given is not None:
+        if source is None:
+            raise ValueError("--given: needs the sequence to take it from (--from-sequence)")
+        T = min(T, source.num_frames)
+        given_tokens(given, run.model.config.slices, T, 1)  # refuse a bad --given before anything runs
+        known_x = torch.from_numpy(run.normaliser.normalise(frame_features(
+            source.joints[:T], source.hand_rot[:T], matrix_to_rot6d(source.obj_R[:T]), source.obj_t[:T])))
     out = str(out)
     fs, root = resolve(out)
     if os.path.exists(out) and os.listdir(out):
@@ -179,8 +222,11 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
         n = len(enc.tokenizer(p, truncation=False)["input_ids"]) if p else 0
         if n > enc.max_tokens:
             say(f"warning: prompt {i + 1} has {n} tokens; the encoder takes {enc.max_tokens}, the rest is cut")
+    task = "unconditional" if unconditional else "text"
+    if given is not None:
+        task += f"; given {given} of {source.sequence_id}"
     settings = {"checkpoint": str(run.path), "checkpoint_sha256": run.sha256, "step": run.step, "weights": run.weights,
-                "sampler": sampler.to_dict(), "frames": T, "task": "unconditional" if unconditional else "text"}
+                "sampler": sampler.to_dict(), "frames": T, "task": task}
     recipe_hash = hashlib.sha256(json.dumps({**settings, "object": obj.object_id, "seed": seed, "num": num,
                                              "prompts": prompts}, sort_keys=True).encode()).hexdigest()
     jobs = [(p, i * num + r) for i, p in enumerate(prompts) for r in range(num)]
@@ -198,6 +244,9 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
             text, mask = enc.encode([p for p, _ in part])
         cond = Condition(text.to(dev), mask.to(dev), bps.expand(n, -1), shape.expand(n, -1),
                          torch.ones(n, T, dtype=torch.bool, device=dev))
+        if given is not None:
+            cond.known = given_tokens(given, run.model.config.slices, T, n).to(dev)
+            cond.known_x = known_x.to(dev).expand(n, -1, -1)
         res = sampler_obj.sample(cond, [seed + j for _, j in part])
         evaluations += res.evaluations
         x = run.normaliser.denormalise(res.x0.float().cpu().numpy())

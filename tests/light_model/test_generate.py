@@ -124,3 +124,27 @@ def test_bad_input_is_one_line_and_writes_nothing(run, box_id, tmp_path, capsys)
     long = " ".join(["lift the box"] * 40)
     code, stdout, err = _sample(capsys, *base, "--text", long, "--object", box_id, "--out", str(tmp_path / "long"))
     assert code == 0 and "warning: prompt 1 has" in stdout and "the rest is cut" in stdout
+
+
+def test_a_given_object_motion_or_first_frames_are_kept(run, tiny_dataset, tmp_path, capsys):
+    src = records_from_table(Dataset.open(tiny_dataset).read("sequences"))[0]
+    for given in ("object", "first:5"):
+        out = tmp_path / given.replace(":", "-")
+        code, _, err = _sample(capsys, "--ckpt", str(run), "--text", "carry it", "--given", given,
+                               "--from-sequence", src.sequence_id, "--num", "2", "--steps", STEPS,
+                               "--frames", "20", "--out", str(out))
+        assert code == 0, err
+        recs = records_from_table(Dataset.open(out).read("sequences"))
+        for r in recs:
+            assert r.object_id == src.object_id and r.num_frames == 20
+            if given == "object":  # the object's motion is the source's (to float32 round trips)
+                np.testing.assert_allclose(r.obj_t, src.obj_t[:20], atol=1e-4)
+                np.testing.assert_allclose(r.obj_R, src.obj_R[:20], atol=1e-4)
+                assert np.abs(r.joints - src.joints[:20]).max() > 1e-3  # the human is generated
+            else:
+                np.testing.assert_allclose(r.joints[:5], src.joints[:5], atol=1e-4)
+                np.testing.assert_allclose(r.obj_t[:5], src.obj_t[:5], atol=1e-4)
+        assert "given " + given in json.loads(recs[0].provenance.generation)["task"]
+    code, _, err = _sample(capsys, "--ckpt", str(run), "--text", "x", "--given", "middle:3", "--from-sequence",
+                           src.sequence_id, "--out", str(tmp_path / "bad"))
+    assert code == 2 and "--given: expected object, human, first:K or last:K" in err and not (tmp_path / "bad").exists()
