@@ -104,12 +104,12 @@ def test_incremental_rebuilds_equal_from_scratch_builds(built, tmp_path):
     out = recipe.output
     before = _items(out)
 
-    # nothing changed: nothing recomputed, the same dataset, and much faster
-    t0 = time.perf_counter()
+    # nothing changed: nothing recomputed or retrained, every item reused, not a file rewritten
+    files = _files(out)
     r = _build(recipe)
-    assert (r["computed"], r["models_trained"], r["removed"]) == (0, 0, 0)
-    assert _items(out) == before
-    assert time.perf_counter() - t0 < 0.1 * full_s + 1.0
+    assert (r["computed"], r["models_trained"], r["removed"], r["resumed"]) == (0, 0, 0, 0)
+    assert r["reused"] == len([e for e in before.values() if e.kind == "augmented"])
+    assert _items(out) == before and _files(out) == files
 
     # one object mesh changed: exactly that object's items recomputed
     crate = tmp / "main" / "meshes" / "box" / "crate.obj"

@@ -102,7 +102,12 @@ def test_report_command_regenerates_and_fails_on_a_failing_check(augmented_datas
     built = json.loads((augmented_dataset / "out" / "reports" / "checks.json").read_text())
     again = json.loads((tmp_path / "r1" / "checks.json").read_text())
     assert again == built  # same dataset, same thresholds (taken from its last report), same checks
-    assert "report pass" in capsys.readouterr().out or again["status"] == "warn"
+    out = capsys.readouterr().out
+    assert again["status"] in ("pass", "warn") and f"report {again['status']}:" in out  # exit 0: no fail
+    flagged = [c for c in again["checks"] if c["status"] != "pass"]
+    assert (again["status"] == "warn") == any(c["status"] == "warn" for c in flagged)
+    for c in flagged:  # every check that did not pass is printed with its status
+        assert f"  {c['status']:<4} {c['name']}:" in out, c["name"]
     strict = tmp_path / "strict.yaml"
     raw = yaml.safe_load((augmented_dataset / "recipe.yaml").read_text())
     strict.write_text(yaml.safe_dump({**raw, "checks": IMPOSSIBLE}))

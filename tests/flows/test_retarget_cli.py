@@ -21,8 +21,13 @@ def test_retarget_one_pair_writes_the_row_and_reports(tiny_dataset, tmp_path, ca
     assert main(["retarget", "--dataset", str(tiny_dataset), "--sequence", rec.sequence_id, "--target",
                  tgt.object_id, "--out", str(out), "--model", str(ckpt), "--settings", str(settings)]) == 0
     text = capsys.readouterr().out
-    assert "ch_f1" in text and "term" in text and ("accepted" in text or "rejected" in text)
+    assert "term" in text
     row = records_from_table(pq.read_table(out))[0]
+    # the printed verdict and metrics are the written row's
+    verdict = "accepted" if row.quality.accepted else f"rejected: {row.quality.reject_reason}"
+    assert text.splitlines()[-1].startswith(verdict + ";"), text.splitlines()[-1]
+    f1 = next(ln for ln in text.splitlines() if ln.strip().startswith("ch_f1 "))
+    assert abs(float(f1.split()[-1]) - row.quality.metrics["ch_f1"]) <= 1e-4
     assert row.object_id == tgt.object_id and row.source_sequence_id == rec.sequence_id
     assert row.provenance.kind == "augmented" and row.num_frames == rec.num_frames
     assert np.isfinite(row.joints).all()

@@ -184,12 +184,16 @@ def test_sigkilled_build_leaves_a_readable_dataset(tiny_dataset, tmp_path):
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     # kill it half-way: once it has written a data file of the new build, before its commit
+    seen = False
     while time.time() < deadline and proc.poll() is None:
         if set(data_files(copy)) - old_files:
+            seen = True
             break
         time.sleep(0.02)
+    assert seen, "the build never wrote a shard of its own (it died or hung before writing)"
+    assert proc.poll() is None, "the build ended before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    assert proc.wait() == -signal.SIGKILL
     assert (copy / "lock.json").read_text() == before, "the build committed before it could be killed"
     res = validate(str(copy))
     assert res.ok, res.problems

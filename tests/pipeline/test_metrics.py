@@ -98,3 +98,74 @@ def test_contact_distance_error_floating_foot_skating_and_contact_ratio():
     J[3:, 10, 0] = np.arange(3) * 0.05
     # frames 1..5 x 4 feet = 20 grounded samples; the sliding foot moves in frames 4, 5
     assert metrics.foot_skating(J) == pytest.approx(2 / 20)
+
+
+def _rotation(rng) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def test_penetration_body_with_rotations_equals_brute_force(skeleton):
+    J = skeleton
+    rng = np.random.default_rng(3)
+    T = len(J)
+    verts = rng.normal(scale=0.15, size=(300, 3))
+    R = np.stack([_rotation(rng) for _ in range(T)])
+    t = J[:, 9] + rng.normal(scale=0.05, size=(T, 3))  # around the chest
+    world = np.einsum("tij,vj->tvi", R, verts) + t[:, None]
+    slow = np.maximum(-body_signed_distance(world, J), 0).sum() / T
+    assert slow > 0.1
+    assert metrics.penetration_body(verts, R, t, J) == pytest.approx(slow, rel=1e-9)
+
+
+def test_bone_length_error_known_answer(skeleton):
+    J = np.repeat(skeleton[:1], 3, axis=0).copy()
+    assert metrics.bone_length_error(J) == pytest.approx(0.0, abs=1e-12)
+    head = J[1, 15] - J[1, 12]
+    J[1, 15] += head / np.linalg.norm(head) * 0.02  # the neck-head bone 2 cm longer in frame 1 only
+    assert metrics.bone_length_error(J) == pytest.approx(0.02 - 0.02 / 3, abs=1e-9)
+
+
+def test_jitter_known_answer():
+    k = np.arange(10, dtype=np.float64)
+    J = np.zeros((10, 52, 3))
+    J[..., 0] = 0.001 * k[:, None] ** 3  # third difference 0.006 m per frame^3 for every joint
+    assert metrics.jitter(J, 30.0) == pytest.approx(0.006 * 30.0 ** 3)
+    J[..., 0] = 0.5 * k[:, None] ** 2 + 2 * k[:, None]  # constant acceleration: no jerk
+    assert metrics.jitter(J, 30.0) == pytest.approx(0.0, abs=1e-9)
+    assert metrics.jitter(J[:3], 30.0) == 0.0
+
+
+def test_lowest_point_known_answer():
+    cube = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    R = np.stack([np.eye(3), [[c, -s, 0], [s, c, 0], [0, 0, 1]]])  # the second turned 45 degrees about z
+    t = np.array([[0.0, 0.5, 0.0], [3.0, 1.0, -2.0]])
+    np.testing.assert_allclose(metrics.lowest_point(cube, R, t), [0.0, 1.0 - np.sqrt(0.5)])
+
+
+def test_hand_distances_are_the_wrists_then_the_fingers():
+    d = np.tile(np.arange(52, dtype=float), (3, 1))
+    np.testing.assert_array_equal(metrics.hand_distances(d)[0], [20, 21, *range(22, 52)])
+
+
+def test_motion_quality_is_its_metrics():
+    from pipeline.contacts import MeshQuery, joint_object_distances
+    from pipeline.synthetic.library import synthetic_objects, synthetic_sequence
+
+    objs = synthetic_objects(1, categories=("box",))
+    s = synthetic_sequence(0, objs, seed=0)
+    obj = next(o for o in objs if o.prepared.name == s.object_name).prepared
+    d = joint_object_distances(MeshQuery(obj.vertices, obj.faces), s.joints, s.obj_R, s.obj_t)
+    q = metrics.motion_quality(d, s.joints, obj.vertices, s.obj_R, s.obj_t, s.fps)
+    assert q == {
+        "penetration": metrics.penetration_joints(d),
+        "penetration_body": metrics.penetration_body(obj.vertices, s.obj_R, s.obj_t, s.joints),
+        "floating": metrics.floating(metrics.lowest_point(obj.vertices, s.obj_R, s.obj_t), metrics.hand_distances(d)),
+        "bone_length_error": metrics.bone_length_error(s.joints),
+        "jitter": metrics.jitter(s.joints, s.fps),
+        "foot_skating": metrics.foot_skating(s.joints),
+    }
+    # a procedural sequence: joints out of the object, the object held whenever it is off the ground
+    assert q["penetration"] < 1e-3 and q["floating"] == 0.0 and q["bone_length_error"] < 1e-3

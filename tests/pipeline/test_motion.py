@@ -26,7 +26,27 @@ def sequences():
 
 
 def test_every_interaction_type_is_realisable(sequences):
-    assert {a for a, *_ in sequences} == set(ACTIONS) and len(ACTIONS) >= 5
+    """Each (action, category) pair makes a motion that does what the action says to the object."""
+    assert len(ACTIONS) >= 5 and len(sequences) == 2 * len(COMBOS)
+    for action, inst, q, s in sequences:
+        low = lowest_point(inst.vertices, s.obj_R, s.obj_t)
+        lifted = float(low.max() - low[0])
+        travel = float(np.linalg.norm(s.obj_t[:, [0, 2]] - s.obj_t[0, [0, 2]], axis=1).max())
+        tilt = float(np.degrees(np.arccos(np.clip(s.obj_R[:, 1, 1], -1, 1))).max())  # object +y from vertical
+        pelvis_drop = float(s.joints[0, 0, 1] - s.joints[:, 0, 1].min())
+        what = (action, inst.name, round(lifted, 3), round(travel, 3), round(tilt, 1), round(pelvis_drop, 3))
+        if action in ("lift_carry", "carry_furniture"):
+            assert lifted > 0.05 and travel > 0.3, what
+        elif action == "push":
+            assert travel > 0.2 and lifted < 0.005, what
+        elif action == "sit":
+            assert travel < 1e-3 and lifted < 1e-3 and pelvis_drop > 0.05, what
+        elif action == "pour":
+            assert lifted > 0.05 and tilt > 60, what
+        elif action == "drink":
+            assert lifted > 0.05 and tilt > 20, what
+        else:
+            raise AssertionError(f"an action this test does not know: {action}")
 
 
 def test_duration_body_size_and_bone_lengths(sequences):
@@ -91,6 +111,7 @@ def test_keys_interpolates_smoothly():
 
 def test_wrong_category_is_refused():
     inst, _ = generate_instance("mug", 0, 0, num_samples=64)
-    with pytest.raises(ValueError, match="does not apply"):
+    with pytest.raises(ValueError, match="does not apply") as refused:
         generate_sequence("sit", inst, MeshQuery(inst.vertices, inst.faces), np.random.default_rng(0))
-    assert issubclass(Infeasible, Exception)
+    # a wrong category is a caller's error, not an unlucky draw that the generator would retry
+    assert not isinstance(refused.value, Infeasible)

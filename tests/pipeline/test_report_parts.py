@@ -110,7 +110,8 @@ def test_keyframes_spread_over_the_hand_contact_frames():
 def test_camera_projects_the_target_to_the_centre_and_sees_what_it_frames():
     cam = Camera((0.0, 1.0, 5.0), (0.0, 1.0, 0.0), 40.0, 320, 240)
     px, depth = cam.project(np.array([[0.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 2.0, 0.0]]))
-    np.testing.assert_allclose(px[0], [160, 120]) and np.testing.assert_allclose(depth, 5.0)
+    np.testing.assert_allclose(px[0], [160, 120])
+    np.testing.assert_allclose(depth, 5.0)
     focal = 120 / np.tan(np.radians(20))
     np.testing.assert_allclose(px[1], [160 + focal / 5, 120])  # +x is to the right
     np.testing.assert_allclose(px[2], [160, 120 - focal / 5])  # +y is up

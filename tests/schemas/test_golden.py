@@ -27,7 +27,12 @@ def test_schema_matches_golden_for_this_version():
 
 def test_older_versions_are_kept():
     golden = json.loads(GOLDEN.read_text())
-    assert all(int(v) <= FORMAT_VERSION for v in golden)
+    # every version from 1 to the current one, none removed, none from the future
+    assert sorted(golden, key=int) == [str(v) for v in range(1, FORMAT_VERSION + 1)]
+    for v in range(1, FORMAT_VERSION + 1):
+        assert set(golden[str(v)]) == set(TABLES), f"version {v} lacks a table's schema"
+        if v > 1:
+            assert golden[str(v)] != golden[str(v - 1)], f"version {v} was bumped without a schema change"
 
 
 if __name__ == "__main__" and "--update" in sys.argv:
