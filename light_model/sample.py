@@ -89,7 +89,7 @@ class SampleOutput:
     states_kept: int  # the most pass-1 states held at once
 
 
-def token_columns(slices: tuple[tuple[int, int], ...], names: tuple[str, ...]) -> torch.Tensor:
+def token_columns(names: tuple[str, ...]) -> torch.Tensor:
     """(195,) bool: the frame columns of the modalities ``names``."""
     cols = torch.zeros(FRAME, dtype=torch.bool)
     for n in names:
@@ -101,7 +101,7 @@ def token_columns(slices: tuple[tuple[int, int], ...], names: tuple[str, ...]) -
 def _token_mask(names: tuple[str, ...], slices: tuple[tuple[int, int], ...]) -> torch.Tensor:
     """(M,) bool: the tokens whose columns lie in the modalities ``names`` (with merged human
     tokens, the human token counts as body and hand together)."""
-    cols = token_columns(slices, names)
+    cols = token_columns(names)
     return torch.tensor([bool(cols[a:b].all()) for a, b in slices])
 
 
@@ -131,14 +131,16 @@ class Sampler:
     def __init__(self, model: torch.nn.Module, schedule: NoiseSchedule, config: SamplerConfig = SamplerConfig()):
         self.model, self.schedule, self.config = model, schedule, config
         check_delta(config.guidance, schedule.levels)
+        if getattr(model.config, "levels", schedule.levels) != schedule.levels:
+            raise ValueError(f"schedule: {schedule.levels} levels, the model was built for {model.config.levels}")
         self.slices = model.config.slices
         self.M = len(self.slices)
         self.grid = schedule.step_levels(config.steps)
         g = config.guidance
-        self.m1_cols = token_columns(self.slices, tuple(g.m1))
-        self.m2_cols = token_columns(self.slices, tuple(g.m2))
+        self.m1_cols = token_columns(tuple(g.m1))
+        self.m2_cols = token_columns(tuple(g.m2))
         self.m1_tokens = _token_mask(tuple(g.m1), self.slices)
-        if g.mode == "light" and config.guidance.m1 and not self.m1_tokens.any():
+        if g.mode == "light" and not self.m1_tokens.any():
             raise ValueError(f"guidance.m1 {list(g.m1)}: no token of this model holds only these modalities "
                              "(merged human tokens: put body and hand on the same side)")
         self.reads = guided_steps(self.grid, g)

@@ -200,3 +200,15 @@ def test_bad_settings_are_named(model, schedule):
         preset("humanml")
     with pytest.raises(ValueError, match="known modalities"):
         known_tokens_for(model.config.slices, 4, 1, modalities=("face",))
+
+
+def test_merged_human_tokens_take_body_and_hand_together(schedule):
+    torch.manual_seed(1)
+    merged = DiffusionForcingTransformer(model_preset("tiny", width=32, ff=64, levels=K, text_dim=8,
+                                                      tokens="merged_human")).eval()
+    out = _run(merged, schedule, _cond())
+    assert out.x0.shape == (3, 10, 195) and torch.isfinite(out.x0).all()
+    with pytest.raises(ValueError, match="no token of this model holds only"):
+        Sampler(merged, schedule, SamplerConfig(guidance=GuidanceConfig(delta=12, m1=("body",), m2=("hand", "object"))))
+    with pytest.raises(ValueError, match="schedule: 500 levels, the model was built for 40"):
+        Sampler(merged, NoiseSchedule(), SamplerConfig(guidance=GuidanceConfig(mode="cfg")))
