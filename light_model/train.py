@@ -772,10 +772,17 @@ def _write_text(path: Path, text: str) -> None:
 
 
 def _truncate_log(path: Path, step: int) -> None:
-    """Drop the records logged after ``step`` (a run killed after its last checkpoint)."""
+    """Drop the records logged after ``step`` (a run killed after its last checkpoint), and a last
+    line the kill cut short."""
     if not path.exists():
         return
-    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
+    keep = []
+    for ln in path.read_text().splitlines():
+        try:
+            if json.loads(ln)["step"] <= step:
+                keep.append(ln)
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut short by the kill
     _write_text(path, "".join(ln + "\n" for ln in keep))
 
 

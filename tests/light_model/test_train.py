@@ -371,3 +371,13 @@ def test_bad_input_is_one_line_and_writes_nothing(tiny_dataset, tmp_path, capsys
     _one_line_error(run_cli("--dataset", str(tiny_dataset), "--out", str(tmp_path / "none"), "--resume"),
                     "no checkpoint.pt")
     assert (run / CHECKPOINT).read_bytes() == before
+
+
+def test_resume_drops_log_lines_after_the_checkpoint_and_a_cut_line(tmp_path):
+    from light_model.train import _truncate_log
+
+    log = tmp_path / "metrics.jsonl"
+    log.write_text('{"step": 1, "kind": "train"}\n{"step": 3, "kind": "validation"}\n{"step": 4, "kind": "train"}\n'
+                   '{"step": 5, "ki')
+    _truncate_log(log, 3)
+    assert [json.loads(ln)["step"] for ln in log.read_text().splitlines()] == [1, 3]
