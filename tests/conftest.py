@@ -97,3 +97,13 @@ def augmented_dataset(tmp_path_factory, prefect_harness) -> Path:
     folder = tmp_path_factory.mktemp("augmented")
     run_augment(Recipe.load(write_augment_recipe(folder), CATEGORIES), "threads", 2)
     return folder
+
+
+_SLOW_FIXTURES = {"prefect_harness", "augmented_dataset", "browser"}  # a flow build or a browser
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests that need a flow build or a browser are slow (``make test-fast`` leaves them out)."""
+    for item in items:
+        if _SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)

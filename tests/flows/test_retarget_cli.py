@@ -1,5 +1,6 @@
 import numpy as np
 import pyarrow.parquet as pq
+import pytest
 import yaml
 
 from flows.cli import main
@@ -7,6 +8,7 @@ from pipeline.records import records_from_table
 from pipeline.retarget.dataset import load_dataset
 
 
+@pytest.mark.slow
 def test_retarget_one_pair_writes_the_row_and_reports(tiny_dataset, tmp_path, capsys):
     records, objects = load_dataset(tiny_dataset)
     rec = next(r for r in records if r.object_category == "bottle")

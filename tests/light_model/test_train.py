@@ -196,6 +196,7 @@ class _Board:
         self.closed = True
 
 
+@pytest.mark.slow
 def test_overfits_four_windows(four_sequences, tmp_path, monkeypatch):
     import light_model.train as train_module
 
@@ -251,6 +252,7 @@ def test_resume_continues_exactly(tiny_dataset, tmp_path):
     assert _train_logs(tmp_path / "whole") == _train_logs(tmp_path / "half")
 
 
+@pytest.mark.slow
 def test_a_run_killed_mid_epoch_resumes_exactly(tiny_dataset, tmp_path):
     cfg = tmp_path / "cfg.yaml"
     cfg.write_text(yaml.safe_dump(_short(run={"ckpt_every": 3, "log_every": 3, "val_every": 1000})))
@@ -284,6 +286,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_ddp_processes_agree_and_read_disjoint_windows(tiny_dataset, tmp_path):
     script = tmp_path / "ddp.py"
     script.write_text(

@@ -142,6 +142,7 @@ def test_trimmed_affine_fit_is_not_pulled_by_a_missing_part(chairs):
         affine_refine(src, full, keep=0.0)
 
 
+@pytest.mark.slow
 def test_partial_refine_finds_any_turn_of_a_partial_shape(chairs):
     full, part = _partial_chair(chairs)
     for R in random_rotations(np.random.default_rng(0), 4):

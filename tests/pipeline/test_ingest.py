@@ -171,6 +171,7 @@ def test_interrupted_build_leaves_the_earlier_dataset(tiny_dataset, tiny_recipe_
     assert not (copy / ".build.lock").exists()
 
 
+@pytest.mark.slow
 def test_sigkilled_build_leaves_a_readable_dataset(tiny_dataset, tmp_path):
     copy = tmp_path / "ds"
     shutil.copytree(tiny_dataset, copy)

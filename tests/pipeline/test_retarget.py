@@ -130,6 +130,7 @@ def test_a_diverging_optimisation_is_stopped_and_rejected(data):
     assert np.isfinite(bad.record.joints).all() and np.isfinite(bad.record.obj_t).all()
 
 
+@pytest.mark.slow
 def test_results_are_deterministic_and_nearly_independent_of_the_batch(data):
     a = _pair(data, "box")
     b = _pair(data, "bottle")
