@@ -23,6 +23,7 @@ from pathlib import Path
 from prefect import flow, task
 from prefect.cache_policies import NONE
 from prefect.futures import as_completed
+from prefect.states import Failed
 
 from pipeline import augment as A
 from pipeline import report as R
@@ -130,7 +131,10 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None) -> di
         checked = report_task(recipe, out, pending)
         if checked["status"] == "fail":
             A.abandon_pending(out, pending, _previous(out))
-            raise R.ChecksFailed(checked["failed"], R.reject_staged(out))
+            # the run fails with the checks as its data, not with a traceback in the log; run_augment
+            # raises ChecksFailed for the caller
+            return Failed(message="checks failed, build not committed",
+                          data={"checks_failed": checked["failed"], "report": R.reject_staged(out)})
         report = commit_task(out, pending)
         counts = pending.counts
         say(f"report: {checked['status']} ({checked['seconds']:.1f} s)")
@@ -204,4 +208,10 @@ def run_augment(recipe: Recipe, runner: str = "processes", workers: int | None =
     A.check_recipe(recipe)
     resolve(str(recipe.output))
     with prefect_api():
-        return augment_flow.with_options(task_runner=task_runner(runner, workers, address))(recipe, say)
+        state = augment_flow.with_options(task_runner=task_runner(runner, workers, address))(
+            recipe, say, return_state=True)
+    if state.is_failed():
+        data = state.result(raise_on_failure=False)
+        if isinstance(data, dict) and "checks_failed" in data:
+            raise R.ChecksFailed(data["checks_failed"], data["report"])
+    return state.result()  # the flow's result, or its exception raised

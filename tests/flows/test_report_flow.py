@@ -2,6 +2,7 @@
 `light-hoi view`."""
 
 import json
+import os
 import re
 import shutil
 from pathlib import Path
@@ -94,6 +95,26 @@ def test_a_failing_check_leaves_the_previous_build_committed(augmented_dataset, 
     assert {m["metric"] for m in ch["metric_shifts"]} >= {"penetration", "ch_f1"}
     html = (out / "reports" / "index.html").read_text()
     assert "augmented items reused" in html
+
+
+def test_a_build_whose_checks_fail_prints_one_line_and_no_traceback(augmented_dataset, tmp_path):
+    """Through the command line in its own process (the test harness keeps Prefect's log to itself):
+    exit 1, one line naming the failed check and the report's path, nothing from Prefect."""
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    folder = _copy(augmented_dataset, tmp_path / "c")
+    recipe = write_augment_recipe(folder, checks=IMPOSSIBLE)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}  # as a user runs it,
+    env["PREFECT_HOME"] = str(tmp_path / "prefect")  # with a Prefect home of its own
+    r = subprocess.run([sys.executable, "-m", "flows.cli", "augment", str(recipe), "--runner", "threads"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 1 and len(lines) == 1, r.stderr
+    assert lines[0].startswith("FAILED: checks failed") and "mean_penetration_increase" in lines[0]
+    assert str(folder / "out" / "reports" / "failed-build") in lines[0] and "Traceback" not in r.stdout
 
 
 def test_report_command_regenerates_and_fails_on_a_failing_check(augmented_dataset, tmp_path, capsys):
