@@ -29,11 +29,10 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
+from light_model.data import FRAME, MODALITIES
 from light_model.guidance import MODALITY_NAMES, GuidanceConfig, check_delta, combine, guided_steps, pass1_depth
 from light_model.schedule import NoiseSchedule
 
-FRAME = 195
-COLUMNS = {"body": (0, 66), "hand": (66, 186), "object": (186, 195)}
 
 
 @dataclass(frozen=True)
@@ -93,8 +92,7 @@ def token_columns(names: tuple[str, ...]) -> torch.Tensor:
     """(195,) bool: the frame columns of the modalities ``names``."""
     cols = torch.zeros(FRAME, dtype=torch.bool)
     for n in names:
-        a, b = COLUMNS[n]
-        cols[a:b] = True
+        cols[MODALITIES[n]] = True
     return cols
 
 

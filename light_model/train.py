@@ -52,8 +52,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from light_model.data import (FRAME, Normaliser, ResumableBatchSampler, ResumableSampler, WindowConfig,
-                              WindowDataset)
+from light_model.data import (BODY, FRAME, HAND, MODALITIES, OBJECT, Normaliser, ResumableBatchSampler,
+                              ResumableSampler, WindowConfig, WindowDataset)
 from light_model.model import PRESETS, DiffusionForcingTransformer, ModelConfig, count_parameters
 from light_model.schedule import NoiseSchedule, ScheduleConfig
 from light_model.text import PACKAGED, TextEncoder
@@ -294,8 +294,6 @@ def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normal
     truth); batch: ``mask`` (N, L), ``contacts`` (N, L, 52), ``foot_contacts`` (N, L, 4),
     ``object_points`` (N, P, 3). Returns ``loss`` and the parts: body, hand, object, x0 (masked
     MSEs, normalised units), fs, v, cont (metres², reduced as ``config.reduction`` says)."""
-    from light_model.data import BODY, HAND, OBJECT
-
     mask = batch["mask"].to(pred.dtype)
     parts = {"body": masked_mse(pred, x0, mask, BODY), "hand": masked_mse(pred, x0, mask, HAND),
              "object": masked_mse(pred, x0, mask, OBJECT), "x0": masked_mse(pred, x0, mask, slice(0, FRAME))}
@@ -571,8 +569,6 @@ class Trainer:
         Returns {body, hand, object, x0} averaged over the levels and ``x0@level`` per level."""
         if self.val_data is None:
             return None
-        from light_model.data import MODALITIES
-
         model = model or self.model
         was = model.training
         model.eval()
