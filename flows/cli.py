@@ -259,9 +259,13 @@ def cmd_sample(args) -> int:
     from light_model.guidance import GuidanceConfig, preset
     from light_model.sample import SamplerConfig
 
-    if args.text is not None and args.prompts:
+    if args.test_set is not None:
+        if args.text is not None or args.prompts or args.unconditional or args.object or args.given:
+            raise ValueError("--test-set: takes each row's caption and object; leave out --text, --prompts, "
+                             "--unconditional, --object and --given")
+    elif args.text is not None and args.prompts:
         raise ValueError("--text, --prompts: give one of them")
-    if args.text is None and not args.prompts and not args.unconditional:
+    if args.test_set is None and args.text is None and not args.prompts and not args.unconditional:
         raise ValueError("--text, --prompts: give a prompt (or --unconditional)")
     if args.prompts:
         with open(args.prompts) as f:
@@ -280,6 +284,15 @@ def cmd_sample(args) -> int:
         g = replace(g, **over)
     sampler = SamplerConfig(steps=args.steps, eta=args.eta, guidance=g)
     run = load_run(args.ckpt, args.weights)
+    say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
+    if args.test_set is not None:
+        from light_model.generate import generate_for_dataset
+
+        r = generate_for_dataset(run, args.test_set, args.out, sampler, split=args.split, num=args.num,
+                                 max_frames=args.frames, seed=args.seed, batch=args.batch, limit=args.limit, say=say)
+        say(f"wrote {r.samples} samples for the {args.split} rows of {args.test_set} to {r.location} in "
+            f"{r.seconds:.1f} s (guidance {g.mode})")
+        return 0
     dataset = args.dataset or run.dataset
     source = None
     if args.given or args.from_sequence:
@@ -291,11 +304,64 @@ def cmd_sample(args) -> int:
     if args.object is None and source is None:
         raise ValueError("--object: give an object id or a mesh file (or --from-sequence)")
     obj, origin = resolve_object(args.object or source.object_id, dataset, args.category)
-    say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
     r = generate(run, prompts, obj, origin, args.num, args.out, sampler, frames=args.frames, seed=args.seed,
                  batch=args.batch, unconditional=args.unconditional, given=args.given, source=source, say=say)
     say(f"wrote {r.samples} samples to {r.location} in {r.seconds:.1f} s "
         f"({r.evaluations} network evaluations per sample over the batches; guidance {g.mode})")
+    return 0
+
+
+def cmd_evaluator_train(args) -> int:
+    import yaml
+
+    from light_model.evaluate.evaluator import evaluator_config, train_evaluator
+
+    overrides = {}
+    if args.config:
+        with open(args.config) as f:
+            overrides = yaml.safe_load(f) or {}
+        if not isinstance(overrides, dict):
+            raise ValueError(f"--config: {args.config} must hold a mapping of evaluator fields")
+    preset = args.preset or overrides.pop("preset", "tiny")
+    if args.steps is not None:
+        overrides["steps"] = args.steps
+    say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
+    r = train_evaluator(args.dataset, args.out, evaluator_config(preset, overrides), say=say)
+
+    def rp(v):
+        return "n/a (fewer than 32 rows)" if v is None else " / ".join(f"{x:.3f}" for x in v)
+
+    print(f"wrote {r.path}: {r.steps} steps in {r.seconds:.0f} s, final loss {r.final_loss:.3f}; "
+          f"R-precision top-1/2/3 at batch 32: training rows {rp(r.r_precision_train)}, test rows {rp(r.r_precision_test)} "
+          f"(chance 0.031 / 0.062 / 0.094)")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from light_model.evaluate.evaluator import load_evaluator
+    from light_model.evaluate.physical import PhysicalConfig
+    from light_model.evaluate.table import EvalConfig, evaluate, markdown, write
+
+    config = EvalConfig(split=args.split, rprecision_batch=args.rprecision_batch, repeats=args.repeats,
+                        max_frames=args.max_frames, seed=args.seed,
+                        physical=PhysicalConfig(skating=args.skating, penetration=args.penetration))
+    ev = load_evaluator(args.evaluator)
+    say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
+    table = evaluate(args.dataset, args.samples, ev, config, say=say)
+    md, js = write(table, args.out or os.path.join(args.samples[0], "eval"))
+    print(markdown(table))
+    print(f"wrote {md} and {js}")
+    return 0
+
+
+def cmd_ablate(args) -> int:
+    _quiet_prefect()
+    from flows.ablate import run_ablation
+
+    say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
+    r = run_ablation(args.recipe, args.out, say=say)
+    print(r["markdown"])
+    print(f"wrote {r['path']} in {r['seconds'] / 60:.1f} min")
     return 0
 
 
@@ -396,8 +462,41 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--batch", type=int, default=64)
     s.add_argument("--weights", choices=("ema", "model"), default="ema")
+    s.add_argument("--test-set", help="a dataset: sample for each of its --split source rows, with the row's "
+                   "caption, object and length (the evaluation protocol; --num repeats)")
+    s.add_argument("--split", default="test", help="with --test-set: the rows sampled for (default test)")
+    s.add_argument("--limit", type=int, help="with --test-set: the first N rows only")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_sample)
+    ev = sub.add_parser("evaluator", help="the text-motion evaluator the distribution metrics use")
+    esub = ev.add_subparsers(dest="evaluator_command", required=True)
+    s = esub.add_parser("train", help="train an evaluator (symmetric InfoNCE) on a dataset's training rows")
+    s.add_argument("--dataset", required=True)
+    s.add_argument("--out", required=True, help="checkpoint file to write")
+    s.add_argument("--preset", choices=("tiny", "paper"), help="size (default tiny)")
+    s.add_argument("--steps", type=int, help="training steps (default: the preset's)")
+    s.add_argument("--config", help="YAML of evaluator fields to override (split, kinds, lr, latent, ...)")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_evaluator_train)
+    s = sub.add_parser("eval", help="samples folders against a ground truth: the paper's Table 1 (Markdown + JSON)")
+    s.add_argument("--dataset", required=True, help="the ground-truth dataset")
+    s.add_argument("--samples", required=True, nargs="+", help="samples folders (datasets), one table row each")
+    s.add_argument("--evaluator", required=True, help="evaluator checkpoint (light-hoi evaluator train)")
+    s.add_argument("--out", help="file prefix or folder for the .md and .json (default: FIRST_SAMPLES/eval)")
+    s.add_argument("--split", default="test", help="ground-truth rows compared against (default test)")
+    s.add_argument("--rprecision-batch", type=int, default=32, help="R-precision batch size (the paper: 256)")
+    s.add_argument("--repeats", type=int, help="repeats to use (default: as many as the samples hold)")
+    s.add_argument("--max-frames", type=int, help="cut every motion at this many frames (default: the evaluator's)")
+    s.add_argument("--skating", choices=("paper", "public"), default="paper", help="foot-skating definition")
+    s.add_argument("--penetration", choices=("paper", "public"), default="paper", help="penetration definition")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_eval)
+    s = sub.add_parser("ablate", help="the paper's comparisons from nothing: build, train, sample, evaluate")
+    s.add_argument("recipe", help="ablation recipe (data_manifests/ablate-cpu.yaml)")
+    s.add_argument("--out", help="folder for everything it makes (overrides the recipe's output)")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_ablate)
     return p
 
 

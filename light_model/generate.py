@@ -211,13 +211,9 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
             source.joints[:T], source.hand_rot[:T], matrix_to_rot6d(source.obj_R[:T]), source.obj_t[:T])))
     out = str(out)
     fs, root = resolve(out)
-    if os.path.exists(out) and os.listdir(out):
-        raise ValueError(f"--out: {out} exists and is not empty (samples go to a new folder)")
+    _check_out(out)
     sampler_obj = Sampler(run.model, run.schedule, sampler)  # checks the guidance against the schedule
-    enc = TextEncoder(run.config.text.encoder, run.config.text.max_tokens)
-    if enc.dim != run.model.config.text_dim:
-        raise ValueError(f"text encoder {run.config.text.encoder!r} gives width {enc.dim}, the model takes "
-                         f"{run.model.config.text_dim}")
+    enc = _text_encoder(run)
     for i, p in enumerate(prompts):
         n = len(enc.tokenizer(p, truncation=False)["input_ids"]) if p else 0
         if n > enc.max_tokens:
@@ -255,5 +251,95 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
         say(f"sampled {min(s + batch, len(jobs))}/{len(jobs)}")
     lock, counts, stats = write_tables(out, "samples", recipe_hash, ShardSpec(), records, [obj],
                                        [InputEntry("object", obj.object_id, obj.object_id, object_origin)], [])
+    info = commit(fs, root, lock, counts, stats)
+    return GenerateResult(out, len(records), time.perf_counter() - t0, evaluations, info)
+
+
+def _check_out(out: str) -> None:
+    if os.path.exists(out) and os.listdir(out):
+        raise ValueError(f"--out: {out} exists and is not empty (samples go to a new folder)")
+
+
+def _text_encoder(run: LoadedRun) -> TextEncoder:
+    enc = TextEncoder(run.config.text.encoder, run.config.text.max_tokens)
+    if enc.dim != run.model.config.text_dim:
+        raise ValueError(f"text encoder {run.config.text.encoder!r} gives width {enc.dim}, the model takes "
+                         f"{run.model.config.text_dim}")
+    return enc
+
+
+def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, sampler: SamplerConfig = SamplerConfig(),
+                         *, split: str = "test", num: int = 1, max_frames: int | None = None, seed: int = 0,
+                         batch: int = 64, limit: int | None = None,
+                         say: Callable[[str], None] = print) -> GenerateResult:
+    """Text-to-HOI samples for the ``split`` source rows of ``dataset`` (the evaluation protocol):
+    for each row, ``num`` samples (repeats) with its object, its length (cut at ``max_frames``,
+    default the run's window length) and, in repeat r, its caption r (cycling). Each sample's
+    ``provenance.generation`` names its ``reference`` (the row) and ``repeat``, which the
+    evaluation pairs it by. Samples of one length are batched together, so a sample's noise is
+    the one it would get alone (seed ``seed`` + its index over rows, then repeats). ``limit``:
+    the first rows only. Written as a committed dataset at ``out`` (new or empty)."""
+    import time
+
+    import pyarrow as pa
+
+    from pipeline.ingest import write_tables
+    from pipeline.records import objects_from_table, records_from_table
+    from pipeline.shards.dataset import Dataset, commit
+    from pipeline.shards.files import resolve
+
+    t0 = time.perf_counter()
+    if not isinstance(num, int) or num < 1:
+        raise ValueError(f"--num: must be a positive integer, got {num!r}")
+    out = str(out)
+    fs, root = resolve(out)
+    _check_out(out)
+    ds = Dataset.open(dataset)
+    rows = []
+    for b in ds.iter_batches("sequences", batch_size=64):
+        rows += [r for r in records_from_table(pa.Table.from_batches([b]))
+                 if r.split == split and r.provenance.kind == "source" and r.texts]
+    rows = rows[:limit] if limit is not None else rows
+    if not rows:
+        raise ValueError(f"--test-set {dataset}: no captioned source rows in split {split!r}")
+    objects = {o.object_id: o for o in objects_from_table(ds.read("objects"))}
+    sampler_obj = Sampler(run.model, run.schedule, sampler)
+    enc = _text_encoder(run)
+    cap = max_frames or run.config.data.length
+    settings = {"checkpoint": str(run.path), "checkpoint_sha256": run.sha256, "step": run.step, "weights": run.weights,
+                "sampler": sampler.to_dict(), "task": f"text; for the {split} rows of {dataset}", "dataset_lock": ds.lock_sha256}
+    recipe_hash = hashlib.sha256(json.dumps({**settings, "seed": seed, "num": num, "cap": cap}, sort_keys=True).encode()).hexdigest()
+    jobs = [(r, k, i * num + k) for i, r in enumerate(rows) for k in range(num)]  # (row, repeat, index)
+    by_len: dict[int, list] = {}
+    for j in jobs:
+        by_len.setdefault(min(j[0].num_frames, cap), []).append(j)
+    dev = next(run.model.parameters()).device
+    queries: dict[str, MeshQuery] = {}
+    records, evaluations, done = [], 0, 0
+    for T in sorted(by_len):
+        group = by_len[T]
+        for s in range(0, len(group), batch):
+            part = group[s:s + batch]
+            n = len(part)
+            prompts = [r.texts[k % len(r.texts)] for r, k, _ in part]
+            text, mask = enc.encode(prompts)
+            bps = torch.from_numpy(np.stack([objects[r.object_id].bps for r, _, _ in part]).astype(np.float32))
+            shape = torch.from_numpy(np.stack([body_shape(r.betas, r.gender) for r, _, _ in part]))
+            cond = Condition(text.to(dev), mask.to(dev), bps.to(dev), shape.to(dev),
+                             torch.ones(n, T, dtype=torch.bool, device=dev))
+            res = sampler_obj.sample(cond, [seed + i for _, _, i in part])
+            evaluations += res.evaluations
+            x = run.normaliser.denormalise(res.x0.float().cpu().numpy())
+            for (r, k, i), p, xi in zip(part, prompts, x):
+                obj = objects[r.object_id]
+                if obj.object_id not in queries:
+                    queries[obj.object_id] = MeshQuery(obj.vertices, obj.faces)
+                gen = {**settings, "frames": T, "seed": seed + i, "reference": r.sequence_id, "repeat": k}
+                records.append(frames_to_record(xi, obj, queries[obj.object_id], p, r.fps, gen, recipe_hash))
+            done += n
+            say(f"sampled {done}/{len(jobs)}")
+    used = sorted({r.object_id for r in rows})
+    lock, counts, stats = write_tables(out, "samples", recipe_hash, ShardSpec(), records, [objects[o] for o in used],
+                                       [InputEntry("object", o, o, f"{dataset}#{o}") for o in used], [])
     info = commit(fs, root, lock, counts, stats)
     return GenerateResult(out, len(records), time.perf_counter() - t0, evaluations, info)

@@ -103,6 +103,44 @@ def foot_skating(joints: np.ndarray) -> float:
     return float((speed[down] > SKATING_SPEED).mean())
 
 
+PUBLIC_SKATING_FEET = (10, 11)  # left and right foot (toe-base) joints
+PUBLIC_SKATING_SPEED = 0.5  # metres per second, planar
+
+
+def foot_skating_public(joints: np.ndarray, fps: float) -> float:
+    """Public-code foot-skating ratio (FACTS §2): a frame step t -> t+1 skates when both feet
+    (joints 10 and 11) are below 0.05 m in both frames and their mean planar speed exceeds
+    0.5 m/s; the ratio is over the T-1 steps of the real frames (the public code divides by the
+    299 steps of its padded window instead, which makes short sequences look better).
+
+    joints (T, 52, 3); 0 for T < 2."""
+    J = np.asarray(joints, dtype=np.float64)
+    if J.ndim != 3 or J.shape[1:] != (52, 3):
+        raise ValueError(f"joints: expected shape (T, 52, 3), got {J.shape}")
+    if len(J) < 2:
+        return 0.0
+    feet = J[:, list(PUBLIC_SKATING_FEET)]
+    low = (feet[:, :, 1] < GROUND_CONTACT_HEIGHT).all(1)
+    speed = np.linalg.norm(np.diff(feet[..., [0, 2]], axis=0), axis=-1).mean(1) * fps  # (T-1,)
+    return float((low[:-1] & low[1:] & (speed > PUBLIC_SKATING_SPEED)).mean())
+
+
+def contact_prf(reference_distances: np.ndarray, distances: np.ndarray, threshold: float = HOLD_DISTANCE,
+                hands_only: bool = False) -> tuple[float, float, float]:
+    """Frame-wise contact matching (C_prec, C_rec, C_F1) of a motion against a reference motion,
+    each (T, 52) joint distances to its own object: contact is a distance below ``threshold``,
+    micro-summed over frames x joints, or with ``hands_only`` per frame over the 30 finger joints
+    (their minimum, the public code's hand variant)."""
+    ref, res = np.asarray(reference_distances, float), np.asarray(distances, float)
+    if ref.ndim != 2 or ref.shape[1] != 52:
+        raise ValueError(f"reference_distances: expected shape (T, 52), got {ref.shape}")
+    if res.shape != ref.shape:
+        raise ValueError(f"distances: expected shape {ref.shape}, got {res.shape}")
+    if hands_only:
+        return precision_recall_f1(hand_contacts(ref, threshold, False), hand_contacts(res, threshold, False))
+    return precision_recall_f1(ref < threshold, res < threshold)
+
+
 def lowest_point(vertices: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray) -> np.ndarray:
     """Height of the object's lowest vertex per frame. vertices (V, 3), R (T, 3, 3), t (T, 3) -> (T,)."""
     return (np.asarray(obj_R)[:, 1, :] @ np.asarray(vertices, dtype=np.float64).T).min(1) + np.asarray(obj_t)[:, 1]

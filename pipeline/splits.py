@@ -25,15 +25,16 @@ def _by_fraction(u: float, spec: SplitSpec) -> str:
 def held_out_objects(spec: SplitSpec, objects: dict[str, tuple[str, str]], seed: int) -> set[str]:
     """Object ids reserved for evaluation. ``objects``: id -> (name, category).
 
-    by object: those named (by id or name) in ``held_out``, else a ``test_fraction`` of them drawn
-    by id; by category: every object of the categories in ``held_out``, else of a drawn fraction
-    of the categories. Empty for the by-sequence protocol."""
+    by object: those named (by id or name) in ``held_out``, and every object of a category named
+    there (so one split holds out single objects of seen categories and whole unseen categories),
+    else a ``test_fraction`` of them drawn by id; by category: every object of the categories in
+    ``held_out``, else of a drawn fraction of the categories. Empty for the by-sequence protocol."""
     if spec.by == "sequence":
         return set()
     if spec.by == "object":
         if spec.held_out:
             wanted = set(spec.held_out)
-            return {i for i, (name, _) in objects.items() if i in wanted or name in wanted}
+            return {i for i, (name, cat) in objects.items() if i in wanted or name in wanted or cat in wanted}
         return {i for i in objects if _unit(i, seed) < spec.test_fraction}
     cats = sorted({c for _, c in objects.values()})
     chosen = set(spec.held_out) if spec.held_out else {c for c in cats if _unit(c, seed) < spec.test_fraction}

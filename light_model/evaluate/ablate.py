@@ -1,0 +1,197 @@
+"""The paper's comparisons at a size one machine can run (``light-hoi ablate RECIPE``): what an
+ablation recipe says, which models and sample sets it needs, and how their evaluations become one
+table per comparison. The running (build, train, sample, evaluate, reusing what is already made)
+is wiring in :mod:`flows.ablate`.
+
+One dataset serves every comparison: a build whose split holds out single objects of categories
+that keep others for training (unseen objects of seen categories) and whole categories (unseen
+categories), so the augmentation comparison is made on both kinds of unseen objects (paper Table
+"with / without augmentation"), and guidance and token separation are compared on all the test
+rows. Three model configurations, each trained with every seed:
+
+- ``separate+aug``: separate body / hand / object tokens, trained on source and augmented rows;
+- ``merged+aug``: one human token per frame (``model.tokens = merged_human``), same data;
+- ``separate+source``: separate tokens, source rows only (no augmentation).
+
+Sample sets: each configuration with LIGHT's guidance, and ``separate+aug`` also without it
+(text CFG only).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CONFIGS = {
+    "separate+aug": {"model": {"tokens": "separate"}, "data": {"kinds": "source+augmented"}},
+    "merged+aug": {"model": {"tokens": "merged_human"}, "data": {"kinds": "source+augmented"}},
+    "separate+source": {"model": {"tokens": "separate"}, "data": {"kinds": "source"}},
+}
+# (configuration, guidance mode) sample sets
+SAMPLE_SETS = (("separate+aug", "light"), ("separate+aug", "cfg"), ("merged+aug", "light"), ("separate+source", "light"))
+COMPARISONS = {
+    "guidance": {"title": "Pace-induced guidance (paper Table 1: LIGHT w/ and w/o guidance)",
+                 "rows": [("w/o guidance (text CFG)", "separate+aug", "cfg"), ("w/ guidance", "separate+aug", "light")],
+                 "subsets": ("all",)},
+    "tokens": {"title": "Token separation (paper Table \"ablation of token separation\")",
+               "rows": [("merged human token", "merged+aug", "light"), ("separate body / hand / object", "separate+aug", "light")],
+               "subsets": ("all",)},
+    "augmentation": {"title": "Augmented training data on unseen objects (paper Table \"with / without augmentation\")",
+                     "rows": [("w/o augmentation", "separate+source", "light"), ("w/ augmentation", "separate+aug", "light")],
+                     "subsets": ("in-category", "cross-category")},
+}
+COLUMNS = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "fsr", "penetration", "contact", "c_prec", "c_rec", "c_f1")
+
+
+def _section(where: str, raw: Any, keys: set[str]) -> dict:
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        raise ValueError(f"{where}: must be a mapping")
+    bad = sorted(set(raw) - keys)
+    if bad:
+        raise ValueError(f"{where}: unknown key(s) {bad}; known: {sorted(keys)}")
+    return dict(raw)
+
+
+@dataclass(frozen=True)
+class AblationSpec:
+    name: str
+    output: Path
+    dataset: dict  # a dataset recipe's body (no name / output)
+    base: Path  # the recipe file's folder (relative paths in ``dataset`` are from there)
+    train_preset: str = "tiny"
+    train_steps: int = 400
+    seeds: tuple[int, ...] = (0, 1)
+    train_overrides: dict = field(default_factory=dict)
+    evaluator_preset: str = "tiny"
+    evaluator_overrides: dict = field(default_factory=dict)
+    sample_steps: int | None = 50
+    repeats: int = 2
+    guidance_preset: str = "paper"
+    guidance_overrides: dict = field(default_factory=dict)
+    sample_batch: int = 64
+    rprecision_batch: int = 32
+    path: Path | None = None
+
+    @staticmethod
+    def load(path: str | Path) -> "AblationSpec":
+        """Read and check an ablation recipe (YAML). ValueError naming the bad field."""
+        import yaml
+
+        p = Path(path).resolve()
+        if not p.is_file():
+            raise ValueError(f"recipe: file not found: {p}")
+        raw = yaml.safe_load(p.read_text()) or {}
+        raw = _section("recipe", raw, {"name", "output", "dataset", "train", "evaluator", "sample", "eval"})
+        for k in ("name", "output", "dataset"):
+            if k not in raw:
+                raise ValueError(f"recipe.{k}: missing")
+        ds = _section("dataset", raw["dataset"], set(_DATASET_KEYS))
+        split = ds.get("split") or {}
+        if split.get("by") != "object" or not split.get("held_out"):
+            raise ValueError("dataset.split: must be by 'object' with held_out naming single objects (unseen objects "
+                             "of seen categories) and whole categories (unseen categories)")
+        tr = _section("train", raw.get("train"), {"preset", "steps", "seeds", "overrides"})
+        ev = _section("evaluator", raw.get("evaluator"), {"preset", "overrides"})
+        sa = _section("sample", raw.get("sample"), {"steps", "repeats", "guidance", "guidance_overrides", "batch"})
+        e = _section("eval", raw.get("eval"), {"rprecision_batch"})
+        seeds = tuple(tr.get("seeds", (0, 1)))
+        if not seeds or not all(isinstance(s, int) for s in seeds):
+            raise ValueError(f"train.seeds: must be a non-empty list of integers, got {seeds!r}")
+        spec = AblationSpec(
+            name=str(raw["name"]), output=(p.parent / raw["output"]).resolve(), dataset=ds, base=p.parent,
+            train_preset=tr.get("preset", "tiny"), train_steps=int(tr.get("steps", 400)), seeds=seeds,
+            train_overrides=_section("train.overrides", tr.get("overrides"), {"model", "data", "schedule", "optim", "loss",
+                                                                               "text", "run"}),
+            evaluator_preset=ev.get("preset", "tiny"), evaluator_overrides=dict(ev.get("overrides") or {}),
+            sample_steps=sa.get("steps", 50), repeats=int(sa.get("repeats", 2)),
+            guidance_preset=sa.get("guidance", "paper"), guidance_overrides=dict(sa.get("guidance_overrides") or {}),
+            sample_batch=int(sa.get("batch", 64)), rprecision_batch=int(e.get("rprecision_batch", 32)), path=p)
+        if spec.repeats < 1:
+            raise ValueError(f"sample.repeats: must be >= 1, got {spec.repeats}")
+        if spec.train_steps < 1:
+            raise ValueError(f"train.steps: must be >= 1, got {spec.train_steps}")
+        return spec
+
+    def with_output(self, output: str | Path) -> "AblationSpec":
+        from dataclasses import replace
+
+        return replace(self, output=Path(output).resolve())
+
+    def recipe(self):
+        """The dataset recipe (schemas.recipe.Recipe), written to ``output/dataset``."""
+        from pipeline.synthetic.shapes import CATEGORIES
+        from schemas.recipe import Recipe
+
+        return Recipe.from_dict({**self.dataset, "name": f"{self.name}-data", "output": str(self.output / "dataset")},
+                                self.base, CATEGORIES, self.path)
+
+    def train_overrides_for(self, config: str, seed: int) -> dict:
+        """The train config overrides of ``config`` with ``seed`` (deep-merged over the recipe's)."""
+        out = {k: dict(v) if isinstance(v, dict) else v for k, v in self.train_overrides.items()}
+        for section, values in CONFIGS[config].items():
+            out.setdefault(section, {}).update(values)
+        out.setdefault("data", {})["seed"] = seed
+        out["seed"] = seed
+        out.setdefault("optim", {}).update(steps=self.train_steps, decay_steps=self.train_steps)
+        return out
+
+
+_DATASET_KEYS = ("seed", "objects", "sources", "category_map", "targets_per_sequence", "split", "quality", "shards",
+                 "checks", "correspondence", "retarget")
+
+
+def unseen_subsets(rows: list[tuple[str, str, str]]) -> dict[str, set[str]]:
+    """Test sequence ids by kind of unseen object. rows: (sequence_id, split, category) of every
+    source row. A test row is "in-category" when its category has training rows, else
+    "cross-category"; "all" holds both."""
+    train_cats = {c for _, s, c in rows if s == "train"}
+    test = [(i, c) for i, s, c in rows if s == "test"]
+    return {"all": {i for i, _ in test}, "in-category": {i for i, c in test if c in train_cats},
+            "cross-category": {i for i, c in test if c not in train_cats}}
+
+
+def pooled(tables: list[dict], row_index: int) -> dict[str, tuple[float | None, float | None, int]]:
+    """A metric's mean over seeds and repeats of row ``row_index`` of ``tables`` (one per training
+    seed), with the seed-to-seed spread: (mean, standard deviation of the per-seed means, seeds)."""
+    out = {}
+    for k in COLUMNS:
+        per_seed = [np.mean(t["rows"][row_index]["metrics"][k]["values"]) for t in tables
+                    if t["rows"][row_index]["metrics"][k]["values"]]
+        if not per_seed:
+            out[k] = (None, None, 0)
+        else:
+            out[k] = (float(np.mean(per_seed)), float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else None, len(per_seed))
+    return out
+
+
+def comparison_markdown(name: str, results: dict[tuple[str, str, str], list[dict]], gt: dict[str, dict],
+                        command: str, batch: int) -> str:
+    """One comparison's table: per subset, the ground truth and each row (mean over seeds and
+    repeats ± the seed-to-seed standard deviation). ``results[(config, mode, subset)]`` holds the
+    evaluation tables of each seed (their row 1 is the samples, row 0 the ground truth)."""
+    comp = COMPARISONS[name]
+    head = ["Subset", "Model"] + [f"{k.replace('top', 'R@')} (b={batch})" if k.startswith("top") else k for k in COLUMNS]
+    lines = [f"### {comp['title']}", "", f"`{command}`", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def cell(v):
+        mean, sd, n = v
+        if mean is None or not np.isfinite(mean):
+            return "n/a"
+        return f"{mean:.3f}" + (f" ± {sd:.3f}" if sd is not None else "")
+
+    for subset in comp["subsets"]:
+        g = gt[subset]
+        lines.append("| " + " | ".join([subset, f"ground truth ({g['rows'][0]['motions']})"]
+                                       + [cell((g["rows"][0]["metrics"][k]["mean"], None, 1)) for k in COLUMNS]) + " |")
+        for label, config, mode in comp["rows"]:
+            tabs = results[(config, mode, subset)]
+            p = pooled(tabs, 1)
+            lines.append("| " + " | ".join([subset, f"{label} ({len(tabs)} seeds)"] + [cell(p[k]) for k in COLUMNS]) + " |")
+    lines += ["", "Mean over training seeds and sampling repeats; ± is the standard deviation between the seeds' "
+              "means (the spread that decides whether a difference is real at this size)."]
+    return "\n".join(lines) + "\n"
