@@ -46,7 +46,7 @@ evaluator:
   preset: tiny
   # the evaluator is the measuring instrument: it is trained on every source row (it must know
   # the held-out categories to measure them); the generative models never see the test rows
-  overrides: {split: all, steps: 1200}
+  overrides: {split: all, steps: 1200, max_frames: 120}
 sample:
   steps: 50                    # DDIM steps (of K = 500 levels)
   repeats: 2                   # samples per test row: the repeats of the ± and multimodality

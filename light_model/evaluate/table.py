@@ -46,7 +46,7 @@ class EvalConfig:
     diversity_pairs: int = 300
     multimodality_pairs: int = 10
     repeats: int | None = None  # None: as many as the samples hold (at least 1)
-    max_frames: int | None = None  # None: the evaluator's
+    max_frames: int | None = None  # None: the evaluator's, and no longer than the longest sample
     physical: PhysicalConfig = field(default_factory=PhysicalConfig)
     seed: int = 0
 
@@ -134,14 +134,6 @@ def evaluate(gt: str | os.PathLike, samples: list[str | os.PathLike], evaluator:
     if cfg.repeats is not None and cfg.repeats < 1:
         raise ValueError(f"--repeats: must be >= 1, got {cfg.repeats!r}")
     max_frames = cfg.max_frames or evaluator.config.max_frames
-    say(f"ground truth {gt}: reading the {cfg.split} rows")
-    gt_m = [m for m in read(gt, what="--dataset", splits=(cfg.split,), kinds=cfg.gt_kinds, max_frames=max_frames,
-                                    physical=cfg.physical) if m.texts and (only is None or m.sequence_id in only)]
-    if len(gt_m) < 2:
-        raise ValueError(f"--dataset {gt}: {len(gt_m)} captioned {'/'.join(cfg.gt_kinds)} rows in split {cfg.split!r}; "
-                         "need at least 2")
-    refs = {m.sequence_id: m for m in gt_m}
-    gt_emb = evaluator.embed_motions([m.features for m in gt_m])
     sets = []
     for path in samples:
         say(f"samples {path}: reading")
@@ -152,14 +144,25 @@ def evaluate(gt: str | os.PathLike, samples: list[str | os.PathLike], evaluator:
             for m in mo:
                 if m.kind == "source":  # a source row is compared with the ground-truth row of its id
                     m.reference = m.sequence_id
-        mo = [m for m in mo if m.texts and (only is None or m.reference is None or m.reference in only)]
+        mo = [m for m in (gen or mo) if m.texts and (only is None or m.reference is None or m.reference in only)]
         if not mo:
             raise ValueError(f"--samples {path}: no captioned generated rows (nor rows of split {cfg.split!r})")
+        sets.append((path, mo))
+    if cfg.max_frames is None:  # the ground truth cut where the samples end (they are made at most this long)
+        max_frames = min(max_frames, max(len(m.features) for _, mo in sets for m in mo))
+    say(f"ground truth {gt}: reading the {cfg.split} rows (at most {max_frames} frames each)")
+    gt_m = [m for m in read(gt, what="--dataset", splits=(cfg.split,), kinds=cfg.gt_kinds, max_frames=max_frames,
+                            physical=cfg.physical) if m.texts and (only is None or m.sequence_id in only)]
+    if len(gt_m) < 2:
+        raise ValueError(f"--dataset {gt}: {len(gt_m)} captioned {'/'.join(cfg.gt_kinds)} rows in split {cfg.split!r}; "
+                         "need at least 2")
+    refs = {m.sequence_id: m for m in gt_m}
+    for path, mo in sets:
         missing = sorted({m.reference for m in mo if m.reference is not None and m.reference not in refs})
         if missing:
-            raise ValueError(f"--samples {path}: {len(missing)} samples were generated for sequences that are not "
+            raise ValueError(f"--samples {path}: {len(missing)} samples were made for sequences that are not "
                              f"{cfg.split} rows of {gt} (e.g. {missing[0]}); evaluate them against the dataset they came from")
-        sets.append((path, mo))
+    gt_emb = evaluator.embed_motions([m.features for m in gt_m])
     rows = []
     repeats = cfg.repeats or max([1] + [len(_repeat_rows(mo, None)) for _, mo in sets])
     gt_row = Row("Ground Truth", str(gt), len(gt_m), repeats, {k: [] for k in METRICS})
