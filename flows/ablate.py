@@ -68,9 +68,11 @@ def _sample_set(spec, dataset: str, run_dir: Path, mode: str, root: Path, say) -
     return out
 
 
-def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], None] = print) -> dict:
+def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], None] = print,
+                 runner: str = "processes", workers: int | None = None) -> dict:
     """Run (or bring up to date) the ablation of ``recipe_path``; returns ``markdown``, ``path``
-    (ablation.md), ``seconds`` and the per-step ``timings``."""
+    (ablation.md), ``seconds`` and the per-step ``timings``. ``runner``, ``workers``: the
+    dataset build's task runner (as ``light-hoi augment``)."""
     from flows.augment import run_augment
     from light_model.evaluate import ablate as A
     from light_model.evaluate.evaluator import evaluator_config, load_evaluator, train_evaluator
@@ -88,7 +90,7 @@ def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], 
     dataset = str(recipe.output)
     say(f"1/5 dataset {dataset}")
     t = time.perf_counter()
-    r = run_augment(recipe, "processes", say=lambda m: None)
+    r = run_augment(recipe, runner, workers, say=lambda m: None)
     c = r["counts"]
     say(f"  {c['sequences']} sequences ({c['by_kind'].get('source', 0)} source, {c['augmented_accepted']} augmented "
         f"accepted); items computed {r['computed']}, reused {r['reused']}; checks {r['status']}")

@@ -359,7 +359,7 @@ def cmd_ablate(args) -> int:
     from flows.ablate import run_ablation
 
     say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
-    r = run_ablation(args.recipe, args.out, say=say)
+    r = run_ablation(args.recipe, args.out, say=say, runner=args.runner, workers=args.workers)
     print(r["markdown"])
     print(f"wrote {r['path']} in {r['seconds'] / 60:.1f} min")
     return 0
@@ -495,6 +495,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("ablate", help="the paper's comparisons from nothing: build, train, sample, evaluate")
     s.add_argument("recipe", help="ablation recipe (data_manifests/ablate-cpu.yaml)")
     s.add_argument("--out", help="folder for everything it makes (overrides the recipe's output)")
+    s.add_argument("--runner", choices=("threads", "processes", "dask"), default="processes",
+                   help="the dataset build's task runner")
+    s.add_argument("--workers", type=int, default=None, help="the build's local workers (default: all cores)")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_ablate)
     return p

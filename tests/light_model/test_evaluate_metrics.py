@@ -222,3 +222,43 @@ def test_features_do_not_depend_on_where_the_scene_stands_or_faces():
         ends = basis + f[k, 165:].reshape(128, 3)
         nearest = posed[np.argmin(np.linalg.norm(basis[:, None] - posed[None], axis=-1), axis=1)]
         assert ends == pytest.approx(nearest, abs=1e-4)
+
+
+def test_padding_in_a_batch_never_changes_an_embedding():
+    import torch
+
+    from light_model.evaluate.evaluator import Evaluator, EvaluatorConfig, TextMotionModel
+
+    torch.manual_seed(0)
+    cfg = EvaluatorConfig(width=32, ff=64, layers=2, heads=4, latent=16)
+    ev = Evaluator(cfg, TextMotionModel(cfg, 384), np.zeros(FEATURES, np.float32), np.ones(FEATURES, np.float32),
+                   None, {})
+    rng = np.random.default_rng(6)
+    a, b = rng.normal(size=(13, FEATURES)).astype(np.float32), rng.normal(size=(40, FEATURES)).astype(np.float32)
+    alone = ev.embed_motions([a])
+    batched = ev.embed_motions([a, b])
+    assert batched[0] == pytest.approx(alone[0], abs=1e-5)
+    assert np.linalg.norm(alone, axis=1) == pytest.approx(1.0)
+    assert not np.allclose(batched[1], alone[0], atol=1e-3)
+    with pytest.raises(ValueError, match=r"motion features: expected shape \(T, 549\)"):
+        ev.embed_motions([a[:, :100]])
+
+
+def test_infonce_masks_near_duplicate_negatives():
+    import torch
+
+    from light_model.evaluate.evaluator import infonce
+
+    m = torch.nn.functional.normalize(torch.tensor([[1.0, 0.0], [0.9, 0.1], [0.0, 1.0]]), dim=-1)
+    t = m.clone()
+    neg = torch.ones(3, 3, dtype=torch.bool)
+    neg[0, 1] = neg[1, 0] = False  # 0 and 1 have near-duplicate captions: not each other's negatives
+    masked, full = infonce(m, t, 0.1, neg), infonce(m, t, 0.1)
+    assert masked < full
+    # slow reference: the masked pair simply leaves the softmax
+    logits = (m @ t.T / 0.1).tolist()
+    def ce(rows):
+        import math
+        return sum(-row[i] + math.log(sum(math.exp(row[j]) for j in range(3) if j == i or neg[i, j])) for i, row in enumerate(rows)) / 3
+    cols = [list(c) for c in zip(*logits)]
+    assert float(masked) == pytest.approx((ce(logits) + ce(cols)) / 2, rel=1e-3)  # float32

@@ -1,0 +1,72 @@
+"""`light-hoi ablate RECIPE`: from nothing to one table per comparison, by one command; a second
+run reuses every step; a recipe that cannot make the comparisons is refused in one line."""
+
+import json
+
+import pytest
+import yaml
+
+from flows.cli import main
+
+RECIPE = {
+    "name": "ablate-micro",
+    "output": "out",
+    "dataset": {
+        "seed": 0,
+        "objects": [{"kind": "synthetic", "instances_per_category": 3, "categories": ["box", "bottle", "mug"]}],
+        "sources": [{"kind": "synthetic", "num_sequences": 12}],
+        "category_map": {"box": ["box"], "bottle": ["bottle"], "mug": ["mug"]},
+        "targets_per_sequence": 1,
+        "split": {"by": "object", "held_out": ["mug", "box_000", "bottle_000"]},
+        "correspondence": {"steps": 5},
+        "retarget": {"iterations": 10, "min_iterations": 5},
+        "shards": {"target_bytes": 1 << 20, "row_group_rows": 4},
+        "checks": {name: {"warn": w, "fail": None} for name, w in
+                   (("acceptance_rate", 0.9), ("mean_ch_f1", 0.95), ("mean_penetration", 0.005),
+                    ("mean_penetration_increase", 0.002), ("mean_floating", 0.02))},
+    },
+    "train": {"steps": 3, "seeds": [0, 1], "overrides": {"model": {"width": 32, "ff": 64}, "data": {"length": 24},
+                                                          "optim": {"batch_size": 4, "warmup_steps": 1},
+                                                          "run": {"val_split": "none"}}},
+    "evaluator": {"overrides": {"steps": 5, "batch_size": 4, "max_frames": 24, "width": 32, "ff": 64, "split": "all"}},
+    "sample": {"steps": 3, "repeats": 2},
+    "eval": {"rprecision_batch": 2},
+}
+
+
+def test_one_command_makes_every_comparison_and_reruns_reuse_it(prefect_harness, tmp_path, capsys):
+    path = tmp_path / "ablate.yaml"
+    path.write_text(yaml.safe_dump(RECIPE))
+    assert main(["ablate", str(path), "--runner", "threads", "--workers", "2"]) == 0
+    out = capsys.readouterr().out
+    md = (tmp_path / "out" / "ablation.md").read_text()
+    for title in ("Pace-induced guidance", "Token separation", "Augmented training data on unseen objects"):
+        assert md.count(title) == 1
+    assert md.count("`light-hoi ablate ablate.yaml`") == 3  # the command under each table
+    for row in ("w/o guidance (text CFG) (2 seeds)", "w/ guidance (2 seeds)", "merged human token (2 seeds)",
+                "| in-category | w/o augmentation", "| cross-category | w/ augmentation"):
+        assert row in md
+    data = json.loads((tmp_path / "out" / "ablation.json").read_text())
+    sub = data["subsets"]
+    assert sub["in-category"] and sub["cross-category"]
+    assert set(sub["all"]) == set(sub["in-category"]) | set(sub["cross-category"])
+    assert len(data["results"]["separate+aug|light|all"]) == 2  # one table per seed
+    assert "trained 3 steps" in out
+    assert main(["ablate", str(path), "--runner", "threads", "--workers", "2"]) == 0
+    again = capsys.readouterr().out
+    assert "items computed 0" in again and "trained" not in again
+    assert again.count("reused") == 1 + 6 + 8  # evaluator, 3 configurations x 2 seeds, 4 sample sets x 2 seeds
+
+
+def test_a_recipe_without_unseen_objects_is_refused_in_one_line(tmp_path, capsys):
+    raw = json.loads(json.dumps(RECIPE))
+    raw["dataset"]["split"] = {"by": "sequence", "test_fraction": 0.25}
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    assert main(["ablate", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "dataset.split" in err and not (tmp_path / "out").exists()
+    raw["train"]["typo"] = 1
+    path.write_text(yaml.safe_dump(raw))
+    assert main(["ablate", str(path)]) == 2
+    assert "train: unknown key(s) ['typo']" in capsys.readouterr().err
