@@ -1,6 +1,7 @@
-"""Scale-out benchmark of the augment flow: the retargeting stage of the same recipe on a Dask
-LocalCluster with 1 and with 2 worker processes (correspondence models trained once beforehand and
-copied in, so both runs time the same work), and whether the two datasets are byte-identical.
+"""Benchmark of the augment flow: a no-op rebuild (nothing changed) against the full build it
+repeats; then the retargeting stage of the same recipe on a Dask LocalCluster with 1 and with 2
+worker processes (correspondence models trained once beforehand and copied in, so both runs time
+the same work), and whether the two datasets are byte-identical.
 
     python benchmarks/bench_augment.py [--sequences 24] [--targets 2]
 """
@@ -37,6 +38,9 @@ def main() -> None:
     base = Recipe.from_dict(raw, tmp, CATEGORIES)
     warm = run_augment(base.with_output(tmp / "warm"), "threads", 2)
     print(f"warm-up build (trains the models): {warm['seconds']:.1f} s, {warm['computed']} items", flush=True)
+    noop = run_augment(base.with_output(tmp / "warm"), "threads", 2)
+    print(f"no-op rebuild: {noop['seconds']:.1f} s ({noop['computed']} items computed, {noop['reused']} reused), "
+          f"{noop['seconds'] / warm['seconds']:.1%} of the full build", flush=True)
     rows = []
     for workers in (1, 2):
         out = tmp / f"dask{workers}"

@@ -94,9 +94,15 @@ def _previous(out: str) -> Dataset | None:
 
 
 @flow(name="augment", log_prints=False)
-def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None) -> dict:
-    """Full or incremental build of ``recipe`` at ``recipe.output``."""
+def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
+                 progress: Callable[[str, int, int, str], None] | None = None) -> dict:
+    """Full or incremental build of ``recipe`` at ``recipe.output``. ``say`` gets a line per
+    stage; ``progress(stage, done, total, note)`` the counts of the long stages ("models",
+    "retarget"), reported through ``say`` when it is None."""
     say = say or (lambda m: None)
+    if progress is None:
+        def progress(stage, done, total, note):
+            say(f"  {stage} {done}/{total}" + (f" ({note})" if note else ""))
     t0 = time.perf_counter()
     out = str(recipe.output)
     settings = A.check_recipe(recipe)
@@ -115,8 +121,8 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None) -> di
             f"compute {len(plan.compute)}, remove {len(plan.remove)}; "
             f"correspondence models: train {len(trained)}, reuse {len(models) - len(trained)}")
         futures = [model_task.submit(out, stage.folder, m, settings) for m in trained]
-        for f in futures:
-            say(f"  model {f.result()} ready")
+        for k, f in enumerate(futures):
+            progress("models", k + 1, len(futures), f"{f.result()} ready")
         t_rt = time.perf_counter()
         chunks = A.partition(plan.compute, max(1, -(-len(plan.compute) // ITEMS_PER_TASK)))
         futures = [retarget_task.submit(out, stage.folder, c, settings) for c in chunks]
@@ -125,7 +131,7 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None) -> di
             rows = f.result()
             done += len(rows)
             rejected += sum(1 for r in rows if r.get("accepted") is False)
-            say(f"  retargeted {done}/{len(plan.compute)} ({rejected} rejected)")
+            progress("retarget", done, len(plan.compute), f"{rejected} rejected")
         retarget_s = time.perf_counter() - t_rt
         pending = write_task(recipe, out, stage, plan, models)
         checked = report_task(recipe, out, pending)
@@ -203,13 +209,14 @@ def prefect_api():
 
 
 def run_augment(recipe: Recipe, runner: str = "processes", workers: int | None = None,
-                address: str | None = None, say: Callable[[str], None] | None = None) -> dict:
+                address: str | None = None, say: Callable[[str], None] | None = None,
+                progress: Callable[[str, int, int, str], None] | None = None) -> dict:
     """Run the flow with the chosen task runner (checks the recipe before starting Prefect)."""
     A.check_recipe(recipe)
     resolve(str(recipe.output))
     with prefect_api():
         state = augment_flow.with_options(task_runner=task_runner(runner, workers, address))(
-            recipe, say, return_state=True)
+            recipe, say, progress, return_state=True)
     if state.is_failed():
         data = state.result(raise_on_failure=False)
         if isinstance(data, dict) and "checks_failed" in data:

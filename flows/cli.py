@@ -7,6 +7,7 @@ import os
 import sys
 from pathlib import Path
 
+from flows.console import Console
 from schemas.errors import ContractError
 
 
@@ -21,73 +22,81 @@ def _recipe(path: str, out: str | None):
 def cmd_ingest(args) -> int:
     from pipeline.ingest import ingest
 
+    con = Console.of(args)
     recipe = _recipe(args.recipe, args.out)
-    print(f"ingest {recipe.name} -> {recipe.output}")
-    report = ingest(recipe, progress=lambda msg: print(f"  {msg}", flush=True))
+    con.say(f"ingest {recipe.name} -> {recipe.output}")
+    report = ingest(recipe, progress=lambda msg: con.detail(f"  {msg}"))
     for r in report.rejected:
-        print(f"  rejected {r.origin}: {r.reason}")
+        con.say(f"  rejected {r.origin}: {r.reason}")
     for r in report.repairs:
-        print(f"  repaired {r}")
+        con.say(f"  repaired {r}")
     c = report.info.counts
-    print(f"done: {c['sequences']} sequences, {c['objects']} objects, {c['frames']} frames, "
-          f"{len(report.rejected)} rejected, {c['bytes'] / 1e6:.1f} MB in {report.seconds:.1f} s")
+    con.say(f"done: {c['sequences']} sequences, {c['objects']} objects, {c['frames']} frames, "
+            f"{len(report.rejected)} rejected, {c['bytes'] / 1e6:.1f} MB in {report.seconds:.1f} s")
     return 0
 
 
-def _table(title: str, counts: dict) -> None:
-    print(f"{title}:")
+def _table(con, title: str, counts: dict) -> None:
+    con.say(f"{title}:")
     for k, v in counts.items():
-        print(f"  {k:<24} {v}")
+        con.say(f"  {k:<24} {v}")
 
 
 def cmd_info(args) -> int:
     from pipeline.shards.dataset import Dataset
 
+    con = Console.of(args)
     ds = Dataset.open(args.dataset)
     for w in ds.warnings:
-        print(f"warning: {w}")
+        con.say(f"warning: {w}")
     info = ds.info
     c = info.counts if info else {}
-    print(f"dataset {args.dataset}  recipe {ds.lock.recipe_name}  code {ds.lock.code_version}")
-    print(f"sequences {c.get('sequences')}  objects {c.get('objects')}  frames {c.get('frames')} "
-          f"({c.get('hours')} h)  bytes {c.get('bytes')}  files {len(ds.lock.files)}")
+    con.say(f"dataset {args.dataset}  recipe {ds.lock.recipe_name}  code {ds.lock.code_version}")
+    con.say(f"sequences {c.get('sequences')}  objects {c.get('objects')}  frames {c.get('frames')} "
+            f"({c.get('hours')} h)  bytes {c.get('bytes')}  files {len(ds.lock.files)}")
     for key, title in (("by_category", "sequences by category"), ("by_source", "sequences by source"),
                        ("by_kind", "sequences by kind"), ("by_split", "sequences by split"),
                        ("objects_by_category", "objects by category")):
-        _table(title, c.get(key, {}))
+        _table(con, title, c.get(key, {}))
     if ds.lock.rejected_inputs:
-        print(f"rejected inputs: {len(ds.lock.rejected_inputs)}")
+        con.say(f"rejected inputs: {len(ds.lock.rejected_inputs)}")
         for r in ds.lock.rejected_inputs:
-            print(f"  {r.origin}: {r.reason}")
+            con.say(f"  {r.origin}: {r.reason}")
     return 0
 
 
 def cmd_validate(args) -> int:
     from pipeline.validate import validate
 
+    con = Console.of(args)
     result = validate(args.dataset)
     if result.ok:
-        print(f"OK: {result.sequences} sequences, {result.objects} objects, {result.files_checked} files verified")
+        con.say(f"OK: {result.sequences} sequences, {result.objects} objects, {result.files_checked} files verified")
         return 0
     for p in result.problems:
-        print(f"FAIL {p}")
-    print(f"{len(result.problems)} problem(s) in {args.dataset}")
+        con.say(f"FAIL {p}")
+    con.say(f"{len(result.problems)} problem(s) in {args.dataset}")
     return 1
 
 
 def cmd_corr_train(args) -> int:
     from pipeline.correspondence import TrainConfig, clouds_from_dataset, train_canonicaliser
 
+    con = Console.of(args)
     clouds = clouds_from_dataset(args.dataset, args.category)
     held = args.held_out if args.held_out is not None else (len(clouds) // 5 if len(clouds) >= 5 else 0)
     if held < 0 or held >= len(clouds):
         raise ValueError(f"--held-out: must be in [0, {len(clouds) - 1}] for {len(clouds)} {args.category} objects")
     train = clouds[: len(clouds) - held]
-    print(f"training the {args.category} canonicaliser on {len(train)} objects ({held} held out)")
-    ck = train_canonicaliser(train, TrainConfig(steps=args.steps, seed=args.seed),
-                             progress=lambda step, loss: print(f"  step {step}: loss {loss:.4f}", flush=True))
+    con.say(f"training the {args.category} canonicaliser on {len(train)} objects ({held} held out)")
+    with con.progress(args.steps, f"{args.category} canonicaliser", "step") as bar:
+        def report(step, loss):
+            bar.set(step, f"loss {loss:.4f}")
+            con.detail(f"  step {step}: loss {loss:.4f}")
+
+        ck = train_canonicaliser(train, TrainConfig(steps=args.steps, seed=args.seed), progress=report)
     ck.save(args.out)
-    print(f"done in {ck.seconds:.1f} s: model {ck.model_id} -> {args.out}")
+    con.say(f"done in {ck.seconds:.1f} s: model {ck.model_id} -> {args.out}")
     return 0
 
 
@@ -95,25 +104,26 @@ def cmd_corr_eval(args) -> int:
     from pipeline.correspondence import Checkpoint, clouds_from_dataset
     from pipeline.correspondence.evaluate import evaluate_category, format_table, self_consistency
 
+    con = Console.of(args)
     ck = Checkpoint.load(args.ckpt)
     clouds = clouds_from_dataset(args.dataset, ck.category)
     trained = set(ck.object_ids)
     train = [c for c in clouds if c.object_id in trained]
     test = [c for c in clouds if c.object_id not in trained]
-    print(f"model {ck.model_id}: {ck.category}, trained on {len(ck.object_ids)} objects "
-          f"({len(train)} in this dataset), {len(test)} held out, code {ck.code_version}")
+    con.say(f"model {ck.model_id}: {ck.category}, trained on {len(ck.object_ids)} objects "
+            f"({len(train)} in this dataset), {len(test)} held out, code {ck.code_version}")
     if test and train and all(c.params is not None for c in clouds):
         rep = evaluate_category(ck.model, train, test, seed=args.seed, max_pairs=args.pairs)
-        print("mean correspondence error, normalised units (AABB diagonal 1), best over the target's symmetries:")
-        print(format_table([rep]))
-        print(f"inference {rep.seconds_per_pair:.2f} s per pair")
+        con.say("mean correspondence error, normalised units (AABB diagonal 1), best over the target's symmetries:")
+        con.say(format_table([rep]))
+        con.say(f"inference {rep.seconds_per_pair:.2f} s per pair")
         return 0
     if len(clouds) < 2:
         raise ValueError(f"dataset has {len(clouds)} {ck.category} objects: nothing to evaluate")
-    print("no parametric ground truth (read meshes) or no held-out objects: ground-truth-free figures")
+    con.say("no parametric ground truth (read meshes) or no held-out objects: ground-truth-free figures")
     pool = test if len(test) >= 2 else clouds
     for k, v in self_consistency(ck.model, pool, seed=args.seed, max_pairs=args.pairs).items():
-        print(f"  {k:<18} {v:.3f}" if isinstance(v, float) else f"  {k:<18} {v}")
+        con.say(f"  {k:<18} {v:.3f}" if isinstance(v, float) else f"  {k:<18} {v}")
     return 0
 
 
@@ -126,6 +136,7 @@ def cmd_retarget(args) -> int:
     from pipeline.retarget.dataset import category_model, find, load_dataset, write_result
     from schemas.recipe import QualitySpec
 
+    con = Console.of(args)
     settings = {}
     if args.settings:
         settings = yaml.safe_load(Path(args.settings).read_text()) or {}
@@ -136,12 +147,12 @@ def cmd_retarget(args) -> int:
     records, objects = load_dataset(args.dataset)
     rec, src, tgt = find(records, objects, args.sequence, args.target)
     if tgt.category != src.category:
-        print(f"note: target category {tgt.category} differs from the source's {src.category}")
+        con.say(f"note: target category {tgt.category} differs from the source's {src.category}")
     t0 = time.perf_counter()
     for cat, ckpt in {src.category: args.model, tgt.category: args.target_model}.items():
         if ckpt is None:
-            print(f"training the {cat} correspondence model on the dataset's {cat} objects "
-                  f"(pass --model / --target-model to reuse one)", flush=True)
+            con.say(f"training the {cat} correspondence model on the dataset's {cat} objects "
+                    f"(pass --model / --target-model to reuse one)")
     m_src = category_model(objects, src.category, args.model)
     m_tgt = m_src if tgt.category == src.category else category_model(objects, tgt.category, args.target_model)
     corr = correspondence_for(m_src.model, m_tgt.model, src, tgt)
@@ -151,20 +162,20 @@ def cmd_retarget(args) -> int:
     t2 = time.perf_counter()
     write_result(result.record, args.out)
     q = result.record.quality
-    print(f"{rec.sequence_id} ({rec.num_frames} frames, {src.name}) -> {tgt.name}: {result.contacts} contacts")
+    con.say(f"{rec.sequence_id} ({rec.num_frames} frames, {src.name}) -> {tgt.name}: {result.contacts} contacts")
     if result.solution is not None:
         s = result.solution
-        print(f"optimisation: {s.iterations} iterations, {'converged' if s.converged else 'iteration limit'}")
-        print("  term      initial     final")
+        con.say(f"optimisation: {s.iterations} iterations, {'converged' if s.converged else 'iteration limit'}")
+        con.say("  term      initial     final")
         for k in s.losses:
-            print(f"  {k:<8} {s.initial_losses[k]:>9.5f} {s.losses[k]:>9.5f}")
-    print("  metric                    source    result")
+            con.say(f"  {k:<8} {s.initial_losses[k]:>9.5f} {s.losses[k]:>9.5f}")
+    con.say("  metric                    source    result")
     for k, v in q.metrics.items():
         sv = result.source_metrics.get(k)
         fmt = lambda x: "      --" if x is None else f"{x:>8.4f}"  # noqa: E731
-        print(f"  {k:<24} {fmt(sv)}  {fmt(v)}")
-    print(("accepted" if q.accepted else f"rejected: {q.reject_reason}")
-          + f"; correspondence {t1 - t0:.1f} s, retargeting {t2 - t1:.1f} s -> {args.out}")
+        con.say(f"  {k:<24} {fmt(sv)}  {fmt(v)}")
+    con.say(("accepted" if q.accepted else f"rejected: {q.reject_reason}")
+            + f"; correspondence {t1 - t0:.1f} s, retargeting {t2 - t1:.1f} s -> {args.out}")
     return 0
 
 
@@ -184,19 +195,29 @@ def _quiet_prefect() -> None:
 def cmd_augment(args) -> int:
     from pipeline.augment import check_recipe
 
+    con = Console.of(args)
     recipe = _recipe(args.recipe, args.out)
     check_recipe(recipe)  # refuse a bad recipe before Prefect starts
     _quiet_prefect()
     from flows.augment import run_augment
 
-    print(f"augment {recipe.name} -> {recipe.output} (runner {args.runner})", flush=True)
-    r = run_augment(recipe, args.runner, args.workers, args.dask_address, say=lambda m: print(m, flush=True))
+    con.say(f"augment {recipe.name} -> {recipe.output} (runner {args.runner})")
+    bars: dict = {}
+
+    def progress(stage, done, total, note):
+        if stage not in bars:
+            bars[stage] = con.progress(total, {"retarget": "retargeted", "models": "correspondence models"}.get(stage, stage))
+        bars[stage].set(done, note)
+        if done >= total:
+            bars.pop(stage).close()
+
+    r = run_augment(recipe, args.runner, args.workers, args.dask_address, say=con.say, progress=progress)
     c = r["counts"]
-    print(f"done: {c['sequences']} sequences ({c['by_kind'].get('source', 0)} source, "
-          f"{c['augmented_accepted']} augmented accepted, {c['augmented_rejected']} rejected); "
-          f"items reused {r['reused']}, resumed {r['resumed']}, computed {r['computed']}, removed {r['removed']}; "
-          f"{r['models_trained']} models trained; {r['seconds']:.1f} s; checks {r['status']}; "
-          f"report {r['report']}/index.html")
+    con.say(f"done: {c['sequences']} sequences ({c['by_kind'].get('source', 0)} source, "
+            f"{c['augmented_accepted']} augmented accepted, {c['augmented_rejected']} rejected); "
+            f"items reused {r['reused']}, resumed {r['resumed']}, computed {r['computed']}, removed {r['removed']}; "
+            f"{r['models_trained']} models trained; {r['seconds']:.1f} s; checks {r['status']}; "
+            f"report {r['report']}/index.html")
     return 0
 
 
@@ -205,28 +226,39 @@ def cmd_report(args) -> int:
 
     from pipeline.report import report_dataset
 
+    con = Console.of(args)
     spec = gate = None
     if args.recipe:
         recipe = _recipe(args.recipe, None)
         spec, gate = recipe.checks, asdict(recipe.quality)
-    report, paths = report_dataset(args.dataset, spec, gate, args.out, pictures=not args.no_pictures)
+    bar = None
+
+    def progress(done, total):
+        nonlocal bar
+        bar = bar or con.progress(total, "pictures")
+        bar.set(done)
+
+    report, paths = report_dataset(args.dataset, spec, gate, args.out, pictures=not args.no_pictures, progress=progress)
+    if bar is not None:
+        bar.close()
     for c in report.summary["checks"]:
         if c["status"] != "pass":
-            print(f"  {c['status']:<4} {c['name']}: {c['observed']} ({c['detail']})")
+            con.say(f"  {c['status']:<4} {c['name']}: {c['observed']} ({c['detail']})")
     size = os.path.getsize(paths["index.html"]) if os.path.exists(paths["index.html"]) else 0
-    print(f"report {report.status}: {paths['index.html']} ({size / 1e6:.2f} MB, {report.seconds:.1f} s)")
+    con.say(f"report {report.status}: {paths['index.html']} ({size / 1e6:.2f} MB, {report.seconds:.1f} s)")
     return 1 if report.status == "fail" else 0
 
 
 def cmd_view(args) -> int:
     from pipeline.viewer import from_dataset, write_animation
 
+    con = Console.of(args)
     seq = from_dataset(args.dataset, args.sequence_id)
     size = tuple(int(x) for x in args.size.lower().split("x"))
     if len(size) != 2 or min(size) < 16:
         raise ValueError(f"--size: expected WIDTHxHEIGHT of at least 16x16, got {args.size!r}")
     path = write_animation(seq, args.out, args.fps, size)
-    print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB, {seq.num_frames} frames)")
+    con.say(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB, {seq.num_frames} frames)")
     return 0
 
 
@@ -235,6 +267,7 @@ def cmd_train(args) -> int:
 
     from light_model.train import train, train_config
 
+    con = Console.of(args)
     overrides = {}
     if args.config:
         with open(args.config) as f:
@@ -245,9 +278,7 @@ def cmd_train(args) -> int:
     config = None
     if preset is not None or overrides or not args.resume:
         config = train_config(preset or "tiny", overrides)
-    say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
-    progress = not args.quiet and not args.verbose and sys.stderr.isatty()
-    train(args.dataset, args.out, config, resume=args.resume, steps=args.steps, say=say, progress=progress,
+    train(args.dataset, args.out, config, resume=args.resume, steps=args.steps, say=con.say, progress=con.bars,
           run={"workers": args.workers} if args.workers is not None else None)
     return 0
 
@@ -259,6 +290,7 @@ def cmd_sample(args) -> int:
     from light_model.guidance import GuidanceConfig, preset
     from light_model.sample import SamplerConfig
 
+    con = Console.of(args)
     if args.test_set is not None:
         if args.text is not None or args.prompts or args.unconditional or args.object or args.given:
             raise ValueError("--test-set: takes each row's caption and object; leave out --text, --prompts, "
@@ -284,7 +316,7 @@ def cmd_sample(args) -> int:
         g = replace(g, **over)
     sampler = SamplerConfig(steps=args.steps, eta=args.eta, guidance=g)
     run = load_run(args.ckpt, args.weights)
-    say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
+    say = con.say
     if args.test_set is not None:
         from light_model.generate import generate_for_dataset
 
@@ -316,6 +348,7 @@ def cmd_evaluator_train(args) -> int:
 
     from light_model.evaluate.evaluator import evaluator_config, train_evaluator
 
+    con = Console.of(args)
     overrides = {}
     if args.config:
         with open(args.config) as f:
@@ -325,15 +358,20 @@ def cmd_evaluator_train(args) -> int:
     preset = args.preset or overrides.pop("preset", "tiny")
     if args.steps is not None:
         overrides["steps"] = args.steps
-    say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
-    r = train_evaluator(args.dataset, args.out, evaluator_config(preset, overrides), say=say)
+    config = evaluator_config(preset, overrides)
+    with con.progress(config.steps, "evaluator", "step") as bar:
+        def progress(step, steps, loss):
+            bar.set(step, f"loss {loss:.4f}")
+            con.detail(f"  step {step}/{steps}: loss {loss:.4f}")
+
+        r = train_evaluator(args.dataset, args.out, config, say=con.say, progress=progress)
 
     def rp(v):
         return "n/a (fewer than 32 rows)" if v is None else " / ".join(f"{x:.3f}" for x in v)
 
-    print(f"wrote {r.path}: {r.steps} steps in {r.seconds:.0f} s, final loss {r.final_loss:.3f}; "
-          f"R-precision top-1/2/3 at batch 32: training rows {rp(r.r_precision_train)}, test rows {rp(r.r_precision_test)} "
-          f"(chance 0.031 / 0.062 / 0.094)")
+    con.say(f"wrote {r.path}: {r.steps} steps in {r.seconds:.0f} s, final loss {r.final_loss:.3f}; "
+            f"R-precision top-1/2/3 at batch 32: training rows {rp(r.r_precision_train)}, test rows {rp(r.r_precision_test)} "
+            f"(chance 0.031 / 0.062 / 0.094)")
     return 0
 
 
@@ -342,45 +380,50 @@ def cmd_eval(args) -> int:
     from light_model.evaluate.physical import PhysicalConfig
     from light_model.evaluate.table import EvalConfig, evaluate, markdown, write
 
+    con = Console.of(args)
     config = EvalConfig(split=args.split, rprecision_batch=args.rprecision_batch, repeats=args.repeats,
                         max_frames=args.max_frames, seed=args.seed,
                         physical=PhysicalConfig(skating=args.skating, penetration=args.penetration))
     ev = load_evaluator(args.evaluator)
-    say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
-    table = evaluate(args.dataset, args.samples, ev, config, say=say)
+    table = evaluate(args.dataset, args.samples, ev, config, say=con.say)
     md, js = write(table, args.out or os.path.join(args.samples[0], "eval"))
-    print(markdown(table))
-    print(f"wrote {md} and {js}")
+    con.say(markdown(table))
+    con.say(f"wrote {md} and {js}")
     return 0
 
 
 def cmd_ablate(args) -> int:
+    con = Console.of(args)
     _quiet_prefect()
     from flows.ablate import run_ablation
 
-    say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
-    r = run_ablation(args.recipe, args.out, say=say, runner=args.runner, workers=args.workers)
-    print(r["markdown"])
-    print(f"wrote {r['path']} in {r['seconds'] / 60:.1f} min")
+    r = run_ablation(args.recipe, args.out, say=con.say, runner=args.runner, workers=args.workers)
+    con.say(r["markdown"])
+    con.say(f"wrote {r['path']} in {r['seconds'] / 60:.1f} min")
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="light-hoi", description=__doc__)
+    common = argparse.ArgumentParser(add_help=False)  # every subcommand: --quiet | --verbose
+    g = common.add_mutually_exclusive_group()
+    g.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    g.add_argument("--verbose", action="store_true",
+                   help="every step's line (training steps, library stages) instead of progress bars")
     sub = p.add_subparsers(dest="command", required=True)
-    s = sub.add_parser("ingest", help="build a dataset of source sequences and objects from a recipe")
+    s = sub.add_parser("ingest", help="build a dataset of source sequences and objects from a recipe", parents=[common])
     s.add_argument("recipe")
     s.add_argument("--out", help="dataset location (overrides the recipe's output)")
     s.set_defaults(func=cmd_ingest)
-    s = sub.add_parser("info", help="counts of a dataset")
+    s = sub.add_parser("info", help="counts of a dataset", parents=[common])
     s.add_argument("dataset")
     s.set_defaults(func=cmd_info)
-    s = sub.add_parser("validate", help="check schema, checksums and values; non-zero exit on any problem")
+    s = sub.add_parser("validate", help="check schema, checksums and values; non-zero exit on any problem", parents=[common])
     s.add_argument("dataset")
     s.set_defaults(func=cmd_validate)
     corr = sub.add_parser("correspondence", help="per-category canonicaliser: train, evaluate")
     csub = corr.add_subparsers(dest="corr_command", required=True)
-    s = csub.add_parser("train", help="train a category's canonicaliser on a dataset's objects")
+    s = csub.add_parser("train", help="train a category's canonicaliser on a dataset's objects", parents=[common])
     s.add_argument("--dataset", required=True)
     s.add_argument("--category", required=True)
     s.add_argument("--out", required=True, help="checkpoint file to write")
@@ -389,34 +432,34 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--held-out", type=int, default=None,
                    help="objects (last by name) kept out of training for evaluation; default 20%% from 5 objects up")
     s.set_defaults(func=cmd_corr_train)
-    s = csub.add_parser("eval", help="correspondence error against the ground truth, with baselines")
+    s = csub.add_parser("eval", help="correspondence error against the ground truth, with baselines", parents=[common])
     s.add_argument("--dataset", required=True)
     s.add_argument("--ckpt", required=True)
     s.add_argument("--pairs", type=int, default=24)
     s.add_argument("--seed", type=int, default=1)
     s.set_defaults(func=cmd_corr_eval)
-    s = sub.add_parser("augment", help="build (or rebuild incrementally) the augmented dataset of a recipe")
+    s = sub.add_parser("augment", help="build (or rebuild incrementally) the augmented dataset of a recipe", parents=[common])
     s.add_argument("recipe")
     s.add_argument("--out", help="dataset location (overrides the recipe's output)")
     s.add_argument("--runner", choices=("threads", "processes", "dask"), default="processes")
     s.add_argument("--workers", type=int, default=None, help="local workers (default: all cores)")
     s.add_argument("--dask-address", help="scheduler address for --runner dask (default: a local cluster)")
     s.set_defaults(func=cmd_augment)
-    s = sub.add_parser("report", help="(re)make a dataset's data-quality report; exit 1 when a fail-level check fails")
+    s = sub.add_parser("report", help="(re)make a dataset's data-quality report; exit 1 when a fail-level check fails", parents=[common])
     s.add_argument("dataset")
     s.add_argument("--recipe", help="take check thresholds and quality gates from this recipe "
                    "(default: those of the dataset's last report)")
     s.add_argument("--out", help="folder to write into (default: DATASET/reports)")
     s.add_argument("--no-pictures", action="store_true", help="numbers only (no keyframes, no gallery)")
     s.set_defaults(func=cmd_report)
-    s = sub.add_parser("view", help="animation (.gif, .mp4) or interactive page (.html) of one sequence")
+    s = sub.add_parser("view", help="animation (.gif, .mp4) or interactive page (.html) of one sequence", parents=[common])
     s.add_argument("dataset")
     s.add_argument("sequence_id", help="any row: source, augmented or generated")
     s.add_argument("--out", required=True, help="file to write: .html, .gif or .mp4")
     s.add_argument("--fps", type=float, default=None, help="animation frame rate (default: 15 for GIF, the sequence's for MP4)")
     s.add_argument("--size", default="400x300", help="animation size WIDTHxHEIGHT (default 400x300)")
     s.set_defaults(func=cmd_view)
-    s = sub.add_parser("retarget", help="retarget one source sequence onto a target object")
+    s = sub.add_parser("retarget", help="retarget one source sequence onto a target object", parents=[common])
     s.add_argument("--dataset", required=True)
     s.add_argument("--sequence", required=True, help="source sequence id")
     s.add_argument("--target", required=True, help="target object id")
@@ -425,7 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--target-model", help="checkpoint for the target's category when it differs")
     s.add_argument("--settings", help="YAML with 'retarget' and 'quality' mappings as in a recipe")
     s.set_defaults(func=cmd_retarget)
-    s = sub.add_parser("train", help="train the diffusion-forcing model on a dataset (torchrun for several processes)")
+    s = sub.add_parser("train", help="train the diffusion-forcing model on a dataset (torchrun for several processes)", parents=[common])
     s.add_argument("--dataset", required=True)
     s.add_argument("--out", required=True, help="run folder: config.yaml, metrics.jsonl, checkpoint.pt")
     s.add_argument("--preset", choices=("tiny", "paper"), help="model and recipe (default tiny; with --resume, the run's)")
@@ -433,11 +476,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--steps", type=int, help="stop after this many steps in all (default: the preset's optim.steps)")
     s.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     s.add_argument("--workers", type=int, help="DataLoader worker processes (default: the config's run.workers)")
-    g = s.add_mutually_exclusive_group()
-    g.add_argument("--quiet", action="store_true", help="print nothing but errors")
-    g.add_argument("--verbose", action="store_true", help="a line per logged step instead of the progress bar")
     s.set_defaults(func=cmd_train)
-    s = sub.add_parser("sample", help="generate HOI samples from a trained run into a new dataset (kind generated)")
+    s = sub.add_parser("sample", help="generate HOI samples from a trained run into a new dataset (kind generated)", parents=[common])
     s.add_argument("--ckpt", required=True, help="run folder (or its checkpoint.pt)")
     s.add_argument("--text", help="one prompt")
     s.add_argument("--prompts", help="a file of prompts, one per line")
@@ -466,19 +506,17 @@ def build_parser() -> argparse.ArgumentParser:
                    "caption, object and length (the evaluation protocol; --num repeats)")
     s.add_argument("--split", default="test", help="with --test-set: the rows sampled for (default test)")
     s.add_argument("--limit", type=int, help="with --test-set: the first N rows only")
-    s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_sample)
     ev = sub.add_parser("evaluator", help="the text-motion evaluator the distribution metrics use")
     esub = ev.add_subparsers(dest="evaluator_command", required=True)
-    s = esub.add_parser("train", help="train an evaluator (symmetric InfoNCE) on a dataset's training rows")
+    s = esub.add_parser("train", help="train an evaluator (symmetric InfoNCE) on a dataset's training rows", parents=[common])
     s.add_argument("--dataset", required=True)
     s.add_argument("--out", required=True, help="checkpoint file to write")
     s.add_argument("--preset", choices=("tiny", "paper"), help="size (default tiny)")
     s.add_argument("--steps", type=int, help="training steps (default: the preset's)")
     s.add_argument("--config", help="YAML of evaluator fields to override (split, kinds, lr, latent, ...)")
-    s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_evaluator_train)
-    s = sub.add_parser("eval", help="samples folders against a ground truth: the paper's Table 1 (Markdown + JSON)")
+    s = sub.add_parser("eval", help="samples folders against a ground truth: the paper's Table 1 (Markdown + JSON)", parents=[common])
     s.add_argument("--dataset", required=True, help="the ground-truth dataset")
     s.add_argument("--samples", required=True, nargs="+", help="samples folders (datasets), one table row each")
     s.add_argument("--evaluator", required=True, help="evaluator checkpoint (light-hoi evaluator train)")
@@ -490,15 +528,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--skating", choices=("paper", "public"), default="paper", help="foot-skating definition")
     s.add_argument("--penetration", choices=("paper", "public"), default="paper", help="penetration definition")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_eval)
-    s = sub.add_parser("ablate", help="the paper's comparisons from nothing: build, train, sample, evaluate")
+    s = sub.add_parser("ablate", help="the paper's comparisons from nothing: build, train, sample, evaluate", parents=[common])
     s.add_argument("recipe", help="ablation recipe (data_manifests/ablate-cpu.yaml)")
     s.add_argument("--out", help="folder for everything it makes (overrides the recipe's output)")
     s.add_argument("--runner", choices=("threads", "processes", "dask"), default="processes",
                    help="the dataset build's task runner")
     s.add_argument("--workers", type=int, default=None, help="the build's local workers (default: all cores)")
-    s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_ablate)
     return p
 

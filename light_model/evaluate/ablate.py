@@ -43,7 +43,8 @@ COMPARISONS = {
                      "rows": [("w/o augmentation", "separate+source", "light"), ("w/ augmentation", "separate+aug", "light")],
                      "subsets": ("in-category", "cross-category")},
 }
-COLUMNS = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "fsr", "penetration", "contact", "c_prec", "c_rec", "c_f1")
+COLUMNS = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality", "fsr", "penetration", "contact",
+           "c_prec", "c_rec", "c_f1")
 
 
 def _section(where: str, raw: Any, keys: set[str]) -> dict:

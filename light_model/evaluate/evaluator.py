@@ -227,10 +227,12 @@ def _rprec(ev: Evaluator, motions: list[EvalMotion], seed: int) -> list[float] |
 
 
 def train_evaluator(dataset: str | os.PathLike, out: str | os.PathLike, config: EvaluatorConfig = EvaluatorConfig(),
-                    say: Callable[[str], None] = print) -> EvaluatorTrainResult:
+                    say: Callable[[str], None] = print,
+                    progress: Callable[[int, int, float], None] | None = None) -> EvaluatorTrainResult:
     """Train on ``dataset``'s ``config.split`` rows of ``config.kinds`` and write the checkpoint
     file ``out`` (atomically). Each step: ``batch_size`` motions (an epoch-wise permutation), a
-    random crop of at most ``max_frames`` frames, one of each motion's captions at random."""
+    random crop of at most ``max_frames`` frames, one of each motion's captions at random.
+    ``progress(step, steps, loss)`` every 10 steps (else a ``say`` line every 100)."""
     from light_model.text import TextEncoder
     from pipeline.version import code_version
 
@@ -284,7 +286,9 @@ def train_evaluator(dataset: str | os.PathLike, out: str | os.PathLike, config: 
         opt.step()
         sched.step()
         losses.append(float(loss.detach()))
-        if (step + 1) % 100 == 0 or step + 1 == config.steps:
+        if progress is not None and ((step + 1) % 10 == 0 or step + 1 == config.steps):
+            progress(step + 1, config.steps, float(np.mean(losses[-100:])))
+        elif progress is None and ((step + 1) % 100 == 0 or step + 1 == config.steps):
             say(f"evaluator step {step + 1}/{config.steps}  loss {np.mean(losses[-100:]):.4f}")
     model.eval()
     meta = {"dataset": {"location": str(dataset), "lock_sha256": ds.lock_sha256}, "code_version": code_version()}

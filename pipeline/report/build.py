@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import pyarrow as pa
@@ -333,9 +334,10 @@ class Report:
 
 
 def make_report(facts: BuildFacts, spec: ChecksSpec, pictures: bool = True, gallery_per_category: int = 24,
-                commit_on_pass: bool = False) -> Report:
+                commit_on_pass: bool = False, progress: Callable[[int, int], None] | None = None) -> Report:
     """Numbers, checks, pictures and the HTML page of ``facts``. commit_on_pass: the report of a
-    build about to be committed unless a check fails (it then says "committed" when none does)."""
+    build about to be committed unless a check fails (it then says "committed" when none does).
+    ``progress(done, total)`` is called after each picture is drawn."""
     from .page import page
 
     t0 = time.perf_counter()
@@ -351,15 +353,23 @@ def make_report(facts: BuildFacts, spec: ChecksSpec, pictures: bool = True, gall
         src_of = dict(zip(facts.sequences.column("sequence_id").to_pylist(),
                           facts.sequences.column("source_sequence_id").to_pylist()))
         pics.load(worst | {src_of[w] for w in worst if src_of[w] in pics.ids})
+        per_cat: dict[str, int] = {}
+        gallery = []
+        for oid, _, cat in sorted(pics.obj_rows, key=lambda r: (r[2], r[1], r[0])):
+            if per_cat.get(cat, 0) < gallery_per_category:
+                per_cat[cat] = per_cat.get(cat, 0) + 1
+                gallery.append(oid)
+        total = len(worst) + len(gallery)
         for items in s["worst"].values():
             for it in items:
                 if it["sequence_id"] not in images:
                     images[it["sequence_id"]] = pics.comparison(it["sequence_id"])
-        per_cat: dict[str, int] = {}
-        for oid, _, cat in sorted(pics.obj_rows, key=lambda r: (r[2], r[1], r[0])):
-            if per_cat.get(cat, 0) < gallery_per_category:
-                per_cat[cat] = per_cat.get(cat, 0) + 1
-                thumbs[oid] = pics.thumbnail(oid)
+                    if progress:
+                        progress(len(images), total)
+        for oid in gallery:
+            thumbs[oid] = pics.thumbnail(oid)
+            if progress:
+                progress(len(images) + len(thumbs), total)
     verts = to_frames(facts.objects.column("vertices"), 3)
     objects = [{"object_id": oid, "name": n, "category": c,
                 "size": [round(float(x), 3) for x in np.ptp(np.asarray(verts[i]), axis=0)] if len(verts[i]) else None}
@@ -487,10 +497,12 @@ def spec_from_summary(summary: dict | None) -> ChecksSpec:
 
 
 def report_dataset(location: str, spec: ChecksSpec | None = None, quality_gate: dict | None = None,
-                   folder: str | None = None, pictures: bool = True) -> tuple[Report, dict[str, str]]:
+                   folder: str | None = None, pictures: bool = True,
+                   progress: Callable[[int, int], None] | None = None) -> tuple[Report, dict[str, str]]:
     """(Re)make the report of the committed dataset at ``location`` into ``folder`` (default
     ``<dataset>/reports``). Thresholds: ``spec``, else those of the dataset's last report, else the
-    defaults; the per-item gate drawn on the histograms likewise."""
+    defaults; the per-item gate drawn on the histograms likewise. ``progress(done, total)``: after
+    each picture."""
     from ..shards.dataset import Dataset
 
     ds = Dataset.open(location)
@@ -500,7 +512,7 @@ def report_dataset(location: str, spec: ChecksSpec | None = None, quality_gate: 
     prev_lock, prev_summary = previous_of(location)
     counts = ds.info.counts if ds.info is not None else {}
     facts = gather(location, ds.lock, counts, True, prev_lock, prev_summary, gate)
-    report = make_report(facts, spec, pictures=pictures)
+    report = make_report(facts, spec, pictures=pictures, progress=progress)
     return report, write_report(report, folder or join(ds.root, REPORTS))
 
 

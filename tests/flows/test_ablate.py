@@ -55,7 +55,8 @@ def test_one_command_makes_every_comparison_and_reruns_reuse_it(prefect_harness,
     assert main(["ablate", str(path), "--runner", "threads", "--workers", "2"]) == 0
     again = capsys.readouterr().out
     assert "items computed 0" in again and "trained" not in again
-    assert again.count("reused") == 1 + 6 + 8  # evaluator, 3 configurations x 2 seeds, 4 sample sets x 2 seeds
+    # the build ("reused N" items), the evaluator, 3 configurations x 2 seeds, 4 sample sets x 2 seeds
+    assert again.count("reused") == 1 + 1 + 6 + 8
 
 
 def test_a_recipe_without_unseen_objects_is_refused_in_one_line(tmp_path, capsys):
@@ -66,6 +67,7 @@ def test_a_recipe_without_unseen_objects_is_refused_in_one_line(tmp_path, capsys
     assert main(["ablate", str(path)]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "dataset.split" in err and not (tmp_path / "out").exists()
+    raw = json.loads(json.dumps(RECIPE))
     raw["train"]["typo"] = 1
     path.write_text(yaml.safe_dump(raw))
     assert main(["ablate", str(path)]) == 2

@@ -76,11 +76,12 @@ def _scratch(tmp_path: Path, name: str, **over) -> list[tuple[str, str]]:
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory, prefect_harness):
+    """The base recipe built once (threads, 2 workers); the last item is the built files, kept
+    because later tests change that build."""
     tmp = tmp_path_factory.mktemp("aug")
     recipe = _recipe(tmp / "main")
-    t0 = time.perf_counter()
     r = _build(recipe)
-    return tmp, recipe, r, time.perf_counter() - t0
+    return tmp, recipe, r, _files(recipe.output)
 
 
 def test_full_build_writes_dataset_lock_and_report(built):
@@ -100,7 +101,7 @@ def test_full_build_writes_dataset_lock_and_report(built):
 
 
 def test_incremental_rebuilds_equal_from_scratch_builds(built, tmp_path):
-    tmp, recipe, first, full_s = built
+    tmp, recipe, first, _ = built
     out = recipe.output
     before = _items(out)
 
@@ -184,12 +185,10 @@ def test_sigkill_half_way_then_resume_equals_an_uninterrupted_build(built, tmp_p
     assert _files(recipe.output) == _files(r2.output)
 
 
-def test_dask_local_cluster_gives_the_same_bytes(tmp_path, prefect_harness):
-    a = _recipe(tmp_path / "a")
-    _build(a, runner="threads", workers=1)
+def test_dask_local_cluster_gives_the_same_bytes(built, tmp_path):
     b = _recipe(tmp_path / "b")
     _build(b, runner="dask", workers=2)
-    assert _files(a.output) == _files(b.output)
+    assert _files(b.output) == built[3]  # the same recipe built with threads
 
 
 def test_a_second_build_on_the_same_output_is_refused(built):

@@ -69,7 +69,7 @@ def test_the_evaluator_ranks_matching_text_above_random_text(evaluator, capsys):
 def test_a_dataset_against_itself_scores_fid_zero_and_contact_f1_one(gt, evaluator, tmp_path, capsys):
     out = tmp_path / "self"
     assert main(["eval", "--dataset", str(gt), "--samples", str(gt), "--evaluator", str(evaluator),
-                 "--out", str(out), "--rprecision-batch", "8", "--quiet"]) == 0
+                 "--out", str(out), "--rprecision-batch", "8"]) == 0
     printed = capsys.readouterr().out
     table = json.loads((tmp_path / "self.json").read_text())
     gt_row, row = table["rows"]
