@@ -151,7 +151,7 @@ def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], 
         results[(cfg_name, mode, subset)] = tables
         gt[subset] = tables[0]
     timings["evaluate"] = time.perf_counter() - t
-    command = f"light-hoi ablate {spec.path.name}" + (f" --out {out}" if out else "")
+    command = f"light-hoi ablate {recipe_path}" + (f" --out {out}" if out else "")
     parts = [f"# Ablations: {spec.name}", "",
              f"Dataset {dataset}: test rows {len(subsets['all'])} ({len(subsets['in-category'])} unseen objects of seen "
              f"categories, {len(subsets['cross-category'])} of unseen categories); models {spec.train_preset}, "

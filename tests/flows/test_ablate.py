@@ -42,7 +42,7 @@ def test_one_command_makes_every_comparison_and_reruns_reuse_it(prefect_harness,
     md = (tmp_path / "out" / "ablation.md").read_text()
     for title in ("Pace-induced guidance", "Token separation", "Augmented training data on unseen objects"):
         assert md.count(title) == 1
-    assert md.count("`light-hoi ablate ablate.yaml`") == 3  # the command under each table
+    assert md.count(f"`light-hoi ablate {path}`") == 3  # the command under each table
     for row in ("w/o guidance (text CFG) (2 seeds)", "w/ guidance (2 seeds)", "merged human token (2 seeds)",
                 "| in-category | w/o augmentation", "| cross-category | w/ augmentation"):
         assert row in md
