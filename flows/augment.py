@@ -121,11 +121,15 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
             f"compute {len(plan.compute)}, remove {len(plan.remove)}; "
             f"correspondence models: train {len(trained)}, reuse {len(models) - len(trained)}")
         futures = [model_task.submit(out, stage.folder, m, settings) for m in trained]
+        if futures:
+            progress("models", 0, len(futures), "")
         for k, f in enumerate(futures):
             progress("models", k + 1, len(futures), f"{f.result()} ready")
         t_rt = time.perf_counter()
         chunks = A.partition(plan.compute, max(1, -(-len(plan.compute) // ITEMS_PER_TASK)))
         futures = [retarget_task.submit(out, stage.folder, c, settings) for c in chunks]
+        if futures:
+            progress("retarget", 0, len(plan.compute), "")
         done = rejected = 0
         for f in as_completed(futures):
             rows = f.result()
