@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from pathlib import Path
 
 from flows.console import Console
 from schemas.errors import ContractError
@@ -130,18 +129,12 @@ def cmd_corr_eval(args) -> int:
 def cmd_retarget(args) -> int:
     import time
 
-    import yaml
-
     from pipeline.retarget import RetargetConfig, RetargetItem, correspondence_for, retarget
     from pipeline.retarget.dataset import category_model, find, load_dataset, write_result
     from schemas.recipe import QualitySpec
 
     con = Console.of(args)
-    settings = {}
-    if args.settings:
-        settings = yaml.safe_load(Path(args.settings).read_text()) or {}
-        if not isinstance(settings, dict):
-            raise ValueError(f"--settings: {args.settings} must hold a mapping")
+    settings = _yaml_mapping(args.settings, "--settings", "'retarget' and 'quality' settings")
     config = RetargetConfig.from_dict(settings.get("retarget", {}))
     quality = QualitySpec.from_dict("quality", settings.get("quality", {}))
     records, objects = load_dataset(args.dataset)
@@ -262,18 +255,24 @@ def cmd_view(args) -> int:
     return 0
 
 
-def cmd_train(args) -> int:
+def _yaml_mapping(path: str | None, option: str, what: str) -> dict:
+    """The mapping in YAML file ``path`` ({} when None); ValueError naming ``option`` otherwise."""
     import yaml
 
+    if not path:
+        return {}
+    with open(path) as f:
+        raw = yaml.safe_load(f) or {}
+    if not isinstance(raw, dict):
+        raise ValueError(f"{option}: {path} must hold a mapping of {what}")
+    return raw
+
+
+def cmd_train(args) -> int:
     from light_model.train import train, train_config
 
     con = Console.of(args)
-    overrides = {}
-    if args.config:
-        with open(args.config) as f:
-            overrides = yaml.safe_load(f) or {}
-        if not isinstance(overrides, dict):
-            raise ValueError(f"--config: {args.config} must hold a mapping of sections (model, data, optim, ...)")
+    overrides = _yaml_mapping(args.config, "--config", "sections (model, data, optim, ...)")
     preset = args.preset or overrides.get("preset")
     config = None
     if preset is not None or overrides or not args.resume:
@@ -344,17 +343,10 @@ def cmd_sample(args) -> int:
 
 
 def cmd_evaluator_train(args) -> int:
-    import yaml
-
     from light_model.evaluate.evaluator import evaluator_config, train_evaluator
 
     con = Console.of(args)
-    overrides = {}
-    if args.config:
-        with open(args.config) as f:
-            overrides = yaml.safe_load(f) or {}
-        if not isinstance(overrides, dict):
-            raise ValueError(f"--config: {args.config} must hold a mapping of evaluator fields")
+    overrides = _yaml_mapping(args.config, "--config", "evaluator fields")
     preset = args.preset or overrides.pop("preset", "tiny")
     if args.steps is not None:
         overrides["steps"] = args.steps

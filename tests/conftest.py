@@ -55,6 +55,18 @@ def tiny_dataset(tiny_recipe_path, tmp_path_factory) -> Path:
     return out
 
 
+def train_tiny_run(dataset: Path, out: Path, length: int = 24) -> Path:
+    """A 2-step run of a very small model on ``dataset`` (for tests that need a checkpoint, not a
+    trained model)."""
+    from light_model.train import train, train_config
+
+    cfg = train_config("tiny", {"model": {"width": 32, "ff": 64}, "data": {"length": length},
+                                "optim": {"batch_size": 4, "warmup_steps": 1},
+                                "run": {"val_split": "none", "ckpt_every": 100}})
+    train(dataset, out, cfg, steps=2, say=lambda m: None)
+    return out
+
+
 @pytest.fixture(scope="session")
 def prefect_harness():
     """The one Prefect test harness of the session (a temporary database and server)."""

@@ -11,9 +11,8 @@ import pytest
 import torch
 import yaml
 
-from conftest import write_recipe
+from conftest import train_tiny_run, write_recipe
 from flows.cli import main
-from light_model.train import train, train_config
 from pipeline.records import records_from_table
 from pipeline.shards.dataset import Dataset
 
@@ -48,12 +47,7 @@ def evaluator(gt, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def run(gt, tmp_path_factory):
-    out = tmp_path_factory.mktemp("run") / "run"
-    cfg = train_config("tiny", {"model": {"width": 32, "ff": 64}, "data": {"length": 40},
-                                "optim": {"batch_size": 4, "warmup_steps": 1},
-                                "run": {"val_split": "none", "ckpt_every": 100}})
-    train(gt, out, cfg, steps=2, say=lambda m: None)
-    return out
+    return train_tiny_run(gt, tmp_path_factory.mktemp("run") / "run", length=40)
 
 
 def test_the_evaluator_ranks_matching_text_above_random_text(evaluator, capsys):

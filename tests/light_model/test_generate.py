@@ -9,8 +9,8 @@ import pytest
 import torch
 import trimesh
 
+from conftest import train_tiny_run
 from flows.cli import main
-from light_model.train import train, train_config
 from pipeline.records import records_from_table
 from pipeline.shards.dataset import Dataset
 from pipeline.validate import validate
@@ -20,12 +20,7 @@ STEPS = "4"
 
 @pytest.fixture(scope="module")
 def run(tiny_dataset, tmp_path_factory):
-    out = tmp_path_factory.mktemp("run") / "run"
-    cfg = train_config("tiny", {"model": {"width": 32, "ff": 64}, "data": {"length": 24},
-                                "optim": {"batch_size": 4, "warmup_steps": 1},
-                                "run": {"val_split": "none", "ckpt_every": 100}})
-    train(tiny_dataset, out, cfg, steps=2, say=lambda m: None)
-    return out
+    return train_tiny_run(tiny_dataset, tmp_path_factory.mktemp("run") / "run")
 
 
 @pytest.fixture(scope="module")
