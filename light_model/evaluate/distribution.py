@@ -24,9 +24,10 @@ def _check(name: str, a: np.ndarray, n: int | None = None) -> np.ndarray:
 
 def fid(real: np.ndarray, fake: np.ndarray) -> float:
     """Fréchet distance between Gaussians fitted to ``real`` (N, D) and ``fake`` (M, D):
-    |mu_r - mu_f|^2 + tr(S_r + S_f - 2 (S_r S_f)^(1/2))."""
-    from scipy import linalg
-
+    |mu_r - mu_f|^2 + tr(S_r + S_f - 2 (S_r S_f)^(1/2)). The trace of the square root is taken
+    as the sum of the square roots of the eigenvalues of S_r^(1/2) S_f S_r^(1/2) (symmetric, the
+    same eigenvalues as S_r S_f), so covariances of fewer motions than dimensions (singular) need
+    no ridge."""
     a, b = _check("real", real), _check("fake", fake)
     if a.shape[1] != b.shape[1]:
         raise ValueError(f"fake: expected width {a.shape[1]}, got {b.shape[1]}")
@@ -34,12 +35,10 @@ def fid(real: np.ndarray, fake: np.ndarray) -> float:
         raise ValueError(f"FID needs at least 2 motions on each side, got {len(a)} and {len(b)}")
     mu1, mu2 = a.mean(0), b.mean(0)
     s1, s2 = np.cov(a, rowvar=False), np.cov(b, rowvar=False)
-    covmean = linalg.sqrtm(s1 @ s2)
-    if not np.isfinite(covmean).all():  # singular product: the usual small ridge
-        eps = 1e-6 * np.eye(len(s1))
-        covmean = linalg.sqrtm((s1 + eps) @ (s2 + eps))
-    covmean = np.real(covmean)
-    return float(max(((mu1 - mu2) ** 2).sum() + np.trace(s1) + np.trace(s2) - 2 * np.trace(covmean), 0.0))
+    w, V = np.linalg.eigh(s1)
+    r1 = (V * np.sqrt(np.clip(w, 0, None))) @ V.T
+    root_trace = np.sqrt(np.clip(np.linalg.eigvalsh(r1 @ s2 @ r1), 0, None)).sum()
+    return float(max(((mu1 - mu2) ** 2).sum() + np.trace(s1) + np.trace(s2) - 2 * root_trace, 0.0))
 
 
 def distances(motion: np.ndarray, text: np.ndarray) -> np.ndarray:

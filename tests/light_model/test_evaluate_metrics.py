@@ -122,13 +122,12 @@ def test_public_skating_checks_its_input():
 
 
 def _slow_fid(a, b):
+    """The textbook formula, with a general matrix square root."""
     from scipy import linalg
 
     mu1, mu2 = a.mean(0), b.mean(0)
     s1, s2 = np.cov(a, rowvar=False), np.cov(b, rowvar=False)
-    r1 = linalg.sqrtm(s1).real  # tr((s1 s2)^1/2) = tr((r1 s2 r1)^1/2), r1 s2 r1 symmetric
-    w = np.clip(np.linalg.eigvalsh(r1 @ s2 @ r1), 0, None)
-    return ((mu1 - mu2) ** 2).sum() + np.trace(s1) + np.trace(s2) - 2 * np.sqrt(w).sum()
+    return ((mu1 - mu2) ** 2).sum() + np.trace(s1) + np.trace(s2) - 2 * np.trace(linalg.sqrtm(s1 @ s2).real)
 
 
 def test_fid_known_answers_and_slow_reference():
@@ -140,6 +139,10 @@ def test_fid_known_answers_and_slow_reference():
     assert D.fid(a, b) == pytest.approx(_slow_fid(a, b), rel=1e-6)
     with pytest.raises(ValueError, match="fake: expected width 6"):
         D.fid(a, b[:, :4])
+    # fewer motions than dimensions (singular covariances, as in small evaluations): still exact
+    few = rng.normal(size=(10, 32))
+    assert D.fid(few, few) == pytest.approx(0.0, abs=1e-8)
+    assert np.isfinite(D.fid(few, rng.normal(size=(12, 32)) + 0.5))
 
 
 def _slow_rprecision(motion, text, captions, batch, order):
