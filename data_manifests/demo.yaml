@@ -1,4 +1,5 @@
-# The embedded default: procedural objects and HOI motions, nothing downloaded.
+# The embedded default: procedural objects and HOI motions, nothing downloaded. Sized so that
+# `make demo` finishes in under 8 minutes on 2 cores; demo-large.yaml has 120 sequences.
 name: demo
 output: ../out/demo            # relative to this file
 seed: 0
@@ -8,7 +9,7 @@ objects:
     seed: 0
 sources:
   - kind: synthetic
-    num_sequences: 120
+    num_sequences: 100
     seed: 0
 # augmentation: which categories may replace which, and how many targets per source sequence
 category_map:

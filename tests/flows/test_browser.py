@@ -148,7 +148,10 @@ def test_viewer_plays_and_its_slider_changes_the_frame(browser, augmented_datase
     assert page.inner_text("#play") == "Pause"
     page.click("#play")
     held = page.evaluate("window.hoiViewer.frame()")
-    page.wait_for_timeout(300)
+    # 20 of the page's own animation frames (the clock the viewer plays by), not wall-clock time:
+    # while playing, that many would advance it by several frames
+    page.evaluate("() => new Promise(done => { let n = 0; const f = () => (++n >= 20 ? done(n) : "
+                  "requestAnimationFrame(f)); requestAnimationFrame(f); })")
     assert page.evaluate("window.hoiViewer.frame()") == held and page.inner_text("#play") == "Play"
     assert not errors, errors
     page.close()

@@ -1,0 +1,53 @@
+# The larger embedded recipe: the full figures of the earlier notes (120 sequences x 2 targets;
+# `light-hoi augment data_manifests/demo-large.yaml`, about 1.2x the time of demo.yaml).
+name: demo-large
+output: ../out/demo-large      # relative to this file
+seed: 0
+objects:
+  - kind: synthetic
+    instances_per_category: 12  # 6 categories x 12 = 72 objects
+    seed: 0
+sources:
+  - kind: synthetic
+    num_sequences: 120
+    seed: 0
+# augmentation: which categories may replace which, and how many targets per source sequence
+category_map:
+  box: [box]
+  chair: [chair, stool]
+  stool: [stool, chair]
+  table: [table]
+  bottle: [bottle]
+  mug: [mug]
+targets_per_sequence: 2
+split:
+  by: sequence
+  test_fraction: 0.2
+  val_fraction: 0.0
+# per-category correspondence training (lighter than the correspondence benchmark's 400 steps)
+correspondence:
+  steps: 100
+# retargeting optimisation (pipeline.retarget.RetargetConfig); defaults elsewhere
+retarget:
+  iterations: 150
+quality:
+  max_penetration: 0.02
+  max_penetration_increase: 0.005
+  max_floating: 0.05
+  min_ch_f1: 0.9
+  max_contact_distance_error: 0.02
+  max_bone_length_error: 0.001
+  max_tilt: 45                 # degrees: the target object may not stand otherwise than the source's
+shards:
+  target_bytes: 134217728
+  row_group_rows: 64
+# build-level checks of the report (warn / fail); a failing fail-level check stops the commit
+checks:
+  acceptance_rate: {warn: 0.9, fail: 0.5}
+  category_acceptance_rate: {warn: 0.75, fail: null}
+  mean_penetration: {warn: 0.005, fail: 0.02}
+  mean_penetration_increase: {warn: 0.002, fail: 0.01}
+  mean_floating: {warn: 0.02, fail: 0.05}
+  mean_ch_f1: {warn: 0.95, fail: 0.9}
+  rejected_inputs: {warn: 0, fail: null}
+  tilted_rate: {warn: 0.02, fail: null}   # objects standing otherwise than the source's (> 45 degrees)
