@@ -117,9 +117,10 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
         need = sorted({i.source_model for i in plan.compute} | {i.target_model for i in plan.compute})
         trained = [m for m in models.values() if m.model_id in need and m.model_id != A.PCA_MODEL
                    and not A.model_path(out, m.model_id).is_file()]
+        on_disk = set(need) - {m.model_id for m in trained} - {A.PCA_MODEL}
         say(f"plan: {len(items)} items -- reuse {len(plan.reuse)}, resume {len(plan.resume)}, "
             f"compute {len(plan.compute)}, remove {len(plan.remove)}; "
-            f"correspondence models: train {len(trained)}, reuse {len(models) - len(trained)}")
+            f"correspondence models: train {len(trained)}, reuse {len(on_disk)}")
         futures = [model_task.submit(out, stage.folder, m, settings) for m in trained]
         if futures:
             progress("models", 0, len(futures), "")

@@ -427,8 +427,11 @@ def write_build(recipe: Recipe, out: str, stage: SourceStage, plan: BuildPlan, m
     items = tuple(ItemEntry(key_of.get(sid, sid), kind, sid, oid, bool(acc), reason or "")
                   for sid, kind, oid, acc, reason in zip(ids, kinds, oids, accepted, reasons))
     model_inputs = []
+    used = {it.source_model for it in plan.items} | {it.target_model for it in plan.items}
     for m in sorted(models.values(), key=lambda m: m.category):
-        if m.model_id != PCA_MODEL:
+        # a model no item uses was never trained (a category without source sequences, or every
+        # source rejected): it is not an input of this build
+        if m.model_id != PCA_MODEL and m.model_id in used:
             data = model_path(out, m.model_id).read_bytes()
             model_inputs.append(InputEntry("model", m.model_id, hashlib.sha256(data).hexdigest(),
                                            f"{MODELS}/{m.model_id}.pt ({m.category})"))
