@@ -221,8 +221,7 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
     task = "unconditional" if unconditional else "text"
     if given is not None:
         task += f"; given {given} of {source.sequence_id}"
-    settings = {"checkpoint": str(run.path), "checkpoint_sha256": run.sha256, "step": run.step, "weights": run.weights,
-                "sampler": sampler.to_dict(), "frames": T, "task": task}
+    settings = {**_run_settings(run, sampler), "frames": T, "task": task}
     recipe_hash = hashlib.sha256(json.dumps({**settings, "object": obj.object_id, "seed": seed, "num": num,
                                              "prompts": prompts}, sort_keys=True).encode()).hexdigest()
     jobs = [(p, i * num + r) for i, p in enumerate(prompts) for r in range(num)]
@@ -253,6 +252,12 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
                                        [InputEntry("object", obj.object_id, obj.object_id, object_origin)], [])
     info = commit(fs, root, lock, counts, stats)
     return GenerateResult(out, len(records), time.perf_counter() - t0, evaluations, info)
+
+
+def _run_settings(run: LoadedRun, sampler: SamplerConfig) -> dict:
+    """What ``provenance.generation`` records of the checkpoint and the sampler."""
+    return {"checkpoint": str(run.path), "checkpoint_sha256": run.sha256, "step": run.step, "weights": run.weights,
+            "sampler": sampler.to_dict()}
 
 
 def _check_out(out: str) -> None:
@@ -306,9 +311,10 @@ def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, s
     sampler_obj = Sampler(run.model, run.schedule, sampler)
     enc = _text_encoder(run)
     cap = max_frames or run.config.data.length
-    settings = {"checkpoint": str(run.path), "checkpoint_sha256": run.sha256, "step": run.step, "weights": run.weights,
-                "sampler": sampler.to_dict(), "task": f"text; for the {split} rows of {dataset}", "dataset_lock": ds.lock_sha256}
-    recipe_hash = hashlib.sha256(json.dumps({**settings, "seed": seed, "num": num, "cap": cap}, sort_keys=True).encode()).hexdigest()
+    settings = {**_run_settings(run, sampler), "task": f"text; for the {split} rows of {dataset}",
+                "dataset_lock": ds.lock_sha256}
+    recipe_hash = hashlib.sha256(json.dumps({**settings, "seed": seed, "num": num, "cap": cap},
+                                            sort_keys=True).encode()).hexdigest()
     jobs = [(r, k, i * num + k) for i, r in enumerate(rows) for k in range(num)]  # (row, repeat, index)
     by_len: dict[int, list] = {}
     for j in jobs:

@@ -84,19 +84,19 @@ def _repeat_rows(motions: list[EvalMotion], repeats: int | None) -> list[list[Ev
     return [by[k] for k in keys]
 
 
-def _distribution(ev: Evaluator, gt_emb: np.ndarray, motions: list[EvalMotion], captions: list[str],
+def _distribution(ev: Evaluator, gt_emb: np.ndarray, emb: np.ndarray, captions: list[str],
                   cfg: EvalConfig, rng: np.random.Generator) -> tuple[dict[str, float], list[str]]:
-    emb = ev.embed_motions([m.features for m in motions])
+    """The distribution metrics of motions embedded as ``emb`` (N, L) with their ``captions``."""
     txt = ev.embed_texts(captions)
     out, notes = {}, []
-    if len(motions) >= cfg.rprecision_batch:
+    if len(emb) >= cfg.rprecision_batch:
         for k, v in zip(("top1", "top2", "top3"), dist.r_precision(emb, txt, captions, cfg.rprecision_batch, rng)):
             out[k] = float(v)
     else:
-        notes.append(f"R-precision needs {cfg.rprecision_batch} motions per repeat, has {len(motions)}")
-    out["fid"] = dist.fid(gt_emb, emb) if len(motions) >= 2 else float("nan")
+        notes.append(f"R-precision needs {cfg.rprecision_batch} motions per repeat, has {len(emb)}")
+    out["fid"] = dist.fid(gt_emb, emb) if len(emb) >= 2 else float("nan")
     out["mm_dist"] = dist.mm_dist(emb, txt)
-    out["diversity"] = dist.diversity(emb, rng, cfg.diversity_pairs) if len(motions) >= 2 else float("nan")
+    out["diversity"] = dist.diversity(emb, rng, cfg.diversity_pairs) if len(emb) >= 2 else float("nan")
     return out, notes
 
 
@@ -169,26 +169,28 @@ def evaluate(gt: str | os.PathLike, samples: list[str | os.PathLike], evaluator:
     for r in range(repeats):
         rng = np.random.default_rng([cfg.seed, r])
         caps = [m.texts[r % len(m.texts)] for m in gt_m]
-        d, notes = _distribution(evaluator, gt_emb, gt_m, caps, cfg, rng)
+        d, notes = _distribution(evaluator, gt_emb, gt_emb, caps, cfg, rng)
         for k, v in {**d, **_physical(gt_m, refs, itself=True)}.items():
             gt_row.values[k].append(v)
         gt_row.notes = notes
     rows.append(gt_row)
     for path, mo in sets:
         parts = _repeat_rows(mo, cfg.repeats)
+        emb = evaluator.embed_motions([m.features for m in mo])  # once: the repeats and multimodality share it
+        at = {id(m): i for i, m in enumerate(mo)}
         row = Row(Path(path).name or str(path), str(path), len(mo), len(parts), {k: [] for k in METRICS})
         for r, part in enumerate(parts):
             rng = np.random.default_rng([cfg.seed, 1000 + r])
-            d, notes = _distribution(evaluator, gt_emb, part, [m.texts[0] for m in part], cfg, rng)
+            d, notes = _distribution(evaluator, gt_emb, emb[[at[id(m)] for m in part]], [m.texts[0] for m in part],
+                                     cfg, rng)
             for k, v in {**d, **_physical(part, refs)}.items():
                 row.values[k].append(v)
             row.notes = notes
         mm_rng = np.random.default_rng([cfg.seed, 2000])
         refs_of = [m.reference for m in mo]
         if any(g is not None for g in refs_of):
-            mmod = dist.multimodality(evaluator.embed_motions([m.features for m in mo]),
-                                      [g if g is not None else m.sequence_id for g, m in zip(refs_of, mo)], mm_rng,
-                                      cfg.multimodality_pairs)
+            groups = [g if g is not None else m.sequence_id for g, m in zip(refs_of, mo)]
+            mmod = dist.multimodality(emb, groups, mm_rng, cfg.multimodality_pairs)
             if mmod is not None:
                 row.values["multimodality"] = [mmod]
             else:
