@@ -257,11 +257,14 @@ def test_a_run_killed_mid_epoch_resumes_exactly(tiny_dataset, tmp_path):
     cfg = tmp_path / "cfg.yaml"
     cfg.write_text(yaml.safe_dump(_short(run={"ckpt_every": 3, "log_every": 3, "val_every": 1000})))
     common = ["--dataset", str(tiny_dataset), "--config", str(cfg), "--steps", "60", "--quiet"]
-    whole = _cli("train", "--out", str(tmp_path / "whole"), *common)
-    assert whole.returncode == 0, whole.stderr
+    # the uninterrupted run goes on beside the one to kill (their numbers do not depend on timing),
+    # each process on one of the two cores (every run of the test with the same thread count)
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    whole = subprocess.Popen([sys.executable, "-m", "flows.cli", "train", "--out", str(tmp_path / "whole"), *common],
+                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     run = tmp_path / "killed"
     child = subprocess.Popen([sys.executable, "-m", "flows.cli", "train", "--out", str(run), *common], cwd=ROOT,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 300
     while time.time() < deadline and child.poll() is None:
         if (run / CHECKPOINT).exists():
@@ -274,8 +277,9 @@ def test_a_run_killed_mid_epoch_resumes_exactly(tiny_dataset, tmp_path):
     assert child.wait(60) == -signal.SIGKILL
     ckpt = load_checkpoint(run / CHECKPOINT)
     assert 6 <= ckpt["step"] < 60 and ckpt["samplers"][0]["position"] > 0, ckpt["samplers"]
-    again = _cli("train", "--out", str(run), "--dataset", str(tiny_dataset), "--resume", "--quiet")
+    again = _cli("train", "--out", str(run), "--dataset", str(tiny_dataset), "--resume", "--quiet", env=env)
     assert again.returncode == 0, again.stderr
+    assert whole.wait(300) == 0, whole.stderr.read()
     _same_weights(tmp_path / "whole", run)
     assert _train_logs(tmp_path / "whole") == _train_logs(run)  # steps logged after the checkpoint are dropped
 

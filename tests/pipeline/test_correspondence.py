@@ -8,7 +8,7 @@ from pipeline.correspondence.clouds import random_rotations
 from pipeline.correspondence.dense import affine_refine, partial_refine, rigid_refine, trimmed_chamfer
 from pipeline.correspondence.evaluate import evaluate_category, ground_truth, pair_error
 from pipeline.correspondence.frames import cube_rotations, pca_frame, rotation_angle, symmetry_group
-from pipeline.correspondence.model import Canonicaliser, CanonicaliserConfig, canonical_rotation
+from pipeline.correspondence.model import Canonicaliser, CanonicaliserConfig, canonical_rotation, subsample_index
 from pipeline.synthetic.library import synthetic_objects
 
 SMALL = TrainConfig(steps=4, points=64, model=CanonicaliserConfig(width=32, head=32, points=128))
@@ -145,16 +145,17 @@ def test_trimmed_affine_fit_is_not_pulled_by_a_missing_part(chairs):
 @pytest.mark.slow
 def test_partial_refine_finds_any_turn_of_a_partial_shape(chairs):
     full, part = _partial_chair(chairs)
-    for R in random_rotations(np.random.default_rng(0), 4):
-        src = (part @ np.diag([1.1, 0.9, 1.05]).T) @ R.T
-        Rp, tp, A, ta = partial_refine(src, full)
-        assert np.linalg.norm((src @ Rp.T + tp) @ A.T + ta - part, axis=1).mean() < 0.01
-    # the plain route (best cube rotation by chamfer, then ICP) misses most of these turns
+    # fitted on 1024 samples of each cloud, as correspond() does; judged on every point of the part
+    fit = full[subsample_index(len(full), 1024)]
     misses = 0
     for R in random_rotations(np.random.default_rng(0), 4):
         src = (part @ np.diag([1.1, 0.9, 1.05]).T) @ R.T
-        Rr, tr = rigid_refine(src, full)
-        A, ta = affine_refine(src @ Rr.T + tr, full)
+        sub = src[subsample_index(len(src), 1024)]
+        Rp, tp, A, ta = partial_refine(sub, fit)
+        assert np.linalg.norm((src @ Rp.T + tp) @ A.T + ta - part, axis=1).mean() < 0.01
+        # the plain route (best cube rotation by chamfer, then ICP) misses most of these turns
+        Rr, tr = rigid_refine(sub, fit)
+        A, ta = affine_refine(sub @ Rr.T + tr, fit)
         misses += np.linalg.norm((src @ Rr.T + tr) @ A.T + ta - part, axis=1).mean() > 0.01
     assert misses >= 2
 
