@@ -29,7 +29,6 @@ from pipeline import augment as A
 from pipeline import report as R
 from pipeline.shards.dataset import BuildLock, Dataset
 from pipeline.shards.files import resolve
-from schemas.errors import DatasetError
 from schemas.recipe import Recipe
 
 TASK = dict(cache_policy=NONE, persist_result=False, retries=0)
@@ -87,10 +86,7 @@ def commit_task(out: str, pending: A.PendingBuild) -> str:
 
 
 def _previous(out: str) -> Dataset | None:
-    try:
-        return Dataset.open(out)
-    except (DatasetError, FileNotFoundError, OSError):
-        return None
+    return A.previous_build(out)[0]
 
 
 @flow(name="augment", log_prints=False)
@@ -108,19 +104,25 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
     settings = A.check_recipe(recipe)
     Path(out).mkdir(parents=True, exist_ok=True)
     with BuildLock(out):
-        previous = _previous(out)
+        previous, note = A.previous_build(out)
+        if note:
+            say(note)
         stage = sources_task(recipe, out)
         records, objects = A.load_stage(stage.folder)
         models = A.plan_models(records, objects, settings.correspondence)
         items = A.plan_items(recipe, settings, records, objects, models)
         plan = A.classify(out, items, previous)
-        need = sorted({i.source_model for i in plan.compute} | {i.target_model for i in plan.compute})
+        # every model an item uses is an input of the build: one deleted since the last build is
+        # trained again (training is deterministic: the same bytes)
+        need = sorted({i.source_model for i in plan.items} | {i.target_model for i in plan.items})
         trained = [m for m in models.values() if m.model_id in need and m.model_id != A.PCA_MODEL
                    and not A.model_path(out, m.model_id).is_file()]
         on_disk = set(need) - {m.model_id for m in trained} - {A.PCA_MODEL}
         say(f"plan: {len(items)} items -- reuse {len(plan.reuse)}, resume {len(plan.resume)}, "
             f"compute {len(plan.compute)}, remove {len(plan.remove)}; "
-            f"correspondence models: train {len(trained)}, reuse {len(on_disk)}")
+            f"correspondence models: train {len(trained)}, reuse {len(on_disk)}"
+            + (f"; {idle} source sequences without contact are not augmented" if (idle := sum(
+                1 for r in records if r.quality.accepted and not A.augmentable(r))) else ""))
         futures = [model_task.submit(out, stage.folder, m, settings) for m in trained]
         if futures:
             progress("models", 0, len(futures), "")
@@ -219,6 +221,7 @@ def run_augment(recipe: Recipe, runner: str = "processes", workers: int | None =
     """Run the flow with the chosen task runner (checks the recipe before starting Prefect)."""
     A.check_recipe(recipe)
     resolve(str(recipe.output))
+    A.previous_build(str(recipe.output))  # a dataset of a newer format is refused before Prefect starts
     with prefect_api():
         state = augment_flow.with_options(task_runner=task_runner(runner, workers, address))(
             recipe, say, progress, return_state=True)

@@ -550,7 +550,17 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(exc, (BuildLocked, SmplhUnavailable, FileNotFoundError)):
             print(f"error: {exc}", file=sys.stderr)
             return 2
+        if isinstance(exc, OSError):  # the file system refused: no space, read-only, not a folder, permissions
+            print(f"error: {_os_error(exc)}", file=sys.stderr)
+            return 2
         raise
+
+
+def _os_error(exc: OSError) -> str:
+    """One line for a failed file operation: what the system said and where (pyarrow's messages
+    carry the errno text in their own words)."""
+    what = os.strerror(exc.errno) if exc.errno else str(exc).splitlines()[0]
+    return f"{what}: {exc.filename}" if exc.filename else what
 
 
 if __name__ == "__main__":

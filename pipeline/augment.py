@@ -42,8 +42,9 @@ import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
 from schemas.arrow import OBJECT_SCHEMA, SEQUENCE_SCHEMA, schema_hash
-from schemas.errors import RecipeError
-from schemas.manifest import InputEntry, ItemEntry, Lock, RejectedInput, Stats
+from schemas.arrow import FORMAT_VERSION
+from schemas.errors import DatasetError, RecipeError
+from schemas.manifest import LOCK_FILE, InputEntry, ItemEntry, Lock, RejectedInput, Stats
 from schemas.recipe import QualitySpec, Recipe
 
 from .contacts import MeshQuery
@@ -56,7 +57,7 @@ from .retarget import RetargetConfig, RetargetItem, correspondence_for, retarget
 from .retarget.config import ConfigError
 from .shards.dataset import Dataset, commit, discard_written
 from .shards.files import atomic_write, resolve
-from .shards.writer import ParquetSettings, ShardWriter
+from .shards.writer import ParquetSettings, write_table_shards
 from .splits import held_out_objects
 from .synthetic.shapes import CATEGORIES
 from .version import code_version
@@ -273,6 +274,37 @@ def load_model(out: str, model_id: str):
     return _MODELS[path].model
 
 
+# --------------------------------------------------------------------------- the previous build
+
+
+def previous_build(out: str) -> tuple[Dataset | None, str]:
+    """The committed dataset at ``out`` that a build may reuse, and a note when one is there but
+    cannot be reused (read as no previous build: everything is recomputed, the models on disk
+    are still used). Raises DatasetError for a lock of a newer format version: this code must
+    not overwrite a dataset it cannot read."""
+    fs, root = resolve(out)
+    lock_path = f"{root}/{LOCK_FILE}"
+    if fs.get_file_info(lock_path).type != pafs.FileType.File:
+        return None, ""
+    try:
+        with fs.open_input_stream(lock_path) as f:
+            version = json.loads(f.read()).get("format_version")
+    except (OSError, ValueError, AttributeError):
+        version = None
+    if isinstance(version, int) and version > FORMAT_VERSION:
+        raise DatasetError(LOCK_FILE, f"format version {version} is newer than this code's {FORMAT_VERSION}: "
+                                      f"this light-hoi cannot build into {out} (upgrade it, or choose another output)")
+    try:
+        ds = Dataset.open(out)
+    except (DatasetError, OSError) as exc:
+        return None, f"previous dataset not reusable ({exc}): every item is computed"
+    damaged = [f.path for f in ds.lock.files if fs.get_file_info(f"{root}/{f.path}").size != f.bytes]
+    if damaged:
+        return None, (f"previous dataset damaged ({len(damaged)} of {len(ds.lock.files)} shards missing or "
+                      f"truncated, {damaged[0]} first): every item is computed")
+    return ds, ""
+
+
 # --------------------------------------------------------------------------- items
 
 
@@ -292,6 +324,13 @@ def _rank(seed: int, sequence_id: str, obj: PreparedObject) -> str:
     return hashlib.sha256(f"{seed}\0{sequence_id}\0{obj.category}\0{obj.name}".encode()).hexdigest()
 
 
+def augmentable(rec: SequenceRecord) -> bool:
+    """Whether a source sequence can be retargeted: it has a contact to carry over (a sequence
+    whose hands never come near the object has nothing for the new object to preserve; it stays
+    in the dataset as a source row, counted as ``sources_without_contact``)."""
+    return bool(np.asarray(rec.contacts).any())
+
+
 def plan_items(recipe: Recipe, settings: Settings, records: list[SequenceRecord],
                objects: dict[str, PreparedObject], models: dict[str, ModelPlan]) -> list[Item]:
     """Every work item of the recipe, sorted by key."""
@@ -299,7 +338,7 @@ def plan_items(recipe: Recipe, settings: Settings, records: list[SequenceRecord]
     common = _sha([asdict(settings.retarget), asdict(settings.quality), code_version()])
     items = []
     for rec in records:
-        if not rec.quality.accepted or recipe.targets_per_sequence == 0:
+        if not rec.quality.accepted or recipe.targets_per_sequence == 0 or not augmentable(rec):
             continue
         cats = recipe.category_map.get(rec.object_category, (rec.object_category,))
         pool = [o for o in objects.values() if o.category in cats and o.object_id != rec.object_id
@@ -412,12 +451,8 @@ def write_build(recipe: Recipe, out: str, stage: SourceStage, plan: BuildPlan, m
         parts.append(pq.read_table(item_file(out, it.key)))
     seqs = pa.concat_tables([p.select(SEQUENCE_SCHEMA.names).cast(SEQUENCE_SCHEMA) for p in parts])
     seqs = seqs.take(pc.sort_indices(seqs, [("sequence_id", "ascending")]))
-    files = []
-    for name, schema, table in (("objects", OBJECT_SCHEMA, objects), ("sequences", SEQUENCE_SCHEMA, seqs)):
-        w = ShardWriter(fs, root, name, schema, recipe.shards.target_bytes,
-                        ParquetSettings(row_group_rows=recipe.shards.row_group_rows))
-        w.write(table)
-        files.extend(w.close())
+    files = write_table_shards(fs, root, [("objects", OBJECT_SCHEMA, objects), ("sequences", SEQUENCE_SCHEMA, seqs)],
+                         recipe.shards.target_bytes, ParquetSettings(row_group_rows=recipe.shards.row_group_rows))
     ids = seqs.column("sequence_id").to_pylist()
     kinds = pc.struct_field(seqs.column("provenance"), "kind").to_pylist()
     accepted = pc.struct_field(seqs.column("quality"), "accepted").to_pylist()
@@ -447,6 +482,7 @@ def write_build(recipe: Recipe, out: str, stage: SourceStage, plan: BuildPlan, m
     counts = dataset_counts(records, objs, files, stage.rejected)
     counts["augmented_accepted"] = sum(r.quality.accepted for r in records if r.provenance.kind == "augmented")
     counts["augmented_rejected"] = sum(not r.quality.accepted for r in records if r.provenance.kind == "augmented")
+    counts["sources_without_contact"] = sum(1 for r in records if r.provenance.kind == "source" and not augmentable(r))
     return PendingBuild(lock, counts, Stats("", feature_stats([r for r in records if r.quality.accepted])))
 
 

@@ -30,7 +30,7 @@ from .rotation import matrix_to_rot6d
 from .shards.dataset import BuildLock, Dataset, commit, discard_written
 from .shards.files import resolve
 from .shards.stats import STAT_FEATURES, compute, merge
-from .shards.writer import ParquetSettings, ShardWriter
+from .shards.writer import ParquetSettings, write_table_shards
 from .skeleton import hand_rotation_scalars
 from .sources.interact import read_interact_sequence, sequence_dirs
 from .sources.joints_npz import list_joints_npz, read_joints_npz
@@ -238,13 +238,9 @@ def write_tables(location: str, name: str, recipe_hash: str, shards: ShardSpec, 
     fs.create_dir(root, recursive=True)
     objects = sorted(objects, key=lambda o: o.object_id)
     records = sorted(records, key=lambda r: r.sequence_id)
-    files = []
-    for table_name, schema, table in (("objects", OBJECT_SCHEMA, objects_table(objects)),
-                                      ("sequences", SEQUENCE_SCHEMA, sequences_table(records))):
-        w = ShardWriter(fs, root, table_name, schema, shards.target_bytes,
-                        ParquetSettings(row_group_rows=shards.row_group_rows))
-        w.write(table)
-        files.extend(w.close())
+    files = write_table_shards(fs, root, [("objects", OBJECT_SCHEMA, objects_table(objects)),
+                                    ("sequences", SEQUENCE_SCHEMA, sequences_table(records))],
+                         shards.target_bytes, ParquetSettings(row_group_rows=shards.row_group_rows))
     lock = Lock(
         recipe_name=name, recipe_hash=recipe_hash, code_version=code_version(),
         schema_hashes={"sequences": schema_hash(SEQUENCE_SCHEMA), "objects": schema_hash(OBJECT_SCHEMA)},

@@ -86,8 +86,8 @@ def from_dataset(location: str, sequence_id: str) -> ViewerSequence:
     if hit.num_rows == 0:
         ids = seqs.column("sequence_id").to_pylist()
         near = [i for i in ids if i.startswith(sequence_id[:6])][:5] or ids[:5]
-        raise KeyError(f"sequence_id: no sequence {sequence_id!r} in {location} ({len(ids)} sequences; "
-                       f"for example {', '.join(near)})")
+        raise KeyError(f"sequence_id: no sequence {sequence_id!r} in {location} ({len(ids)} sequences"
+                       + (f"; for example {', '.join(near)})" if near else ")"))
     rec = records_from_table(hit)[0]
     objs = ds.read("objects")
     obj = objs.filter(pc.equal(objs.column("object_id"), pa.scalar(rec.object_id)))

@@ -47,5 +47,10 @@ def clouds_from_dataset(location: str, category: str) -> list[ObjectCloud]:
     from ..shards.dataset import Dataset
 
     ds = Dataset.open(location)
-    objs = [o for o in objects_from_table(ds.read("objects")) if o.category == category]
+    every = objects_from_table(ds.read("objects"))
+    objs = [o for o in every if o.category == category]
+    if not objs:
+        have = sorted({o.category for o in every})
+        raise ValueError(f"category: no {category!r} objects in {location} "
+                         f"(its categories: {', '.join(have) if have else 'none, it has no objects'})")
     return [cloud_of(o) for o in sorted(objs, key=lambda o: (o.name, o.object_id))]

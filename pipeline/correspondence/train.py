@@ -74,12 +74,16 @@ class Checkpoint:
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"checkpoint: file not found: {path}")
-        raw = torch.load(path, map_location="cpu", weights_only=True)
-        cfg = dict(raw["config"])
-        cfg["model"] = CanonicaliserConfig(**cfg["model"])
-        config = TrainConfig(**cfg)
-        model = Canonicaliser(config.model)
-        model.load_state_dict(raw["state_dict"])
+        try:
+            raw = torch.load(path, map_location="cpu", weights_only=True)
+            cfg = dict(raw["config"])
+            cfg["model"] = CanonicaliserConfig(**cfg["model"])
+            config = TrainConfig(**cfg)
+            model = Canonicaliser(config.model)
+            model.load_state_dict(raw["state_dict"])
+        except Exception as exc:  # noqa: BLE001 -- truncated, another kind of file, another version
+            raise ValueError(f"checkpoint {path}: not a correspondence checkpoint "
+                             f"({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
         model.eval()
         return Checkpoint(model, raw["category"], list(raw["object_ids"]), config, raw["code_version"],
                           list(raw["losses"]), float(raw.get("seconds", 0.0)))

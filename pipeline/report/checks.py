@@ -11,6 +11,7 @@ Thresholded checks (over the augmented rows; "accepted" = passed the per-item qu
   sequence's Pene.
 - ``mean_floating``, ``mean_ch_f1``: means over the accepted augmented rows.
 - ``rejected_inputs``: input files the build could not use (count).
+- ``empty_splits``: how many of the train and test splits hold no accepted row.
 - ``tilted_rate``: accepted augmented rows whose object stands otherwise than the source's: the
   row's ``tilt`` (:func:`pipeline.metrics.tilt_degrees`, the mean angle between the two
   objects' vertical lines) above :data:`TILT_LIMIT` degrees -- a chair's sitting motion put on a stool lying on its side
@@ -47,6 +48,7 @@ DESCRIPTIONS = {
     "mean_floating": "mean Floating of accepted augmented rows",
     "mean_ch_f1": "mean CH_F1 of accepted augmented rows",
     "rejected_inputs": "input files rejected by the build",
+    "empty_splits": "of the train and test splits, those without an accepted row (a model cannot train or be tested)",
     "tilted_rate": f"accepted augmented rows with the object tilted > {TILT_LIMIT:g}° against the source's",
     "schema": "schema problems (lock and shards against this code's schemas)",
     "checksums": "files missing, truncated or differing from the lock's sha256",
@@ -115,6 +117,11 @@ def observe(rows: list[dict], rejected_inputs: int) -> dict[str, tuple[float | N
            and src[r["source_sequence_id"]].get("penetration") is not None]
     out["mean_penetration_increase"] = ((float(np.mean(inc)), f"over {len(inc)} rows") if inc else (None, none))
     out["rejected_inputs"] = (float(rejected_inputs), f"{rejected_inputs} files")
+    if rows:
+        empty = [s for s in ("train", "test") if not any(r.get("split") == s and r["accepted"] for r in rows)]
+        out["empty_splits"] = (float(len(empty)), "no " + " and no ".join(empty) + " rows" if empty else "train and test rows")
+    else:
+        out["empty_splits"] = (None, "no rows")
     tilts = [r["tilt"] for r in acc if r.get("tilt") is not None]
     if tilts:
         n = sum(t > TILT_LIMIT for t in tilts)

@@ -98,7 +98,8 @@ def _overview(s: dict) -> str:
             ["by kind", _kv(c.get("by_kind", {}))], ["by split", _kv(c.get("by_split", {}))],
             ["by source", _kv(c.get("by_source", {}))],
             ["accepted augmented", _n(c.get("augmented_accepted"))],
-            ["rejected augmented", _n(c.get("augmented_rejected"))], ["rejected inputs", _n(c.get("rejected_inputs"))]]
+            ["rejected augmented", _n(c.get("augmented_rejected"))], ["rejected inputs", _n(c.get("rejected_inputs"))],
+            ["sources without contact (not augmented)", _n(c.get("sources_without_contact", 0))]]
     cats = sorted(set(c.get("by_category", {})) | set(c.get("objects_by_category", {})))
     by_cat = _table(["category", "sequences", "objects"],
                     [[escape(k), _n(c.get("by_category", {}).get(k, 0)), _n(c.get("objects_by_category", {}).get(k, 0))]

@@ -72,6 +72,8 @@ class _HashingSink:
 
     def write(self, data) -> int:
         chunk = bytes(data)
+        if self.closed:  # aborted: the Parquet writer's footer goes nowhere
+            return len(chunk)
         self._out.write(chunk)
         self._queue.put(chunk)
         self._pos += len(chunk)
@@ -99,10 +101,13 @@ class _HashingSink:
 
     def abort(self) -> None:
         if not self.closed:
+            self.closed = True
             self._queue.put(None)
             self._thread.join()
-            self._out.close()
-            self.closed = True
+            try:
+                self._out.close()
+            except OSError:  # a full disk refuses the buffered rest: the file is dropped anyway
+                pass
 
 
 class ShardWriter:
@@ -118,6 +123,7 @@ class ShardWriter:
         self.fs, self.root, self.table, self.schema = fs, root, table, schema
         self.target_bytes, self.settings = target_bytes, settings
         self.entries: list[FileEntry] = []
+        self.created: list[str] = []  # paths of entries that were not on disk before
         self._pending: list[pa.Table] = []
         self._pending_rows = 0
         self._sink: _HashingSink | None = None
@@ -125,15 +131,20 @@ class ShardWriter:
         self._rows = 0
 
     def write(self, table: pa.Table) -> None:
+        """Add rows; a failed write (a full disk) drops the file being written and raises."""
         table = conform(table, self.schema, self.table)
         self._pending.append(table)
         self._pending_rows += table.num_rows
         n = self.settings.row_group_rows
-        while self._pending_rows >= n:
-            merged = pa.concat_tables(self._pending)
-            self._write_group(merged.slice(0, n))
-            rest = merged.slice(n)
-            self._pending, self._pending_rows = ([rest] if rest.num_rows else []), rest.num_rows
+        try:
+            while self._pending_rows >= n:
+                merged = pa.concat_tables(self._pending)
+                self._write_group(merged.slice(0, n))
+                rest = merged.slice(n)
+                self._pending, self._pending_rows = ([rest] if rest.num_rows else []), rest.num_rows
+        except BaseException:
+            self.abort()
+            raise
 
     def _write_group(self, group: pa.Table) -> None:
         if self._writer is None:
@@ -156,6 +167,8 @@ class ShardWriter:
             self.abort()
             raise
         rel = f"{self.table}/part-{len(self.entries):05d}-{digest[:16]}.parquet"
+        if not exists(self.fs, join(self.root, rel)):  # else the same bytes are there (a committed shard)
+            self.created.append(rel)
         self.fs.move(self._sink.path, join(self.root, rel))
         self.entries.append(FileEntry(rel, self.table, digest, size, self._rows))
         self._writer, self._sink, self._rows = None, None, 0
@@ -164,6 +177,11 @@ class ShardWriter:
         """Drop the file being written (its temporary name never becomes a shard)."""
         if self._sink is not None:
             self._sink.abort()
+            if self._writer is not None:
+                try:
+                    self._writer.close()  # into the aborted sink: frees the writer, writes nothing
+                except Exception:  # noqa: BLE001 -- the file is being dropped
+                    pass
             if exists(self.fs, self._sink.path):
                 self.fs.delete_file(self._sink.path)
         self._writer, self._sink, self._rows = None, None, 0
@@ -171,11 +189,42 @@ class ShardWriter:
     def close(self) -> list[FileEntry]:
         """Flush and return the written files. A table with no rows gets one empty file, so that
         its schema is always on disk."""
-        if self._pending_rows:
-            self._write_group(pa.concat_tables(self._pending))
-            self._pending, self._pending_rows = [], 0
-        if self._writer is None and not self.entries:
-            self._write_group(self.schema.empty_table())
-        if self._writer is not None:
-            self._finish_file()
+        try:
+            if self._pending_rows:
+                self._write_group(pa.concat_tables(self._pending))
+                self._pending, self._pending_rows = [], 0
+            if self._writer is None and not self.entries:
+                self._write_group(self.schema.empty_table())
+            if self._writer is not None:
+                self._finish_file()
+        except BaseException:
+            self.abort()
+            raise
         return self.entries
+
+
+def write_table_shards(fs: pafs.FileSystem, root: str, tables: list[tuple[str, pa.Schema, pa.Table]],
+                 target_bytes: int = DEFAULT_TARGET_BYTES, settings: ParquetSettings = ParquetSettings()
+                 ) -> list[FileEntry]:
+    """Each (name, schema, table) through a :class:`ShardWriter`; returns every file written. On a
+    failure (a full disk) the files this call created are deleted before the error goes on, so an
+    uncommitted build leaves no shards behind; a file that was there before (a committed shard
+    with the same bytes, hence the same name) stays."""
+    files: list[FileEntry] = []
+    created: list[str] = []
+    try:
+        for name, schema, table in tables:
+            w = ShardWriter(fs, root, name, schema, target_bytes, settings)
+            try:
+                w.write(table)
+                files.extend(w.close())
+            finally:
+                created.extend(w.created)
+    except BaseException:
+        for path in created:
+            try:
+                fs.delete_file(join(root, path))
+            except OSError:
+                pass
+        raise
+    return files

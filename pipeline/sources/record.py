@@ -57,8 +57,11 @@ def validate_raw(seq: RawSequence) -> None:
     if seq.hand_rot is not None and seq.hand_rot.shape != (T, 30):
         raise ValueError(f"hand_rot: expected shape ({T}, 30), got {seq.hand_rot.shape}")
     for name, arr in (("joints", seq.joints), ("obj_rot", seq.obj_R), ("obj_trans", seq.obj_t)):
-        if not np.isfinite(arr).all():
-            raise ValueError(f"{name}: contains NaN or inf")
+        bad = ~np.isfinite(arr.reshape(T, -1)).all(1)
+        if bad.any():
+            frames = np.flatnonzero(bad)
+            shown = ", ".join(str(int(f)) for f in frames[:5]) + (", ..." if len(frames) > 5 else "")
+            raise ValueError(f"{name}: NaN or inf in {len(frames)} of {T} frames (frame {shown})")
     ortho = np.abs(np.einsum("tji,tjk->tik", seq.obj_R, seq.obj_R) - np.eye(3)).max()
     if ortho > 1e-3 or (np.linalg.det(seq.obj_R) < 0).any():
         raise ValueError(f"obj_rot: not rotation matrices (max |R^T R - I| = {ortho:.2g})")
@@ -117,4 +120,8 @@ def canonicalise(seq: RawSequence, up_axis: str) -> RawSequence:
     validate_raw(seq)
     if up_axis == "z":
         seq = z_up_to_y_up(seq)
-    return resample(seq)
+    out = resample(seq)
+    if len(out.joints) < 2:
+        raise ValueError(f"joints: {len(seq.joints)} frames at {seq.fps:g} fps last {(len(seq.joints) - 1) / seq.fps:.3f} s, "
+                         f"{len(out.joints)} frame at {CANONICAL_FPS:g} fps; at least 2 are needed")
+    return out

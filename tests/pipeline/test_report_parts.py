@@ -33,11 +33,11 @@ def _rows():
     rows = []
     for i in range(6):
         rows.append({"sequence_id": f"s{i}", "source_sequence_id": f"s{i}", "kind": "source", "category": "box",
-                     "accepted": True, "penetration": float(rng.uniform(0, 0.01)), "floating": 0.0, "ch_f1": None})
+                     "split": "test" if i == 5 else "train", "accepted": True, "penetration": float(rng.uniform(0, 0.01)), "floating": 0.0, "ch_f1": None})
     for i in range(20):
         cat = "box" if i % 2 else "mug"
         rows.append({"sequence_id": f"a{i}", "source_sequence_id": f"s{i % 6}", "kind": "augmented", "category": cat,
-                     "accepted": bool(i % 5), "penetration": float(rng.uniform(0, 0.02)),
+                     "split": "test" if i % 6 == 5 else "train", "accepted": bool(i % 5), "penetration": float(rng.uniform(0, 0.02)),
                      "floating": float(rng.uniform(0, 0.1)), "ch_f1": float(rng.uniform(0.8, 1))})
     return rows
 
@@ -56,6 +56,12 @@ def test_observed_values_equal_a_plain_recomputation():
     inc = np.mean([r["penetration"] - src[r["source_sequence_id"]] for r in acc])
     assert obs["mean_penetration_increase"][0] == pytest.approx(inc)
     assert obs["rejected_inputs"][0] == 3.0
+    assert obs["empty_splits"][0] == 0.0
+    # the one test source dropped, its augmented rows (a5, a11, a17) too: no test rows left
+    no_test = [r for r in rows if r["split"] != "test"]
+    assert observe(no_test, 0)["empty_splits"] == (1.0, "no test rows")
+    assert observe([dict(r, accepted=False) for r in rows], 0)["empty_splits"] == (2.0, "no train and no test rows")
+    assert observe([], 0)["empty_splits"][0] is None
 
 
 def test_evaluate_turns_integrity_problems_into_fail_level_checks():

@@ -67,7 +67,7 @@ def test_joints_npz_reader_converts_z_up_and_rate(tmp_path):
 @pytest.mark.parametrize("change, message", [
     (dict(joints=np.zeros((40, 24, 3))), r"joints: expected shape \(T, 52, 3\)"),
     (dict(up_axis="x"), "up_axis"),
-    (dict(obj_trans=np.full((40, 3), np.nan)), "obj_trans: contains NaN"),
+    (dict(obj_trans=np.full((40, 3), np.nan)), "obj_trans: NaN or inf in 40 of 40 frames"),
     (dict(obj_rot=np.ones((40, 3, 3))), "obj_rot: not rotation matrices"),
 ])
 def test_joints_npz_bad_files_name_the_field(tmp_path, change, message):
