@@ -119,3 +119,16 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if _SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """With LIGHT_HOI_FAULT_TABLE=FILE, the fault matrix's outcomes as a markdown table."""
+    import sys
+
+    path, matrix = os.environ.get("LIGHT_HOI_FAULT_TABLE"), sys.modules.get("test_matrix")
+    if not path or matrix is None:
+        return
+    lines = ["| case | command | exit | outcome |", "|---|---|---|---|"]
+    for name, rows in matrix.OUTCOMES.items():
+        lines += [f"| {name} | {command} | {rc} | {line.replace('|', '/')} |" for command, rc, line in rows]
+    Path(path).write_text("\n".join(lines) + "\n")
