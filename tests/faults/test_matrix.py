@@ -27,6 +27,7 @@ import trimesh
 import yaml
 
 from flows.cli import main
+from pipeline.shards.dataset import BuildLock
 
 BASE = {"name": "fault", "output": "out", "seed": 0, "targets_per_sequence": 1, "correspondence": {"steps": 3},
         "retarget": {"iterations": 4, "min_iterations": 2}, "shards": {"target_bytes": 1 << 20, "row_group_rows": 4}}
@@ -201,6 +202,7 @@ def argv(command: str, f: Path, run: Path | None) -> list[str]:
         "view-missing": ["view", out, "seq-nowhere", "--out", str(f / "view.html")],
         "correspondence": ["correspondence", "train", "--dataset", out, "--category", "box", "--steps", "2",
                            "--out", str(f / "corr.pt")],
+        "correspondence-eval": ["correspondence", "eval", "--dataset", out, "--ckpt", str(f / "ev.pt")],
         "retarget": ["retarget", "--dataset", out, "--sequence", _first(f / "out"), "--target", "obj-nowhere",
                      "--out", str(f / "one.npz")],
         "sample": ["sample", "--ckpt", str(run), "--test-set", out, "--split", "train", "--limit", "1", "--steps", "2",
@@ -216,6 +218,7 @@ class Case:
     runs: tuple[tuple[str, int, str], ...]  # (command, exit code, text its output must contain)
     fault: Callable[[Path], None] | None = None  # applied to the copied build's output before the runs
     limit_bytes: int | None = None  # largest file a command may write (a full disk), for the augment runs
+    same_lock: bool = False  # after the runs, the lock is the one before the fault (a rebuild heals to the same bytes)
 
 
 SKIPS = "skip acceptance_rate"
@@ -268,12 +271,17 @@ CASES: dict[str, Case] = {
     # environment faults, on a copy of a committed build
     "shard deleted between builds": Case(None, (
         ("validate", 1, "missing: listed in the lock"), ("report", 1, "fail checksums"),
-        ("augment", 0, "previous dataset damaged"), ("validate", 0, "OK: 4 sequences")), fault=shard_deleted),
+        ("augment", 0, "previous dataset damaged"), ("validate", 0, "OK: 4 sequences")), fault=shard_deleted,
+        same_lock=True),
     "shard truncated": Case(None, (
         ("validate", 1, "FAIL"), ("augment", 0, "previous dataset damaged"), ("validate", 0, "OK")),
-        fault=truncated_shard),
+        fault=truncated_shard, same_lock=True),
     "model deleted between builds": Case(None, (
-        ("augment", 0, "1 models trained"), ("validate", 0, "OK: 4 sequences")), fault=model_deleted),
+        ("augment", 0, "1 models trained"), ("validate", 0, "OK: 4 sequences")), fault=model_deleted, same_lock=True),
+    # concurrency: a build holds the output (this process's claim, alive) while others come
+    "another build holds the output": Case(None, (
+        ("augment", 2, "another build"), ("validate", 0, "OK: 4 sequences"), ("info", 0, "sequences 4"),
+        ("report", 0, "report warn"), ("view", 0, "wrote")), fault=lambda out: BuildLock(str(out)).__enter__()),
     "lock of a newer format": Case(None, (
         ("validate", 1, "format version"), ("info", 2, "format version"), ("report", 2, "format version"),
         ("view", 2, "format version"), ("augment", 2, "is newer than this code's"),
@@ -286,7 +294,8 @@ CASES: dict[str, Case] = {
     "output not a folder": Case(recipe(output="recipe.yaml/out"), (
         ("augment", 2, "Not a directory"), ("ingest", 2, "Not a directory"))),
     "bad model inputs": Case(None, (
-        ("sample", 2, "checkpoint"), ("eval", 2, "ev.pt"), ("view-missing", 2, "no sequence 'seq-nowhere'"),
+        ("sample", 2, "checkpoint"), ("eval", 2, "ev.pt"), ("correspondence-eval", 2, "not a correspondence checkpoint"),
+        ("view-missing", 2, "no sequence 'seq-nowhere'"),
         ("retarget", 2, "obj-nowhere"))),
 }
 
@@ -347,6 +356,7 @@ def test_fault_matrix(name, committed, run_dir, prefect_harness, tmp_path):
     else:
         f.mkdir()
         (f / "recipe.yaml").write_text(yaml.safe_dump({**BASE, **case.make(f)}))
+    initial = _sha(f / "out" / "lock.json")
     if case.fault is not None:
         case.fault(f / "out")
     if name == "bad model inputs":
@@ -375,6 +385,8 @@ def test_fault_matrix(name, committed, run_dir, prefect_harness, tmp_path):
             stray = [p for p in (f / "out").rglob("*") if p.is_file() and (".tmp" in p.name or (
                 p.parent.name in ("objects", "sequences") and f"{p.parent.name}/{p.name}" not in listed))]
             assert not stray, (name, command, stray)
+    if case.same_lock:
+        assert _sha(f / "out" / "lock.json") == initial, name
 
 
 def _stated(text: str, want: str) -> str:
