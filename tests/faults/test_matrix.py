@@ -142,6 +142,15 @@ def npz_with(edit=None, fps=30.0):
     return make
 
 
+def ablation_without_unseen_objects(f):
+    """An ablation recipe whose dataset's split holds out no object: nothing to compare on unseen
+    objects, refused before any work."""
+    dataset = {k: v for k, v in {**BASE, **TWO}.items() if k not in ("name", "output")}
+    (f / "ablate.yaml").write_text(yaml.safe_dump({"name": "abl", "output": "abl", "dataset": {
+        **dataset, "split": {"by": "sequence", "test_fraction": 0.5}}}))
+    return TWO
+
+
 def recipe(**over):
     return lambda f: {**TWO, **over}
 
@@ -208,6 +217,7 @@ def argv(command: str, f: Path, run: Path | None) -> list[str]:
         "sample": ["sample", "--ckpt", str(run), "--test-set", out, "--split", "train", "--limit", "1", "--steps", "2",
                    "--out", str(f / "samples")],
         "evaluator": ["evaluator", "train", "--dataset", out, "--out", str(f / "ev.pt"), "--steps", "2"],
+        "ablate": ["ablate", str(f / "ablate.yaml")],
         "eval": ["eval", "--dataset", out, "--samples", out, "--evaluator", str(f / "ev.pt"), "--out", str(f / "e")],
     }[command]
 
@@ -268,6 +278,8 @@ CASES: dict[str, Case] = {
         ("augment", 1, "acceptance_rate 0 (fail < 0.5)"), ("validate", 1, "no committed dataset"))),
     "duplicate sequence across sources": Case(duplicate_ids, (
         ("augment", 0, "1 sequences (1 source"), ("info", 0, "seqs2/s0.npz: duplicate of"))),
+    "ablation without unseen objects": Case(ablation_without_unseen_objects, (
+        ("ablate", 2, "dataset.split"),)),
     # environment faults, on a copy of a committed build
     "shard deleted between builds": Case(None, (
         ("validate", 1, "missing: listed in the lock"), ("report", 1, "fail checksums"),
