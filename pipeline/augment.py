@@ -41,8 +41,7 @@ import pyarrow.compute as pc
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
-from schemas.arrow import OBJECT_SCHEMA, SEQUENCE_SCHEMA, schema_hash
-from schemas.arrow import FORMAT_VERSION
+from schemas.arrow import FORMAT_VERSION, OBJECT_SCHEMA, SEQUENCE_SCHEMA, schema_hash
 from schemas.errors import DatasetError, RecipeError
 from schemas.manifest import LOCK_FILE, InputEntry, ItemEntry, Lock, RejectedInput, Stats
 from schemas.recipe import QualitySpec, Recipe
@@ -452,7 +451,7 @@ def write_build(recipe: Recipe, out: str, stage: SourceStage, plan: BuildPlan, m
     seqs = pa.concat_tables([p.select(SEQUENCE_SCHEMA.names).cast(SEQUENCE_SCHEMA) for p in parts])
     seqs = seqs.take(pc.sort_indices(seqs, [("sequence_id", "ascending")]))
     files = write_table_shards(fs, root, [("objects", OBJECT_SCHEMA, objects), ("sequences", SEQUENCE_SCHEMA, seqs)],
-                         recipe.shards.target_bytes, ParquetSettings(row_group_rows=recipe.shards.row_group_rows))
+                               recipe.shards.target_bytes, ParquetSettings(row_group_rows=recipe.shards.row_group_rows))
     ids = seqs.column("sequence_id").to_pylist()
     kinds = pc.struct_field(seqs.column("provenance"), "kind").to_pylist()
     accepted = pc.struct_field(seqs.column("quality"), "accepted").to_pylist()

@@ -239,8 +239,8 @@ def write_tables(location: str, name: str, recipe_hash: str, shards: ShardSpec, 
     objects = sorted(objects, key=lambda o: o.object_id)
     records = sorted(records, key=lambda r: r.sequence_id)
     files = write_table_shards(fs, root, [("objects", OBJECT_SCHEMA, objects_table(objects)),
-                                    ("sequences", SEQUENCE_SCHEMA, sequences_table(records))],
-                         shards.target_bytes, ParquetSettings(row_group_rows=shards.row_group_rows))
+                                          ("sequences", SEQUENCE_SCHEMA, sequences_table(records))],
+                               shards.target_bytes, ParquetSettings(row_group_rows=shards.row_group_rows))
     lock = Lock(
         recipe_name=name, recipe_hash=recipe_hash, code_version=code_version(),
         schema_hashes={"sequences": schema_hash(SEQUENCE_SCHEMA), "objects": schema_hash(OBJECT_SCHEMA)},

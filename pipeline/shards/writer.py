@@ -204,8 +204,8 @@ class ShardWriter:
 
 
 def write_table_shards(fs: pafs.FileSystem, root: str, tables: list[tuple[str, pa.Schema, pa.Table]],
-                 target_bytes: int = DEFAULT_TARGET_BYTES, settings: ParquetSettings = ParquetSettings()
-                 ) -> list[FileEntry]:
+                       target_bytes: int = DEFAULT_TARGET_BYTES, settings: ParquetSettings = ParquetSettings()
+                       ) -> list[FileEntry]:
     """Each (name, schema, table) through a :class:`ShardWriter`; returns every file written. On a
     failure (a full disk) the files this call created are deleted before the error goes on, so an
     uncommitted build leaves no shards behind; a file that was there before (a committed shard
