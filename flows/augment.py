@@ -128,6 +128,9 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
             progress("models", 0, len(futures), "")
         for k, f in enumerate(futures):
             progress("models", k + 1, len(futures), f"{f.result()} ready")
+        moved = A.recompute_if_retrained_differs(out, plan, previous, [m.model_id for m in trained])
+        if moved:
+            say(f"retrained models differ from the previous build's: {len(moved)} reused items are computed")
         t_rt = time.perf_counter()
         chunks = A.partition(plan.compute, max(1, -(-len(plan.compute) // ITEMS_PER_TASK)))
         futures = [retarget_task.submit(out, stage.folder, c, settings) for c in chunks]
@@ -143,7 +146,7 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
         pending = write_task(recipe, out, stage, plan, models)
         checked = report_task(recipe, out, pending)
         if checked["status"] == "fail":
-            A.abandon_pending(out, pending, _previous(out))
+            A.abandon_pending(out, pending)
             # the run fails with the checks as its data, not with a traceback in the log; run_augment
             # raises ChecksFailed for the caller
             return Failed(message="checks failed, build not committed",

@@ -557,10 +557,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _os_error(exc: OSError) -> str:
-    """One line for a failed file operation: what the system said and where (pyarrow's messages
-    carry the errno text in their own words)."""
-    what = os.strerror(exc.errno) if exc.errno else str(exc).splitlines()[0]
-    return f"{what}: {exc.filename}" if exc.filename else what
+    """One line for a failed file operation: what the system said and where. pyarrow's errors
+    carry no filename; their own first line names the path."""
+    import re
+
+    if exc.filename:
+        return f"{os.strerror(exc.errno) if exc.errno else exc.strerror}: {exc.filename}"
+    return re.sub(r"^\[Errno \d+\] ", "", str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
 
 
 if __name__ == "__main__":

@@ -41,7 +41,7 @@ import pyarrow.compute as pc
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
-from schemas.arrow import FORMAT_VERSION, OBJECT_SCHEMA, SEQUENCE_SCHEMA, schema_hash
+from schemas.arrow import OBJECT_SCHEMA, SEQUENCE_SCHEMA, schema_hash
 from schemas.errors import DatasetError, RecipeError
 from schemas.manifest import LOCK_FILE, InputEntry, ItemEntry, Lock, RejectedInput, Stats
 from schemas.recipe import QualitySpec, Recipe
@@ -54,7 +54,7 @@ from .objects import PreparedObject
 from .records import SequenceRecord, objects_from_table, objects_table, records_from_table, sequences_table
 from .retarget import RetargetConfig, RetargetItem, correspondence_for, retarget
 from .retarget.config import ConfigError
-from .shards.dataset import Dataset, commit, discard_written
+from .shards.dataset import Dataset, commit, committed_lock, discard_written, refuse_newer_format
 from .shards.files import atomic_write, resolve
 from .shards.writer import ParquetSettings, write_table_shards
 from .splits import held_out_objects
@@ -279,20 +279,11 @@ def load_model(out: str, model_id: str):
 def previous_build(out: str) -> tuple[Dataset | None, str]:
     """The committed dataset at ``out`` that a build may reuse, and a note when one is there but
     cannot be reused (read as no previous build: everything is recomputed, the models on disk
-    are still used). Raises DatasetError for a lock of a newer format version: this code must
-    not overwrite a dataset it cannot read."""
+    are still used). Raises DatasetError for a lock of a newer format version."""
+    refuse_newer_format(out)
     fs, root = resolve(out)
-    lock_path = f"{root}/{LOCK_FILE}"
-    if fs.get_file_info(lock_path).type != pafs.FileType.File:
+    if fs.get_file_info(f"{root}/{LOCK_FILE}").type != pafs.FileType.File:
         return None, ""
-    try:
-        with fs.open_input_stream(lock_path) as f:
-            version = json.loads(f.read()).get("format_version")
-    except (OSError, ValueError, AttributeError):
-        version = None
-    if isinstance(version, int) and version > FORMAT_VERSION:
-        raise DatasetError(LOCK_FILE, f"format version {version} is newer than this code's {FORMAT_VERSION}: "
-                                      f"this light-hoi cannot build into {out} (upgrade it, or choose another output)")
     try:
         ds = Dataset.open(out)
     except (DatasetError, OSError) as exc:
@@ -417,6 +408,24 @@ def classify(out: str, items: list[Item], previous: Dataset | None) -> BuildPlan
     return plan
 
 
+def recompute_if_retrained_differs(out: str, plan: BuildPlan, previous: Dataset | None,
+                                   retrained: list[str]) -> list[Item]:
+    """Reused items made with a model that was retrained in this build (its file was gone) and
+    came out with other bytes than the previous build's (training on another machine, another
+    torch): they move from ``plan.reuse`` to ``plan.compute``, so no row is attributed to a model
+    that did not make it. Returns the moved items."""
+    if previous is None or not retrained:
+        return []
+    before = {e.id: e.content_hash for e in previous.lock.inputs if e.kind == "model"}
+    changed = {m for m in retrained if m in before
+               and hashlib.sha256(model_path(out, m).read_bytes()).hexdigest() != before[m]}
+    moved = [i for i in plan.reuse if i.source_model in changed or i.target_model in changed]
+    if moved:
+        plan.reuse = [i for i in plan.reuse if i not in moved]
+        plan.compute = sorted(plan.compute + moved, key=lambda i: i.key)
+    return moved
+
+
 def partition(items: list[Item], chunks: int) -> list[list[Item]]:
     """Split items (sorted by key) into at most ``chunks`` contiguous runs of near-equal size."""
     chunks = max(1, min(chunks, len(items)))
@@ -481,7 +490,8 @@ def write_build(recipe: Recipe, out: str, stage: SourceStage, plan: BuildPlan, m
     counts = dataset_counts(records, objs, files, stage.rejected)
     counts["augmented_accepted"] = sum(r.quality.accepted for r in records if r.provenance.kind == "augmented")
     counts["augmented_rejected"] = sum(not r.quality.accepted for r in records if r.provenance.kind == "augmented")
-    counts["sources_without_contact"] = sum(1 for r in records if r.provenance.kind == "source" and not augmentable(r))
+    counts["sources_without_contact"] = sum(1 for r in records if r.provenance.kind == "source" and r.quality.accepted
+                                            and not augmentable(r))
     return PendingBuild(lock, counts, Stats("", feature_stats([r for r in records if r.quality.accepted])))
 
 
@@ -492,11 +502,11 @@ def commit_pending(out: str, pending: PendingBuild) -> None:
     _clean(out, pending.lock)
 
 
-def abandon_pending(out: str, pending: PendingBuild, previous: Dataset | None) -> list[str]:
+def abandon_pending(out: str, pending: PendingBuild) -> list[str]:
     """Drop a written build that will not be committed (its data files the committed lock does
-    not list). The staging area stays, so a rerun reuses the retargeted items."""
+    not list, damaged or not). The staging area stays, so a rerun reuses the retargeted items."""
     fs, root = resolve(out)
-    return discard_written(fs, root, pending.lock, previous.lock if previous is not None else None)
+    return discard_written(fs, root, pending.lock, committed_lock(out))
 
 
 def _aug_id_from_key(key: str) -> str:

@@ -19,7 +19,6 @@ import numpy as np
 
 from schemas.arrow import OBJECT_SCHEMA, SEQUENCE_SCHEMA, schema_hash
 from schemas.manifest import FileEntry, Info, InputEntry, ItemEntry, Lock, RejectedInput, Stats
-from schemas.errors import DatasetError
 from schemas.recipe import MESH_UNITS, Recipe, ShardSpec
 
 from . import metrics
@@ -27,7 +26,7 @@ from .contacts import MeshQuery, contact_labels, foot_contacts, joint_object_dis
 from .objects import PreparedObject, prepare_object
 from .records import Provenance, Quality, SequenceRecord, objects_table, sequence_content_id, sequences_table
 from .rotation import matrix_to_rot6d
-from .shards.dataset import BuildLock, Dataset, commit, discard_written
+from .shards.dataset import BuildLock, Dataset, commit, committed_lock, discard_written, refuse_newer_format
 from .shards.files import resolve
 from .shards.stats import STAT_FEATURES, compute, merge
 from .shards.writer import ParquetSettings, write_table_shards
@@ -287,6 +286,7 @@ def ingest(recipe: Recipe, progress: Progress | None = None) -> IngestReport:
     location = str(recipe.output)
     rejected: list[RejectedInput] = []
     repairs: list[str] = []
+    refuse_newer_format(location)  # before any work
     with BuildLock(location):
         lib, records, inputs = source_records(recipe, rejected, repairs, recipe.content_hash(), progress)
         say(f"objects: {len(lib.objects)} prepared; sequences: {len(records)}; {len(rejected)} inputs rejected")
@@ -304,10 +304,8 @@ def checked_write(recipe: Recipe, location: str, records: list[SequenceRecord], 
     from .report import ChecksFailed, publish_staged, reject_staged, stage_report
 
     fs, root = resolve(location)
-    try:
-        committed = Dataset.open(location).lock
-    except (DatasetError, OSError):
-        committed = None
+    refuse_newer_format(location)
+    committed = committed_lock(location)
     lock, counts, stats = write_shards(recipe, location, records, objects, lock_inputs, rejected)
     report = stage_report(location, lock, counts, recipe.checks, asdict(recipe.quality))
     if report.status == "fail":

@@ -129,6 +129,30 @@ class Dataset:
             yield from iter_shard_batches(self.fs, self.root, e, columns, batch_size, verify)
 
 
+def refuse_newer_format(location: str | os.PathLike) -> None:
+    """Raise DatasetError when the lock at ``location`` is of a newer format version than this
+    code's: a build must not overwrite (and its commit clean away) a dataset it cannot read."""
+    from schemas.arrow import FORMAT_VERSION
+
+    fs, root = resolve(location)
+    try:
+        version = json.loads(read_bytes(fs, join(root, LOCK_FILE))).get("format_version")
+    except (OSError, ValueError, AttributeError):
+        return  # no lock, or none this check can read: Dataset.open says what is wrong with it
+    if isinstance(version, int) and version > FORMAT_VERSION:
+        raise DatasetError(LOCK_FILE, f"format version {version} is newer than this code's {FORMAT_VERSION}: "
+                                      f"this light-hoi cannot build into {location} (upgrade it, or choose another output)")
+
+
+def committed_lock(location: str | os.PathLike) -> Lock | None:
+    """The lock committed at ``location`` whatever the state of its files (None when there is none
+    this code reads): what a build that is abandoned must leave in place."""
+    try:
+        return Dataset.open(location).lock
+    except (DatasetError, OSError):
+        return None
+
+
 class BuildLocked(RuntimeError):
     """Another build holds this output."""
 

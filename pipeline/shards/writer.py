@@ -124,6 +124,7 @@ class ShardWriter:
         self.target_bytes, self.settings = target_bytes, settings
         self.entries: list[FileEntry] = []
         self.created: list[str] = []  # paths of entries that were not on disk before
+        self._failed = False  # a failed write: the writer takes no more rows (they would miss some)
         self._pending: list[pa.Table] = []
         self._pending_rows = 0
         self._sink: _HashingSink | None = None
@@ -132,6 +133,7 @@ class ShardWriter:
 
     def write(self, table: pa.Table) -> None:
         """Add rows; a failed write (a full disk) drops the file being written and raises."""
+        self._usable()
         table = conform(table, self.schema, self.table)
         self._pending.append(table)
         self._pending_rows += table.num_rows
@@ -145,6 +147,10 @@ class ShardWriter:
         except BaseException:
             self.abort()
             raise
+
+    def _usable(self) -> None:
+        if self._failed:
+            raise RuntimeError(f"{self.table}: this writer failed earlier; its rows are incomplete")
 
     def _write_group(self, group: pa.Table) -> None:
         if self._writer is None:
@@ -174,7 +180,9 @@ class ShardWriter:
         self._writer, self._sink, self._rows = None, None, 0
 
     def abort(self) -> None:
-        """Drop the file being written (its temporary name never becomes a shard)."""
+        """Drop the file being written (its temporary name never becomes a shard); the writer
+        refuses further rows."""
+        self._failed = True
         if self._sink is not None:
             self._sink.abort()
             if self._writer is not None:
@@ -189,6 +197,7 @@ class ShardWriter:
     def close(self) -> list[FileEntry]:
         """Flush and return the written files. A table with no rows gets one empty file, so that
         its schema is always on disk."""
+        self._usable()
         try:
             if self._pending_rows:
                 self._write_group(pa.concat_tables(self._pending))

@@ -158,6 +158,11 @@ def recipe(**over):
 # --------------------------------------------------------------------------- faults on a committed build
 
 
+def _all_items_staged(f: Path, n: int) -> None:
+    staged = list((f / "out" / ".staging" / "items").glob("*.parquet"))
+    assert len(staged) == n, f"{len(staged)} items staged, expected {n}"
+
+
 def _lock(out: Path) -> dict:
     return json.loads((out / "lock.json").read_text())
 
@@ -225,10 +230,11 @@ def argv(command: str, f: Path, run: Path | None) -> list[str]:
 @dataclass(frozen=True)
 class Case:
     make: Callable[[Path], dict] | None  # writes inputs, returns recipe parts (None: a copy of the shared build)
-    runs: tuple[tuple[str, int, str], ...]  # (command, exit code, text its output must contain)
+    runs: tuple[tuple[str, int, str | tuple[str, ...]], ...]  # (command, exit code, text(s) its output must contain)
     fault: Callable[[Path], None] | None = None  # applied to the copied build's output before the runs
     limit_bytes: int | None = None  # largest file a command may write (a full disk), for the augment runs
     same_lock: bool = False  # after the runs, the lock is the one before the fault (a rebuild heals to the same bytes)
+    after: Callable[[Path], None] | None = None  # more checks on the case folder after the runs
 
 
 SKIPS = "skip acceptance_rate"
@@ -236,7 +242,9 @@ CASES: dict[str, Case] = {
     # empty results
     "every source rejected": Case(every_source_rejected, (
         ("augment", 0, "0 sequences (0 source"), ("validate", 0, "OK: 0 sequences, 6 objects"),
-        ("info", 0, "rejected inputs: 2"), ("report", 0, SKIPS), ("view-missing", 2, "0 sequences"),
+        ("info", 0, "rejected inputs: 2"),
+        ("report", 0, (SKIPS, "skip mean_ch_f1", "skip mean_penetration:", "warn rejected_inputs: 2.0")),
+        ("view-missing", 2, "0 sequences"),
         ("train", 2, "no accepted source+augmented rows"), ("evaluator", 2, "0 captioned source rows"),
         ("correspondence", 0, "done in"))),
     "every target rejected": Case(every_target_rejected, (
@@ -297,12 +305,13 @@ CASES: dict[str, Case] = {
     "lock of a newer format": Case(None, (
         ("validate", 1, "format version"), ("info", 2, "format version"), ("report", 2, "format version"),
         ("view", 2, "format version"), ("augment", 2, "is newer than this code's"),
-        ("train", 2, "format version")), fault=newer_lock),
+        ("ingest", 2, "is newer than this code's"), ("train", 2, "format version")), fault=newer_lock),
     "disk full while writing": Case(None, (
         ("augment", 2, "File too large"), ("validate", 0, "OK: 4 sequences")),
         fault=lambda out: (out.parent / "recipe.yaml").write_text(
             (out.parent / "recipe.yaml").read_text().replace("num_sequences: 2", "num_sequences: 4")),
-        limit_bytes=1_000_000),  # the staged sources and items fit, the new 1.15 MB sequences shard does not
+        limit_bytes=1_000_000,  # the staged sources and items fit, the new 1.15 MB sequences shard does not
+        after=lambda f: _all_items_staged(f, 2)),  # both new items (2 are reused): the write failed in write-shards
     "output not a folder": Case(recipe(output="recipe.yaml/out"), (
         ("augment", 2, "Not a directory"), ("ingest", 2, "Not a directory"))),
     "bad model inputs": Case(None, (
@@ -383,10 +392,12 @@ def test_fault_matrix(name, committed, run_dir, prefect_harness, tmp_path):
         lock = _sha(f / "out" / "lock.json")
         rc, out, err = run_command(argv(command, f, run), case.limit_bytes if command == "augment" else None)
         said = out + err
-        seen.append((command, rc, _stated(err if rc == 2 else said, text)))
+        texts = (text,) if isinstance(text, str) else text
+        seen.append((command, rc, _stated(err if rc == 2 else said, texts[0])))
         assert "Traceback" not in said, (name, command, said[-3000:])
         assert rc == code, (name, command, rc, said[-3000:])
-        assert text in said, (name, command, text, said[-3000:])
+        for t in texts:
+            assert t in said, (name, command, t, said[-3000:])
         if rc == 2:
             assert len(err.strip().splitlines()) == 1 and err.startswith("error: "), (name, command, err)
         if rc != 0:  # a failing command changes no committed dataset
@@ -399,6 +410,8 @@ def test_fault_matrix(name, committed, run_dir, prefect_harness, tmp_path):
             assert not stray, (name, command, stray)
     if case.same_lock:
         assert _sha(f / "out" / "lock.json") == initial, name
+    if case.after is not None:
+        case.after(f)
 
 
 def _stated(text: str, want: str) -> str:

@@ -212,3 +212,28 @@ def test_bad_recipes_are_refused_before_any_work(tmp_path, over, field):
         recipe = Recipe.load(folder / "recipe.yaml", CATEGORIES)
         run_augment(recipe, "threads", 1)
     assert not (folder / "out").exists()
+
+
+def test_items_reused_with_a_model_retrained_to_other_bytes_are_computed(tmp_path):
+    """A deleted model is retrained; if its bytes differ from the previous build's, the items
+    that used it are not reused (their rows came from the old model)."""
+    import hashlib
+    from types import SimpleNamespace
+
+    from pipeline import augment as A
+    from schemas.manifest import InputEntry
+
+    out = str(tmp_path)
+    A.model_path(out, "m-same").parent.mkdir(parents=True)
+    A.model_path(out, "m-same").write_bytes(b"same")
+    A.model_path(out, "m-new").write_bytes(b"retrained")
+    previous = SimpleNamespace(lock=SimpleNamespace(inputs=[
+        InputEntry("model", "m-same", hashlib.sha256(b"same").hexdigest()),
+        InputEntry("model", "m-new", hashlib.sha256(b"old bytes").hexdigest())]))
+    items = [A.Item(k, "s", "t", "box", sm, tm) for k, sm, tm in
+             (("a", "m-same", "m-same"), ("b", "m-same", "m-new"), ("c", "m-other", "m-other"))]
+    plan = A.BuildPlan(items, reuse=list(items), compute=[])
+    moved = A.recompute_if_retrained_differs(out, plan, previous, ["m-same", "m-new"])
+    assert [i.key for i in moved] == ["b"]
+    assert [i.key for i in plan.reuse] == ["a", "c"] and [i.key for i in plan.compute] == ["b"]
+    assert A.recompute_if_retrained_differs(out, plan, None, ["m-new"]) == []

@@ -71,7 +71,8 @@ def _not_blank(img: np.ndarray, min_std: float = 8.0, min_fraction: float = 0.03
     lum = img @ np.array([0.299, 0.587, 0.114])
     flat = img.reshape(-1, 3)
     packed = (flat[:, 0].astype(np.int64) << 16) | (flat[:, 1].astype(np.int64) << 8) | flat[:, 2]
-    top = int(np.bincount(packed, minlength=1 << 24).argmax())  # the most common colour (one pass, not a row sort)
+    colours, counts = np.unique(packed, return_counts=True)  # one int per pixel: no row-wise sort
+    top = int(colours[counts.argmax()])  # the most common colour
     background = np.array([top >> 16, (top >> 8) & 255, top & 255])
     away = float((np.abs(flat - background).sum(1) > 30).mean())
     assert lum.std() > min_std and away > min_fraction, f"blank picture: std {lum.std():.1f}, {away:.1%} non-background"

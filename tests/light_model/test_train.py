@@ -265,21 +265,27 @@ def test_a_run_killed_mid_epoch_resumes_exactly(tiny_dataset, tmp_path):
     run = tmp_path / "killed"
     child = subprocess.Popen([sys.executable, "-m", "flows.cli", "train", "--out", str(run), *common], cwd=ROOT,
                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.time() + 300
-    while time.time() < deadline and child.poll() is None:
-        if (run / CHECKPOINT).exists():
-            c = load_checkpoint(run / CHECKPOINT)
-            if c["step"] >= 6 and c["samplers"][0]["position"] > 0:  # a checkpoint inside an epoch
-                break
-        time.sleep(0.02)
-    assert child.poll() is None, "the run ended before it could be killed"
-    child.send_signal(signal.SIGKILL)
-    assert child.wait(60) == -signal.SIGKILL
-    ckpt = load_checkpoint(run / CHECKPOINT)
-    assert 6 <= ckpt["step"] < 60 and ckpt["samplers"][0]["position"] > 0, ckpt["samplers"]
-    again = _cli("train", "--out", str(run), "--dataset", str(tiny_dataset), "--resume", "--quiet", env=env)
-    assert again.returncode == 0, again.stderr
-    assert whole.wait(300) == 0, whole.stderr.read()
+    try:  # neither process outlives a failed assertion
+        deadline = time.time() + 300
+        while time.time() < deadline and child.poll() is None:
+            if (run / CHECKPOINT).exists():
+                c = load_checkpoint(run / CHECKPOINT)
+                if c["step"] >= 6 and c["samplers"][0]["position"] > 0:  # a checkpoint inside an epoch
+                    break
+            time.sleep(0.02)
+        assert child.poll() is None, "the run ended before it could be killed"
+        child.send_signal(signal.SIGKILL)
+        assert child.wait(60) == -signal.SIGKILL
+        ckpt = load_checkpoint(run / CHECKPOINT)
+        assert 6 <= ckpt["step"] < 60 and ckpt["samplers"][0]["position"] > 0, ckpt["samplers"]
+        again = _cli("train", "--out", str(run), "--dataset", str(tiny_dataset), "--resume", "--quiet", env=env)
+        assert again.returncode == 0, again.stderr
+        assert whole.wait(300) == 0, whole.stderr.read()
+    finally:
+        for p in (whole, child):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
     _same_weights(tmp_path / "whole", run)
     assert _train_logs(tmp_path / "whole") == _train_logs(run)  # steps logged after the checkpoint are dropped
 
