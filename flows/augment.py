@@ -118,11 +118,11 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
         trained = [m for m in models.values() if m.model_id in need and m.model_id != A.PCA_MODEL
                    and not A.model_path(out, m.model_id).is_file()]
         on_disk = set(need) - {m.model_id for m in trained} - {A.PCA_MODEL}
+        idle = A.sources_without_contact(records)
         say(f"plan: {len(items)} items -- reuse {len(plan.reuse)}, resume {len(plan.resume)}, "
             f"compute {len(plan.compute)}, remove {len(plan.remove)}; "
             f"correspondence models: train {len(trained)}, reuse {len(on_disk)}"
-            + (f"; {idle} source sequences without contact are not augmented" if (idle := sum(
-                1 for r in records if r.quality.accepted and not A.augmentable(r))) else ""))
+            + (f"; {idle} source sequences without contact are not augmented" if idle else ""))
         futures = [model_task.submit(out, stage.folder, m, settings) for m in trained]
         if futures:
             progress("models", 0, len(futures), "")

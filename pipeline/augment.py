@@ -321,6 +321,11 @@ def augmentable(rec: SequenceRecord) -> bool:
     return bool(np.asarray(rec.contacts).any())
 
 
+def sources_without_contact(records: list[SequenceRecord]) -> int:
+    """Accepted source rows that :func:`augmentable` leaves out."""
+    return sum(1 for r in records if r.provenance.kind == "source" and r.quality.accepted and not augmentable(r))
+
+
 def plan_items(recipe: Recipe, settings: Settings, records: list[SequenceRecord],
                objects: dict[str, PreparedObject], models: dict[str, ModelPlan]) -> list[Item]:
     """Every work item of the recipe, sorted by key."""
@@ -490,8 +495,7 @@ def write_build(recipe: Recipe, out: str, stage: SourceStage, plan: BuildPlan, m
     counts = dataset_counts(records, objs, files, stage.rejected)
     counts["augmented_accepted"] = sum(r.quality.accepted for r in records if r.provenance.kind == "augmented")
     counts["augmented_rejected"] = sum(not r.quality.accepted for r in records if r.provenance.kind == "augmented")
-    counts["sources_without_contact"] = sum(1 for r in records if r.provenance.kind == "source" and r.quality.accepted
-                                            and not augmentable(r))
+    counts["sources_without_contact"] = sources_without_contact(records)
     return PendingBuild(lock, counts, Stats("", feature_stats([r for r in records if r.quality.accepted])))
 
 

@@ -304,7 +304,6 @@ def checked_write(recipe: Recipe, location: str, records: list[SequenceRecord], 
     from .report import ChecksFailed, publish_staged, reject_staged, stage_report
 
     fs, root = resolve(location)
-    refuse_newer_format(location)
     committed = committed_lock(location)
     lock, counts, stats = write_shards(recipe, location, records, objects, lock_inputs, rejected)
     report = stage_report(location, lock, counts, recipe.checks, asdict(recipe.quality))
