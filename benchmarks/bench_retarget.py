@@ -3,10 +3,13 @@ Floating, CH_prec, CH_rec, CH_F1) for the source sequences and their augmentatio
 and overall, with acceptance and throughput; then throughput for 300-frame sequences with one and
 with two worker processes.
 
-    python benchmarks/bench_retarget.py [--sequences 120] [--steps 150] [--workers 2]
+    python benchmarks/bench_retarget.py [--sequences 120] [--steps 150] [--workers 2] [--capture-noise]
 
 Each source sequence of the demo recipe gets one target: another object of its category, drawn
 from a seed. Correspondence models are trained per category on the category's objects.
+``--capture-noise`` builds the sources with the synthetic source's default capture noise (fingers
+0-8 mm inside the surface, 3 mm marker jitter, 5 cm/s foot slide: ``capture_noise: true``), so the
+retargeting starts from captured-like motion instead of clean procedural motion.
 """
 
 from __future__ import annotations
@@ -100,7 +103,11 @@ def main() -> None:
     ap.add_argument("--throughput-pairs", type=int, default=16)
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--dataset", help="use this built dataset instead of ingesting the demo recipe")
+    ap.add_argument("--capture-noise", action="store_true",
+                    help="build the source sequences with capture noise (capture_noise: true)")
     args = ap.parse_args()
+    if args.capture_noise and args.dataset:
+        ap.error("--capture-noise applies to the dataset the benchmark builds, not to --dataset")
     config, quality = RetargetConfig(), QualitySpec()
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -109,11 +116,13 @@ def main() -> None:
             recipe = Recipe.from_dict({
                 "name": "bench-retarget", "output": str(Path(tmp) / "ds"), "seed": 0,
                 "objects": [{"kind": "synthetic", "instances_per_category": args.instances}],
-                "sources": [{"kind": "synthetic", "num_sequences": args.sequences}]}, ROOT, CATEGORIES)
+                "sources": [{"kind": "synthetic", "num_sequences": args.sequences,
+                             **({"capture_noise": True} if args.capture_noise else {})}]}, ROOT, CATEGORIES)
             t0 = time.perf_counter()
             ingest(recipe)
             location = str(recipe.output)
-            print(f"source dataset: {args.sequences} sequences in {time.perf_counter() - t0:.1f} s", flush=True)
+            noise = " with capture noise" if args.capture_noise else ""
+            print(f"source dataset: {args.sequences} sequences{noise} in {time.perf_counter() - t0:.1f} s", flush=True)
         records, objects = load_dataset(location)
         records = [r for r in records if r.provenance.kind == "source"]  # an augmented dataset holds both
 

@@ -31,7 +31,7 @@ dataset:                       # a dataset recipe (as demo.yaml) without name, o
     min_ch_f1: 0.9
     max_contact_distance_error: 0.02
     max_bone_length_error: 0.001
-    max_tilt: 45
+    max_implausible_rest: 0.1
   checks:                      # a small build: report, never stop the ablation
     acceptance_rate: {warn: 0.9, fail: null}
     mean_penetration: {warn: 0.005, fail: null}

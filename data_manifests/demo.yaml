@@ -37,7 +37,7 @@ quality:
   min_ch_f1: 0.9
   max_contact_distance_error: 0.02
   max_bone_length_error: 0.001
-  max_tilt: 45                 # degrees: the target object may not stand otherwise than the source's
+  max_implausible_rest: 0.1       # an object set down must rest on a stable pose (centre of mass over its support)
 shards:
   target_bytes: 134217728
   row_group_rows: 64
@@ -50,4 +50,4 @@ checks:
   mean_floating: {warn: 0.02, fail: 0.05}
   mean_ch_f1: {warn: 0.95, fail: 0.9}
   rejected_inputs: {warn: 0, fail: null}
-  tilted_rate: {warn: 0.02, fail: null}   # objects standing otherwise than the source's (> 45 degrees)
+  implausible_rest_rate: {warn: 0.02, fail: null}   # objects set down off a stable resting pose

@@ -90,7 +90,7 @@ def resolve_object(spec: str, dataset: str | None, category: str | None = None) 
         try:
             mesh = read_mesh(spec)
             obj = prepare_object(mesh.vertices, mesh.faces, name=Path(spec).stem, category=category or "unknown",
-                                 source="mesh_file", licence=USER_LICENCE)
+                                 source="mesh_file", licence=USER_LICENCE, solid=mesh.solid)
         except (MeshError, ValueError) as exc:
             raise ValueError(f"--object {spec}: the mesh failed preparation ({exc})") from None
         return obj, spec
@@ -121,7 +121,7 @@ def frames_to_record(frames: np.ndarray, obj: PreparedObject, query: MeshQuery, 
     R = rot6d_to_matrix(frames[:, 186:192].astype(np.float64)).astype(np.float32)
     t = frames[:, 192:195].astype(np.float32)
     dist = joint_object_distances(query, joints, R, t)
-    quality = Quality(metrics.motion_quality(dist, joints, obj.vertices, R, t, fps))
+    quality = Quality(metrics.motion_quality(dist, joints, obj.vertices, R, t, fps, obj))
     texts = [text]
     sid = sequence_content_id(joints, R, t, obj.object_id, texts + [json.dumps(generation, sort_keys=True)])
     return SequenceRecord(
@@ -225,7 +225,7 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
     recipe_hash = hashlib.sha256(json.dumps({**settings, "object": obj.object_id, "seed": seed, "num": num,
                                              "prompts": prompts}, sort_keys=True).encode()).hexdigest()
     jobs = [(p, i * num + r) for i, p in enumerate(prompts) for r in range(num)]
-    query = MeshQuery(obj.vertices, obj.faces)
+    query = MeshQuery(*obj.solid)
     dev = next(run.model.parameters()).device
     bps = torch.from_numpy(obj.bps.astype(np.float32)).to(dev)
     shape = torch.from_numpy(body_shape(None, None)).to(dev)
@@ -339,7 +339,7 @@ def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, s
             for (r, k, i), p, xi in zip(part, prompts, x):
                 obj = objects[r.object_id]
                 if obj.object_id not in queries:
-                    queries[obj.object_id] = MeshQuery(obj.vertices, obj.faces)
+                    queries[obj.object_id] = MeshQuery(*obj.solid)
                 gen = {**settings, "frames": T, "seed": seed + i, "reference": r.sequence_id, "repeat": k}
                 records.append(frames_to_record(xi, obj, queries[obj.object_id], p, r.fps, gen, recipe_hash))
             done += n

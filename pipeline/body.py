@@ -48,6 +48,8 @@ CAPSULE_NAMES: tuple[str, ...] = tuple(c[0] for c in _CAPSULES)
 CAPSULE_JOINTS: np.ndarray = np.array([(_J[a], _J[b]) for _, a, b, _ in _CAPSULES], dtype=np.int64)  # (K, 2)
 CAPSULE_RADII: np.ndarray = np.array([c[3] for c in _CAPSULES])  # (K,)
 NUM_CAPSULES = len(_CAPSULES)
+# the capsules of the body without the hands (palms and fingers): (K',) indices
+BODY_CAPSULES: np.ndarray = np.array([i for i, c in enumerate(_CAPSULES) if "palm" not in c[0] and c[3] > 0.01])
 REFERENCE_HEIGHT = 1.70
 # thigh + shank of the reference body (FACTS §1 proportions), to scale radii to a skeleton
 _REFERENCE_LEG = (0.245 + 0.246) * REFERENCE_HEIGHT

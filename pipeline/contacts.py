@@ -43,6 +43,13 @@ class MeshQuery:
         ans = self.scene.compute_closest_points(q, nthreads=1)
         return ans["points"].numpy(), ans["primitive_normals"].numpy()
 
+    def ray_distance(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """Distance along each ray to its first surface hit (inf where it hits none).
+        origins, directions (..., 3), directions unit -> (...)."""
+        rays = np.concatenate([np.asarray(origins, dtype=np.float32), np.asarray(directions, dtype=np.float32)], -1)
+        ans = self.scene.cast_rays(self._o3d.core.Tensor(np.ascontiguousarray(rays)), nthreads=1)
+        return ans["t_hit"].numpy()
+
 
 def to_object_frame(points: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray) -> np.ndarray:
     """World points (T, N, 3) into the object's mesh frame, given its pose R (T, 3, 3), t (T, 3)."""

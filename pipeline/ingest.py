@@ -95,7 +95,7 @@ def _read_object(path: str, name: str, category: str, scale: float, rejected: li
     try:
         mesh = read_mesh(path, scale)
         obj = prepare_object(mesh.vertices, mesh.faces, name=name, category=category,
-                             source="mesh_file", licence=USER_LICENCE)
+                             source="mesh_file", licence=USER_LICENCE, solid=mesh.solid)
     except (MeshError, ValueError) as exc:
         rejected.append(RejectedInput(path, str(exc)))
         return None
@@ -105,30 +105,33 @@ def _read_object(path: str, name: str, category: str, scale: float, rejected: li
 
 def read_sources(recipe: Recipe, lib: Library, rejected: list[RejectedInput],
                  progress: Progress | None = None) -> list[RawSequence]:
-    """Step 2: every sequence of every source, canonicalised (y up, 30 fps). A file that cannot be
-    read is rejected with its reason; a missing SMPL-H folder stops the build."""
+    """Step 2: every sequence of every source, canonicalised (y up, 30 fps; the source's
+    ``up_axis`` says what is up in its files). A file that cannot be read is rejected with its
+    reason; a missing SMPL-H folder stops the build."""
     out: list[RawSequence] = []
     for spec in recipe.sources:
         name = spec.name or spec.kind
+        up = spec.up_axis  # None: the reader's default (joints_npz: each file's own entry)
         if spec.kind == "synthetic":
             queries: dict[str, MeshQuery] = {}
             for k in range(spec.num_sequences):
                 try:
-                    out.append(synthetic_sequence(k, lib.synthetic, spec.seed, queries))
+                    out.append(synthetic_sequence(k, lib.synthetic, spec.seed, queries, spec.capture_noise))
                 except Infeasible as exc:
                     rejected.append(RejectedInput(f"synthetic:{spec.seed}:{k}", str(exc)))
                 if progress and (k + 1) % 25 == 0:
                     progress(f"generated {k + 1}/{spec.num_sequences} synthetic sequences")
             continue
         if spec.kind == "joints_npz":
-            jobs = [(str(p), lambda p=p: read_joints_npz(p, name)) for p in list_joints_npz(spec.path)]
+            jobs = [(str(p), lambda p=p: read_joints_npz(p, name, up_axis=up)) for p in list_joints_npz(spec.path)]
         elif spec.kind == "interact":
-            jobs = [(str(d), lambda d=d: read_interact_sequence(d, spec.smplh_dir, name))
+            jobs = [(str(d), lambda d=d: read_interact_sequence(d, spec.smplh_dir, name, up_axis=up or "y"))
                     for d in sequence_dirs(spec.path)]
         else:
             recs = load_records(spec.path)
             jobs = [(f"{spec.path}#{i}", lambda r=r, i=i: read_omomo_record(r, spec.mesh_dir, spec.smplh_dir,
-                                                                             f"{spec.path}#{i}", name))
+                                                                             f"{spec.path}#{i}", name,
+                                                                             up_axis=up or "z"))
                     for i, r in enumerate(recs)]
         for origin, job in jobs:
             try:
@@ -171,7 +174,7 @@ def source_record(raw: RawSequence, obj: PreparedObject, query: MeshQuery, recip
     dist = joint_object_distances(query, raw.joints, raw.obj_R, raw.obj_t)
     hand_rot = raw.hand_rot if raw.hand_rot is not None else hand_rotation_scalars(raw.joints)
     sid = sequence_content_id(raw.joints, raw.obj_R, raw.obj_t, obj.object_id, raw.texts)
-    quality = Quality(metrics.motion_quality(dist, raw.joints, obj.vertices, raw.obj_R, raw.obj_t, raw.fps))
+    quality = Quality(metrics.motion_quality(dist, raw.joints, obj.vertices, raw.obj_R, raw.obj_t, raw.fps, obj))
     return SequenceRecord(
         sequence_id=sid, source_sequence_id=sid, dataset=raw.dataset, split="train", texts=list(raw.texts),
         fps=raw.fps, joints=raw.joints, hand_rot=hand_rot, obj_R=raw.obj_R, obj_t=raw.obj_t,
@@ -265,7 +268,7 @@ def source_records(recipe: Recipe, rejected: list[RejectedInput], repairs: list[
     for raw, oid in pairs:
         obj = lib.objects[oid]
         if oid not in queries:
-            queries[oid] = MeshQuery(obj.vertices, obj.faces)
+            queries[oid] = MeshQuery(*obj.solid)
         rec = source_record(raw, obj, queries[oid], recipe_hash)
         if rec.sequence_id in seen:
             rejected.append(RejectedInput(raw.origin, f"duplicate of {seen[rec.sequence_id]}"))

@@ -5,6 +5,8 @@ Sign convention: signed distances are negative inside the object. All lengths in
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .skeleton import FOOT_JOINTS, HAND_JOINTS, LEFT_HAND, RIGHT_HAND, bone_lengths
@@ -13,6 +15,7 @@ GROUND_CONTACT_HEIGHT = 0.05  # FACTS §2: foot height for ground contact
 SKATING_SPEED = 0.025  # FACTS §2 (GMD): metres per frame
 FLOATING_HEIGHT = 0.02  # an object whose lowest point is higher is off the ground
 HOLD_DISTANCE = 0.05  # a hand joint this close to the object holds it (evaluation threshold)
+REST_ANGLE = 10.0  # degrees: an object at rest may stand this far from one of its stable poses
 
 
 def penetration_joints(distances: np.ndarray, drop_last: int = 0) -> float:
@@ -64,6 +67,166 @@ def penetration_body(vertices: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray,
             d = segment_distance(v[idx], a[t, k], b[t, k]) - r[k]
             depth[t, idx] = np.maximum(depth[t, idx], -d)
     return float(depth.sum() / T)
+
+
+BODY_SAMPLES = 1024  # object surface samples of the resolution-independent body collision measure
+
+
+def body_penetration(points: np.ndarray, area: float, obj_R: np.ndarray, obj_t: np.ndarray,
+                     joints: np.ndarray, with_hands: bool = False) -> tuple[float, float]:
+    """Body-object collision that does not depend on the mesh's resolution: the integral of the
+    penetration depth over the part of the object's surface inside the body (the capsule proxy of
+    :mod:`pipeline.body`), about the volume of the overlap for shallow overlaps, in m^3, mean over
+    frames; and the deepest penetration (m) of any surface point in any frame.
+
+    points: (N, 3) area-uniform surface samples in the object's mesh frame (each stands for
+    ``area`` / N of the surface, ``area`` in m^2), posed by obj_R (T, 3, 3), obj_t (T, 3);
+    joints (T, 52, 3). The hands' capsules (palms, fingers) are left out unless ``with_hands``:
+    holding an object is contact, judged by the contact metrics, and the proxy's finger capsules
+    always overlap a surface the finger joints touch. Only (frame, capsule) pairs within reach of
+    the object are measured."""
+    from .body import BODY_CAPSULES, CAPSULE_JOINTS, capsule_radii, segment_distance
+
+    p = np.asarray(points, dtype=np.float64)
+    J = np.asarray(joints, dtype=np.float64)
+    T = len(J)
+    if p.ndim != 2 or p.shape[1] != 3 or J.shape != (T, 52, 3) or np.shape(obj_R) != (T, 3, 3) \
+            or np.shape(obj_t) != (T, 3):
+        raise ValueError(f"points (N, 3), obj_R (T, 3, 3), obj_t (T, 3), joints (T, 52, 3) expected, got "
+                         f"{p.shape}, {np.shape(obj_R)}, {np.shape(obj_t)}, {J.shape}")
+    if T == 0 or len(p) == 0:
+        return 0.0, 0.0
+    from scipy.spatial import cKDTree
+
+    body = BODY_CAPSULES if not with_hands else np.arange(len(CAPSULE_JOINTS))
+    r = capsule_radii(J)[body]
+    local = np.einsum("tji,tkj->tki", obj_R, J - np.asarray(obj_t)[:, None])  # joints in the mesh frame
+    a, b = local[:, CAPSULE_JOINTS[body, 0]], local[:, CAPSULE_JOINTS[body, 1]]  # (T, K, 3)
+    mid = (a + b) / 2
+    ball = np.linalg.norm(b - a, axis=-1) / 2 + r  # (T, K): every point of capsule k is this close to mid
+    lo, hi = p.min(0), p.max(0)
+    t_idx, k_idx = np.nonzero(np.linalg.norm(mid - np.clip(mid, lo, hi), axis=-1) < ball)
+    depth = np.zeros((T, len(p)))
+    if len(t_idx):
+        found = cKDTree(p).query_ball_point(mid[t_idx, k_idx], ball[t_idx, k_idx])
+        counts = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
+        if counts.sum():
+            pts = np.concatenate([np.asarray(f, dtype=np.int64) for f in found if f])
+            pair = np.repeat(np.arange(len(found)), counts)
+            tt, kk = t_idx[pair], k_idx[pair]
+            d = segment_distance(p[pts], a[tt, kk], b[tt, kk]) - r[kk]
+            np.maximum.at(depth, (tt, pts), -d)
+    return float(depth.sum(1).mean() * area / len(p)), float(depth.max())
+
+
+def surface_samples(surface_points: np.ndarray, count: int = BODY_SAMPLES) -> np.ndarray:
+    """A fixed, evenly strided subset of about ``count`` of an object's P area-uniform surface
+    samples (P, 3) -> (min(P, count)-ish, 3): every ceil(P / count)-th."""
+    pts = np.asarray(surface_points)
+    step = max(1, -(-len(pts) // count))
+    return pts[::step]
+
+
+@dataclass(frozen=True)
+class StablePoses:
+    """The stable resting poses of a solid (trimesh's: faces of its convex hull over which its
+    centre of mass, uniform density, lies). S poses."""
+
+    up: np.ndarray  # (S, 3) unit object-frame direction that points up in each pose
+    com_height: np.ndarray  # (S,) height of the centre of mass above the ground, metres
+    support_area: np.ndarray  # (S,) area of the support polygon, m^2
+    size: float  # bounding-box diagonal, metres
+
+    def nearest(self, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For object-frame up directions (N, 3): the nearest pose's index (N,) and its angle (N,), degrees."""
+        u = np.asarray(up, dtype=np.float64)
+        u = u / np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), 1e-12)
+        cos = np.clip(u @ self.up.T, -1.0, 1.0)
+        idx = cos.argmax(1)
+        return idx, np.degrees(np.arccos(cos[np.arange(len(u)), idx]))
+
+    def equivalent(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """Whether poses i and j (N,) look alike: the same one, or centre-of-mass heights within
+        3% of the object's size and support areas within 10% (a turn by a symmetry)."""
+        i, j = np.asarray(i), np.asarray(j)
+        dh = np.abs(self.com_height[i] - self.com_height[j]) <= 0.03 * self.size
+        area = np.maximum(self.support_area[i], self.support_area[j])
+        da = np.abs(self.support_area[i] - self.support_area[j]) <= 0.1 * np.maximum(area, 1e-12)
+        return (i == j) | (dh & da)
+
+
+_STABLE_CACHE: dict[bytes, StablePoses] = {}
+
+
+def stable_poses(solid_vertices: np.ndarray, solid_faces: np.ndarray) -> StablePoses:
+    """The stable resting poses of the watertight solid (vertices (V, 3), faces (F, 3), mesh frame);
+    cached per mesh."""
+    import hashlib
+
+    import trimesh
+    from scipy.spatial import ConvexHull
+
+    v = np.ascontiguousarray(solid_vertices, dtype=np.float64)
+    f = np.ascontiguousarray(solid_faces, dtype=np.int64)
+    key = hashlib.sha1(v.tobytes() + f.tobytes()).digest()
+    if key not in _STABLE_CACHE:
+        mesh = trimesh.Trimesh(v, f, process=False)
+        transforms, _ = trimesh.poses.compute_stable_poses(mesh, n_samples=1)
+        com = np.asarray(mesh.center_mass)
+        ups, heights, areas = [], [], []
+        for T in transforms:
+            ups.append(T[:3, :3].T @ np.array([0.0, 0.0, 1.0]))  # trimesh rests poses on z = 0
+            placed = v @ T[:3, :3].T + T[:3, 3]
+            heights.append(float((T[:3, :3] @ com + T[:3, 3])[2] - placed[:, 2].min()))
+            foot = placed[placed[:, 2] < placed[:, 2].min() + 1e-4][:, :2]
+            try:
+                areas.append(float(ConvexHull(foot).volume))  # a 2-D hull's volume is its area
+            except Exception:  # noqa: BLE001 -- fewer than 3 or collinear support points
+                areas.append(0.0)
+        up = np.asarray(ups, dtype=np.float64).reshape(-1, 3)
+        if len(_STABLE_CACHE) > 256:
+            _STABLE_CACHE.clear()
+        _STABLE_CACHE[key] = StablePoses(up / np.maximum(np.linalg.norm(up, axis=1, keepdims=True), 1e-12),
+                                         np.asarray(heights), np.asarray(areas),
+                                         float(np.linalg.norm(np.ptp(v, 0))))
+    return _STABLE_CACHE[key]
+
+
+def implausible_rest(solid_vertices: np.ndarray, solid_faces: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray,
+                     hand_distances: np.ndarray, expected_up: np.ndarray | None = None,
+                     max_angle: float = REST_ANGLE) -> float | None:
+    """Fraction of the frames where the object rests on the ground unheld (lowest point below
+    ``FLOATING_HEIGHT``, no hand joint within ``HOLD_DISTANCE``) in which its pose is not
+    plausible: it stands more than ``max_angle`` degrees from every stable pose
+    (:func:`stable_poses`: its centre of mass off its support), or, where ``expected_up`` gives
+    the object-frame up direction it should have (the source's, carried by the correspondence),
+    it rests in another stable pose than that one, and not one alike (a turn by a symmetry:
+    the same centre-of-mass height and support area). Convention-free: it looks at the world's
+    vertical and at the shape only, not at which mesh axis a library calls up. None when the
+    object never rests unheld.
+
+    solid_vertices (V, 3), solid_faces (F, 3): the watertight surface, mesh frame; obj_R (T, 3, 3),
+    obj_t (T, 3); hand_distances (T, H) signed hand-joint distances to the object; expected_up
+    (T, 3) or None, rows of NaN where no pose is expected."""
+    R, t = np.asarray(obj_R, dtype=np.float64), np.asarray(obj_t, dtype=np.float64)
+    v = np.asarray(solid_vertices, dtype=np.float64)
+    low = (R[:, 1, :] @ v.T).min(1) + t[:, 1]
+    held = (np.asarray(hand_distances) < HOLD_DISTANCE).any(1)
+    rest = np.flatnonzero((low < FLOATING_HEIGHT) & ~held)
+    if not len(rest):
+        return None
+    poses = stable_poses(v, solid_faces)
+    if not len(poses.up):
+        return 1.0
+    idx, angle = poses.nearest(R[rest, 1, :])  # world +y in the object's frame: row 1 of each R
+    bad = angle > max_angle
+    if expected_up is not None:
+        e = np.asarray(expected_up, dtype=np.float64)[rest]
+        known = np.isfinite(e).all(1)
+        if known.any():
+            want, _ = poses.nearest(e[known])
+            bad[known] |= ~poses.equivalent(idx[known], want)
+    return float(bad.mean())
 
 
 def floating(lowest_point: np.ndarray, hand_distances: np.ndarray) -> float:
@@ -207,20 +370,32 @@ def contact_ratio(distances: np.ndarray, threshold: float = HOLD_DISTANCE) -> fl
 
 
 def motion_quality(distances: np.ndarray, joints: np.ndarray, vertices: np.ndarray, obj_R: np.ndarray,
-                   obj_t: np.ndarray, fps: float) -> dict[str, float]:
-    """The quality metrics of one motion with its object: penetration (both definitions),
-    floating, bone-length error, jitter, foot skating.
+                   obj_t: np.ndarray, fps: float, obj=None, expected_up: np.ndarray | None = None
+                   ) -> dict[str, float | None]:
+    """The quality metrics of one motion with its object: penetration (joints, the paper's vertex
+    sum, and with ``obj`` the resolution-independent body measure), floating, bone-length error,
+    jitter, foot skating, and with ``obj`` the resting-pose check.
 
     distances: (T, 52) signed joint-object distances; joints (T, 52, 3); vertices (V, 3) in the
-    object's mesh frame, posed by obj_R (T, 3, 3), obj_t (T, 3)."""
-    return {
+    object's mesh frame, posed by obj_R (T, 3, 3), obj_t (T, 3); obj: its
+    :class:`~pipeline.objects.PreparedObject` (surface samples and solid), or None; expected_up
+    (T, 3): the resting pose it should have (:func:`implausible_rest`), or None."""
+    out: dict[str, float | None] = {
         "penetration": penetration_joints(distances),
         "penetration_body": penetration_body(vertices, obj_R, obj_t, joints),
         "floating": floating(lowest_point(vertices, obj_R, obj_t), hand_distances(distances)),
         "bone_length_error": bone_length_error(joints),
         "jitter": jitter(joints, fps),
         "foot_skating": foot_skating(joints),
+        "body_penetration": None, "body_penetration_max": None, "implausible_rest": None,
     }
+    if obj is not None:
+        sv, sf = obj.solid
+        area = float(np.linalg.norm(np.cross(sv[sf[:, 1]] - sv[sf[:, 0]], sv[sf[:, 2]] - sv[sf[:, 0]]), axis=1).sum() / 2)
+        out["body_penetration"], out["body_penetration_max"] = body_penetration(
+            surface_samples(obj.surface_points), area, obj_R, obj_t, joints)
+        out["implausible_rest"] = implausible_rest(sv, sf, obj_R, obj_t, hand_distances(distances), expected_up)
+    return out
 
 
 def tilt_degrees(source_R: np.ndarray, augmented_R: np.ndarray) -> float:

@@ -42,17 +42,37 @@ class PreparedObject:
     sdf_grid: np.ndarray  # (G, G, G) float32, C order over (x, y, z)
     bps: np.ndarray  # (6145,) float32
     shape_params: str | None = None
+    # The watertight surface the SDF, samples and BPS were computed on when it is not the mesh
+    # itself (a repaired scan): (V', 3) float32 and (F', 3) int32, or None.
+    solid_vertices: np.ndarray | None = None
+    solid_faces: np.ndarray | None = None
+
+    @property
+    def solid(self) -> tuple[np.ndarray, np.ndarray]:
+        """The watertight surface (vertices (V', 3), faces (F', 3)) every geometric measure uses:
+        signed distances, contacts, penetration, the lowest point. The mesh (``vertices``,
+        ``faces``) is for display."""
+        if self.solid_vertices is None:
+            return self.vertices, self.faces
+        return self.solid_vertices, self.solid_faces
 
 
-def object_id(vertices: np.ndarray, faces: np.ndarray, category: str) -> str:
-    """Content hash of a mesh and its category: ``obj-`` + 16 hex digits.
+def object_id(vertices: np.ndarray, faces: np.ndarray, category: str,
+              solid: tuple[np.ndarray, np.ndarray] | None = None) -> str:
+    """Content hash of a mesh, its category and (when it has one) its separate solid: ``obj-`` +
+    16 hex digits.
 
-    vertices: (V, 3); faces: (F, 3). Hashes float32 / int32 little-endian bytes.
+    vertices: (V, 3); faces: (F, 3); solid: (vertices (V', 3), faces (F', 3)) or None. Hashes
+    float32 / int32 little-endian bytes.
     """
     h = hashlib.sha256()
     h.update(category.encode() + b"\0")
     h.update(np.ascontiguousarray(vertices, dtype="<f4").tobytes())
     h.update(np.ascontiguousarray(faces, dtype="<i4").tobytes())
+    if solid is not None:
+        h.update(b"solid\0")
+        h.update(np.ascontiguousarray(solid[0], dtype="<f4").tobytes())
+        h.update(np.ascontiguousarray(solid[1], dtype="<i4").tobytes())
     return "obj-" + h.hexdigest()[:16]
 
 
@@ -151,36 +171,51 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, seed: in
     return np.asarray(pts), np.asarray(mesh.face_normals[fidx]), np.asarray(fidx)
 
 
+def _checked(name: str, array: np.ndarray, dtype, num_vertices: int | None = None) -> np.ndarray:
+    """A (N, 3) vertex (``num_vertices`` None) or face array with N >= 4, finite, indices in range."""
+    a = np.asarray(array, dtype=dtype)
+    if a.ndim != 2 or a.shape[1] != 3 or len(a) < 4:
+        raise ValueError(f"{name}: expected shape (N, 3) with N >= 4, got {a.shape}")
+    if num_vertices is None and not np.isfinite(a).all():
+        raise ValueError(f"{name}: contain NaN or inf")
+    if num_vertices is not None and (a.min() < 0 or a.max() >= num_vertices):
+        raise ValueError(f"{name}: indices outside 0..{num_vertices - 1}")
+    return a
+
+
 def prepare_object(vertices: np.ndarray, faces: np.ndarray, *, name: str, category: str, source: str,
                    licence: str, samples: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None,
                    num_samples: int = NUM_SURFACE_SAMPLES, sdf_resolution: int = SDF_RESOLUTION,
-                   shape_params: str | None = None) -> PreparedObject:
-    """Build a :class:`PreparedObject` from a watertight mesh (vertices (V, 3) metres, faces (F, 3)).
+                   shape_params: str | None = None,
+                   solid: tuple[np.ndarray, np.ndarray] | None = None) -> PreparedObject:
+    """Build a :class:`PreparedObject` from a mesh (vertices (V, 3) metres, faces (F, 3)), watertight
+    itself or with ``solid`` = (vertices (V', 3), faces (F', 3)), the watertight surface wrapped
+    around it (:func:`pipeline.sources.meshes.wrap_mesh`): then the mesh is kept for display and
+    the samples, signed distances, normalisation and BPS are the solid's.
 
     ``samples`` = (points (P, 3), normals (P, 3), params (P, 4) or None) when the caller already has
     surface samples (synthetic objects carry parametric coordinates); otherwise they are drawn here,
     seeded by the object's content id.
     """
-    v = np.asarray(vertices, dtype=np.float32)
-    f = np.asarray(faces, dtype=np.int32)
-    if v.ndim != 2 or v.shape[1] != 3 or len(v) < 4:
-        raise ValueError(f"vertices: expected shape (V, 3) with V >= 4, got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3 or len(f) < 4:
-        raise ValueError(f"faces: expected shape (F, 3) with F >= 4, got {f.shape}")
-    if not np.isfinite(v).all():
-        raise ValueError("vertices: contain NaN or inf")
-    oid = object_id(v, f, category)
+    v = _checked("vertices", vertices, np.float32)
+    f = _checked("faces", faces, np.int32, len(v))
+    sv = sf = None
+    if solid is not None:
+        sv = _checked("solid[0] (vertices)", solid[0], np.float32)
+        sf = _checked("solid[1] (faces)", solid[1], np.int32, len(sv))
+    oid = object_id(v, f, category, None if sv is None else (sv, sf))
+    gv, gf = (v, f) if sv is None else (sv, sf)
     if samples is None:
         seed = int(oid[4:12], 16)
-        pts, nrm, _ = sample_surface(v, f, num_samples, seed)
+        pts, nrm, _ = sample_surface(gv, gf, num_samples, seed)
         params = None
     else:
         pts, nrm, params = samples
-    centre, scale = normalisation(v)
-    grid, lo, hi = sdf_grid(v, f, sdf_resolution)
+    centre, scale = normalisation(gv)
+    grid, lo, hi = sdf_grid(gv, gf, sdf_resolution)
     return PreparedObject(
         object_id=oid, name=name, category=category, source=source, licence=licence,
-        vertices=v, faces=f,
+        vertices=v, faces=f, solid_vertices=sv, solid_faces=sf,
         surface_points=np.asarray(pts, dtype=np.float32),
         surface_normals=np.asarray(nrm, dtype=np.float32),
         surface_params=None if params is None else np.asarray(params, dtype=np.float32),

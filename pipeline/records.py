@@ -113,6 +113,8 @@ def objects_table(objects: list[PreparedObject]) -> pa.Table:
         "licence": pa.array([o.licence for o in objects], pa.string()),
         "vertices": frames_array([o.vertices for o in objects], 3),
         "faces": frames_array([o.faces for o in objects], 3, np.int32),
+        "solid_vertices": frames_array([o.solid_vertices for o in objects], 3),
+        "solid_faces": frames_array([o.solid_faces for o in objects], 3, np.int32),
         "surface_points": frames_array([o.surface_points for o in objects], 3),
         "surface_normals": frames_array([o.surface_normals for o in objects], 3),
         "surface_params": frames_array([o.surface_params for o in objects], 4),
@@ -132,6 +134,7 @@ def objects_from_table(table: pa.Table) -> list[PreparedObject]:
     """Inverse of :func:`objects_table`."""
     d = {name: table.column(name) for name in table.column_names}
     verts, faces = to_frames(d["vertices"], 3), to_frames(d["faces"], 3)
+    solid_v, solid_f = to_frames(d["solid_vertices"], 3), to_frames(d["solid_faces"], 3)
     pts, nrm = to_frames(d["surface_points"], 3), to_frames(d["surface_normals"], 3)
     params = to_frames(d["surface_params"], 4)
     res = d["sdf_resolution"].to_numpy()
@@ -151,6 +154,8 @@ def objects_from_table(table: pa.Table) -> list[PreparedObject]:
             sdf_min=lo[i].astype(np.float32), sdf_max=hi[i].astype(np.float32),
             sdf_grid=np.array(grids[i], np.float32).reshape(g, g, g), bps=bps[i].astype(np.float32),
             shape_params=d["shape_params"][i].as_py(),
+            solid_vertices=None if solid_v[i] is None else solid_v[i].astype(np.float32),
+            solid_faces=None if solid_f[i] is None else solid_f[i].astype(np.int32),
         ))
     return out
 

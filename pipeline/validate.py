@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from schemas.arrow import TABLES, schema_hash
+from schemas.arrow import TABLES, schema_for, schema_hash, upgrade
 from schemas.errors import DatasetError
 
 from .shards.columns import to_frames
@@ -82,13 +82,20 @@ def _check_objects(path: str, table: pa.Table, out: list[str]) -> None:
     verts = to_frames(table.column("vertices"), 3)
     faces = to_frames(table.column("faces"), 3)
     res = table.column("sdf_resolution").to_numpy()
+    solid_v, solid_f = to_frames(table.column("solid_vertices"), 3), to_frames(table.column("solid_faces"), 3)
     grid_len = [len(g) for g in table.column("sdf_grid").to_pylist()]
     for i, oid in enumerate(table.column("object_id").to_pylist()):
         where = f"{path}: object {oid}"
-        if not np.isfinite(verts[i]).all():
-            out.append(f"{where}: vertices contain NaN or inf")
-        if len(faces[i]) and (faces[i].min() < 0 or faces[i].max() >= len(verts[i])):
-            out.append(f"{where}: face indices out of range")
+        for label, v, f in (("", verts[i], faces[i]), ("solid_", solid_v[i], solid_f[i])):
+            if (v is None) != (f is None):
+                out.append(f"{where}: {label}vertices and {label}faces are not both given")
+                continue
+            if v is None:
+                continue
+            if not np.isfinite(v).all():
+                out.append(f"{where}: {label}vertices contain NaN or inf")
+            if len(f) and (f.min() < 0 or f.max() >= len(v)):
+                out.append(f"{where}: {label}face indices out of range")
         if grid_len[i] != int(res[i]) ** 3:
             out.append(f"{where}: sdf_grid has {grid_len[i]} values, expected {int(res[i])}^3")
 
@@ -114,27 +121,28 @@ def validate_files(fs, root: str, lock, counts: dict | None = None, on_table=Non
     reference check). ``counts``: the info counts to compare with. ``on_table(entry, table)`` is
     called with every shard that reads back with the right schema."""
     result = result or ValidationResult()
-    for table, schema in TABLES.items():
-        if lock.schema_hashes.get(table) != schema_hash(schema):
-            result.add("schema", f"lock.json: {table} schema hash differs from this code's (format changed?)")
+    version = lock.format_version  # an older dataset is checked against its own version's schemas
+    for table in TABLES:
+        if lock.schema_hashes.get(table) != schema_hash(schema_for(table, version)):
+            result.add("schema", f"lock.json: {table} schema hash differs from format version {version}'s")
     values: list[str] = []
     object_ids: set[str] = set()
     objects_read = 0
     entries = sorted(lock.files, key=lambda e: (e.table != "objects", e.path))
     for entry in entries:
         try:
-            t = read_shard(fs, root, entry)
+            t = read_shard(fs, root, entry, as_stored=True)
         except DatasetError as exc:
             result.add("checksum", str(exc))
             continue
         result.files_checked += 1
-        expected = TABLES.get(entry.table)
-        if expected is None:
+        if entry.table not in TABLES:
             result.add("schema", f"{entry.path}: unknown table {entry.table!r}")
             continue
-        if not t.schema.equals(expected, check_metadata=True):
-            result.add("schema", f"{entry.path}: schema differs from the {entry.table} schema")
+        if not t.schema.equals(schema_for(entry.table, version), check_metadata=True):
+            result.add("schema", f"{entry.path}: schema differs from the {entry.table} schema of format version {version}")
             continue
+        t = upgrade(entry.table, t)
         if t.num_rows != entry.rows:
             result.add("checksum", f"{entry.path}: {t.num_rows} rows, the lock says {entry.rows}")
         if entry.table == "objects":

@@ -1,7 +1,9 @@
 """Versioned Arrow schemas of the two dataset tables (DESIGN §4).
 
-Every change to a schema in this module must bump :data:`FORMAT_VERSION`; the golden snapshot
-test (``tests/schemas/test_golden.py``) fails otherwise.
+Every change to a schema in this module must bump :data:`FORMAT_VERSION` and list the fields it
+added in :data:`ADDED_FIELDS`; the golden snapshot test (``tests/schemas/test_golden.py``) fails
+otherwise. Changes are additive, so a dataset of an older version is read by :func:`upgrade`
+(the fields it lacks read as null) and checked against :func:`schema_for` its version.
 
 Per-frame arrays are stored one row per sequence, as ``list<fixed_size_list<float32, D>>``: a
 (T, D) array per row with T free and D fixed by the schema.
@@ -13,7 +15,7 @@ import hashlib
 
 import pyarrow as pa
 
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 
 NUM_JOINTS = 52
 JOINT_DIMS = NUM_JOINTS * 3  # 156
@@ -51,6 +53,14 @@ QUALITY_METRICS = (
     "bone_length_error",
     "jitter",
     "foot_skating",
+    # resolution-independent body-object collision (v4): the integral of penetration depth over
+    # the object's surface inside the body (m^3, about the overlap volume), mean over frames, and
+    # the deepest point (m), both from a fixed number of area-weighted surface samples
+    "body_penetration",
+    "body_penetration_max",
+    # fraction of the frames where the object rests on the ground unheld in no stable pose, or
+    # (augmented rows) in another resting pose than the source's (v4; null: never rests unheld)
+    "implausible_rest",
 )
 
 PROVENANCE_TYPE = pa.struct(
@@ -117,6 +127,11 @@ OBJECT_SCHEMA = pa.schema(
         # Mesh in the object's own frame, metres, y up (world = R p + t).
         pa.field("vertices", _frames(3), nullable=False),
         pa.field("faces", _frames(3, pa.int32()), nullable=False),
+        # The watertight, manifold surface the signed distances, surface samples and BPS come
+        # from when it is not the mesh itself (a repaired scan, within the repair's tolerance of
+        # it); null when the mesh is watertight as it is.
+        pa.field("solid_vertices", _frames(3)),
+        pa.field("solid_faces", _frames(3, pa.int32())),
         # Area-uniform surface samples in the mesh frame, outward unit normals, and (synthetic
         # objects only) their parametric coordinate: part index, then [-1, 1]^3 in the part frame.
         pa.field("surface_points", _frames(3), nullable=False),
@@ -140,6 +155,92 @@ OBJECT_SCHEMA = pa.schema(
 )
 
 TABLES = {"sequences": SEQUENCE_SCHEMA, "objects": OBJECT_SCHEMA}
+
+# version -> the fields it added, as (table, top-level field) or (table, struct field, child)
+ADDED_FIELDS: dict[int, tuple[tuple[str, ...], ...]] = {
+    2: (("sequences", "quality", "penetration_body"),),
+    3: (("sequences", "provenance", "generation"),),
+    4: (("sequences", "quality", "body_penetration"), ("sequences", "quality", "body_penetration_max"),
+        ("sequences", "quality", "implausible_rest"),
+        ("objects", "solid_vertices"), ("objects", "solid_faces")),
+}
+
+
+def schema_for(table: str, version: int) -> pa.Schema:
+    """The schema ``table`` had in format ``version`` (1 to :data:`FORMAT_VERSION`): the current
+    one without the fields added after it."""
+    if table not in TABLES:
+        raise ValueError(f"table: expected one of {sorted(TABLES)}, got {table!r}")
+    if not isinstance(version, int) or not 1 <= version <= FORMAT_VERSION:
+        raise ValueError(f"version: expected 1 to {FORMAT_VERSION}, got {version!r}")
+    schema = TABLES[table]
+    for v in range(version + 1, FORMAT_VERSION + 1):
+        for added in ADDED_FIELDS.get(v, ()):
+            if added[0] != table:
+                continue
+            i = schema.get_field_index(added[1])
+            if len(added) == 2:
+                schema = schema.remove(i)
+            else:
+                f = schema.field(i)
+                children = [c for c in f.type if c.name != added[2]]
+                schema = schema.set(i, f.with_type(pa.struct(children)))
+    meta = dict(schema.metadata)
+    meta[b"light_hoi.format_version"] = str(version).encode()
+    return schema.with_metadata(meta)
+
+
+def file_version(schema: pa.Schema) -> int | None:
+    """The format version a file's schema metadata records (None when it records none)."""
+    raw = (schema.metadata or {}).get(b"light_hoi.format_version")
+    try:
+        return int(raw) if raw is not None else None
+    except ValueError:
+        return None
+
+
+def _upgrade_column(column, field: pa.Field):
+    """A column (Array or ChunkedArray) of an older version in the current ``field``'s type: struct
+    children added since read as null."""
+    if column.type.equals(field.type):
+        return column
+    if isinstance(column, pa.ChunkedArray):
+        return pa.chunked_array([_upgrade_column(c, field) for c in column.chunks], field.type)
+    if not pa.types.is_struct(field.type) or not pa.types.is_struct(column.type):
+        raise ValueError(f"{field.name}: stored as {column.type}, this code reads {field.type}")
+    have = {column.type.field(i).name: i for i in range(column.type.num_fields)}
+    children = [column.field(have[c.name]) if c.name in have else pa.nulls(len(column), c.type)
+                for c in field.type]
+    return pa.StructArray.from_arrays(children, fields=list(field.type), mask=column.is_null())
+
+
+def upgrade(table: str, data, requested: list[str] | None = None):
+    """``data`` (a pa.Table or pa.RecordBatch read from a ``table`` file of any version) in this
+    code's schema: fields added since its version read as null. ``requested``: the columns the
+    caller asked for (None: all); an added column among them that the file lacks is added as null.
+    Data of the current version is returned as it is."""
+    version = file_version(data.schema)
+    if version == FORMAT_VERSION:
+        return data
+    current = TABLES[table]
+    names, columns = [], []
+    for f in current:
+        if f.name in data.schema.names:
+            columns.append(_upgrade_column(data.column(f.name), f))
+        elif requested is None or f.name in requested:
+            if version is not None and any(a[0] == table and len(a) == 2 and a[1] == f.name
+                                           for v in range(version + 1, FORMAT_VERSION + 1)
+                                           for a in ADDED_FIELDS.get(v, ())):
+                columns.append(pa.nulls(data.num_rows, f.type))
+            else:
+                continue
+        else:
+            continue
+        names.append(f.name)
+    schema = pa.schema([current.field(n) for n in names], metadata=current.metadata)
+    if isinstance(data, pa.RecordBatch):
+        return pa.RecordBatch.from_arrays(columns, schema=schema)
+    return pa.Table.from_arrays(columns, schema=schema)
 
 
 def schema_text(schema: pa.Schema) -> str:

@@ -24,7 +24,7 @@ CHECK_DEFAULTS: dict[str, tuple[str, float | None, float | None, tuple[float, fl
     "mean_floating": ("max", 0.02, 0.05, (0.0, 1.0)),
     "mean_ch_f1": ("min", 0.95, 0.9, (0.0, 1.0)),
     "rejected_inputs": ("max", 0.0, None, (0.0, 1e9)),
-    "tilted_rate": ("max", 0.02, None, (0.0, 1.0)),
+    "implausible_rest_rate": ("max", 0.02, None, (0.0, 1.0)),
     "empty_splits": ("max", 0.0, None, (0.0, 2.0)),
 }
 

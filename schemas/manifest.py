@@ -125,8 +125,8 @@ class Lock:
     def from_json(text: str, where: str = LOCK_FILE) -> "Lock":
         raw = _load_json(text, where)
         version = _require(raw, "format_version", where, (int,))
-        if version != FORMAT_VERSION:
-            raise DatasetError(where, f"format version {version}; this code reads {FORMAT_VERSION}")
+        if not 1 <= version <= FORMAT_VERSION:
+            raise DatasetError(where, f"format version {version}; this code reads 1 to {FORMAT_VERSION}")
         return Lock(
             recipe_name=_require(raw, "recipe_name", where, (str,)),
             recipe_hash=_require(raw, "recipe_hash", where, (str,)),

@@ -51,12 +51,70 @@ def _path(where: str, value: Any, base: Path, must_exist: bool = True) -> Path:
 
 
 @dataclass(frozen=True)
+class CaptureNoise:
+    """Capture noise a synthetic source adds to its procedural sequences (``sources[i].capture_noise``,
+    applied by :mod:`pipeline.synthetic.noise`): ``true`` takes these defaults, a mapping overrides
+    some of them, ``false`` or absent adds none (the sequences are exactly the procedural ones).
+
+    hand_depth: [min, max] metres: finger joints in contact with the object end this far inside its
+    surface, a depth drawn per contact episode (``false``: hands left alone). jitter: metres, the std
+    of each joint coordinate's marker noise, low-pass filtered by a Gaussian of ``jitter_frames``
+    frames (0: white). foot_slide: metres per second a planted foot drifts. seed: another draw of
+    the same noise. Every bone keeps its length; the object's motion is unchanged.
+    """
+
+    hand_depth: tuple[float, float] | None = (0.0, 0.008)
+    jitter: float = 0.003
+    jitter_frames: float = 2.0
+    foot_slide: float = 0.05
+    seed: int = 0
+
+    FIELDS = ("hand_depth", "jitter", "jitter_frames", "foot_slide", "seed")
+
+    @staticmethod
+    def from_raw(where: str, raw: Any) -> "CaptureNoise | None":
+        """None (no noise) for ``false``/None, the defaults for ``true``, else a validated mapping."""
+        if raw is None or raw is False:
+            return None
+        if raw is True:
+            return CaptureNoise()
+        if not isinstance(raw, dict):
+            raise RecipeError(where, f"must be true, false or a mapping of settings, got {raw!r}")
+        _check_keys(where, raw, set(CaptureNoise.FIELDS))
+        d = CaptureNoise()
+        hd = raw.get("hand_depth", d.hand_depth)
+        hand = None
+        if hd is not None and hd is not False:
+            if not isinstance(hd, (list, tuple)) or len(hd) != 2:
+                raise RecipeError(f"{where}.hand_depth", f"must be [min, max] metres or false, got {hd!r}")
+            lo = _float(f"{where}.hand_depth[0]", hd[0], 0.0, 0.03)
+            hi = _float(f"{where}.hand_depth[1]", hd[1], 0.0, 0.03)
+            if lo > hi:
+                raise RecipeError(f"{where}.hand_depth", f"min {lo} exceeds max {hi}")
+            hand = (lo, hi)
+        return CaptureNoise(
+            hand,
+            _float(f"{where}.jitter", raw.get("jitter", d.jitter), 0.0, 0.05),
+            _float(f"{where}.jitter_frames", raw.get("jitter_frames", d.jitter_frames), 0.0, 30.0),
+            _float(f"{where}.foot_slide", raw.get("foot_slide", d.foot_slide), 0.0, 1.0),
+            _int(f"{where}.seed", raw.get("seed", d.seed)),
+        )
+
+
+@dataclass(frozen=True)
 class SourceSpec:
     """One sequence source.
 
     kind: ``synthetic`` (embedded procedural data), ``joints_npz`` (folder of the README's npz
     interchange files), ``interact`` (InterAct layout, FACTS §7) or ``omomo`` (OMOMO/CHOIS pickle).
+
+    up_axis: which world axis is up in the source's files, "y", "z" or "auto" (found from each
+    sequence's motion). Defaults: interact "y", omomo "z", joints_npz None (each file's own
+    ``up_axis`` entry, which a given setting overrides); a synthetic source takes none.
     """
+
+    UP_AXES = ("y", "z", "auto")
+    DEFAULT_UP_AXIS = {"interact": "y", "omomo": "z"}
 
     kind: str
     path: Path | None = None  # folder or file; not used by ``synthetic``
@@ -65,23 +123,41 @@ class SourceSpec:
     smplh_dir: Path | None = None  # interact/omomo: folder of SMPL-H model files, used only when given
     name: str = ""  # dataset name written to each row; defaults to the kind
     mesh_dir: Path | None = None  # omomo: folder of the object meshes
+    up_axis: str | None = None  # "y", "z" or "auto"; None: the kind's default (see above)
+    # synthetic: capture noise added to the procedural motion; None (the default) adds none and is
+    # left out of the recipe's content, so recipes without it keep their hash
+    capture_noise: CaptureNoise | None = field(default=None, metadata={"omit_if_none": True})
+
+    def __post_init__(self):
+        if self.up_axis is None and self.kind in self.DEFAULT_UP_AXIS:
+            object.__setattr__(self, "up_axis", self.DEFAULT_UP_AXIS[self.kind])
 
     @staticmethod
     def from_dict(where: str, raw: dict, base: Path) -> "SourceSpec":
-        _check_keys(where, raw, {"kind", "path", "num_sequences", "seed", "smplh_dir", "name", "mesh_dir"})
+        _check_keys(where, raw, {"kind", "path", "num_sequences", "seed", "smplh_dir", "name", "mesh_dir",
+                                 "up_axis", "capture_noise"})
         kind = _choice(f"{where}.kind", raw.get("kind"), SOURCE_KINDS)
         if kind == "synthetic":
             if "path" in raw:
                 raise RecipeError(f"{where}.path", "a synthetic source takes no path")
+            if "up_axis" in raw:
+                raise RecipeError(f"{where}.up_axis", "a synthetic source takes no up_axis (its motion is made y-up)")
             num = _int(f"{where}.num_sequences", raw.get("num_sequences", 0), minimum=1)
             return SourceSpec(kind, None, num, _int(f"{where}.seed", raw.get("seed", 0)),
-                              None, raw.get("name", "synthetic"))
+                              None, raw.get("name", "synthetic"),
+                              capture_noise=CaptureNoise.from_raw(f"{where}.capture_noise", raw.get("capture_noise")))
+        if raw.get("capture_noise") not in (None, False):
+            raise RecipeError(f"{where}.capture_noise", "only a synthetic source takes capture_noise "
+                              "(it adds capture noise to procedural motion)")
         if "path" not in raw:
             raise RecipeError(f"{where}.path", f"a {kind} source needs a path")
         smplh = raw.get("smplh_dir")
         mesh_dir = raw.get("mesh_dir")
         if kind == "omomo" and mesh_dir is None:
             raise RecipeError(f"{where}.mesh_dir", "an omomo source needs the folder of its object meshes")
+        up = raw.get("up_axis")
+        if up is not None:
+            _choice(f"{where}.up_axis", up, SourceSpec.UP_AXES)
         return SourceSpec(
             kind,
             _path(f"{where}.path", raw["path"], base),
@@ -90,6 +166,7 @@ class SourceSpec:
             _path(f"{where}.smplh_dir", smplh, base) if smplh is not None else None,
             raw.get("name", kind),
             _path(f"{where}.mesh_dir", mesh_dir, base) if mesh_dir is not None else None,
+            up,
         )
 
 
@@ -164,14 +241,25 @@ class QualitySpec:
     max_contact_distance_error: float = 0.02
     max_bone_length_error: float = 0.001
     max_foot_skating: float = 0.2  # fraction of ground-contact frames
-    # degrees between the source's and the augmented object's vertical lines (mesh +y, as lines);
-    # 90 turns it off
-    max_tilt: float = 45.0
+    # the resolution-independent body collision (pipeline.metrics.body_penetration, m^3 of overlap
+    # of the body proxy without the hands) may exceed the source's by at most this fraction of the
+    # source's plus body_penetration_slack (m^3; the capsule proxy overlaps a seat or a carried box
+    # by tens to hundreds of cm^3 in plausible motion, so the gate is relative to the source)
+    max_body_penetration_increase: float = 1.0
+    body_penetration_slack: float = 5e-5
+    # fraction of the frames where the object rests unheld on the ground with its centre of mass
+    # off its support (pipeline.metrics.implausible_rest): convention-free, any library's axes
+    max_implausible_rest: float = 0.1
+    # degrees between the source's and the augmented object's mesh +y axes, as lines: meaningful only
+    # when every library stores its meshes y up; 90 (the default) turns it off
+    max_tilt: float = 90.0
 
     # field -> (low, high) of its allowed range
     RANGES = {"max_penetration": (0.0, 1.0), "max_penetration_increase": (0.0, 1.0),
               "max_floating": (0.0, 1.0), "min_ch_f1": (0.0, 1.0), "max_contact_distance_error": (0.0, 1.0),
               "max_bone_length_error": (0.0, 0.1), "max_foot_skating": (0.0, 1.0),
+              "max_body_penetration_increase": (0.0, 100.0), "body_penetration_slack": (0.0, 1.0),
+              "max_implausible_rest": (0.0, 1.0),
               "max_tilt": (0.0, 90.0)}
 
     @staticmethod
@@ -302,7 +390,8 @@ class Recipe:
             if isinstance(v, dict):
                 return {k: plain(x) for k, x in sorted(v.items())}
             if dataclasses.is_dataclass(v):
-                return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+                return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)
+                        if not (f.metadata.get("omit_if_none") and getattr(v, f.name) is None)}
             return v
 
         d = plain(self)

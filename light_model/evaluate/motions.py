@@ -90,7 +90,7 @@ def read_motions(location: str | os.PathLike, *, what: str = "--dataset", splits
                            r.object_id, r.object_category, ref, rep)
             if physical is not None:
                 if r.object_id not in queries:
-                    queries[r.object_id] = MeshQuery(obj.vertices, obj.faces)
+                    queries[r.object_id] = MeshQuery(*obj.solid)
                 m.physical, m.distances = sequence_physical(J, R, t, queries[r.object_id], obj.vertices, r.fps, physical)
             out.append(m)
             if progress is not None:

@@ -22,7 +22,6 @@ from schemas.arrow import FORMAT_VERSION, TABLES, schema_hash
 from schemas.manifest import LOCK_FILE, Lock
 from schemas.checks import ChecksSpec
 
-from ..metrics import tilt_degrees
 from ..records import records_from_table
 from ..rotation import rot6d_to_matrix
 from ..render import Scene, fit_camera, grid_image, png_bytes, render, scene_points, world_vertices
@@ -38,11 +37,11 @@ PREVIOUS = "previous"  # reports/previous/: the lock and summary of the build be
 FAILED = "failed-build"  # reports/failed-build/: the report of a build whose checks failed
 # (metric, direction of "worse"): the worst accepted augmented rows by each, with pictures
 WORST = (("penetration", "max"), ("penetration_body", "max"), ("floating", "max"), ("ch_f1", "min"),
-         ("contact_distance_error", "max"), ("tilt", "max"))
+         ("contact_distance_error", "max"), ("body_penetration", "max"), ("implausible_rest", "max"))
 SHIFTS = tuple(k for _, k in COLUMNS) + ("contact_distance_error",)  # metrics compared with the last build
 HISTOGRAMS = ("penetration", "penetration_body", "floating", "ch_prec", "ch_rec", "ch_f1",
-              "contact_distance_error", "foot_skating", "jitter", "bone_length_error", "tilt")
-ROT_STRIDE = 5  # frames between the object rotations kept per row for the tilt check
+              "contact_distance_error", "foot_skating", "jitter", "bone_length_error", "body_penetration",
+              "implausible_rest")
 
 
 # what the report keeps of each row: no per-frame column (those are read again only for pictures)
@@ -70,7 +69,6 @@ class BuildFacts:
     shard_of: dict | None = None
     fs: object = None
     root: str = ""
-    rotations: dict | None = None  # sequence id -> (T / ROT_STRIDE, 3, 3) object rotations
 
 
 def gather(location: str, lock: Lock, counts: dict, committed: bool, previous_lock: Lock | None = None,
@@ -83,15 +81,11 @@ def gather(location: str, lock: Lock, counts: dict, committed: bool, previous_lo
     parts: dict[str, list[pa.Table]] = {"sequences": [], "objects": []}
     shard_of: dict[str, object] = {}
 
-    rotations: dict[str, np.ndarray] = {}
-
     def keep(entry, table: pa.Table) -> None:
         if entry.table == "sequences":
             parts["sequences"].append(table.select(list(ROW_COLUMNS)))
             ids = table.column("sequence_id").to_pylist()
             shard_of.update(dict.fromkeys(ids, entry))
-            for sid, r6 in zip(ids, to_frames(table.column("obj_rot6d"), 6)):
-                rotations[sid] = rot6d_to_matrix(np.asarray(r6[::ROT_STRIDE], float)).astype(np.float32)
         elif entry.table == "objects":
             parts["objects"].append(table.select(list(OBJECT_COLUMNS)))
 
@@ -101,7 +95,7 @@ def gather(location: str, lock: Lock, counts: dict, committed: bool, previous_lo
         schema = pa.schema([TABLES[name].field(c) for c in cols])
         tables[name] = pa.concat_tables(parts[name]) if parts[name] else schema.empty_table()
     return BuildFacts(tables["sequences"], tables["objects"], lock, sha256(lock.to_json().encode()), counts, val,
-                      committed, previous_lock, previous_summary, quality_gate, shard_of, fs, root, rotations)
+                      committed, previous_lock, previous_summary, quality_gate, shard_of, fs, root)
 
 
 def previous_of(location: str) -> tuple[Lock | None, dict | None]:
@@ -174,8 +168,8 @@ def worst_items(rows: list[dict], per_metric: int = 3) -> dict[str, list[dict]]:
 
 
 def report_rows(facts: BuildFacts) -> list[dict]:
-    """Per-row dicts of the build (:func:`pipeline.report.quality.rows_of`) with their tilt."""
-    return with_tilt(rows_of(facts.sequences), facts.rotations or {})
+    """Per-row dicts of the build (:func:`pipeline.report.quality.rows_of`)."""
+    return rows_of(facts.sequences)
 
 
 def summarise(facts: BuildFacts, spec: ChecksSpec, rows: list[dict] | None = None) -> dict:
@@ -208,19 +202,9 @@ def summarise(facts: BuildFacts, spec: ChecksSpec, rows: list[dict] | None = Non
     }
 
 
-def with_tilt(rows: list[dict], rotations: dict[str, np.ndarray]) -> list[dict]:
-    """``rows`` with ``tilt`` (degrees, :func:`pipeline.metrics.tilt_degrees`) on each
-    augmented row whose source row is in the build."""
-    for r in rows:
-        src = r["source_sequence_id"]
-        if r["kind"] == "augmented" and src in rotations and r["sequence_id"] in rotations:
-            r["tilt"] = tilt_degrees(rotations[src], rotations[r["sequence_id"]])
-    return rows
-
-
 def _acceptance(rows: list[dict]) -> list[dict]:
     """Augmented rows accepted / rejected per (source category -> target category), with the
-    accepted rows' mean CH_F1, contact-distance error and tilt (so a cross-category pair can be
+    accepted rows' mean CH_F1, contact-distance error and unstable rest (so a cross-category pair can be
     compared with the same-category ones)."""
     src_cat = {r["sequence_id"]: r["category"] for r in rows if r["kind"] == "source"}
     groups: dict[tuple[str, str], list[dict]] = {}
@@ -233,7 +217,7 @@ def _acceptance(rows: list[dict]) -> list[dict]:
         out.append({"source_category": s, "target_category": t, "items": len(g), "accepted": len(acc),
                     "rejected": len(g) - len(acc), "ch_f1": mean_present([r.get("ch_f1") for r in acc]),
                     "contact_distance_error": mean_present([r.get("contact_distance_error") for r in acc]),
-                    "tilt": mean_present([r.get("tilt") for r in acc])})
+                    "implausible_rest": mean_present([r.get("implausible_rest") for r in acc])})
     return out
 
 
@@ -439,10 +423,10 @@ def markdown_summary(s: dict) -> str:
     pairs = ""
     if s["acceptance"]:
         pairs = ("\n## By category pair (accepted rows' means)\n\n| source | target | items | accepted | CH_F1 | "
-                 "contact dist err (mm) | tilt (deg) |\n|---|---|---|---|---|---|---|\n"
+                 "contact dist err (mm) | unstable rest |\n|---|---|---|---|---|---|---|\n"
                  + "".join(f"| {a['source_category']} | {a['target_category']} | {a['items']} | {a['accepted']} | "
                            f"{_num(a['ch_f1'])} | {_num(None if a['contact_distance_error'] is None else a['contact_distance_error'] * 1e3)} | "
-                           f"{_num(a['tilt'])} |\n" for a in s["acceptance"]))
+                           f"{_num(a['implausible_rest'])} |\n" for a in s["acceptance"]))
     return head + "## Checks\n\n" + checks_markdown(s["checks"]) + "\n\n## Augmentation quality\n\n" + \
         markdown_table(s["quality"]) + "\n" + pairs
 

@@ -12,12 +12,11 @@ Thresholded checks (over the augmented rows; "accepted" = passed the per-item qu
 - ``mean_floating``, ``mean_ch_f1``: means over the accepted augmented rows.
 - ``rejected_inputs``: input files the build could not use (count).
 - ``empty_splits``: how many of the train and test splits hold no accepted row.
-- ``tilted_rate``: accepted augmented rows whose object stands otherwise than the source's: the
-  row's ``tilt`` (:func:`pipeline.metrics.tilt_degrees`, the mean angle between the two
-  objects' vertical lines) above :data:`TILT_LIMIT` degrees -- a chair's sitting motion put on a stool lying on its side
-  keeps its contacts but is no sitting motion. Mesh frames are y up (DESIGN §3); an object whose
-  canonical frame swaps its vertical axis for a symmetric one (a cube) is counted although it
-  looks the same, which the report's pictures of the worst rows show.
+- ``implausible_rest_rate``: accepted augmented rows whose object, resting on the ground unheld,
+  stands in a pose it could not rest in (its centre of mass off its support) in any frame: the
+  row's ``implausible_rest`` (:func:`pipeline.metrics.implausible_rest`) above 0. Convention-free: it
+  looks at the world's vertical only, so libraries with other mesh axes and symmetric turns of an
+  object are judged alike.
 
 Integrity checks, always fail-level: ``schema`` (the shards' and the lock's schemas are this
 code's), ``checksums`` (every file the lock lists reads back with its size and sha256),
@@ -36,9 +35,6 @@ from schemas.checks import ChecksSpec
 from .quality import mean_present
 
 STATUSES = ("pass", "skip", "warn", "fail")  # in order of severity
-TILT_LIMIT = 45.0  # degrees between the source's and the augmented object's vertical lines
-# (the default of the per-item gate's quality.max_tilt too: rows over it are rejected by a build
-# gating on it; the check counts accepted rows over it, which a looser gate or an older build lets in)
 
 DESCRIPTIONS = {
     "acceptance_rate": "accepted augmented rows / augmented rows",
@@ -49,7 +45,7 @@ DESCRIPTIONS = {
     "mean_ch_f1": "mean CH_F1 of accepted augmented rows",
     "rejected_inputs": "input files rejected by the build",
     "empty_splits": "of the train and test splits, those without an accepted row (a model cannot train or be tested)",
-    "tilted_rate": f"accepted augmented rows with the object tilted > {TILT_LIMIT:g}° against the source's",
+    "implausible_rest_rate": "accepted augmented rows with the object resting off a stable pose in some frame",
     "schema": "schema problems (lock and shards against this code's schemas)",
     "checksums": "files missing, truncated or differing from the lock's sha256",
     "values": "value problems (NaN, frame counts, bone lengths, rotations, references)",
@@ -93,7 +89,7 @@ def observe(rows: list[dict], rejected_inputs: int) -> dict[str, tuple[float | N
 
     rows: per-sequence dicts with sequence_id, source_sequence_id, kind, category, accepted and the
     quality metrics (as :func:`pipeline.report.quality.rows_of` makes them), and for augmented rows
-    ``tilt`` (degrees, :func:`pipeline.metrics.tilt_degrees`) when known."""
+    ``implausible_rest`` when measured."""
     aug = [r for r in rows if r["kind"] == "augmented"]
     acc = [r for r in aug if r["accepted"]]
     out: dict[str, tuple[float | None, str]] = {}
@@ -122,12 +118,12 @@ def observe(rows: list[dict], rejected_inputs: int) -> dict[str, tuple[float | N
         out["empty_splits"] = (float(len(empty)), "no " + " and no ".join(empty) + " rows" if empty else "train and test rows")
     else:
         out["empty_splits"] = (None, "no rows")
-    tilts = [r["tilt"] for r in acc if r.get("tilt") is not None]
-    if tilts:
-        n = sum(t > TILT_LIMIT for t in tilts)
-        out["tilted_rate"] = (n / len(tilts), f"{n} of {len(tilts)} rows")
+    rests = [r["implausible_rest"] for r in acc if r.get("implausible_rest") is not None]
+    if rests:
+        n = sum(v > 0 for v in rests)
+        out["implausible_rest_rate"] = (n / len(rests), f"{n} of {len(rests)} rows resting unheld")
     else:
-        out["tilted_rate"] = (None, none if not acc else "no source rows to compare with")
+        out["implausible_rest_rate"] = (None, none if not acc else "no accepted row rests unheld (or not measured)")
     return out
 
 

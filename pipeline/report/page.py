@@ -7,7 +7,6 @@ import base64
 from html import escape
 
 from .charts import histogram_svg
-from .checks import TILT_LIMIT
 from .quality import COLUMNS
 
 CSS = """
@@ -29,11 +28,15 @@ th{background:#f4f6f8}td.l,th.l{text-align:left}tr.all td{font-weight:600;backgr
 # histogram metric -> the per-item gate threshold (schemas.recipe.QualitySpec) drawn on it
 GATES = {"penetration": "max_penetration", "floating": "max_floating", "ch_f1": "min_ch_f1",
          "contact_distance_error": "max_contact_distance_error", "bone_length_error": "max_bone_length_error",
-         "foot_skating": "max_foot_skating"}
+         "foot_skating": "max_foot_skating", "implausible_rest": "max_implausible_rest"}
 
 SECTIONS = (("checks", "Checks"), ("overview", "Overview"), ("quality", "Augmentation quality"),
             ("distributions", "Distributions"), ("acceptance", "Acceptance"), ("worst", "Worst items"),
             ("gallery", "Objects"), ("changes", "Changes"), ("integrity", "Integrity"))
+
+
+def _scaled(x, scale: float, digits: int) -> str:
+    return _n(None if x is None else x * scale, digits)
 
 
 def _n(x, digits: int = 4) -> str:
@@ -109,13 +112,15 @@ def _overview(s: dict) -> str:
 
 def _quality(s: dict) -> str:
     head = ["category", "data", "rows"] + [k for k, _ in COLUMNS] + ["contact dist err (mm)", "foot skating",
+                                                                     "body pen (cm³)", "body pen max (mm)",
                                                                      "accepted"]
     rows, classes = [], []
     for r in s["quality"]:
         rows.append([escape(r["category"]), escape(r["data"]), _n(r["count"])]
                     + [("ref" if r[k] is None and r["data"] == "source" else _n(r[k])) for _, k in COLUMNS]
                     + [_n(None if r["contact_distance_error"] is None else r["contact_distance_error"] * 1e3, 2),
-                       _n(r["foot_skating"]), f"{r['accepted']:.1%}"])
+                       _n(r["foot_skating"]), _scaled(r.get("body_penetration"), 1e6, 2),
+                       _scaled(r.get("body_penetration_max"), 1e3, 1), f"{r['accepted']:.1%}"])
         classes.append("all" if r["category"] == "all" else "")
     note = ("<p class=note>The paper's augmentation-quality table (FACTS §3): Pene = mean penetration of "
             "hand joints into the object (m), Pene_body = the body-proxy penetration, Floating = fraction of "
@@ -127,7 +132,7 @@ def _quality(s: dict) -> str:
 
 def _distributions(s: dict, values: dict) -> str:
     gate = s.get("quality_gate") or {}
-    limits = {m: gate.get(k) for m, k in GATES.items()} | {"tilt": TILT_LIMIT}
+    limits = {m: gate.get(k) for m, k in GATES.items()}
     charts = [histogram_svg(m, groups, limits.get(m)) for m, groups in values.items() if groups]
     return '<div class="grid">' + "".join(f'<div class="card">{c}</div>' for c in charts) + "</div>"
 
@@ -135,11 +140,12 @@ def _distributions(s: dict, values: dict) -> str:
 def _acceptance(s: dict) -> str:
     fmt = lambda v, scale=1.0, d=4: "—" if v is None else f"{v * scale:.{d}f}"  # noqa: E731
     acc = _table(["source category", "target category", "items", "accepted", "rejected", "CH_F1",
-                  "contact err (mm)", "tilt (°)"],
+                  "contact err (mm)", "unstable rest"],
                  [[escape(a["source_category"]), escape(a["target_category"]), _n(a["items"]), _n(a["accepted"]),
                    _n(a["rejected"]), fmt(a.get("ch_f1")), fmt(a.get("contact_distance_error"), 1e3, 2),
-                   fmt(a.get("tilt"), 1.0, 1)] for a in s["acceptance"]], left=2)
-    acc += "<p class=note>CH_F1, contact error and tilt: means over the pair's accepted rows.</p>"
+                   fmt(a.get("implausible_rest"), 1.0, 3)] for a in s["acceptance"]], left=2)
+    acc += ("<p class=note>CH_F1, contact error and unstable rest (the fraction of the frames the object rests "
+            "unheld on the ground with its centre of mass off its support): means over the pair's accepted rows.</p>")
     reasons = _table(["reason", "rows"], [[escape(k), _n(v)] for k, v in s["rejections"].items()]) \
         if s["rejections"] else "<p>No rejected rows.</p>"
     items = s["rejected_items"]
@@ -159,8 +165,9 @@ def _acceptance(s: dict) -> str:
 
 
 def _worst(s: dict, images: dict[str, str]) -> str:
-    parts = ["<p class=note>The accepted augmented rows with the worst value of each metric (tilt: mean angle "
-             "in degrees between the source's and the augmented object's vertical axes, as lines). Each picture: the source "
+    parts = ["<p class=note>The accepted augmented rows with the worst value of each metric (body_penetration: "
+             "m³ of body-object overlap per frame; implausible_rest: the fraction of resting frames off a stable "
+             "pose). Each picture: the source "
              "sequence (top) and the augmented one (bottom) at the same keyframes (spread over the frames with "
              "hand contact), each column from one fixed camera; green dots are joints in contact.</p>"]
     for metric, items in s["worst"].items():

@@ -13,7 +13,8 @@ import pyarrow.compute as pc
 
 COLUMNS = (("Pene", "penetration"), ("Pene_body", "penetration_body"), ("Floating", "floating"),
            ("CH_prec", "ch_prec"), ("CH_rec", "ch_rec"), ("CH_F1", "ch_f1"))
-EXTRA = ("contact_distance_error", "bone_length_error", "jitter", "foot_skating")
+EXTRA = ("contact_distance_error", "bone_length_error", "jitter", "foot_skating", "body_penetration",
+         "body_penetration_max", "implausible_rest")
 KINDS = ("source", "augmented", "accepted")  # "accepted": augmented rows that passed the gate
 
 
@@ -53,13 +54,13 @@ def quality_rows(rows: list[dict]) -> list[dict]:
 
 def markdown_table(table: list[dict]) -> str:
     head = ["category", "data", "rows"] + [c for c, _ in COLUMNS] + ["contact dist err (mm)", "bone err (mm)",
-                                                                   "jitter", "accepted"]
+                                                                   "jitter", "body pen (cm³)", "accepted"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     fmt = lambda v, s=1.0, d=4: "ref" if v is None else f"{v * s:.{d}f}"  # noqa: E731
     for r in table:
         cells = [r["category"], r["data"], str(r["count"])] + [fmt(r[k]) for _, k in COLUMNS]
         cells += [fmt(r["contact_distance_error"], 1e3, 2), fmt(r["bone_length_error"], 1e3, 3),
-                  fmt(r["jitter"], 1.0, 1), f"{r['accepted']:.1%}"]
+                  fmt(r["jitter"], 1.0, 1), fmt(r["body_penetration"], 1e6, 2), f"{r['accepted']:.1%}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -13,8 +13,10 @@ def gate_reasons(metrics: dict[str, float | None], source: dict[str, float | Non
                  spec: QualitySpec) -> list[str]:
     """Every threshold an augmented item's ``metrics`` break, as readable reasons (empty: accepted).
 
-    ``source`` are the source sequence's metrics (for the penetration increase). ``tilt``
-    (:func:`pipeline.metrics.tilt_degrees`, degrees) is gated when present and ``max_tilt`` < 90."""
+    ``source`` are the source sequence's metrics (for the penetration increases). The body collision
+    increase is gated when both are measured (a source of an older dataset may lack it);
+    ``implausible_rest`` when the object rests unheld at all (None: never); ``tilt``
+    (:func:`pipeline.metrics.tilt_degrees`, degrees) when present and ``max_tilt`` < 90."""
     out = []
 
     def over(name: str, value: float | None, limit: float, label: str | None = None) -> None:
@@ -27,6 +29,12 @@ def gate_reasons(metrics: dict[str, float | None], source: dict[str, float | Non
     pen, src_pen = metrics.get("penetration"), source.get("penetration")
     if pen is not None and src_pen is not None:
         over("penetration increase", pen - src_pen, spec.max_penetration_increase)
+    body, src_body = metrics.get("body_penetration"), source.get("body_penetration")
+    if body is not None and src_body is not None:
+        over("body_penetration increase", body - src_body,
+             spec.max_body_penetration_increase * src_body + spec.body_penetration_slack)
+    if metrics.get("implausible_rest") is not None:
+        over("implausible_rest", metrics["implausible_rest"], spec.max_implausible_rest)
     over("floating", metrics.get("floating"), spec.max_floating)
     f1 = metrics.get("ch_f1")
     if f1 is None or not f1 == f1:

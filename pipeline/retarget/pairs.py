@@ -161,19 +161,33 @@ def build_problem(item: RetargetItem, contacts: SourceContacts, src_query: MeshQ
 
 
 def motion_metrics(joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, obj: PreparedObject,
-                   query: MeshQuery, fps: float, reference: SourceContacts | None = None) -> tuple[dict, np.ndarray]:
+                   query: MeshQuery, fps: float, reference: SourceContacts | None = None,
+                   expected_up: np.ndarray | None = None) -> tuple[dict, np.ndarray]:
     """Quality metrics of a motion with its object, and the (T, 52) joint distances they came from.
 
     ``reference`` (the source's contacts) adds the contact metrics of an augmented motion against
-    its source: CH_prec / CH_rec / CH_F1 and the contact-distance error."""
+    its source: CH_prec / CH_rec / CH_F1 and the contact-distance error; ``expected_up`` (T, 3),
+    the resting pose the object should have (:func:`expected_rest_up`)."""
     dist = joint_object_distances(query, joints, obj_R, obj_t).astype(np.float64)
-    out: dict[str, float | None] = {**metrics.motion_quality(dist, joints, obj.vertices, obj_R, obj_t, fps),
+    out: dict[str, float | None] = {**metrics.motion_quality(dist, joints, obj.vertices, obj_R, obj_t, fps, obj,
+                                                             expected_up),
                                     "ch_prec": None, "ch_rec": None, "ch_f1": None, "contact_distance_error": None}
     if reference is not None:
         p, r, f = metrics.hand_contact_prf(reference.distances, dist)
         out.update(ch_prec=p, ch_rec=r, ch_f1=f,
                    contact_distance_error=metrics.contact_distance_error(reference.distances, dist, reference.mask()))
     return out, dist
+
+
+def expected_rest_up(item: RetargetItem) -> np.ndarray:
+    """(T, 3): in the frames where the source object rests on the ground, the up direction the
+    target should have in its own frame -- the source's, carried by the correspondence's rotation
+    Q (source frame -> target frame), the pose the placement starts from; NaN elsewhere."""
+    src = item.source
+    rest, _ = resting_frames(item.source_object, src.obj_R, src.obj_t)
+    up = np.asarray(src.obj_R, dtype=np.float64)[:, 1, :] @ np.asarray(item.correspondence.rotation, float).T
+    up[~rest] = np.nan
+    return up
 
 
 def _record(item: RetargetItem, config: RetargetConfig, joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray,
@@ -221,7 +235,7 @@ def retarget(items: list[RetargetItem], config: RetargetConfig = RetargetConfig(
 
     def q(obj: PreparedObject) -> MeshQuery:
         if obj.object_id not in queries:
-            queries[obj.object_id] = MeshQuery(obj.vertices, obj.faces)
+            queries[obj.object_id] = MeshQuery(*obj.solid)
         return queries[obj.object_id]
 
     results: list[RetargetResult | None] = [None] * len(items)
@@ -263,9 +277,11 @@ def retarget(items: list[RetargetItem], config: RetargetConfig = RetargetConfig(
 
 def _finish(item, sol: PairSolution, contacts, src_metrics, config, quality, recipe_hash, tq) -> RetargetResult:
     J = sol.joints
-    m, dist = motion_metrics(J, sol.obj_R, sol.obj_t, item.target_object, tq, item.source.fps, contacts)
+    m, dist = motion_metrics(J, sol.obj_R, sol.obj_t, item.target_object, tq, item.source.fps, contacts,
+                             expected_rest_up(item))
     reasons = [sol.diverged] if sol.diverged else []
-    m["tilt"] = metrics.tilt_degrees(item.source.obj_R, sol.obj_R)  # gated here; not a stored column
+    if quality.max_tilt < 90.0:  # the y-up-only check, when a recipe asks for it; not a stored column
+        m["tilt"] = metrics.tilt_degrees(item.source.obj_R, sol.obj_R)
     reasons += gate_reasons(m, src_metrics, quality)
     q = Quality(m, accepted=not reasons, reject_reason="; ".join(reasons) or None)
     rec = _record(item, config, J, sol.obj_R, sol.obj_t, dist, q, recipe_hash)
@@ -279,7 +295,7 @@ def _rejected_early(item, contacts, src_metrics, config, quality, recipe_hash, t
     R0, t0 = centred_placement(src.obj_R, src.obj_t, item.source_object, item.target_object,
                                item.correspondence.rotation)
     J = np.asarray(src.joints, dtype=np.float64)
-    m, dist = motion_metrics(J, R0, t0, item.target_object, tq, src.fps, contacts)
+    m, dist = motion_metrics(J, R0, t0, item.target_object, tq, src.fps, contacts, expected_rest_up(item))
     q = Quality(m, accepted=False, reject_reason=why)
     return RetargetResult(_record(item, config, J, R0, t0, dist, q, recipe_hash), None, src_metrics,
                           contacts.count, reasons=[why])

@@ -1,5 +1,6 @@
 """Shard reader: sha256 and size checked against the lock, column subsets, streaming batches, and
-errors that name the corrupt or truncated file."""
+errors that name the corrupt or truncated file. Shards of an older format version are read in
+this code's schema (:func:`schemas.arrow.upgrade`: the fields added since read as null)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import pyarrow as pa
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
+from schemas.arrow import upgrade
 from schemas.errors import DatasetError
 from schemas.manifest import FileEntry
 
@@ -40,26 +42,39 @@ def _check_digest(entry: FileEntry, digest: str) -> None:
                                        f"{entry.sha256[:16]}...")
 
 
-def _decode(entry: FileEntry, data: pa.Buffer, columns: list[str] | None) -> pa.Table:
+def _present(names: list[str], columns: list[str] | None) -> list[str] | None:
+    """The requested columns the file has (a column added by a later format version is not in an
+    older file; :func:`upgrade` adds it as null)."""
+    return None if columns is None else [c for c in columns if c in names]
+
+
+def _decode(entry: FileEntry, data: pa.Buffer, columns: list[str] | None, as_stored: bool = False) -> pa.Table:
     try:
-        return pq.read_table(pa.BufferReader(data), columns=columns)
+        present = None if columns is None else _present(pq.read_schema(pa.BufferReader(data)).names, columns)
+        table = pq.read_table(pa.BufferReader(data), columns=present)
     except (pa.ArrowException, OSError) as exc:
         raise DatasetError(entry.path, f"unreadable Parquet: {exc}") from None
+    if as_stored or entry.table not in ("sequences", "objects"):
+        return table
+    try:
+        return upgrade(entry.table, table, columns)
+    except (ValueError, pa.ArrowException) as exc:
+        raise DatasetError(entry.path, f"not readable in this code's {entry.table} schema: {exc}") from None
 
 
 def read_shard(fs: pafs.FileSystem, root: str, entry: FileEntry, columns: list[str] | None = None,
-               verify: bool = True) -> pa.Table:
-    """The shard's rows (all columns, or ``columns``). With ``verify``, the file's sha256 is
-    computed alongside decoding (hashlib and Parquet both release the GIL) and checked before the
-    table is returned."""
+               verify: bool = True, as_stored: bool = False) -> pa.Table:
+    """The shard's rows (all columns, or ``columns``), in this code's schema (``as_stored``: in the
+    file's own). With ``verify``, the file's sha256 is computed alongside decoding (hashlib and
+    Parquet both release the GIL) and checked before the table is returned."""
     data = _fetch(fs, root, entry)
     if not verify:
-        return _decode(entry, data, columns)
+        return _decode(entry, data, columns, as_stored)
     result: dict[str, str] = {}
     hasher = threading.Thread(target=lambda: result.setdefault("d", hashlib.sha256(memoryview(data)).hexdigest()))
     hasher.start()
     try:
-        table = _decode(entry, data, columns)
+        table = _decode(entry, data, columns, as_stored)
     except DatasetError:
         hasher.join()
         _check_digest(entry, result["d"])  # a changed file is reported as corrupt, not as unreadable
@@ -78,8 +93,9 @@ def iter_shard_batches(fs: pafs.FileSystem, root: str, entry: FileEntry, columns
         _check_digest(entry, hashlib.sha256(memoryview(data)).hexdigest())
     try:
         pf = pq.ParquetFile(pa.BufferReader(data))
-        yield from pf.iter_batches(batch_size=batch_size, columns=columns)
-    except (pa.ArrowException, OSError) as exc:
+        for batch in pf.iter_batches(batch_size=batch_size, columns=_present(pf.schema_arrow.names, columns)):
+            yield upgrade(entry.table, batch, columns) if entry.table in ("sequences", "objects") else batch
+    except (pa.ArrowException, OSError, ValueError) as exc:
         raise DatasetError(entry.path, f"unreadable Parquet: {exc}") from None
 
 

@@ -6,7 +6,8 @@
                                      text.txt     one caption per line
                                      joints.npy   optional precomputed joints (T, 52, 3)
 
-``sequences/`` is read when ``sequences_canonical/`` is absent. Sequences are y-up at 30 fps.
+``sequences/`` is read when ``sequences_canonical/`` is absent. Sequences are 30 fps and y-up
+(canonicalised) unless the source says otherwise (``up_axis`` "z", or "auto" to find it from the motion).
 Joints come from ``joints.npy`` (or a ``joints`` array in human.npz), else from SMPL-H through
 ``smplx`` when a model folder is given; with neither, :class:`SmplhUnavailable` says so.
 An object's category is its folder name without trailing digits and underscores.
@@ -50,7 +51,11 @@ def object_mesh(root: Path, name: str) -> Path:
 
 
 def read_interact_sequence(seq_dir: str | Path, smplh_dir: str | Path | None = None,
-                           dataset: str = "interact") -> RawSequence:
+                           dataset: str = "interact", *, up_axis: str = "y") -> RawSequence:
+    """One sequence folder as a y-up, 30 fps :class:`RawSequence`: joints (T, 52, 3), obj_R (T, 3, 3)
+    from the axis-angle ``angles`` (T, 3), obj_t (T, 3); world = R p_mesh + t with p_mesh in the
+    frame of ``objects/<name>/``'s mesh. ``up_axis``: "y", "z" or "auto" (the folder's up axis).
+    ValueError names the sequence and the bad file or key."""
     seq_dir = Path(seq_dir)
     root = seq_dir.parent.parent
     try:
@@ -88,6 +93,6 @@ def read_interact_sequence(seq_dir: str | Path, smplh_dir: str | Path | None = N
         mesh=MeshRef(str(object_mesh(root, name)), category_of(name)),
     )
     try:
-        return canonicalise(seq, "y")
+        return canonicalise(seq, up_axis)
     except ValueError as exc:
         raise ValueError(f"{seq_dir.name}: {exc}") from None

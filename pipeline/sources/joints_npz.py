@@ -6,7 +6,8 @@ Keys (README, "Bring your own data"):
   obj_quat    (T, 4) float       ... or as quaternions (w, x, y, z); exactly one of the two
   obj_trans   (T, 3) float
   fps         scalar
-  up_axis     "y" or "z"
+  up_axis     "y", "z" or "auto" (found from the motion); the source's ``up_axis``, when the
+              recipe gives one, overrides it (and the key may then be left out)
   object      str                mesh path, relative to the npz file
   optional: object_category (str; default: the mesh's folder name), texts (array of str),
   betas (B,), gender (str), hand_rot (T, 30)
@@ -30,16 +31,17 @@ def _str(data, key: str, path: Path, default: str | None = None) -> str:
     return str(np.asarray(data[key]).item() if np.asarray(data[key]).shape == () else data[key])
 
 
-def read_joints_npz(path: str | Path, dataset: str = "joints_npz") -> RawSequence:
-    """Read one interchange file into a y-up, 30 fps :class:`RawSequence`; ValueError names the
-    bad key."""
+def read_joints_npz(path: str | Path, dataset: str = "joints_npz", *, up_axis: str | None = None) -> RawSequence:
+    """Read one interchange file into a y-up, 30 fps :class:`RawSequence` (joints (T, 52, 3), obj_R
+    (T, 3, 3), obj_t (T, 3)); ValueError names the bad key. ``up_axis`` ("y", "z", "auto") overrides
+    the file's own ``up_axis`` entry; None uses the file's."""
     path = Path(path)
     try:
         data = np.load(path, allow_pickle=False)
     except Exception as exc:
         raise ValueError(f"{path.name}: not a readable npz file ({exc})") from None
     with data:
-        for key in ("joints", "obj_trans", "fps", "up_axis", "object"):
+        for key in ("joints", "obj_trans", "fps", "object") + (("up_axis",) if up_axis is None else ()):
             if key not in data:
                 raise ValueError(f"{path.name}: missing key {key!r}")
         if ("obj_rot" in data) == ("obj_quat" in data):
@@ -64,7 +66,7 @@ def read_joints_npz(path: str | Path, dataset: str = "joints_npz") -> RawSequenc
             hand_rot=np.asarray(data["hand_rot"], dtype=np.float64) if "hand_rot" in data else None,
             mesh=MeshRef(str(mesh_path), category),
         )
-        up = _str(data, "up_axis", path)
+        up = _str(data, "up_axis", path) if up_axis is None else up_axis
     try:
         return canonicalise(seq, up)
     except ValueError as exc:

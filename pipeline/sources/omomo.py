@@ -1,6 +1,8 @@
 """The OMOMO / CHOIS pickle (FACTS §7): a joblib (or plain) pickle of {index: record}, each with
 ``seq_name``, ``betas``, ``gender``, ``trans`` (T, 3), ``root_orient`` (T, 3), ``pose_body`` (T, 63),
-``obj_trans`` (T, 3, 1), ``obj_rot`` (T, 3, 3), ``obj_scale`` (T,); z-up, 30 fps.
+``obj_trans`` (T, 3, 1), ``obj_rot`` (T, 3, 3), ``obj_scale`` (T,); z-up (the source's ``up_axis``
+can say otherwise, or "auto"), 30 fps. The object's world vertices are ``obj_rot @ (obj_scale * v) +
+obj_trans`` for the mesh file's vertices v; the scale must be one number over the sequence.
 
 Joints come from a ``joints`` (T, 52, 3) entry of the record when present, else from SMPL-H (with
 flat hands) when a model folder is given. Object meshes are looked up in ``mesh_dir`` as
@@ -49,7 +51,10 @@ def _mesh_for(mesh_dir: Path, obj_name: str) -> Path:
 
 
 def read_omomo_record(rec: dict, mesh_dir: str | Path, smplh_dir: str | Path | None = None,
-                      origin: str = "", dataset: str = "omomo") -> RawSequence:
+                      origin: str = "", dataset: str = "omomo", *, up_axis: str = "z") -> RawSequence:
+    """One record as a y-up, 30 fps :class:`RawSequence`: joints (T, 52, 3), obj_R (T, 3, 3), obj_t
+    (T, 3) rotated from the record's ``up_axis`` ("z", "y" or "auto"); the mesh frame is the file's,
+    scaled by ``obj_scale`` (:attr:`MeshRef.scale`). ValueError names the record and the bad key."""
     name = str(rec.get("seq_name", origin))
     for key in ("obj_trans", "obj_rot", "trans"):
         if key not in rec:
@@ -65,7 +70,15 @@ def read_omomo_record(rec: dict, mesh_dir: str | Path, smplh_dir: str | Path | N
                                "(sources[i].smplh_dir)")
     parts = name.split("_")
     obj_name = parts[1] if len(parts) > 1 else name
-    scale = float(np.mean(rec["obj_scale"])) if "obj_scale" in rec else 1.0
+    scale = 1.0
+    if "obj_scale" in rec:
+        scales = np.asarray(rec["obj_scale"], dtype=np.float64).ravel()
+        if scales.size == 0 or not np.isfinite(scales).all() or (scales <= 0).any():
+            raise ValueError(f"{name}: obj_scale: must be positive finite numbers, got {scales[:5]}")
+        if scales.max() - scales.min() > 1e-4 * scales.max():
+            raise ValueError(f"{name}: obj_scale: varies over the sequence ({scales.min():.6g} to "
+                             f"{scales.max():.6g}); one object mesh needs one scale")
+        scale = float(scales.mean())
     seq = RawSequence(
         origin=origin or name, dataset=dataset, joints=joints,
         obj_R=np.asarray(rec["obj_rot"], dtype=np.float64),
@@ -76,6 +89,6 @@ def read_omomo_record(rec: dict, mesh_dir: str | Path, smplh_dir: str | Path | N
         mesh=MeshRef(str(_mesh_for(Path(mesh_dir), obj_name)), category_of(obj_name), scale),
     )
     try:
-        return canonicalise(seq, "z")
+        return canonicalise(seq, up_axis)
     except ValueError as exc:
         raise ValueError(f"{name}: {exc}") from None

@@ -1,5 +1,6 @@
 """What every sequence reader returns, and the conversions every reader applies on ingest:
-resampling to the canonical 30 fps and z-up to y-up (DESIGN §3)."""
+resampling to the canonical 30 fps and z-up to y-up (DESIGN §3). A source's up axis is data
+(``sources[i].up_axis``): "y", "z", or "auto", found from the motion itself (:func:`detect_up_axis`)."""
 
 from __future__ import annotations
 
@@ -8,9 +9,13 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..rotation import Z_UP_TO_Y_UP, matrix_to_quat, quat_to_matrix
-from ..skeleton import NUM_JOINTS
+from ..skeleton import JOINT_INDEX, NUM_JOINTS
 
 CANONICAL_FPS = 30.0
+UP_AXES = ("y", "z", "auto")
+# auto: the body's mean pelvis->head direction must lie within this angle of +y or +z
+AUTO_UP_MAX_DEGREES = 40.0
+_UP_CANDIDATES = {"y": np.array([0.0, 1.0, 0.0]), "z": np.array([0.0, 0.0, 1.0])}
 
 
 @dataclass(frozen=True)
@@ -77,6 +82,42 @@ def z_up_to_y_up(seq: RawSequence) -> RawSequence:
     return replace(seq, joints=seq.joints @ Z.T, obj_R=Z @ seq.obj_R, obj_t=seq.obj_t @ Z.T)
 
 
+def detect_up_axis(joints: np.ndarray, max_degrees: float = AUTO_UP_MAX_DEGREES) -> str:
+    """The up axis of a motion, found from the body alone: "y" or "z".
+
+    joints: (T, 52, 3) world positions in the SMPL-H order (FACTS §1). The body's up direction is
+    the mean over frames of the unit pelvis->head vector (joints 0 -> 15); the axis among +y and +z
+    that it lies closest to is up, provided the angle is at most ``max_degrees`` *and* the direction
+    is consistent over the sequence (the mean of unit vectors is shorter when it wanders: its
+    projection on the axis must reach cos(max_degrees)). A lying, upside-down or tumbling body has
+    no clear up axis: ValueError naming ``up_axis`` and the direction found (give the axis instead).
+    """
+    j = np.asarray(joints, dtype=np.float64)
+    if j.ndim != 3 or j.shape[1:] != (NUM_JOINTS, 3) or len(j) < 1:
+        raise ValueError(f"joints: expected shape (T, 52, 3), got {j.shape}")
+    spine = j[:, JOINT_INDEX["head"]] - j[:, JOINT_INDEX["pelvis"]]
+    length = np.linalg.norm(spine, axis=1)
+    ok = np.isfinite(length) & (length > 1e-6)
+    if not ok.any():
+        raise ValueError("up_axis: auto cannot tell the up axis: the pelvis and head coincide in every frame")
+    mean = (spine[ok] / length[ok, None]).mean(0)
+    score = {axis: float(mean @ e) for axis, e in _UP_CANDIDATES.items()}
+    best = max(score, key=score.get)
+    if score[best] >= np.cos(np.radians(max_degrees)):
+        return best
+    norm = float(np.linalg.norm(mean))
+
+    def angle(axis):
+        return np.degrees(np.arccos(np.clip(score[axis] / norm, -1, 1))) if norm > 1e-9 else 90.0
+
+    shown = ", ".join(f"{v:+.2f}" for v in mean / max(norm, 1e-12))
+    raise ValueError(
+        f"up_axis: auto found no clear up axis: the body's mean pelvis->head direction is ({shown}) "
+        f"(consistency {norm:.2f}), {angle('y'):.0f} deg from +y and {angle('z'):.0f} deg from +z "
+        f"(at most {max_degrees:g} deg needed); the body lies, is upside down or the axis is neither "
+        "y nor z: give sources[i].up_axis as 'y' or 'z'")
+
+
 def _slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
     dot = np.sum(q0 * q1, -1, keepdims=True)
     q1 = np.where(dot < 0, -q1, q1)
@@ -114,10 +155,16 @@ def resample(seq: RawSequence, fps: float = CANONICAL_FPS) -> RawSequence:
 
 
 def canonicalise(seq: RawSequence, up_axis: str) -> RawSequence:
-    """The conversions every reader applies: validate, z-up -> y-up, resample to 30 fps."""
-    if up_axis not in ("y", "z"):
-        raise ValueError(f"up_axis: must be 'y' or 'z', got {up_axis!r}")
+    """The conversions every reader applies: validate, z-up -> y-up, resample to 30 fps.
+
+    ``up_axis``: "y", "z" or "auto" (:func:`detect_up_axis` on the sequence's joints). Returns the
+    sequence with joints (T', 52, 3), obj_R (T', 3, 3), obj_t (T', 3) in the y-up world at 30 fps;
+    ValueError names the bad field."""
+    if up_axis not in UP_AXES:
+        raise ValueError(f"up_axis: must be one of {list(UP_AXES)}, got {up_axis!r}")
     validate_raw(seq)
+    if up_axis == "auto":
+        up_axis = detect_up_axis(seq.joints)
     if up_axis == "z":
         seq = z_up_to_y_up(seq)
     out = resample(seq)

@@ -127,8 +127,8 @@ def test_mixed_good_and_broken_meshes(tmp_path):
     v = nan.vertices.copy()
     v[0, 0] = np.nan
     (lib / "box" / "nan.ply").write_bytes(trimesh.Trimesh(v, nan.faces, process=False).export(file_type="ply"))
-    sheet = trimesh.creation.box(extents=[0.3, 0.3, 0.3])
-    trimesh.Trimesh(sheet.vertices, sheet.faces[:4]).export(lib / "box" / "open_sheet.obj")
+    sheet = [[0, 0, 0], [0.3, 0, 0], [0.3, 0, 0.3], [0, 0, 0.3], [0.15, 0, 0.15]]  # flat: no volume to wrap
+    trimesh.Trimesh(sheet, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]).export(lib / "box" / "flat_sheet.obj")
     # one sequence on the good box, in the npz interchange format
     seqs = tmp_path / "seqs"
     seqs.mkdir()
@@ -143,9 +143,9 @@ def test_mixed_good_and_broken_meshes(tmp_path):
                           sources=[{"kind": "joints_npz", "path": "seqs"}])
     report = ingest(load(recipe))
     rejected = {Path(r.origin).name: r.reason for r in report.rejected}
-    assert set(rejected) == {"empty.obj", "garbage.ply", "in_millimetres.obj", "nan.ply", "open_sheet.obj", "broken.npz"}
+    assert set(rejected) == {"empty.obj", "garbage.ply", "in_millimetres.obj", "nan.ply", "flat_sheet.obj", "broken.npz"}
     assert "implausible size" in rejected["in_millimetres.obj"] and "non-finite" in rejected["nan.ply"]
-    assert "watertight" in rejected["open_sheet.obj"] and "missing key" in rejected["broken.npz"]
+    assert "flat sheet" in rejected["flat_sheet.obj"] and "missing key" in rejected["broken.npz"]
     ds = Dataset.open(report.location)
     names = sorted(ds.read("objects", columns=["name"]).column("name").to_pylist())
     assert names == ["good_bottle", "good_box"]

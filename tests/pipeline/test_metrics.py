@@ -1,6 +1,7 @@
 """The metrics against known answers and slow, obviously correct references."""
 
 import numpy as np
+import trimesh
 import pytest
 
 from pipeline import metrics
@@ -166,6 +167,13 @@ def test_motion_quality_is_its_metrics():
         "bone_length_error": metrics.bone_length_error(s.joints),
         "jitter": metrics.jitter(s.joints, s.fps),
         "foot_skating": metrics.foot_skating(s.joints),
+        "body_penetration": None, "body_penetration_max": None, "implausible_rest": None,
     }
+    # with the object: the body collision and resting-pose measures too
+    q = metrics.motion_quality(d, s.joints, obj.vertices, s.obj_R, s.obj_t, s.fps, obj)
+    area = trimesh.Trimesh(obj.vertices, obj.faces).area
+    body = metrics.body_penetration(metrics.surface_samples(obj.surface_points), area, s.obj_R, s.obj_t, s.joints)
+    assert (q["body_penetration"], q["body_penetration_max"]) == pytest.approx(body)
+    assert q["implausible_rest"] == 0.0  # the procedural box rests on a face whenever it is set down
     # a procedural sequence: joints out of the object, the object held whenever it is off the ground
     assert q["penetration"] < 1e-3 and q["floating"] == 0.0 and q["bone_length_error"] < 1e-3

@@ -194,7 +194,6 @@ def test_viewer_sequence_validates_shapes_and_the_page_embeds_the_motion():
 
 def test_tilt_is_the_angle_between_vertical_lines():
     from pipeline.metrics import tilt_degrees
-    from pipeline.report.checks import TILT_LIMIT
     from pipeline.rotation import rotation_about_axis, rotation_about_y
 
     T = 30
@@ -208,26 +207,33 @@ def test_tilt_is_the_angle_between_vertical_lines():
     leaning = rotation_about_axis(x, np.full(T, np.radians(30)))
     assert tilt_degrees(np.tile(np.eye(3), (T, 1, 1)), leaning) == pytest.approx(30, abs=1e-5)
     assert tilt_degrees(src[:10], side) == pytest.approx(90, abs=1e-5)  # the frames both have
-    rows = [{"sequence_id": "s", "source_sequence_id": "s", "kind": "source", "category": "c", "accepted": True}] + [
-        {"sequence_id": f"a{i}", "source_sequence_id": "s", "kind": "augmented", "category": "c", "accepted": True,
-         "tilt": t} for i, t in enumerate([3.0, 10.0, TILT_LIMIT + 1, 88.0])]
-    assert observe(rows, 0)["tilted_rate"] == (0.5, "2 of 4 rows")
+
+
+def test_implausible_rest_rate_counts_accepted_rows_set_down_off_a_stable_pose():
+    rows = [{"sequence_id": "s", "source_sequence_id": "s", "kind": "source", "category": "c", "accepted": True,
+             "implausible_rest": 0.0}] + [
+        {"sequence_id": f"a{i}", "source_sequence_id": "s", "kind": "augmented", "category": "c", "accepted": a,
+         "implausible_rest": u} for i, (u, a) in enumerate([(0.0, True), (0.05, True), (None, True), (0.0, True),
+                                                         (1.0, False)])]
+    assert observe(rows, 0)["implausible_rest_rate"] == (pytest.approx(1 / 3), "1 of 3 rows resting unheld")
+    never = [dict(r, implausible_rest=None) for r in rows]
+    assert observe(never, 0)["implausible_rest_rate"][0] is None
 
 
 def test_acceptance_by_category_pair_gives_the_accepted_rows_means():
     src = [{"sequence_id": "s1", "kind": "source", "category": "chair", "accepted": True},
            {"sequence_id": "s2", "kind": "source", "category": "stool", "accepted": True}]
-    aug = [("s1", "stool", True, 0.9, 0.01, 10.0), ("s1", "stool", True, 1.0, 0.03, None),
-           ("s1", "stool", False, 0.2, 0.5, 80.0), ("s1", "chair", True, 0.95, 0.002, 1.0),
-           ("s2", "chair", False, 0.5, 0.1, 60.0)]
+    aug = [("s1", "stool", True, 0.9, 0.01, 0.1), ("s1", "stool", True, 1.0, 0.03, None),
+           ("s1", "stool", False, 0.2, 0.5, 0.8), ("s1", "chair", True, 0.95, 0.002, 0.0),
+           ("s2", "chair", False, 0.5, 0.1, 0.6)]
     rows = src + [{"sequence_id": f"a{i}", "source_sequence_id": s, "kind": "augmented", "category": c,
-                   "accepted": a, "ch_f1": f, "contact_distance_error": e, "tilt": t}
+                   "accepted": a, "ch_f1": f, "contact_distance_error": e, "implausible_rest": t}
                   for i, (s, c, a, f, e, t) in enumerate(aug)]
     got = {(a["source_category"], a["target_category"]): a for a in _acceptance(rows)}
     assert set(got) == {("chair", "stool"), ("chair", "chair"), ("stool", "chair")}
     cs = got[("chair", "stool")]
     assert (cs["items"], cs["accepted"], cs["rejected"]) == (3, 2, 1)
     assert cs["ch_f1"] == pytest.approx(0.95) and cs["contact_distance_error"] == pytest.approx(0.02)
-    assert cs["tilt"] == pytest.approx(10.0)  # the row without a tilt is left out, the rejected one too
+    assert cs["implausible_rest"] == pytest.approx(0.1)  # the row never at rest is left out, the rejected one too
     none = got[("stool", "chair")]
-    assert none["accepted"] == 0 and none["ch_f1"] is None and none["tilt"] is None
+    assert none["accepted"] == 0 and none["ch_f1"] is None and none["implausible_rest"] is None

@@ -156,9 +156,17 @@ def test_gate_reasons_name_each_threshold():
     assert any(r.startswith("ch_f1 0.5") for r in reasons)
     assert any(r.startswith("bone_length_error") for r in reasons)
     assert gate_reasons(dict(good, ch_f1=None), {}, spec) == ["ch_f1 not measured"]
-    # an object standing otherwise than the source's (a stool on its side under a sitting motion)
-    assert gate_reasons(dict(good, tilt=60.0), {"penetration": 0.0}, spec) == ["tilt 60 > 45"]
-    assert gate_reasons(dict(good, tilt=60.0), {"penetration": 0.0}, QualitySpec(max_tilt=90.0)) == []
+    # the y-up-only tilt check, off by default, on when a recipe sets max_tilt
+    assert gate_reasons(dict(good, tilt=60.0), {"penetration": 0.0}, spec) == []
+    assert gate_reasons(dict(good, tilt=60.0), {"penetration": 0.0}, QualitySpec(max_tilt=45.0)) == ["tilt 60 > 45"]
+    # set down off a stable pose; never set down unheld (None) is not gated
+    assert gate_reasons(dict(good, implausible_rest=0.5), {"penetration": 0.0}, spec) == ["implausible_rest 0.5 > 0.1"]
+    assert gate_reasons(dict(good, implausible_rest=None), {"penetration": 0.0}, spec) == []
+    # body collision against the source's: up to twice it, plus the slack
+    src = {"penetration": 0.0, "body_penetration": 1e-4}
+    assert gate_reasons(dict(good, body_penetration=2.4e-4), src, spec) == []
+    assert gate_reasons(dict(good, body_penetration=2.6e-4), src, spec) == ["body_penetration increase 0.00016 > 0.00015"]
+    assert gate_reasons(dict(good, body_penetration=9.0), {"penetration": 0.0}, spec) == []  # an older source: not measured
 
 
 def test_config_validation_names_the_field():

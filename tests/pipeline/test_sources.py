@@ -169,6 +169,9 @@ def test_bad_meshes_are_repaired_or_refused_with_a_reason():
     with pytest.raises(MeshError, match="implausible size"):
         clean_mesh(box.vertices * 1000, box.faces)  # millimetres read as metres
     assert clean_mesh(box.vertices * 1000, box.faces, scale=0.001).vertices.max() == pytest.approx(0.15)
-    open_sheet = trimesh.creation.box(extents=[0.3, 0.3, 0.3]).faces[:4]
-    with pytest.raises(MeshError, match="watertight"):
-        clean_mesh(box.vertices, open_sheet)
+    # two sides of a box: no exact repair closes it; it is kept as a closed wall around the sheets
+    r = clean_mesh(box.vertices, box.faces[:4])
+    assert r.solid is not None and any("open shell" in x for x in r.repairs)
+    plate = trimesh.creation.box(extents=[0.3, 0.3, 0.001])  # closed, but no volume to speak of
+    with pytest.raises(MeshError, match="no usable volume: a flat sheet"):
+        clean_mesh(plate.vertices, plate.faces)

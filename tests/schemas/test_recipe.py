@@ -67,3 +67,24 @@ def test_not_yaml(tmp_path):
     p.write_text("name: [unclosed")
     with pytest.raises(RecipeError, match="not valid YAML"):
         Recipe.load(p, CATS)
+
+
+def test_source_up_axis(tmp_path):
+    raw = base()
+    raw["sources"] += [{"kind": "interact", "path": "."}, {"kind": "omomo", "path": ".", "mesh_dir": "."},
+                       {"kind": "joints_npz", "path": "."}, {"kind": "omomo", "path": ".", "mesh_dir": ".", "up_axis": "auto"}]
+    r = load(tmp_path, raw)
+    assert [s.up_axis for s in r.sources] == [None, "y", "z", None, "auto"]  # joints_npz: each file's own
+    assert [s["up_axis"] for s in r.content()["sources"]] == [None, "y", "z", None, "auto"]
+    raw["sources"][1]["up_axis"] = "y"  # the default, said: the same build
+    assert load(tmp_path, raw).content_hash() == r.content_hash()
+    raw["sources"][1]["up_axis"] = "z"
+    assert load(tmp_path, raw).content_hash() != r.content_hash()
+    for i, src, message in ((1, {"up_axis": "x"}, "must be one of"), (0, {"up_axis": "y"}, "synthetic source takes no up_axis"),
+                            (3, {"up_axis": True}, "must be one of")):
+        bad = base()
+        bad["sources"] = [dict(s) for s in raw["sources"]]
+        bad["sources"][i].update(src)
+        with pytest.raises(RecipeError, match=message) as err:
+            load(tmp_path, bad)
+        assert err.value.field == f"sources[{i}].up_axis"
