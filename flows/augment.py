@@ -17,7 +17,6 @@ import logging
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict
 from pathlib import Path
 
 from prefect import flow, task
@@ -59,7 +58,7 @@ def write_task(recipe: Recipe, out: str, stage: A.SourceStage, plan: A.BuildPlan
 @task(name="report", **TASK)
 def report_task(recipe: Recipe, out: str, pending: A.PendingBuild) -> dict:
     """Report on the written, uncommitted build into the staging area."""
-    report = R.stage_report(out, pending.lock, pending.counts, recipe.checks, asdict(recipe.quality))
+    report = R.stage_report(out, pending.lock, pending.counts, recipe.checks, R.recipe_gate(recipe))
     _artifacts(report)
     return {"status": report.status, "failed": report.failed, "seconds": report.seconds}
 

@@ -11,7 +11,8 @@ times):
   source sequences. Key = the model id (:func:`pipeline.correspondence.train.model_key`). Stored
   in ``models/<id>.pt`` in the dataset.
 - **items**: one per (source sequence, target object). Targets of a sequence are the objects of
-  the categories ``category_map`` allows, ranked by a hash of (seed, sequence id, object name): a
+  the categories ``category_map`` allows whose size (bounding-box diagonal) is within the
+  recipe's ``size_ratio`` range of the source object's, ranked by a hash of (seed, sequence id, object name): a
   changed mesh keeps its name and so its place, a removed object only frees its own slots. Key:
   the source row's content id and split, the target's content id, both models' ids, the
   retargeting settings, the quality thresholds and the code version. Each finished item is written
@@ -41,7 +42,7 @@ import pyarrow.compute as pc
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
-from schemas.arrow import OBJECT_SCHEMA, SEQUENCE_SCHEMA, schema_hash
+from schemas.arrow import FORMAT_VERSION, OBJECT_SCHEMA, SEQUENCE_SCHEMA, schema_hash
 from schemas.errors import DatasetError, RecipeError
 from schemas.manifest import LOCK_FILE, InputEntry, ItemEntry, Lock, RejectedInput, Stats
 from schemas.recipe import QualitySpec, Recipe
@@ -288,6 +289,9 @@ def previous_build(out: str) -> tuple[Dataset | None, str]:
         ds = Dataset.open(out)
     except (DatasetError, OSError) as exc:
         return None, f"previous dataset not reusable ({exc}): every item is computed"
+    if ds.lock.format_version < FORMAT_VERSION:
+        return None, (f"previous dataset of format version {ds.lock.format_version} (this code writes "
+                      f"{FORMAT_VERSION}: its rows lack measures): every item is computed")
     damaged = [f.path for f in ds.lock.files if fs.get_file_info(f"{root}/{f.path}").size != f.bytes]
     if damaged:
         return None, (f"previous dataset damaged ({len(damaged)} of {len(ds.lock.files)} shards missing or "
@@ -326,6 +330,11 @@ def sources_without_contact(records: list[SequenceRecord]) -> int:
     return sum(1 for r in records if r.provenance.kind == "source" and r.quality.accepted and not augmentable(r))
 
 
+def object_size(obj: PreparedObject) -> float:
+    """An object's size: the diagonal of its mesh's bounding box, metres."""
+    return float(np.linalg.norm(np.ptp(np.asarray(obj.vertices, dtype=np.float64), axis=0)))
+
+
 def plan_items(recipe: Recipe, settings: Settings, records: list[SequenceRecord],
                objects: dict[str, PreparedObject], models: dict[str, ModelPlan]) -> list[Item]:
     """Every work item of the recipe, sorted by key."""
@@ -336,8 +345,11 @@ def plan_items(recipe: Recipe, settings: Settings, records: list[SequenceRecord]
         if not rec.quality.accepted or recipe.targets_per_sequence == 0 or not augmentable(rec):
             continue
         cats = recipe.category_map.get(rec.object_category, (rec.object_category,))
+        lo, hi = recipe.size_range(rec.object_category)
+        size = object_size(objects[rec.object_id])
         pool = [o for o in objects.values() if o.category in cats and o.object_id != rec.object_id
-                and (rec.split == "test" or o.object_id not in held) and o.category in models]
+                and (rec.split == "test" or o.object_id not in held) and o.category in models
+                and lo <= object_size(o) / size <= hi]
         pool.sort(key=lambda o: _rank(recipe.seed, rec.sequence_id, o))
         for tgt in pool[: recipe.targets_per_sequence]:
             sm, tm = models[rec.object_category].model_id, models[tgt.category].model_id

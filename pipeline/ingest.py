@@ -84,16 +84,16 @@ def load_libraries(recipe: Recipe, rejected: list[RejectedInput], repairs: list[
             continue
         for entry in list_mesh_folder(spec.path, spec.category_map):
             obj = _read_object(str(entry.path), entry.name, entry.category, MESH_UNITS[spec.unit],
-                               rejected, repairs)
+                               rejected, repairs, spec.up_axis or "y")
             if obj is not None:
                 lib.add(obj, str(entry.path))
     return lib
 
 
 def _read_object(path: str, name: str, category: str, scale: float, rejected: list[RejectedInput],
-                 repairs: list[str]) -> PreparedObject | None:
+                 repairs: list[str], up_axis: str = "y") -> PreparedObject | None:
     try:
-        mesh = read_mesh(path, scale)
+        mesh = read_mesh(path, scale, up_axis)
         obj = prepare_object(mesh.vertices, mesh.faces, name=name, category=category,
                              source="mesh_file", licence=USER_LICENCE, solid=mesh.solid)
     except (MeshError, ValueError) as exc:
@@ -302,14 +302,12 @@ def checked_write(recipe: Recipe, location: str, records: list[SequenceRecord], 
                   lock_inputs: list[InputEntry], rejected: list[RejectedInput]) -> tuple[Info, Lock, str]:
     """:func:`write_shards`, the report and its checks, then the commit unless a fail-level check
     failed (:class:`pipeline.report.ChecksFailed`; the committed dataset, if any, stays)."""
-    from dataclasses import asdict
-
-    from .report import ChecksFailed, publish_staged, reject_staged, stage_report
+    from .report import ChecksFailed, publish_staged, recipe_gate, reject_staged, stage_report
 
     fs, root = resolve(location)
     committed = committed_lock(location)
     lock, counts, stats = write_shards(recipe, location, records, objects, lock_inputs, rejected)
-    report = stage_report(location, lock, counts, recipe.checks, asdict(recipe.quality))
+    report = stage_report(location, lock, counts, recipe.checks, recipe_gate(recipe))
     if report.status == "fail":
         discard_written(fs, root, lock, committed)
         raise ChecksFailed(report.failed, reject_staged(location))

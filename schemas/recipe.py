@@ -123,7 +123,7 @@ class SourceSpec:
     smplh_dir: Path | None = None  # interact/omomo: folder of SMPL-H model files, used only when given
     name: str = ""  # dataset name written to each row; defaults to the kind
     mesh_dir: Path | None = None  # omomo: folder of the object meshes
-    up_axis: str | None = None  # "y", "z" or "auto"; None: the kind's default (see above)
+    up_axis: str | None = field(default=None, metadata={"omit_if_none": True})  # "y", "z", "auto"; None: the kind's default
     # synthetic: capture noise added to the procedural motion; None (the default) adds none and is
     # left out of the recipe's content, so recipes without it keep their hash
     capture_noise: CaptureNoise | None = field(default=None, metadata={"omit_if_none": True})
@@ -181,11 +181,15 @@ class ObjectSpec:
     categories: tuple[str, ...] = ()  # synthetic: which families; empty = all
     unit: str = "m"  # mesh_folder: unit of the files
     category_map: Path | None = None  # mesh_folder: optional YAML/JSON {file stem or path: category}
+    # mesh_folder: the axis the library's meshes call up: "y" (stored as they are), "z" (turned
+    # y-up when read), "auto" (found from each mesh's stable poses, see pipeline.ingest); None: "y".
+    # Only the stored frame depends on it: the quality gate and the placement do not.
+    up_axis: str | None = field(default=None, metadata={"omit_if_none": True})
 
     @staticmethod
     def from_dict(where: str, raw: dict, base: Path, known_categories: tuple[str, ...]) -> "ObjectSpec":
         _check_keys(where, raw, {"kind", "path", "instances_per_category", "seed", "categories",
-                                 "unit", "category_map"})
+                                 "unit", "category_map", "up_axis"})
         kind = _choice(f"{where}.kind", raw.get("kind"), OBJECT_KINDS)
         if kind == "synthetic":
             cats = tuple(raw.get("categories", ()))
@@ -200,8 +204,12 @@ class ObjectSpec:
         unit = raw.get("unit", "m")
         _choice(f"{where}.unit", unit, tuple(MESH_UNITS))
         cmap = raw.get("category_map")
+        up = raw.get("up_axis")
+        if up is not None:
+            _choice(f"{where}.up_axis", up, ("y", "z", "auto"))
         return ObjectSpec(kind, _path(f"{where}.path", raw["path"], base), unit=unit,
-                          category_map=_path(f"{where}.category_map", cmap, base) if cmap else None)
+                          category_map=_path(f"{where}.category_map", cmap, base) if cmap else None,
+                          up_axis=up)
 
 
 @dataclass(frozen=True)
@@ -287,6 +295,25 @@ class ShardSpec:
         )
 
 
+DEFAULT_SIZE_RATIO = {"default": (0.5, 2.0)}
+
+
+def _size_ratio(raw: Any) -> dict[str, tuple[float, float]]:
+    """``size_ratio``: {category or "default": [low, high]} with 0 < low <= 1 <= high."""
+    if raw is None:
+        return dict(DEFAULT_SIZE_RATIO)
+    if not isinstance(raw, dict):
+        raise RecipeError("size_ratio", "must map a source category (or default) to [low, high]")
+    out = dict(DEFAULT_SIZE_RATIO)
+    for cat, pair in raw.items():
+        where = f"size_ratio.{cat}"
+        if not isinstance(pair, list) or len(pair) != 2:
+            raise RecipeError(where, f"must be [low, high], got {pair!r}")
+        lo, hi = _float(f"{where}[0]", pair[0], 1e-6, 1.0), _float(f"{where}[1]", pair[1], 1.0, 1e6)
+        out[str(cat)] = (lo, hi)
+    return out
+
+
 @dataclass(frozen=True)
 class Recipe:
     """A whole dataset recipe. ``path`` is the YAML file it came from (None when built in code)."""
@@ -299,6 +326,11 @@ class Recipe:
     # source category -> categories whose objects may replace it in augmentation
     category_map: dict[str, tuple[str, ...]] = field(default_factory=dict)
     targets_per_sequence: int = 0
+    # source category (or "default") -> (low, high): a target's bounding-box diagonal over the source
+    # object's must lie in this range (the target keeps its real size: a two-hand lift of a 45 cm
+    # box is not put onto a 4 cm cube); left out of the content while it is the default
+    size_ratio: dict[str, tuple[float, float]] = field(default_factory=lambda: dict(DEFAULT_SIZE_RATIO),
+                                                       metadata={"omit_if_default": True})
     split: SplitSpec = SplitSpec()
     quality: QualitySpec = QualitySpec()
     shards: ShardSpec = ShardSpec()
@@ -308,7 +340,7 @@ class Recipe:
     retarget: dict[str, Any] = field(default_factory=dict)
     path: Path | None = None
 
-    TOP_LEVEL = {"name", "output", "sources", "objects", "seed", "category_map",
+    TOP_LEVEL = {"name", "output", "sources", "objects", "seed", "category_map", "size_ratio",
                  "targets_per_sequence", "split", "quality", "shards", "checks", "correspondence", "retarget"}
 
     @staticmethod
@@ -353,6 +385,7 @@ class Recipe:
             seed=_int("seed", raw.get("seed", 0)),
             category_map=cmap,
             targets_per_sequence=_int("targets_per_sequence", raw.get("targets_per_sequence", 0)),
+            size_ratio=_size_ratio(raw.get("size_ratio")),
             split=SplitSpec.from_dict("split", raw.get("split", {})),
             quality=QualitySpec.from_dict("quality", raw.get("quality", {})),
             shards=ShardSpec.from_dict("shards", raw.get("shards", {})),
@@ -376,6 +409,10 @@ class Recipe:
             raise RecipeError("recipe", f"{path} is not valid YAML: {exc}") from None
         return Recipe.from_dict(raw or {}, path.parent, known_categories, path)
 
+    def size_range(self, category: str) -> tuple[float, float]:
+        """(low, high) of a target's size over a source object's of ``category`` (``size_ratio``)."""
+        return self.size_ratio.get(category, self.size_ratio["default"])
+
     def with_output(self, output: str | Path) -> "Recipe":
         return dataclasses.replace(self, output=Path(output).resolve())
 
@@ -391,7 +428,8 @@ class Recipe:
                 return {k: plain(x) for k, x in sorted(v.items())}
             if dataclasses.is_dataclass(v):
                 return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)
-                        if not (f.metadata.get("omit_if_none") and getattr(v, f.name) is None)}
+                        if not (f.metadata.get("omit_if_none") and getattr(v, f.name) is None)
+                        and not (f.metadata.get("omit_if_default") and getattr(v, f.name) == f.default_factory())}
             return v
 
         d = plain(self)

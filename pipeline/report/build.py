@@ -505,6 +505,14 @@ def report_dataset(location: str, spec: ChecksSpec | None = None, quality_gate: 
 STAGED = (".staging", "report")  # <dataset>/.staging/report: the report of a build not yet committed
 
 
+def recipe_gate(recipe) -> dict:
+    """What the report states of a recipe's per-item rules: the quality gate's thresholds
+    (:class:`schemas.recipe.QualitySpec`) and ``size_ratio``, the sizes targets may have."""
+    from dataclasses import asdict
+
+    return {**asdict(recipe.quality), "size_ratio": {k: list(v) for k, v in sorted(recipe.size_ratio.items())}}
+
+
 def stage_report(location: str, lock: Lock, counts: dict, spec: ChecksSpec, quality_gate: dict | None,
                  pictures: bool = True) -> Report:
     """Report on a written, uncommitted build (its lock not yet in place) into the staging area;

@@ -103,6 +103,10 @@ def _overview(s: dict) -> str:
             ["accepted augmented", _n(c.get("augmented_accepted"))],
             ["rejected augmented", _n(c.get("augmented_rejected"))], ["rejected inputs", _n(c.get("rejected_inputs"))],
             ["sources without contact (not augmented)", _n(c.get("sources_without_contact", 0))]]
+    sizes = (s.get("quality_gate") or {}).get("size_ratio")
+    if sizes:  # the target keeps its real size; how far it may go from the source's is the recipe's
+        rows.append(["target size / source size (bounding-box diagonal)",
+                     escape(", ".join(f"{k}: {lo:g}–{hi:g}×" for k, (lo, hi) in sizes.items()))])
     cats = sorted(set(c.get("by_category", {})) | set(c.get("objects_by_category", {})))
     by_cat = _table(["category", "sequences", "objects"],
                     [[escape(k), _n(c.get("by_category", {}).get(k, 0)), _n(c.get("objects_by_category", {}).get(k, 0))]

@@ -53,10 +53,16 @@ def _load(path: Path):
     import trimesh
 
     try:
-        loaded = trimesh.load(str(path), force="mesh", process=False)
+        # load(force="mesh") is load_scene(...).to_mesh(), which turns a point cloud into an empty
+        # mesh (no vertices either): look at the scene's geometry first
+        scene = trimesh.load_scene(str(path), process=False)
+        geometry = list(scene.geometry.values())
+        loaded = scene.to_mesh()
     except Exception as exc:  # trimesh raises many types for unreadable files
         raise MeshError(f"unreadable: {type(exc).__name__}: {exc}") from None
-    if not isinstance(loaded, trimesh.Trimesh):
+    has_faces = any(isinstance(g, trimesh.Trimesh) and len(g.faces) for g in geometry)
+    if not isinstance(loaded, trimesh.Trimesh) or (not has_faces and any(
+            isinstance(g, trimesh.PointCloud) for g in geometry)):
         raise MeshError("no triangle mesh in the file (a point cloud has no surface to use)")
     return loaded
 
@@ -209,8 +215,11 @@ def wrap_mesh(vertices: np.ndarray, faces: np.ndarray, reason: str = "",
     if h > tolerance * diag:
         raise MeshError(f"its wrap lies {1000 * h:.1f} mm from it (more than {100 * tolerance:.0f}% of its "
                         f"{diag:.3g} m diagonal); {reason}")
-    shell = trimesh.Trimesh(v, f, process=False).area * 2 * offset * diag
-    kind = "an open shell, closed as a wall" if wrap.volume < 3 * shell else "a watertight solid"
+    # a wall two offsets thick around an open shell has about the volume of half the wrap's area
+    # times two offsets; a solid has far more. (Not the input's area: overlapping scan patches
+    # count the same surface many times over.)
+    wall = wrap.area * offset * diag
+    kind = "an open shell, closed as a wall" if wrap.volume < 3 * wall else "a watertight solid"
     return (np.asarray(wrap.vertices), np.asarray(wrap.faces), [
         f"wrapped into {kind} ({reason}): alpha wrap, alpha {1000 * alpha * diag:.1f} mm, offset "
         f"{1000 * offset * diag:.1f} mm, {len(wrap.faces)} faces, Hausdorff distance to the mesh {1000 * h:.1f} mm"])
@@ -253,13 +262,41 @@ def _meshlab_close_holes(mesh):
     return trimesh.Trimesh(m.vertex_matrix(), m.face_matrix(), process=True)
 
 
-def read_mesh(path: str | Path, scale: float = 1.0) -> CleanMesh:
-    """Read and clean one mesh file; ``scale`` converts its unit to metres."""
+def read_mesh(path: str | Path, scale: float = 1.0, up_axis: str = "y") -> CleanMesh:
+    """Read and clean one mesh file; ``scale`` converts its unit to metres, ``up_axis`` (the axis
+    its library calls up: "y", "z" or "auto") says how it is turned y-up (:func:`turn_y_up`)."""
     path = Path(path)
     if not path.is_file():
         raise MeshError(f"file not found: {path}")
     m = _load(path)
-    return clean_mesh(m.vertices, m.faces, scale)
+    return turn_y_up(clean_mesh(m.vertices, m.faces, scale), up_axis)
+
+
+def turn_y_up(mesh: CleanMesh, up_axis: str) -> CleanMesh:
+    """The mesh in a y-up frame. ``up_axis``: "y" (as it is), "z" (turned by the z-up -> y-up
+    rotation), or "auto": z when the mesh stands in one of its stable poses (within
+    :data:`pipeline.metrics.REST_ANGLE`) with +z up and not with +y up, else y -- a guess at the
+    library's convention for the stored frame only; nothing a build decides depends on it."""
+    if up_axis not in ("y", "z", "auto"):
+        raise ValueError(f"up_axis: must be 'y', 'z' or 'auto', got {up_axis!r}")
+    if up_axis == "y":
+        return mesh
+    note = "turned z-up to y-up"
+    if up_axis == "auto":
+        from ..metrics import REST_ANGLE, stable_poses
+
+        sv, sf = mesh.solid or (mesh.vertices, mesh.faces)
+        _, angle = stable_poses(sv, sf).nearest(np.eye(3)[[1, 2]])
+        if not (angle[1] <= REST_ANGLE < angle[0]):
+            return mesh
+        note = (f"turned z-up to y-up (up_axis auto: stable with +z up, {angle[0]:.0f}° from a stable pose with +y up)")
+    from ..rotation import Z_UP_TO_Y_UP
+
+    def turn(v):
+        return None if v is None else np.asarray(v) @ Z_UP_TO_Y_UP.T
+
+    return CleanMesh(turn(mesh.vertices), mesh.faces, mesh.repairs + (note,), turn(mesh.solid_vertices),
+                     mesh.solid_faces)
 
 
 @dataclass(frozen=True)

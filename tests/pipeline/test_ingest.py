@@ -208,3 +208,38 @@ def test_second_build_on_the_same_output_is_refused(tiny_recipe_path, tmp_path):
     with BuildLock(out):
         with pytest.raises(BuildLocked, match="another build"):
             ingest(load(tiny_recipe_path, out))
+
+
+def test_targets_keep_to_the_recipes_size_range(tmp_path):
+    """plan_items pairs a source only with targets whose size (bounding-box diagonal) over the
+    source object's is within the recipe's size_ratio: no two-hand box lift put on a tiny cube."""
+    import dataclasses
+
+    from pipeline.augment import ModelPlan, object_size, plan_items, settings_of
+    from pipeline.objects import prepare_object
+    from pipeline.records import Provenance, Quality, SequenceRecord
+
+    boxes = {}
+    for edge in (0.45, 0.5, 0.3, 0.04, 1.2):  # metres
+        b = trimesh.creation.box(extents=[edge] * 3)
+        o = prepare_object(b.vertices, b.faces, name=f"cube{edge}", category="box", source="t", licence="t",
+                           num_samples=256, sdf_resolution=8)
+        boxes[o.object_id] = o
+    src = next(o for o in boxes.values() if o.name == "cube0.45")
+    T = 4
+    contacts = np.zeros((T, 52), bool)
+    contacts[1, 20] = True
+    rec = SequenceRecord(sequence_id="s", source_sequence_id="s", dataset="t", split="train", texts=[], fps=30.0,
+                         joints=np.zeros((T, 52, 3), np.float32), hand_rot=np.zeros((T, 30), np.float32),
+                         obj_R=np.tile(np.eye(3), (T, 1, 1)), obj_t=np.zeros((T, 3)), object_id=src.object_id,
+                         object_category="box", contacts=contacts, foot_contacts=np.zeros((T, 4), bool),
+                         provenance=Provenance("source"), quality=Quality({}, True, None))
+    recipe = write_recipe(tmp_path, objects=[{"kind": "synthetic", "instances_per_category": 1}],
+                          sources=[{"kind": "synthetic", "num_sequences": 1}])
+    recipe = dataclasses.replace(load(recipe), targets_per_sequence=10)
+    models = {"box": ModelPlan("box", "m", tuple(boxes))}
+    names = lambda r: sorted(boxes[i.target_id].name for i in plan_items(r, settings_of(r), [rec], boxes, models))  # noqa: E731
+    assert names(recipe) == ["cube0.3", "cube0.5"]  # 0.04 / 0.45 and 1.2 / 0.45 are out of 0.5-2x
+    wide = dataclasses.replace(recipe, size_ratio={"default": (0.5, 2.0), "box": (0.05, 3.0)})
+    assert names(wide) == ["cube0.04", "cube0.3", "cube0.5", "cube1.2"]
+    assert object_size(src) == pytest.approx(0.45 * 3 ** 0.5)

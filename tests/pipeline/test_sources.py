@@ -175,3 +175,32 @@ def test_bad_meshes_are_repaired_or_refused_with_a_reason():
     plate = trimesh.creation.box(extents=[0.3, 0.3, 0.001])  # closed, but no volume to speak of
     with pytest.raises(MeshError, match="no usable volume: a flat sheet"):
         clean_mesh(plate.vertices, plate.faces)
+
+
+def test_library_up_axis_turns_meshes_y_up(tmp_path):
+    from pipeline.rotation import Z_UP_TO_Y_UP
+    from pipeline.sources.meshes import read_mesh, turn_y_up
+    from pipeline.synthetic.shapes import generate_instance
+
+    chair, _ = generate_instance("chair", 0, 0)
+    y_up = clean_mesh(chair.vertices, chair.faces)
+    path = tmp_path / "chair_zup.ply"  # the same chair as a z-up library stores it
+    trimesh.Trimesh(chair.vertices @ Z_UP_TO_Y_UP, chair.faces).export(path)
+    def rows(v):  # the vertex set, in a fixed order (a file may store vertices in another)
+        v = np.round(np.asarray(v), 5)
+        return v[np.lexsort(v.T)]
+
+    m = read_mesh(path, up_axis="z")
+    assert np.abs(rows(m.vertices) - rows(y_up.vertices)).max() < 1e-4 and "turned z-up to y-up" in m.repairs[-1]
+    assert np.abs(rows(read_mesh(path).vertices) - rows(chair.vertices @ Z_UP_TO_Y_UP)).max() < 1e-4  # y: as stored
+    # auto turns a mesh only when it rests stably with +z up and not with +y up
+    from pipeline.metrics import REST_ANGLE, stable_poses
+
+    for c in (generate_instance("chair", i, 0)[0] for i in range(3)):
+        z_lib = clean_mesh(c.vertices @ Z_UP_TO_Y_UP, c.faces)
+        _, angle = stable_poses(z_lib.vertices, z_lib.faces).nearest(np.eye(3)[[1, 2]])
+        turned = turn_y_up(z_lib, "auto") is not z_lib
+        assert turned == (angle[1] <= REST_ANGLE < angle[0])
+    assert turn_y_up(y_up, "auto") is y_up  # a y-up chair stays
+    with pytest.raises(ValueError, match="up_axis"):
+        turn_y_up(y_up, "x")

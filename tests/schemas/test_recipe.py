@@ -52,6 +52,9 @@ def test_demo_recipe_is_valid():
     (lambda r: r.update(objects=[]), "sources[0]"),
     (lambda r: r.pop("output"), "output"),
     (lambda r: r.update(shards={"target_bytes": 10}), "shards.target_bytes"),
+    (lambda r: r.update(size_ratio={"box": [2.0, 3.0]}), "size_ratio.box[0]"),
+    (lambda r: r.update(size_ratio={"box": 1.5}), "size_ratio.box"),
+    (lambda r: r["objects"].append({"kind": "mesh_folder", "path": ".", "up_axis": "x"}), "objects[1].up_axis"),
 ])
 def test_bad_recipe_names_the_field(tmp_path, change, field):
     raw = base()
@@ -75,7 +78,7 @@ def test_source_up_axis(tmp_path):
                        {"kind": "joints_npz", "path": "."}, {"kind": "omomo", "path": ".", "mesh_dir": ".", "up_axis": "auto"}]
     r = load(tmp_path, raw)
     assert [s.up_axis for s in r.sources] == [None, "y", "z", None, "auto"]  # joints_npz: each file's own
-    assert [s["up_axis"] for s in r.content()["sources"]] == [None, "y", "z", None, "auto"]
+    assert [s.get("up_axis") for s in r.content()["sources"]] == [None, "y", "z", None, "auto"]  # None: left out
     raw["sources"][1]["up_axis"] = "y"  # the default, said: the same build
     assert load(tmp_path, raw).content_hash() == r.content_hash()
     raw["sources"][1]["up_axis"] = "z"
@@ -88,3 +91,19 @@ def test_source_up_axis(tmp_path):
         with pytest.raises(RecipeError, match=message) as err:
             load(tmp_path, bad)
         assert err.value.field == f"sources[{i}].up_axis"
+
+
+def test_size_ratio_and_library_up_axis(tmp_path):
+    r = load(tmp_path, base())
+    assert r.size_range("box") == (0.5, 2.0) and "size_ratio" not in r.content()  # the default: left out
+    raw = dict(base(), size_ratio={"box": [0.8, 1.25]})
+    s = load(tmp_path, raw)
+    assert s.size_range("box") == (0.8, 1.25) and s.size_range("chair") == (0.5, 2.0)
+    assert s.content_hash() != r.content_hash()
+    lib = {"kind": "mesh_folder", "path": "."}
+    plain = load(tmp_path, dict(base(), objects=base()["objects"] + [lib]))
+    zup = load(tmp_path, dict(base(), objects=base()["objects"] + [dict(lib, up_axis="z")]))
+    assert plain.objects[1].up_axis is None and zup.objects[1].up_axis == "z"
+    assert plain.content_hash() != zup.content_hash()
+    said = load(tmp_path, dict(base(), objects=base()["objects"] + [dict(lib, up_axis="y")]))
+    assert said.objects[1].up_axis == "y"
