@@ -18,7 +18,7 @@ import argparse
 import dataclasses
 import tempfile
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +27,7 @@ from pipeline.correspondence.clouds import cloud_of
 from pipeline.correspondence.train import TrainConfig, train_canonicaliser
 from pipeline.ingest import ingest
 from pipeline.records import SequenceRecord
+from pipeline.report.quality import reason_key
 from pipeline.retarget import RetargetConfig, RetargetItem, correspondence_for, retarget
 from pipeline.retarget.dataset import load_dataset
 from pipeline.synthetic.shapes import CATEGORIES
@@ -73,20 +74,24 @@ def quality_table(results, sources: dict[str, dict]) -> str:
     for r in results:
         by_cat[r.record.object_category].append(r)
     head = "| category | data | pairs | " + " | ".join(c for c, _ in COLUMNS) + \
-           " | contact dist err (mm) | bone err (mm) | jitter ratio | accepted |"
+           " | contact dist err (mm) | bone err (mm) | jitter ratio | body pen (cm³) | body pen increase | accepted |"
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
 
     def row(name: str, rs: list) -> None:
         src = [sources[r.record.source_sequence_id] for r in rs]
         srow = [np.mean([s[k] for s in src]) if k.startswith("pen") or k == "floating" else None for _, k in COLUMNS]
+        src_body = np.mean([s["body_penetration"] for s in src])
         lines.append(f"| {name} | source | {len(rs)} | " + " | ".join("ref" if v is None else f"{v:.4f}" for v in srow)
-                     + f" | -- | {np.mean([s['bone_length_error'] for s in src]) * 1e3:.3f} | 1.00 | -- |")
+                     + f" | -- | {np.mean([s['bone_length_error'] for s in src]) * 1e3:.3f} | 1.00"
+                     + f" | {src_body * 1e6:.1f} | -- | -- |")
         m = [r.record.quality.metrics for r in rs]
         jit = np.mean([mm["jitter"] / max(s["jitter"], 1e-9) for mm, s in zip(m, src)])
         acc = np.mean([r.accepted for r in rs])
+        body = np.mean([x["body_penetration"] for x in m])
         lines.append(f"| {name} | augmented | {len(rs)} | " + " | ".join(f"{np.mean([x[k] for x in m]):.4f}" for _, k in COLUMNS)
                      + f" | {np.mean([x['contact_distance_error'] for x in m]) * 1e3:.2f}"
-                     + f" | {np.mean([x['bone_length_error'] for x in m]) * 1e3:.3f} | {jit:.2f} | {acc:.1%} |")
+                     + f" | {np.mean([x['bone_length_error'] for x in m]) * 1e3:.3f} | {jit:.2f}"
+                     + f" | {body * 1e6:.1f} | {body / max(src_body, 1e-12) - 1:+.1%} | {acc:.1%} |")
 
     for cat in sorted(by_cat):
         row(cat, by_cat[cat])
@@ -158,6 +163,8 @@ def main() -> None:
     print(f"\naccepted {len(results) - len(rejected)} / {len(results)}; retargeting {wall:.1f} s with "
           f"{args.workers} workers = {len(items) / wall * 60:.1f} pairs/min (+ correspondence "
           f"{corr_s / len(items):.2f} s per pair)")
+    reasons = Counter(reason_key(x) for r in rejected for x in (r.record.quality.reject_reason or "").split("; "))
+    print("rejections by reason: " + (", ".join(f"{k} {v}" for k, v in reasons.most_common()) or "none"))
     for r in rejected:
         print(f"  rejected {r.record.source_sequence_id} -> {r.record.object_id} ({r.record.object_category}): "
               f"{r.record.quality.reject_reason}")

@@ -5,13 +5,14 @@ The meshes are built here with the defects scans have. What the code before the 
 previous commit's ``clean_mesh``) made of them, and what it makes of them now:
 
     mesh                                   before                                   now
-    box of six separate overlapping faces  rejected: closing holes adds 100% area   wrapped (watertight solid)
-    box fused from 24 partial scans        rejected: holes could not be closed      wrapped (watertight solid)
-    closed box, duplicated + flipped faces usable (dropped duplicates, fixed wind.) same (exact repair, no wrap)
-    two boxes on an edge + a fin triangle  rejected: holes could not be closed      wrapped (watertight solid)
-    open hemisphere bowl (thin shell)      rejected: closing holes adds 44% area    wrapped (open shell, a wall)
-    flat sheet                             rejected                                 rejected: no usable volume
-    point cloud PLY (vertices only)        rejected: empty mesh                     rejected: no triangle mesh
+    box of six separate overlapping faces  rejected: closing holes adds 100% area   wrapped: a watertight solid
+    box fused from 24 partial scans        rejected: holes could not be closed      wrapped: a watertight solid
+    box fused from 200 small scan patches  crashed: IndexError (not a MeshError)    wrapped: a watertight solid
+    closed box, duplicated + flipped faces usable: duplicates dropped, winding fixed same (exact repairs, no wrap)
+    two boxes on an edge + a fin triangle  rejected: holes could not be closed      wrapped: a watertight solid
+    open hemisphere bowl (thin shell)      rejected: closing holes adds 54% area    wrapped: an open shell, a wall
+    flat sheet                             rejected: holes could not be closed      rejected: no usable volume
+    point cloud PLY (vertices only)        rejected: "empty mesh"                   rejected: no triangle mesh
 """
 
 from __future__ import annotations
@@ -148,6 +149,26 @@ def diagonal(v: np.ndarray) -> float:
     return float(np.linalg.norm(np.ptp(v, 0)))
 
 
+def test_the_built_meshes_have_their_defects():
+    def merged(build):
+        m = trimesh.Trimesh(*build(), process=False)
+        m.merge_vertices()
+        return m
+
+    def faces_per_edge(m):
+        return np.bincount(np.unique(m.edges_sorted, axis=0, return_inverse=True)[1].ravel())
+
+    six, fused = merged(six_faces), merged(fused_scans)
+    assert six.body_count == 6 and not six.is_watertight
+    assert fused.body_count == 24 and not fused.is_watertight
+    nm = merged(non_manifold)
+    assert sorted(faces_per_edge(nm))[-2:] == [3, 4]  # the fin's edge, the edge the cubes share
+    dup = trimesh.Trimesh(*duplicated_flipped(), process=False)
+    assert not dup.is_winding_consistent and len(dup.faces) > len(np.unique(np.sort(dup.faces, 1), axis=0))
+    shell = merged(open_shell)
+    assert shell.body_count == 1 and not shell.is_watertight and shell.is_winding_consistent
+
+
 # --- clean_mesh -----------------------------------------------------------------------------------
 
 
@@ -221,9 +242,9 @@ def test_a_wrap_too_far_from_its_input_is_refused(cleaned):
     (v, f), _ = cleaned["six_faces"]
     with pytest.raises(MeshError, match=r"its wrap lies [\d.]+ mm from it \(more than 0% .*; six quads"):
         wrap_mesh(v, f, reason="six quads", tolerance=1e-4)
-    sv, sf, repairs = wrap_mesh(v, f, reason="six quads")
-    assert_closed_solid(sv, sf)
-    assert repairs[0].startswith("wrapped into a watertight solid (six quads): alpha wrap")
+    # clean_mesh passes on why the exact repairs failed
+    (wrapped,) = [r for r in cleaned["six_faces"][1].repairs if r.startswith("wrapped")]
+    assert wrapped.startswith("wrapped into a watertight solid (closing its holes would add ")
 
 
 def test_hausdorff_and_thinnest_extent_known_answers():
