@@ -16,6 +16,7 @@ SKATING_SPEED = 0.025  # FACTS §2 (GMD): metres per frame
 FLOATING_HEIGHT = 0.02  # an object whose lowest point is higher is off the ground
 HOLD_DISTANCE = 0.05  # a hand joint this close to the object holds it (evaluation threshold)
 REST_ANGLE = 10.0  # degrees: an object at rest may stand this far from one of its stable poses
+SETTLE_FRAMES = 6  # frames (0.2 s at 30 fps) after a release or before a grasp that are not rest yet
 
 
 def penetration_joints(distances: np.ndarray, drop_last: int = 0) -> float:
@@ -194,9 +195,11 @@ def stable_poses(solid_vertices: np.ndarray, solid_faces: np.ndarray) -> StableP
 
 def implausible_rest(solid_vertices: np.ndarray, solid_faces: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray,
                      hand_distances: np.ndarray, expected_up: np.ndarray | None = None,
-                     max_angle: float = REST_ANGLE) -> float | None:
+                     max_angle: float = REST_ANGLE, settle: int = SETTLE_FRAMES) -> float | None:
     """Fraction of the frames where the object rests on the ground unheld (lowest point below
-    ``FLOATING_HEIGHT``, no hand joint within ``HOLD_DISTANCE``) in which its pose is not
+    ``FLOATING_HEIGHT``, no hand joint within ``HOLD_DISTANCE`` in this frame or the ``settle``
+    frames before and after it: an object being set down or picked up is not at rest yet) in
+    which its pose is not
     plausible: it stands more than ``max_angle`` degrees from every stable pose
     (:func:`stable_poses`: its centre of mass off its support), or, where ``expected_up`` gives
     the object-frame up direction it should have (the source's, carried by the correspondence),
@@ -212,6 +215,10 @@ def implausible_rest(solid_vertices: np.ndarray, solid_faces: np.ndarray, obj_R:
     v = np.asarray(solid_vertices, dtype=np.float64)
     low = (R[:, 1, :] @ v.T).min(1) + t[:, 1]
     held = (np.asarray(hand_distances) < HOLD_DISTANCE).any(1)
+    if settle > 0 and held.any():  # frames just before a grasp or after a release: still settling
+        from scipy.ndimage import binary_dilation
+
+        held = binary_dilation(held, iterations=settle)
     rest = np.flatnonzero((low < FLOATING_HEIGHT) & ~held)
     if not len(rest):
         return None

@@ -138,9 +138,11 @@ def test_held_or_lifted_frames_do_not_count(chair):
     hands = FAR.copy()
     hands[:3, 7] = 0.02  # ... but held in frames 0-2
     t[3:6, 1] += metrics.FLOATING_HEIGHT + 0.01  # ... and lifted in frames 3-5
-    assert implausible_rest(v, f, R, t, hands) == 0.0  # only the upright frames 6, 7 count
+    assert implausible_rest(v, f, R, t, hands, settle=0) == 0.0  # only the upright frames 6, 7 count
     t[5, 1] -= 0.01 + 0.005  # frame 5 now 1.5 cm up: resting, tipped, unheld
-    assert implausible_rest(v, f, R, t, hands) == pytest.approx(1 / 3)
+    assert implausible_rest(v, f, R, t, hands, settle=0) == pytest.approx(1 / 3)
+    # the frames just after a release are still settling: with 3 settling frames, 3-5 do not count
+    assert implausible_rest(v, f, R, t, hands, settle=3) == 0.0
     # a motion that never rests unheld: nothing to judge
     held = np.full((T, 32), 1.0)
     held[:, 0] = metrics.HOLD_DISTANCE - 0.01

@@ -1,0 +1,83 @@
+"""A dataset written by an older format version still opens, validates against its own version's
+schemas, reads in this code's schema (the fields added since are null) and is recomputed, not
+reused, by a build over it. The old dataset is made here by writing the tiny dataset's rows in
+format 3's schemas (exactly the golden snapshot of version 3, tests/schemas/test_golden.py)."""
+
+import dataclasses
+import hashlib
+import json
+import shutil
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.augment import previous_build
+from pipeline.shards.dataset import Dataset
+from pipeline.validate import validate
+from schemas.arrow import FORMAT_VERSION, TABLES, schema_for, schema_hash
+from schemas.manifest import Lock
+
+OLD = 3
+
+
+def _downgrade(column, field: pa.Field):
+    """A column in an older field's type: struct children that version lacked dropped."""
+    if column.type.equals(field.type):
+        return column
+    chunks = []
+    for c in column.chunks:
+        children = [c.field(f.name) for f in field.type]
+        chunks.append(pa.StructArray.from_arrays(children, fields=list(field.type), mask=c.is_null()))
+    return pa.chunked_array(chunks, field.type)
+
+
+def write_as(version: int, src, dst) -> None:
+    """Copy the dataset at ``src`` to ``dst`` as format ``version`` wrote it."""
+    shutil.copytree(src, dst)
+    lock = Dataset.open(str(dst)).lock
+    files = []
+    for entry in lock.files:
+        path = dst / entry.path
+        table = pq.read_table(path)
+        old = schema_for(entry.table, version)
+        table = pa.Table.from_arrays([_downgrade(table.column(f.name), f) for f in old], schema=old)
+        pq.write_table(table, path)
+        data = path.read_bytes()
+        files.append(dataclasses.replace(entry, sha256=hashlib.sha256(data).hexdigest(), bytes=len(data)))
+    lock = dataclasses.replace(lock, files=tuple(files), format_version=version,
+                               schema_hashes={t: schema_hash(schema_for(t, version)) for t in TABLES})
+    text = lock.to_json()
+    (dst / "lock.json").write_text(text)
+    for name in ("info.json", "stats.json"):  # they name the lock they belong to
+        raw = json.loads((dst / name).read_text())
+        raw["lock_sha256"] = hashlib.sha256(text.encode()).hexdigest()
+        if "format_version" in raw:
+            raw["format_version"] = version
+        (dst / name).write_text(json.dumps(raw))
+
+
+def test_an_older_dataset_validates_reads_and_is_recomputed(tiny_dataset, tmp_path):
+    old = tmp_path / "v3"
+    write_as(OLD, tiny_dataset, old)
+    assert json.loads((old / "lock.json").read_text())["format_version"] == OLD < FORMAT_VERSION
+    result = validate(str(old))
+    assert result.ok, result.problems
+    ds = Dataset.open(str(old))
+    seq = ds.read("sequences")
+    assert seq.schema.equals(TABLES["sequences"], check_metadata=True)  # read in this code's schema
+    quality = seq.column("quality").to_pylist()
+    assert all(q["body_penetration"] is None and q["implausible_rest"] is None for q in quality)
+    assert all(q["penetration"] is not None for q in quality)  # the fields version 3 had are kept
+    objs = ds.read("objects", columns=["object_id", "solid_vertices"])
+    assert objs.column("solid_vertices").null_count == objs.num_rows
+    batch = next(ds.iter_batches("sequences", ["sequence_id", "quality"]))
+    assert batch.schema.field("quality").type == TABLES["sequences"].field("quality").type
+    # what version 3 wrote is checked against version 3's schemas: a changed file is still caught
+    lock = Lock.from_json((old / "lock.json").read_text())
+    bad = tmp_path / "bad"
+    shutil.copytree(old, bad)
+    (bad / "lock.json").write_text(dataclasses.replace(lock, format_version=OLD - 1).to_json())
+    assert not validate(str(bad)).ok
+    # a build over it recomputes every item: its rows lack the measures of this version
+    previous, note = previous_build(str(old))
+    assert previous is None and f"format version {OLD}" in note
