@@ -122,11 +122,12 @@ def one_object_per_category(f):
             "sources": [{"kind": "synthetic", "num_sequences": 2}]}
 
 
-def tiny_and_huge_targets(f):
+def tiny_and_huge_targets(f, size_ratio=None):
     _npz(f)
     _mesh(f / "lib" / "box" / "tiny.obj", box=0.01)
     _mesh(f / "lib" / "box" / "huge.obj", box=5.0)
-    return {"objects": [{"kind": "mesh_folder", "path": "lib"}], "sources": NPZ, "targets_per_sequence": 2}
+    return {"objects": [{"kind": "mesh_folder", "path": "lib"}], "sources": NPZ, "targets_per_sequence": 2,
+            **({"size_ratio": size_ratio} if size_ratio else {})}
 
 
 def duplicate_ids(f):
@@ -282,7 +283,10 @@ CASES: dict[str, Case] = {
         ("ingest", 0, "1 rejected"), ("info", 0, "(frame 5)"))),
     "10,000 frames": Case(npz_with(_frames(10_000)), (
         ("ingest", 0, "10000 frames"), ("validate", 0, "OK: 1 sequences"), ("view", 0, "wrote"))),
+    # the recipe's size_ratio (0.5-2x by default) keeps them out of the pairs; allowed, they are rejected
     "1 cm and 5 m targets": Case(tiny_and_huge_targets, (
+        ("augment", 0, "plan: 0 items"), ("validate", 0, "OK: 1 sequences"))),
+    "1 cm and 5 m targets, any size allowed": Case(lambda f: tiny_and_huge_targets(f, {"default": [0.001, 1000]}), (
         ("augment", 1, "acceptance_rate 0 (fail < 0.5)"), ("validate", 1, "no committed dataset"))),
     "duplicate sequence across sources": Case(duplicate_ids, (
         ("augment", 0, "1 sequences (1 source"), ("info", 0, "seqs2/s0.npz: duplicate of"))),

@@ -46,7 +46,7 @@ def test_build_writes_a_self_contained_report(augmented_dataset):
     assert "http://" not in html and "https://" not in html and "@import" not in html
     checks = json.loads((reports / "checks.json").read_text())
     names = [c["name"] for c in checks["checks"]]
-    assert {"acceptance_rate", "mean_ch_f1", "tilted_rate", "schema", "checksums", "values"} <= set(names)
+    assert {"acceptance_rate", "mean_ch_f1", "implausible_rest_rate", "schema", "checksums", "values"} <= set(names)
     for c in checks["checks"]:
         assert c["status"] in ("pass", "warn", "fail", "skip") and "observed" in c and "fail" in c
     assert checks["committed"] is True and checks["status"] != "fail"

@@ -114,14 +114,16 @@ def test_bad_input_is_one_line(gt, evaluator, tiny_dataset, run, tmp_path, capsy
     empty.mkdir()
     code, err = _one_line(capsys, "eval", "--dataset", str(gt), "--samples", str(empty), "--evaluator", str(evaluator))
     assert code == 2 and "\n" not in err and "--samples" in err and "lock.json" in err
-    # samples of another format version
+    # samples of a newer format version (older ones are read, tests/pipeline/test_old_format.py)
+    from schemas.arrow import FORMAT_VERSION
+
     old = tmp_path / "old"
     shutil.copytree(gt, old)
     lock = json.loads((old / "lock.json").read_text())
-    lock["format_version"] = 2
+    lock["format_version"] = FORMAT_VERSION + 1
     (old / "lock.json").write_text(json.dumps(lock))
     code, err = _one_line(capsys, "eval", "--dataset", str(gt), "--samples", str(old), "--evaluator", str(evaluator))
-    assert code == 2 and "\n" not in err and "format version 2" in err
+    assert code == 2 and "\n" not in err and f"format version {FORMAT_VERSION + 1}" in err
     # an evaluator trained on another feature layout
     ck = torch.load(evaluator, weights_only=False)
     ck["layout"]["bps_points"] = 64
