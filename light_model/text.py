@@ -40,6 +40,9 @@ def encoder_folder(source: str) -> Path:
     return folder
 
 
+_LOADED: dict[tuple[str, str], tuple] = {}  # (folder, device) -> (tokenizer, frozen model)
+
+
 class TextEncoder:
     """Frozen per-token text features. ``max_tokens`` bounds a caption's length (longer ones are
     cut); ``device`` where the encoder runs (the features come back on the CPU)."""
@@ -52,16 +55,20 @@ class TextEncoder:
             raise ValueError(f"text.max_tokens: must be an integer >= 2, got {max_tokens!r}")
         self.source, self.max_tokens, self.device = source, max_tokens, torch.device(device)
         folder = encoder_folder(source)
-        bar = hf_logging.is_progress_bar_enabled()
-        hf_logging.disable_progress_bar()  # no "Loading weights" bar on every command
-        try:
-            self.tokenizer = AutoTokenizer.from_pretrained(str(folder), local_files_only=True)
-            self.model = AutoModel.from_pretrained(str(folder), local_files_only=True).to(self.device).eval()
-        finally:
-            if bar:
-                hf_logging.enable_progress_bar()
-        for p in self.model.parameters():
-            p.requires_grad_(False)
+        key = (str(folder.resolve()), str(self.device))
+        if key not in _LOADED:  # frozen weights: one copy per process, however many encoders use them
+            bar = hf_logging.is_progress_bar_enabled()
+            hf_logging.disable_progress_bar()  # no "Loading weights" bar on every command
+            try:
+                tokenizer = AutoTokenizer.from_pretrained(str(folder), local_files_only=True)
+                model = AutoModel.from_pretrained(str(folder), local_files_only=True).to(self.device).eval()
+            finally:
+                if bar:
+                    hf_logging.enable_progress_bar()
+            for p in model.parameters():
+                p.requires_grad_(False)
+            _LOADED[key] = (tokenizer, model)
+        self.tokenizer, self.model = _LOADED[key]
         self.dim = int(self.model.config.hidden_size)
         self._cache: dict[str, torch.Tensor] = {}
 

@@ -33,41 +33,58 @@ def penetration_joints(distances: np.ndarray, drop_last: int = 0) -> float:
     return float(np.maximum(-d, 0.0).mean()) if d.size else 0.0
 
 
+def capsule_depths(points: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, joints: np.ndarray,
+                   capsules: np.ndarray | None = None) -> np.ndarray:
+    """How deep each of ``points`` (N, 3, the object's mesh frame) lies inside the body's capsules
+    (:mod:`pipeline.body`) per frame: (T, N), 0 outside. The object is posed by obj_R (T, 3, 3),
+    obj_t (T, 3); joints (T, 52, 3); ``capsules``: indices of the capsules counted (None: all).
+    Each capsule is brought into the object's frame and only the points within its reach (a k-d
+    tree ball around the segment, all (frame, capsule) pairs in one query) are measured."""
+    from scipy.spatial import cKDTree
+
+    from .body import CAPSULE_JOINTS, capsule_radii, segment_distance
+
+    p = np.asarray(points, dtype=np.float64)
+    J = np.asarray(joints, dtype=np.float64)
+    T = len(J)
+    if p.ndim != 2 or p.shape[1] != 3 or J.shape != (T, 52, 3) or np.shape(obj_R) != (T, 3, 3) \
+            or np.shape(obj_t) != (T, 3):
+        raise ValueError(f"points (N, 3), obj_R (T, 3, 3), obj_t (T, 3), joints (T, 52, 3) expected, got "
+                         f"{p.shape}, {np.shape(obj_R)}, {np.shape(obj_t)}, {J.shape}")
+    depth = np.zeros((T, len(p)))
+    if T == 0 or len(p) == 0:
+        return depth
+    ends = CAPSULE_JOINTS if capsules is None else CAPSULE_JOINTS[capsules]
+    r = capsule_radii(J) if capsules is None else capsule_radii(J)[capsules]
+    local = np.einsum("tji,tkj->tki", obj_R, J - np.asarray(obj_t)[:, None])  # joints in the mesh frame
+    a, b = local[:, ends[:, 0]], local[:, ends[:, 1]]  # (T, K, 3)
+    mid = (a + b) / 2
+    ball = np.linalg.norm(b - a, axis=-1) / 2 + r  # (T, K): every point of capsule k is this close to mid
+    lo, hi = p.min(0), p.max(0)
+    t_idx, k_idx = np.nonzero(np.linalg.norm(mid - np.clip(mid, lo, hi), axis=-1) < ball)
+    if not len(t_idx):
+        return depth
+    found = cKDTree(p).query_ball_point(mid[t_idx, k_idx], ball[t_idx, k_idx])
+    counts = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
+    if not counts.sum():
+        return depth
+    pts = np.concatenate([np.asarray(f, dtype=np.int64) for f in found if f])
+    pair = np.repeat(np.arange(len(found)), counts)
+    tt, kk = t_idx[pair], k_idx[pair]
+    d = segment_distance(p[pts], a[tt, kk], b[tt, kk]) - r[kk]
+    np.maximum.at(depth, (tt, pts), -d)
+    return depth
+
+
 def penetration_body(vertices: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, joints: np.ndarray) -> float:
     """The paper's penetration: (1/T) sum_t sum_i |min(sdf_body_t(v_i), 0)|, the object's vertices
     against the body, here the capsule proxy of :mod:`pipeline.body` (no SMPL mesh needed).
 
     vertices: (V, 3) in the object's mesh frame, posed by obj_R (T, 3, 3), obj_t (T, 3);
-    joints: (T, 52, 3). Each capsule is brought into the object's frame and only the vertices
-    within its reach (a k-d tree ball around the segment) are measured."""
-    from scipy.spatial import cKDTree
-
-    from .body import CAPSULE_JOINTS, capsule_radii, segment_distance
-
-    v = np.asarray(vertices, dtype=np.float64)
-    J = np.asarray(joints, dtype=np.float64)
-    T = len(J)
-    if v.ndim != 2 or v.shape[1] != 3 or J.shape != (T, 52, 3) or np.shape(obj_R) != (T, 3, 3) \
-            or np.shape(obj_t) != (T, 3):
-        raise ValueError(f"vertices (V, 3), obj_R (T, 3, 3), obj_t (T, 3), joints (T, 52, 3) expected, got "
-                         f"{v.shape}, {np.shape(obj_R)}, {np.shape(obj_t)}, {J.shape}")
-    if T == 0:
+    joints: (T, 52, 3). It grows with the mesh's vertex count: :func:`body_penetration` does not."""
+    if len(joints) == 0:
         return 0.0
-    r = capsule_radii(J)
-    local = np.einsum("tji,tkj->tki", obj_R, J - np.asarray(obj_t)[:, None])  # joints in the mesh frame
-    a, b = local[:, CAPSULE_JOINTS[:, 0]], local[:, CAPSULE_JOINTS[:, 1]]  # (T, K, 3)
-    mid = (a + b) / 2
-    ball = np.linalg.norm(b - a, axis=-1) / 2 + r  # (T, K)
-    tree = cKDTree(v)
-    lo, hi = v.min(0), v.max(0)
-    near = (np.linalg.norm(mid - np.clip(mid, lo, hi), axis=-1) < ball)
-    depth = np.zeros((T, len(v)))
-    for t, k in zip(*np.nonzero(near)):
-        idx = tree.query_ball_point(mid[t, k], ball[t, k])
-        if idx:
-            d = segment_distance(v[idx], a[t, k], b[t, k]) - r[k]
-            depth[t, idx] = np.maximum(depth[t, idx], -d)
-    return float(depth.sum() / T)
+    return float(capsule_depths(vertices, obj_R, obj_t, joints).sum() / len(joints))
 
 
 BODY_SAMPLES = 1024  # object surface samples of the resolution-independent body collision measure
@@ -84,40 +101,13 @@ def body_penetration(points: np.ndarray, area: float, obj_R: np.ndarray, obj_t: 
     ``area`` / N of the surface, ``area`` in m^2), posed by obj_R (T, 3, 3), obj_t (T, 3);
     joints (T, 52, 3). The hands' capsules (palms, fingers) are left out unless ``with_hands``:
     holding an object is contact, judged by the contact metrics, and the proxy's finger capsules
-    always overlap a surface the finger joints touch. Only (frame, capsule) pairs within reach of
-    the object are measured."""
-    from .body import BODY_CAPSULES, CAPSULE_JOINTS, capsule_radii, segment_distance
+    always overlap a surface the finger joints touch."""
+    from .body import BODY_CAPSULES
 
-    p = np.asarray(points, dtype=np.float64)
-    J = np.asarray(joints, dtype=np.float64)
-    T = len(J)
-    if p.ndim != 2 or p.shape[1] != 3 or J.shape != (T, 52, 3) or np.shape(obj_R) != (T, 3, 3) \
-            or np.shape(obj_t) != (T, 3):
-        raise ValueError(f"points (N, 3), obj_R (T, 3, 3), obj_t (T, 3), joints (T, 52, 3) expected, got "
-                         f"{p.shape}, {np.shape(obj_R)}, {np.shape(obj_t)}, {J.shape}")
-    if T == 0 or len(p) == 0:
+    depth = capsule_depths(points, obj_R, obj_t, joints, None if with_hands else BODY_CAPSULES)
+    if depth.size == 0:
         return 0.0, 0.0
-    from scipy.spatial import cKDTree
-
-    body = BODY_CAPSULES if not with_hands else np.arange(len(CAPSULE_JOINTS))
-    r = capsule_radii(J)[body]
-    local = np.einsum("tji,tkj->tki", obj_R, J - np.asarray(obj_t)[:, None])  # joints in the mesh frame
-    a, b = local[:, CAPSULE_JOINTS[body, 0]], local[:, CAPSULE_JOINTS[body, 1]]  # (T, K, 3)
-    mid = (a + b) / 2
-    ball = np.linalg.norm(b - a, axis=-1) / 2 + r  # (T, K): every point of capsule k is this close to mid
-    lo, hi = p.min(0), p.max(0)
-    t_idx, k_idx = np.nonzero(np.linalg.norm(mid - np.clip(mid, lo, hi), axis=-1) < ball)
-    depth = np.zeros((T, len(p)))
-    if len(t_idx):
-        found = cKDTree(p).query_ball_point(mid[t_idx, k_idx], ball[t_idx, k_idx])
-        counts = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
-        if counts.sum():
-            pts = np.concatenate([np.asarray(f, dtype=np.int64) for f in found if f])
-            pair = np.repeat(np.arange(len(found)), counts)
-            tt, kk = t_idx[pair], k_idx[pair]
-            d = segment_distance(p[pts], a[tt, kk], b[tt, kk]) - r[kk]
-            np.maximum.at(depth, (tt, pts), -d)
-    return float(depth.sum(1).mean() * area / len(p)), float(depth.max())
+    return float(depth.sum(1).mean() * area / len(depth[0])), float(depth.max())
 
 
 def surface_samples(surface_points: np.ndarray, count: int = BODY_SAMPLES) -> np.ndarray:
