@@ -91,7 +91,7 @@ def resolve_object(spec: str, dataset: str | None, category: str | None = None) 
             mesh = read_mesh(spec)
             obj = prepare_object(mesh.vertices, mesh.faces, name=Path(spec).stem, category=category or "unknown",
                                  source="mesh_file", licence=USER_LICENCE, solid=mesh.solid)
-        except (MeshError, ValueError) as exc:
+        except (MeshError, ValueError, RuntimeError) as exc:
             raise ValueError(f"--object {spec}: the mesh failed preparation ({exc})") from None
         return obj, spec
     import pyarrow.compute as pc

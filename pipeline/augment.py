@@ -124,6 +124,9 @@ def check_recipe(recipe: Recipe) -> Settings:
             if t not in cats:
                 raise RecipeError(f"category_map.{src}[{i}]",
                                   f"unknown category {t!r}; the object libraries hold {sorted(cats)}")
+    for cat in recipe.size_ratio:
+        if cat != "default" and cat not in cats:
+            raise RecipeError(f"size_ratio.{cat}", f"unknown category; the object libraries hold {sorted(cats)}")
     return settings
 
 
@@ -341,15 +344,15 @@ def plan_items(recipe: Recipe, settings: Settings, records: list[SequenceRecord]
     held = held_out_objects(recipe.split, {i: (o.name, o.category) for i, o in objects.items()}, recipe.seed)
     common = _sha([asdict(settings.retarget), asdict(settings.quality), code_version()])
     items = []
+    sizes = {oid: object_size(o) for oid, o in objects.items()}
     for rec in records:
         if not rec.quality.accepted or recipe.targets_per_sequence == 0 or not augmentable(rec):
             continue
         cats = recipe.category_map.get(rec.object_category, (rec.object_category,))
         lo, hi = recipe.size_range(rec.object_category)
-        size = object_size(objects[rec.object_id])
         pool = [o for o in objects.values() if o.category in cats and o.object_id != rec.object_id
                 and (rec.split == "test" or o.object_id not in held) and o.category in models
-                and lo <= object_size(o) / size <= hi]
+                and lo <= sizes[o.object_id] / sizes[rec.object_id] <= hi]
         pool.sort(key=lambda o: _rank(recipe.seed, rec.sequence_id, o))
         for tgt in pool[: recipe.targets_per_sequence]:
             sm, tm = models[rec.object_category].model_id, models[tgt.category].model_id

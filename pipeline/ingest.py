@@ -96,8 +96,8 @@ def _read_object(path: str, name: str, category: str, scale: float, rejected: li
         mesh = read_mesh(path, scale, up_axis)
         obj = prepare_object(mesh.vertices, mesh.faces, name=name, category=category,
                              source="mesh_file", licence=USER_LICENCE, solid=mesh.solid)
-    except (MeshError, ValueError) as exc:
-        rejected.append(RejectedInput(path, str(exc)))
+    except (MeshError, ValueError, RuntimeError) as exc:  # RuntimeError: a geometry library refusing the mesh
+        rejected.append(RejectedInput(path, str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"))
         return None
     repairs.extend(f"{path}: {r}" for r in mesh.repairs)
     return obj

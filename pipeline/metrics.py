@@ -34,12 +34,12 @@ def penetration_joints(distances: np.ndarray, drop_last: int = 0) -> float:
 
 
 def capsule_depths(points: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, joints: np.ndarray,
-                   capsules: np.ndarray | None = None) -> np.ndarray:
+                   capsules: np.ndarray | None = None, pair_chunk: int = 2048) -> np.ndarray:
     """How deep each of ``points`` (N, 3, the object's mesh frame) lies inside the body's capsules
     (:mod:`pipeline.body`) per frame: (T, N), 0 outside. The object is posed by obj_R (T, 3, 3),
     obj_t (T, 3); joints (T, 52, 3); ``capsules``: indices of the capsules counted (None: all).
     Each capsule is brought into the object's frame and only the points within its reach (a k-d
-    tree ball around the segment, all (frame, capsule) pairs in one query) are measured."""
+    tree ball around the segment, ``pair_chunk`` (frame, capsule) pairs per query) are measured."""
     from scipy.spatial import cKDTree
 
     from .body import CAPSULE_JOINTS, capsule_radii, segment_distance
@@ -64,15 +64,18 @@ def capsule_depths(points: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, joi
     t_idx, k_idx = np.nonzero(np.linalg.norm(mid - np.clip(mid, lo, hi), axis=-1) < ball)
     if not len(t_idx):
         return depth
-    found = cKDTree(p).query_ball_point(mid[t_idx, k_idx], ball[t_idx, k_idx])
-    counts = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
-    if not counts.sum():
-        return depth
-    pts = np.concatenate([np.asarray(f, dtype=np.int64) for f in found if f])
-    pair = np.repeat(np.arange(len(found)), counts)
-    tt, kk = t_idx[pair], k_idx[pair]
-    d = segment_distance(p[pts], a[tt, kk], b[tt, kk]) - r[kk]
-    np.maximum.at(depth, (tt, pts), -d)
+    tree = cKDTree(p)
+    for s in range(0, len(t_idx), pair_chunk):  # bounded memory for long motions on dense meshes
+        ts, ks = t_idx[s:s + pair_chunk], k_idx[s:s + pair_chunk]
+        found = tree.query_ball_point(mid[ts, ks], ball[ts, ks])
+        counts = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
+        if not counts.sum():
+            continue
+        pts = np.concatenate([np.asarray(f, dtype=np.int64) for f in found if f])
+        pair = np.repeat(np.arange(len(found)), counts)
+        tt, kk = ts[pair], ks[pair]
+        d = segment_distance(p[pts], a[tt, kk], b[tt, kk]) - r[kk]
+        np.maximum.at(depth, (tt, pts), -d)
     return depth
 
 
@@ -160,27 +163,30 @@ def stable_poses(solid_vertices: np.ndarray, solid_faces: np.ndarray) -> StableP
     v = np.ascontiguousarray(solid_vertices, dtype=np.float64)
     f = np.ascontiguousarray(solid_faces, dtype=np.int64)
     key = hashlib.sha1(v.tobytes() + f.tobytes()).digest()
-    if key not in _STABLE_CACHE:
-        mesh = trimesh.Trimesh(v, f, process=False)
-        transforms, _ = trimesh.poses.compute_stable_poses(mesh, n_samples=1)
-        com = np.asarray(mesh.center_mass)
-        ups, heights, areas = [], [], []
-        for T in transforms:
-            ups.append(T[:3, :3].T @ np.array([0.0, 0.0, 1.0]))  # trimesh rests poses on z = 0
-            placed = v @ T[:3, :3].T + T[:3, 3]
-            heights.append(float((T[:3, :3] @ com + T[:3, 3])[2] - placed[:, 2].min()))
-            foot = placed[placed[:, 2] < placed[:, 2].min() + 1e-4][:, :2]
-            try:
-                areas.append(float(ConvexHull(foot).volume))  # a 2-D hull's volume is its area
-            except Exception:  # noqa: BLE001 -- fewer than 3 or collinear support points
-                areas.append(0.0)
-        up = np.asarray(ups, dtype=np.float64).reshape(-1, 3)
-        if len(_STABLE_CACHE) > 256:
-            _STABLE_CACHE.clear()
-        _STABLE_CACHE[key] = StablePoses(up / np.maximum(np.linalg.norm(up, axis=1, keepdims=True), 1e-12),
-                                         np.asarray(heights), np.asarray(areas),
-                                         float(np.linalg.norm(np.ptp(v, 0))))
-    return _STABLE_CACHE[key]
+    cached = _STABLE_CACHE.get(key)  # one lookup: another thread may clear the cache meanwhile
+    if cached is not None:
+        return cached
+    mesh = trimesh.Trimesh(v, f, process=False)
+    transforms, _ = trimesh.poses.compute_stable_poses(mesh, n_samples=1)
+    com = np.asarray(mesh.center_mass)
+    size = float(np.linalg.norm(np.ptp(v, 0)))
+    ups, heights, areas = [], [], []
+    for T in transforms:
+        ups.append(T[:3, :3].T @ np.array([0.0, 0.0, 1.0]))  # trimesh rests poses on z = 0
+        placed = v @ T[:3, :3].T + T[:3, 3]
+        heights.append(float((T[:3, :3] @ com + T[:3, 3])[2] - placed[:, 2].min()))
+        foot = placed[placed[:, 2] < placed[:, 2].min() + 1e-3 * size][:, :2]
+        try:
+            areas.append(float(ConvexHull(foot).volume))  # a 2-D hull's volume is its area
+        except Exception:  # noqa: BLE001 -- fewer than 3 or collinear support points
+            areas.append(0.0)
+    up = np.asarray(ups, dtype=np.float64).reshape(-1, 3)
+    poses = StablePoses(up / np.maximum(np.linalg.norm(up, axis=1, keepdims=True), 1e-12),
+                        np.asarray(heights), np.asarray(areas), size)
+    if len(_STABLE_CACHE) > 256:
+        _STABLE_CACHE.clear()
+    _STABLE_CACHE[key] = poses
+    return poses
 
 
 def implausible_rest(solid_vertices: np.ndarray, solid_faces: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray,

@@ -49,9 +49,12 @@ class PreparedObject:
 
     @property
     def solid(self) -> tuple[np.ndarray, np.ndarray]:
-        """The watertight surface (vertices (V', 3), faces (F', 3)) every geometric measure uses:
-        signed distances, contacts, penetration, the lowest point. The mesh (``vertices``,
-        ``faces``) is for display."""
+        """The watertight surface (vertices (V', 3), faces (F', 3)) of the signed distances and
+        everything built on them (contacts, joint penetration, the SDF grid), the surface samples
+        (so the BPS and the body collision measure), the normalisation and the stable poses. The
+        mesh (``vertices``, ``faces``), within the wrap's tolerance of it, is what pictures show
+        and what the vertex-based measures use: the paper's vertex-sum penetration, the lowest
+        point (floating, the ground rule)."""
         if self.solid_vertices is None:
             return self.vertices, self.faces
         return self.solid_vertices, self.solid_faces

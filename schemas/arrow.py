@@ -190,6 +190,14 @@ def schema_for(table: str, version: int) -> pa.Schema:
     return schema.with_metadata(meta)
 
 
+def columns_added_since(table: str, version: int | None) -> set[str]:
+    """The top-level columns of ``table`` that versions after ``version`` added (a file of that
+    version lacks them); every one when ``version`` is None."""
+    first = 1 if version is None else version + 1
+    return {a[1] for v in range(first, FORMAT_VERSION + 1) for a in ADDED_FIELDS.get(v, ())
+            if a[0] == table and len(a) == 2}
+
+
 def file_version(schema: pa.Schema) -> int | None:
     """The format version a file's schema metadata records (None when it records none)."""
     raw = (schema.metadata or {}).get(b"light_hoi.format_version")
@@ -227,13 +235,9 @@ def upgrade(table: str, data, requested: list[str] | None = None):
     for f in current:
         if f.name in data.schema.names:
             columns.append(_upgrade_column(data.column(f.name), f))
-        elif requested is None or f.name in requested:
-            if version is not None and any(a[0] == table and len(a) == 2 and a[1] == f.name
-                                           for v in range(version + 1, FORMAT_VERSION + 1)
-                                           for a in ADDED_FIELDS.get(v, ())):
-                columns.append(pa.nulls(data.num_rows, f.type))
-            else:
-                continue
+        elif (requested is None or f.name in requested) and version is not None \
+                and f.name in columns_added_since(table, version):
+            columns.append(pa.nulls(data.num_rows, f.type))
         else:
             continue
         names.append(f.name)

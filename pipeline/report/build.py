@@ -18,7 +18,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.fs as pafs
 
-from schemas.arrow import FORMAT_VERSION, TABLES, schema_hash
+from schemas.arrow import FORMAT_VERSION, TABLES, schema_for, schema_hash
 from schemas.manifest import LOCK_FILE, Lock
 from schemas.checks import ChecksSpec
 
@@ -182,7 +182,9 @@ def summarise(facts: BuildFacts, spec: ChecksSpec, rows: list[dict] | None = Non
     integrity = {
         "format_version": facts.lock.format_version, "code_format_version": FORMAT_VERSION,
         "schema_hashes": facts.lock.schema_hashes,
-        "schemas_match": all(facts.lock.schema_hashes.get(t) == schema_hash(s) for t, s in TABLES.items()),
+        # an older dataset is compared with its own version's schemas (it is read in this code's)
+        "schemas_match": all(facts.lock.schema_hashes.get(t) == schema_hash(schema_for(t, facts.lock.format_version))
+                             for t in TABLES),
         "files": [{"path": f.path, "table": f.table, "rows": f.rows, "bytes": f.bytes, "sha256": f.sha256}
                   for f in facts.lock.files],
         "files_verified": facts.validation.files_checked, "problems": facts.validation.problems,

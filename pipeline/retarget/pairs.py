@@ -260,7 +260,7 @@ def retarget(items: list[RetargetItem], config: RetargetConfig = RetargetConfig(
         sq, tq = q(item.source_object), q(item.target_object)
         contacts = source_contacts(src.joints, src.obj_R, src.obj_t, sq, config.contact_threshold)
         src_metrics = dict(src.quality.metrics)
-        if src_metrics.get("penetration") is None:
+        if src_metrics.get("penetration") is None or src_metrics.get("body_penetration") is None:
             src_metrics, _ = motion_metrics(np.asarray(src.joints, float), src.obj_R, src.obj_t,
                                             item.source_object, sq, src.fps)
         problem, why = build_problem(item, contacts, sq, tq, config)

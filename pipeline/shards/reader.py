@@ -12,7 +12,7 @@ import pyarrow as pa
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
-from schemas.arrow import upgrade
+from schemas.arrow import columns_added_since, file_version, upgrade
 from schemas.errors import DatasetError
 from schemas.manifest import FileEntry
 
@@ -42,15 +42,21 @@ def _check_digest(entry: FileEntry, digest: str) -> None:
                                        f"{entry.sha256[:16]}...")
 
 
-def _present(names: list[str], columns: list[str] | None) -> list[str] | None:
-    """The requested columns the file has (a column added by a later format version is not in an
-    older file; :func:`upgrade` adds it as null)."""
-    return None if columns is None else [c for c in columns if c in names]
+def _present(entry: FileEntry, schema: pa.Schema, columns: list[str] | None) -> list[str] | None:
+    """The requested columns the file has. A column a later format version added is not in an
+    older file (:func:`upgrade` adds it as null); any other missing column is an error naming it."""
+    if columns is None:
+        return None
+    later = columns_added_since(entry.table, file_version(schema))
+    missing = [c for c in columns if c not in schema.names and c not in later]
+    if missing:
+        raise DatasetError(entry.path, f"no column {missing[0]!r} (it has {', '.join(schema.names)})")
+    return [c for c in columns if c in schema.names]
 
 
 def _decode(entry: FileEntry, data: pa.Buffer, columns: list[str] | None, as_stored: bool = False) -> pa.Table:
     try:
-        present = None if columns is None else _present(pq.read_schema(pa.BufferReader(data)).names, columns)
+        present = None if columns is None else _present(entry, pq.read_schema(pa.BufferReader(data)), columns)
         table = pq.read_table(pa.BufferReader(data), columns=present)
     except (pa.ArrowException, OSError) as exc:
         raise DatasetError(entry.path, f"unreadable Parquet: {exc}") from None
@@ -93,7 +99,7 @@ def iter_shard_batches(fs: pafs.FileSystem, root: str, entry: FileEntry, columns
         _check_digest(entry, hashlib.sha256(memoryview(data)).hexdigest())
     try:
         pf = pq.ParquetFile(pa.BufferReader(data))
-        for batch in pf.iter_batches(batch_size=batch_size, columns=_present(pf.schema_arrow.names, columns)):
+        for batch in pf.iter_batches(batch_size=batch_size, columns=_present(entry, pf.schema_arrow, columns)):
             yield upgrade(entry.table, batch, columns) if entry.table in ("sequences", "objects") else batch
     except (pa.ArrowException, OSError, ValueError) as exc:
         raise DatasetError(entry.path, f"unreadable Parquet: {exc}") from None

@@ -215,6 +215,14 @@ def wrap_mesh(vertices: np.ndarray, faces: np.ndarray, reason: str = "",
     if h > tolerance * diag:
         raise MeshError(f"its wrap lies {1000 * h:.1f} mm from it (more than {100 * tolerance:.0f}% of its "
                         f"{diag:.3g} m diagonal); {reason}")
+    notes = []  # (the distance above is to the whole input, debris included)
+    bodies = wrap.split(only_watertight=True)
+    if len(bodies) > 1:  # scan debris floating apart from the object: wrapped on its own, dropped
+        volumes = np.array([b.volume for b in bodies])
+        keep = [b for b, vol in zip(bodies, volumes) if vol >= DEBRIS_AREA * volumes.sum()]
+        if len(keep) < len(bodies):
+            notes.append(f"dropped {len(bodies) - len(keep)} debris components of the wrap")
+            wrap = trimesh.util.concatenate(keep)
     # a wall two offsets thick around an open shell has about the volume of half the wrap's area
     # times two offsets; a solid has far more. (Not the input's area: overlapping scan patches
     # count the same surface many times over.)
@@ -222,7 +230,8 @@ def wrap_mesh(vertices: np.ndarray, faces: np.ndarray, reason: str = "",
     kind = "an open shell, closed as a wall" if wrap.volume < 3 * wall else "a watertight solid"
     return (np.asarray(wrap.vertices), np.asarray(wrap.faces), [
         f"wrapped into {kind} ({reason}): alpha wrap, alpha {1000 * alpha * diag:.1f} mm, offset "
-        f"{1000 * offset * diag:.1f} mm, {len(wrap.faces)} faces, Hausdorff distance to the mesh {1000 * h:.1f} mm"])
+        f"{1000 * offset * diag:.1f} mm, {len(wrap.faces)} faces, Hausdorff distance to the mesh {1000 * h:.1f} mm"]
+        + notes)
 
 
 def hausdorff(v_a: np.ndarray, f_a: np.ndarray, v_b: np.ndarray, f_b: np.ndarray,

@@ -10,11 +10,13 @@ import shutil
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+import pytest
 
 from pipeline.augment import previous_build
 from pipeline.shards.dataset import Dataset
 from pipeline.validate import validate
 from schemas.arrow import FORMAT_VERSION, TABLES, schema_for, schema_hash
+from schemas.errors import DatasetError
 from schemas.manifest import Lock
 
 OLD = 3
@@ -70,6 +72,8 @@ def test_an_older_dataset_validates_reads_and_is_recomputed(tiny_dataset, tmp_pa
     assert all(q["penetration"] is not None for q in quality)  # the fields version 3 had are kept
     objs = ds.read("objects", columns=["object_id", "solid_vertices"])
     assert objs.column("solid_vertices").null_count == objs.num_rows
+    with pytest.raises(DatasetError, match="no column 'bpss'"):  # only newer columns may be absent
+        ds.read("objects", columns=["object_id", "bpss"])
     batch = next(ds.iter_batches("sequences", ["sequence_id", "quality"]))
     assert batch.schema.field("quality").type == TABLES["sequences"].field("quality").type
     # what version 3 wrote is checked against version 3's schemas: a changed file is still caught

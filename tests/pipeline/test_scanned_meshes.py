@@ -359,3 +359,13 @@ def test_ingest_a_fused_scan_library(tmp_path):
     assert solid.volume == pytest.approx(np.prod(BOX), rel=0.06)
     assert obj.object_id == object_id(obj.vertices, obj.faces, "box", obj.solid)
     assert np.abs(signed_distance(*obj.solid, obj.surface_points)).max() < 1e-4
+
+
+def test_scan_debris_floating_apart_is_dropped_from_the_solid():
+    v, f = fused_scans()
+    blob = trimesh.creation.icosphere(subdivisions=2, radius=0.01).apply_translation([0.6, 0.0, 0.0])
+    m = meshes.clean_mesh(*soup([(v, f), (blob.vertices, blob.faces)]))
+    assert any("dropped 1 debris components of the wrap" in r for r in m.repairs)
+    solid = assert_closed_solid(*m.solid)
+    assert solid.body_count == 1 and solid.bounds[1, 0] < 0.21  # the blob at x = 0.6 is gone
+    assert len(m.faces) == len(f) + len(blob.faces)  # the look keeps every face
