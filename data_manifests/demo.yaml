@@ -1,5 +1,5 @@
 # The embedded default: procedural objects and HOI motions, nothing downloaded. Sized so that
-# `make demo` finishes in under 8 minutes on 2 cores; demo-large.yaml has 120 sequences.
+# `make demo` finishes in about 8 minutes on 2 cores; demo-large.yaml has 120 sequences.
 name: demo
 output: ../out/demo            # relative to this file
 seed: 0
