@@ -58,8 +58,8 @@ QUALITY_METRICS = (
     # the deepest point (m), both from a fixed number of area-weighted surface samples
     "body_penetration",
     "body_penetration_max",
-    # fraction of the frames where the object rests on the ground unheld in no stable pose, or
-    # (augmented rows) in another resting pose than the source's (v4; null: never rests unheld)
+    # of the frames where the object rests on the ground unheld, the fraction in no stable pose or
+    # (augmented rows) in another resting pose than the source's (v4; null: it never rests unheld)
     "implausible_rest",
 )
 

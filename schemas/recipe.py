@@ -182,7 +182,7 @@ class ObjectSpec:
     unit: str = "m"  # mesh_folder: unit of the files
     category_map: Path | None = None  # mesh_folder: optional YAML/JSON {file stem or path: category}
     # mesh_folder: the axis the library's meshes call up: "y" (stored as they are), "z" (turned
-    # y-up when read), "auto" (found from each mesh's stable poses, see pipeline.ingest); None: "y".
+    # y-up when read), "auto" (from each mesh's stable poses: pipeline.sources.meshes.turn_y_up); None: "y".
     # Only the stored frame depends on it: the quality gate and the placement do not.
     up_axis: str | None = field(default=None, metadata={"omit_if_none": True})
 

@@ -13,8 +13,9 @@ Thresholded checks (over the augmented rows; "accepted" = passed the per-item qu
 - ``rejected_inputs``: input files the build could not use (count).
 - ``empty_splits``: how many of the train and test splits hold no accepted row.
 - ``implausible_rest_rate``: accepted augmented rows whose object, resting on the ground unheld,
-  stands in a pose it could not rest in (its centre of mass off its support) in any frame: the
-  row's ``implausible_rest`` (:func:`pipeline.metrics.implausible_rest`) above 0. Convention-free: it
+  stands in a pose it could not rest in (its centre of mass off its support), or in another
+  resting pose than the source's carried by the correspondence, in any frame: the row's
+  ``implausible_rest`` (:func:`pipeline.metrics.implausible_rest`) above 0. Convention-free: it
   looks at the world's vertical only, so libraries with other mesh axes and symmetric turns of an
   object are judged alike.
 
