@@ -26,7 +26,7 @@ from .contacts import MeshQuery, contact_labels, foot_contacts, joint_object_dis
 from .objects import PreparedObject, prepare_object
 from .records import Provenance, Quality, SequenceRecord, objects_table, sequence_content_id, sequences_table
 from .rotation import matrix_to_rot6d
-from .shards.dataset import BuildLock, Dataset, commit, committed_lock, discard_written, refuse_newer_format
+from .shards.dataset import BuildLock, commit, committed_lock, discard_written, refuse_newer_format
 from .shards.files import resolve
 from .shards.stats import STAT_FEATURES, compute, merge
 from .shards.writer import ParquetSettings, write_table_shards

@@ -38,6 +38,18 @@ def write_recipe(folder: Path, **overrides) -> Path:
     return path
 
 
+def write_still_npz(path: Path, mesh: str, frames: int) -> None:
+    """A sequence in the joints npz interchange format: a random standing pose held still for
+    ``frames`` frames, the object ``mesh`` (relative to the npz file) at rest, 0.1 m up."""
+    import numpy as np
+
+    from pipeline.rotation import rotation_about_y
+
+    joints = np.random.default_rng(0).normal(size=(1, 52, 3)) * 0.1 + [0.0, 1.0, 1.0]
+    np.savez(path, joints=np.repeat(joints, frames, 0), obj_rot=rotation_about_y(np.zeros(frames)),
+             obj_trans=np.tile([0.0, 0.1, 0.0], (frames, 1)), fps=30, up_axis="y", object=mesh)
+
+
 @pytest.fixture(scope="session")
 def tiny_recipe_path(tmp_path_factory) -> Path:
     return write_recipe(tmp_path_factory.mktemp("recipe"))

@@ -23,7 +23,6 @@ from schemas.manifest import LOCK_FILE, Lock
 from schemas.checks import ChecksSpec
 
 from ..records import records_from_table
-from ..rotation import rot6d_to_matrix
 from ..render import Scene, fit_camera, grid_image, png_bytes, render, scene_points, world_vertices
 from ..shards.columns import to_frames
 from ..shards.files import atomic_write, join, read_bytes, resolve

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import ROOT, write_recipe
+from conftest import ROOT, write_recipe, write_still_npz
 from pipeline import ingest as ingest_mod
 from pipeline.ingest import ingest
 from pipeline.records import objects_from_table, sequence_arrays
@@ -132,12 +132,7 @@ def test_mixed_good_and_broken_meshes(tmp_path):
     # one sequence on the good box, in the npz interchange format
     seqs = tmp_path / "seqs"
     seqs.mkdir()
-    from pipeline.rotation import rotation_about_y
-
-    T = 40
-    joints = np.random.default_rng(0).normal(size=(1, 52, 3)) * 0.1 + [0, 1.0, 1.0]
-    np.savez(seqs / "s.npz", joints=np.repeat(joints, T, 0), obj_rot=rotation_about_y(np.zeros(T)),
-             obj_trans=np.tile([0, 0.1, 0], (T, 1)), fps=30, up_axis="y", object="../meshes/box/good_box.obj")
+    write_still_npz(seqs / "s.npz", "../meshes/box/good_box.obj", 40)
     np.savez(seqs / "broken.npz", joints=np.zeros((3, 10, 3)))
     recipe = write_recipe(tmp_path, objects=[{"kind": "mesh_folder", "path": "meshes"}],
                           sources=[{"kind": "joints_npz", "path": "seqs"}])

@@ -324,11 +324,10 @@ def test_prepare_object_without_a_solid_and_with_another_one(cleaned):
 
 
 def test_ingest_a_fused_scan_library(tmp_path):
-    from conftest import write_recipe
+    from conftest import write_recipe, write_still_npz
 
     from pipeline.ingest import ingest
     from pipeline.records import objects_from_table
-    from pipeline.rotation import rotation_about_y
     from pipeline.shards.dataset import Dataset
     from pipeline.synthetic.shapes import CATEGORIES
     from schemas.recipe import Recipe
@@ -339,10 +338,7 @@ def test_ingest_a_fused_scan_library(tmp_path):
     trimesh.Trimesh(v, f, process=False).export(lib / "scan.obj")
     seqs = tmp_path / "seqs"
     seqs.mkdir()
-    T = 12
-    joints = np.random.default_rng(0).normal(size=(1, 52, 3)) * 0.1 + [0.0, 1.0, 1.0]
-    np.savez(seqs / "s.npz", joints=np.repeat(joints, T, 0), obj_rot=rotation_about_y(np.zeros(T)),
-             obj_trans=np.tile([0.0, 0.1, 0.0], (T, 1)), fps=30, up_axis="y", object="../meshes/box/scan.obj")
+    write_still_npz(seqs / "s.npz", "../meshes/box/scan.obj", 12)
     path = write_recipe(tmp_path, objects=[{"kind": "mesh_folder", "path": "meshes"}],
                         sources=[{"kind": "joints_npz", "path": "seqs"}],
                         split={"by": "sequence", "test_fraction": 0.0})
