@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -51,12 +52,18 @@ class Camera:
 
     def basis(self) -> np.ndarray:
         """(3, 3) rows right, up, forward (world directions)."""
+        return self._basis
+
+    @cached_property
+    def _basis(self) -> np.ndarray:
         eye, target = np.asarray(self.eye, float), np.asarray(self.target, float)
         f = target - eye
         f /= np.linalg.norm(f)
         r = np.cross(f, [0.0, 1.0, 0.0])
         r /= max(np.linalg.norm(r), 1e-12)
-        return np.stack([r, np.cross(r, f), f])
+        b = np.stack([r, np.cross(r, f), f])
+        b.setflags(write=False)
+        return b
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """points (..., 3) world -> (pixels (..., 2), depth (...)); depth is along the view axis."""
@@ -127,7 +134,8 @@ def _grid(camera: Camera, extent: tuple[np.ndarray, np.ndarray], step: float = 0
     zs = np.arange(np.floor(lo[2] / step) * step, hi[2] + step, step)
     quad = np.array([[xs[0], 0, zs[0]], [xs[-1], 0, zs[0]], [xs[-1], 0, zs[-1]], [xs[0], 0, zs[-1]]])
     lines = [((x, 0, zs[0]), (x, 0, zs[-1])) for x in xs] + [((xs[0], 0, z), (xs[-1], 0, z)) for z in zs]
-    return camera.project(quad)[0], [camera.project(np.array(seg))[0] for seg in lines]
+    ends = camera.project(np.array(lines, float).reshape(-1, 2, 3))[0]  # every segment in one call
+    return camera.project(quad)[0], list(ends)
 
 
 def render(scene: Scene, camera: Camera, supersample: int = 2, ground_extent=None):
@@ -163,8 +171,9 @@ def render(scene: Scene, camera: Camera, supersample: int = 2, ground_extent=Non
         px, depth = cam.project(tri[front])
         shade = 0.38 + 0.62 * np.clip(n[front] @ LIGHT, 0, 1)
         colours = (np.asarray(OBJECT)[None] * shade[:, None]).astype(int)
-        for d, poly, c in zip(depth.mean(1), px, colours):
-            prims.append((float(d), 0, ([tuple(p) for p in poly], tuple(int(x) for x in c))))
+        # plain Python values in one conversion each (Pillow takes flat [x0, y0, x1, ...] lists)
+        for d, poly, c in zip(depth.mean(1).tolist(), px.reshape(len(px), -1).tolist(), colours.tolist()):
+            prims.append((d, 0, (poly, tuple(c))))
     if scene.joints is not None:
         prims.extend(_skeleton_prims(cam, np.asarray(scene.joints, float), scene.contacts))
     prims.sort(key=lambda p: -p[0])
@@ -177,7 +186,7 @@ def render(scene: Scene, camera: Camera, supersample: int = 2, ground_extent=Non
             (x, y), r, c = payload
             draw.ellipse([x - r, y - r, x + r, y + r], fill=c)
     if s > 1:
-        img = img.resize((camera.width, camera.height), Image.LANCZOS)
+        img = img.resize((camera.width, camera.height), Image.BOX)  # the mean of each s x s block
     return img
 
 

@@ -3,6 +3,8 @@ a seed, generated in seconds with nothing downloaded."""
 
 from __future__ import annotations
 
+import copy
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,17 +27,21 @@ class SyntheticObject:
 
 def synthetic_objects(instances_per_category: int, seed: int = 0,
                       categories: tuple[str, ...] = ()) -> list[SyntheticObject]:
-    """``instances_per_category`` objects of each category (all when ``categories`` is empty)."""
+    """``instances_per_category`` objects of each category (all when ``categories`` is empty).
+
+    Each object is a deterministic function of (category, index, seed): it is made once per
+    process (builds, tests and notebooks that ask again get it in milliseconds) and every call
+    returns its own copy."""
     cats = categories or CATEGORIES
-    out = []
-    for cat in cats:
-        for i in range(instances_per_category):
-            inst, samples = generate_instance(cat, i, seed)
-            prepared = prepare_object(inst.vertices, inst.faces, name=inst.name, category=cat,
-                                      source="synthetic", licence=LICENCE, samples=samples,
-                                      shape_params=inst.params_json())
-            out.append(SyntheticObject(inst, prepared))
-    return out
+    return [copy.deepcopy(_synthetic_object(cat, i, seed)) for cat in cats for i in range(instances_per_category)]
+
+
+@functools.lru_cache(maxsize=64)
+def _synthetic_object(category: str, index: int, seed: int) -> SyntheticObject:
+    inst, samples = generate_instance(category, index, seed)
+    prepared = prepare_object(inst.vertices, inst.faces, name=inst.name, category=category, source="synthetic",
+                              licence=LICENCE, samples=samples, shape_params=inst.params_json())
+    return SyntheticObject(inst, prepared)
 
 
 def _combos(objects: list[SyntheticObject]) -> list[tuple[str, str]]:
@@ -52,7 +58,23 @@ def synthetic_sequence(k: int, objects: list[SyntheticObject], seed: int,
     drawn at random, and the next one is tried when an interaction cannot be realised with it.
     ``capture_noise`` (a :class:`schemas.recipe.CaptureNoise`, or None for none) adds capture noise
     (:func:`pipeline.synthetic.noise.add_capture_noise`) drawn from (seed, k, its seed) alone.
+    Made once per process for the same (k, seed, objects, capture_noise); each call returns its
+    own copy.
     """
+    key = (k, seed, tuple(o.prepared.object_id for o in objects), capture_noise)
+    if key not in _SEQUENCES:
+        if len(_SEQUENCES) >= _MAX_SEQUENCES:
+            _SEQUENCES.pop(next(iter(_SEQUENCES)))  # the oldest
+        _SEQUENCES[key] = _synthetic_sequence(k, objects, seed, queries, capture_noise)
+    return copy.deepcopy(_SEQUENCES[key])
+
+
+_SEQUENCES: dict[tuple, RawSequence] = {}
+_MAX_SEQUENCES = 512
+
+
+def _synthetic_sequence(k: int, objects: list[SyntheticObject], seed: int, queries: dict[str, MeshQuery] | None,
+                        capture_noise) -> RawSequence:
     combos = _combos(objects)
     if not combos:
         raise ValueError("objects: the library has no category any synthetic interaction uses")

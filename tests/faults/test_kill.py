@@ -44,10 +44,21 @@ def test_a_build_killed_in_each_stage_keeps_the_committed_dataset_then_completes
     before = Dataset.open(str(out)).lock_sha256
     path.write_text(yaml.safe_dump(CHANGED))
     env = dict(os.environ, PREFECT_API_URL=PREFECT_API_URL.value())  # the harness's server
-    r = subprocess.run([sys.executable, str(HERE / "kill_stages.py"), str(path), *STAGES], env=env,
-                       capture_output=True, text=True, timeout=600)
-    attempts = [json.loads(ln) for ln in r.stdout.splitlines() if ln.startswith("{")]
-    assert [a["stage"] for a in attempts] == STAGES + ["none"], r.stdout + r.stderr[-3000:]
+    proc = subprocess.Popen([sys.executable, str(HERE / "kill_stages.py"), str(path), *STAGES], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # meanwhile, on the other core, the uninterrupted build of the changed recipe to compare with
+    other = tmp_path / "uninterrupted"
+    other.mkdir()
+    (other / "recipe.yaml").write_text(yaml.safe_dump(CHANGED))
+    try:
+        run_augment(Recipe.load(other / "recipe.yaml", CATEGORIES), "threads", 1)
+        stdout, stderr = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    attempts = [json.loads(ln) for ln in stdout.splitlines() if ln.startswith("{")]
+    assert [a["stage"] for a in attempts] == STAGES + ["none"], stdout + stderr[-3000:]
     for a in attempts[:-1]:
         assert a["end"] == f"signal {signal.SIGKILL}", a  # each attempt died where it was meant to
     for a in attempts[:STAGES.index("commit")]:
@@ -59,9 +70,5 @@ def test_a_build_killed_in_each_stage_keeps_the_committed_dataset_then_completes
     assert killed_in_commit["problems"] and all("stale" in p for p in killed_in_commit["problems"]), killed_in_commit
     last = attempts[-1]
     assert last["end"] == "exit 0" and last["valid"] and not last["warnings"], last
-    other = tmp_path / "uninterrupted"
-    other.mkdir()
-    (other / "recipe.yaml").write_text(yaml.safe_dump(CHANGED))
-    run_augment(Recipe.load(other / "recipe.yaml", CATEGORIES), "threads", 1)
     assert _files(out) == _files(other / "out")
     shutil.rmtree(other)

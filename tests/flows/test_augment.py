@@ -128,18 +128,18 @@ def test_incremental_rebuilds_equal_from_scratch_builds(built, tmp_path):
     assert r["computed"] == 2 and r["reused"] == 8 and r["models_trained"] == 0
     assert _files(out) == _scratch(tmp, "scratch_seq", sources=[{"kind": "synthetic", "num_sequences": 5}])
 
-    # a retargeting weight changed: every item recomputed, models reused (compared below, with
-    # the removal: every row left then was computed in this step)
+    # a retargeting weight changed and an object removed, in one build: every other item
+    # recomputed (none reused), the object's rows gone, models reused; compared with a
+    # from-scratch build (every row left was computed in this step)
+    crate_ids = {o.object_id for o in _objects(out) if o.name == "crate"}
+    assert any(e.kind == "augmented" and e.object_id in crate_ids for e in _items(out).values())
     rt = {**BASE["retarget"], "weights": {"colli": 150.0}}
     recipe = _recipe(tmp / "main", sources=[{"kind": "synthetic", "num_sequences": 5}], retarget=rt)
-    r = _build(recipe)
-    assert r["computed"] == 10 and r["reused"] == 0 and r["models_trained"] == 0
-
-    # an object removed: its rows are gone
-    crate_ids = {o.object_id for o in _objects(out) if o.name == "crate"}
     crate.unlink()
     r = _build(recipe)
     ds = Dataset.open(str(out))
+    left = [e for e in ds.lock.items if e.kind == "augmented"]
+    assert (r["computed"], r["reused"], r["models_trained"]) == (len(left), 0, 0), r
     assert not crate_ids & {e.object_id for e in ds.lock.items}
     assert not crate_ids & {o.object_id for o in _objects(out)}
     shutil.rmtree(tmp / "main" / "meshes")

@@ -98,17 +98,28 @@ def test_a_failing_check_leaves_the_previous_build_committed(augmented_dataset, 
 
 
 def test_a_build_whose_checks_fail_prints_one_line_and_no_traceback(augmented_dataset, tmp_path):
-    """Through the command line in its own process (the test harness keeps Prefect's log to itself):
-    exit 1, one line naming the failed check and the report's path, nothing from Prefect."""
+    """Through the command line in its own process (the test harness keeps Prefect's log to itself),
+    with none of the tests' Prefect settings, as a user runs it: Prefect's own temporary server in
+    a Prefect home of its own. Exit 1, one line naming the failed check and the report's path,
+    nothing from Prefect."""
+    import sqlite3
     import subprocess
     import sys
+
+    from prefect.settings import PREFECT_SERVER_DATABASE_CONNECTION_URL
 
     from conftest import ROOT
 
     folder = _copy(augmented_dataset, tmp_path / "c")
     recipe = write_augment_recipe(folder, checks=IMPOSSIBLE)
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}  # as a user runs it,
-    env["PREFECT_HOME"] = str(tmp_path / "prefect")  # with a Prefect home of its own
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
+    env["PREFECT_HOME"] = str(tmp_path / "prefect")
+    # the home of a user who has run a build before: its database holds the harness's migrated
+    # schema (a first run's migration costs 20-40 s and prints nothing with or without it)
+    (tmp_path / "prefect").mkdir()
+    harness_db = PREFECT_SERVER_DATABASE_CONNECTION_URL.value().split(":///", 1)[1]
+    with sqlite3.connect(harness_db) as src, sqlite3.connect(tmp_path / "prefect" / "prefect.db") as dst:
+        src.backup(dst)
     r = subprocess.run([sys.executable, "-m", "flows.cli", "augment", str(recipe), "--runner", "threads"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]

@@ -137,9 +137,11 @@ def test_bad_input_is_one_line(gt, evaluator, tiny_dataset, run, tmp_path, capsy
     samples = tmp_path / "s"
     assert main(["sample", "--ckpt", str(run), "--test-set", str(gt), "--out", str(samples), "--steps", "2",
                  "--frames", "8", "--limit", "3", "--quiet"]) == 0
+    # (against the tiny dataset's train rows: how many of its 12 sequences the hash split makes test
+    # rows depends on their ids, whose bytes differ in the last bits between CPUs)
     code, err = _one_line(capsys, "eval", "--dataset", str(tiny_dataset), "--samples", str(samples),
-                          "--evaluator", str(evaluator))
-    assert code == 2 and "\n" not in err and "not test rows of" in err
+                          "--evaluator", str(evaluator), "--split", "train")
+    assert code == 2 and "\n" not in err and "not train rows of" in err
     assert not (samples / "eval.json").exists()
     code, err = _one_line(capsys, "evaluator", "train", "--dataset", str(tiny_dataset), "--out", str(tmp_path / "e.pt"))
     assert code == 2 and "needs at least batch_size" in err and not (tmp_path / "e.pt").exists()
