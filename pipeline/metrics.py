@@ -38,11 +38,12 @@ def capsule_depths(points: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, joi
     """How deep each of ``points`` (N, 3, the object's mesh frame) lies inside the body's capsules
     (:mod:`pipeline.body`) per frame: (T, N), 0 outside. The object is posed by obj_R (T, 3, 3),
     obj_t (T, 3); joints (T, 52, 3); ``capsules``: indices of the capsules counted (None: all).
-    Each capsule is brought into the object's frame and only the points within its reach (a k-d
-    tree ball around the segment, ``pair_chunk`` (frame, capsule) pairs per query) are measured."""
+    Each capsule is brought into the object's frame and only the points within its reach are
+    measured: a k-d tree ball around each piece of its segment (a long capsule is cut into pieces
+    about as long as it is wide, so the balls hug it), ``pair_chunk`` pieces per query."""
     from scipy.spatial import cKDTree
 
-    from .body import CAPSULE_JOINTS, capsule_radii, segment_distance
+    from .body import CAPSULE_JOINTS, capsule_radii
 
     p = np.asarray(points, dtype=np.float64)
     J = np.asarray(joints, dtype=np.float64)
@@ -58,24 +59,41 @@ def capsule_depths(points: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, joi
     r = capsule_radii(J) if capsules is None else capsule_radii(J)[capsules]
     local = np.einsum("tji,tkj->tki", obj_R, J - np.asarray(obj_t)[:, None])  # joints in the mesh frame
     a, b = local[:, ends[:, 0]], local[:, ends[:, 1]]  # (T, K, 3)
-    mid = (a + b) / 2
-    ball = np.linalg.norm(b - a, axis=-1) / 2 + r  # (T, K): every point of capsule k is this close to mid
+    length = np.linalg.norm(b - a, axis=-1)  # (T, K)
     lo, hi = p.min(0), p.max(0)
-    t_idx, k_idx = np.nonzero(np.linalg.norm(mid - np.clip(mid, lo, hi), axis=-1) < ball)
+    mid = (a + b) / 2
+    t_idx, k_idx = np.nonzero(np.linalg.norm(mid - np.clip(mid, lo, hi), axis=-1) < length / 2 + r)
     if not len(t_idx):
         return depth
+    # piece j of n along the segment; every point of the capsule within r of the segment is within
+    # length / (2 n) + r of the middle of the piece its nearest segment point lies on
+    n = np.clip(np.ceil(length[t_idx, k_idx] / (2 * r[k_idx])), 1, 16).astype(np.int64)
+    first = np.cumsum(n) - n
+    pair = np.repeat(np.arange(len(n)), n)
+    frac = (np.arange(len(pair)) - first[pair] + 0.5) / n[pair]
+    tp, kp = t_idx[pair], k_idx[pair]
+    centre = a[tp, kp] + frac[:, None] * (b[tp, kp] - a[tp, kp])
+    reach = length[tp, kp] / (2 * n[pair]) + r[kp]
+    near = np.linalg.norm(centre - np.clip(centre, lo, hi), axis=-1) < reach  # pieces that reach the box
+    tp, kp, centre, reach = tp[near], kp[near], centre[near], reach[near]
     tree = cKDTree(p)
-    for s in range(0, len(t_idx), pair_chunk):  # bounded memory for long motions on dense meshes
-        ts, ks = t_idx[s:s + pair_chunk], k_idx[s:s + pair_chunk]
-        found = tree.query_ball_point(mid[ts, ks], ball[ts, ks])
-        counts = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
-        if not counts.sum():
+    order = np.argsort(reach, kind="stable")  # chunks of similar reach: one distance bound each
+    for s in range(0, len(order), pair_chunk):  # bounded memory for long motions on dense meshes
+        idx = order[s:s + pair_chunk]
+        close = cKDTree(centre[idx]).sparse_distance_matrix(tree, float(reach[idx].max()), output_type="ndarray")
+        close = close[close["v"] < reach[idx][close["i"]]]
+        if not len(close):
             continue
-        pts = np.concatenate([np.asarray(f, dtype=np.int64) for f in found if f])
-        pair = np.repeat(np.arange(len(found)), counts)
-        tt, kk = ts[pair], ks[pair]
-        d = segment_distance(p[pts], a[tt, kk], b[tt, kk]) - r[kk]
-        np.maximum.at(depth, (tt, pts), -d)
+        which, pts = idx[close["i"]], close["j"].astype(np.int64)
+        tt, kk = tp[which], kp[which]
+        ta, ab = a[tt, kk], b[tt, kk] - a[tt, kk]
+        q = p[pts] - ta
+        f = np.clip(np.einsum("ij,ij->i", q, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0.0, 1.0)
+        q -= f[:, None] * ab  # from the nearest point of the segment
+        d2 = np.einsum("ij,ij->i", q, q)
+        inside = d2 < r[kk] ** 2
+        if inside.any():
+            np.maximum.at(depth, (tt[inside], pts[inside]), r[kk[inside]] - np.sqrt(d2[inside]))
     return depth
 
 
