@@ -16,12 +16,17 @@ demo: setup
 	$(BIN)/light-hoi validate out/demo
 	$(BIN)/light-hoi info out/demo
 
+# Two pytest workers (pytest-xdist), each test file on one worker (its module fixtures built
+# once); each worker's torch and BLAS use one thread. TEST_JOBS=1 runs in this one process.
+TEST_JOBS ?= 2
+PYTEST := $(BIN)/python -m pytest $(if $(filter 1,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadfile)
+
 test: setup
-	$(BIN)/python -m pytest
+	$(PYTEST)
 
 # the edit loop: everything but the tests marked slow (flow builds, browser, training subprocesses)
 test-fast: setup
-	$(BIN)/python -m pytest -m "not slow"
+	$(PYTEST) -m "not slow"
 
 bench: setup
 	$(BIN)/python benchmarks/bench_shards.py

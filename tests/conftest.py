@@ -9,6 +9,13 @@ from pathlib import Path
 import pytest
 import yaml
 
+# Under pytest-xdist (`make test`: two workers on two cores) every worker's torch and BLAS run one
+# thread: two threads each would oversubscribe the cores, and idle pool threads spin. Set before
+# anything imports torch; subprocesses the tests start inherit it.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
+
 # Quiet, isolated Prefect for any test that runs a flow (issue: flows).
 _prefect_home = tempfile.mkdtemp(prefix="light-hoi-prefect-")
 os.environ.setdefault("PREFECT_HOME", _prefect_home)

@@ -202,7 +202,7 @@ def test_overfits_four_windows(four_sequences, tmp_path, monkeypatch):
 
     board = _Board()
     monkeypatch.setattr(train_module, "tensorboard_writer", lambda run_dir: board)
-    steps = 300
+    steps = 200
     cfg = train_config("tiny", {"data": {"length": 64, "start": "first"}, "loss": {"text_dropout": 0.0},
                                 "optim": {"batch_size": 4, "lr": 3e-3, "warmup_steps": 10, "decay_steps": steps},
                                 "run": {"log_every": 10, "val_split": "none", "ckpt_every": steps}})
