@@ -39,8 +39,9 @@ def capsule_depths(points: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, joi
     (:mod:`pipeline.body`) per frame: (T, N), 0 outside. The object is posed by obj_R (T, 3, 3),
     obj_t (T, 3); joints (T, 52, 3); ``capsules``: indices of the capsules counted (None: all).
     Each capsule is brought into the object's frame and only the points within its reach are
-    measured: a k-d tree ball around each piece of its segment (a long capsule is cut into pieces
-    about as long as it is wide, so the balls hug it), ``pair_chunk`` pieces per query."""
+    measured: those within a ball around a piece of its segment (a long capsule is cut into pieces
+    about as long as it is wide, so the balls hug it), found by one k-d tree query of
+    ``pair_chunk`` pieces against the points at a time."""
     from scipy.spatial import cKDTree
 
     from .body import CAPSULE_JOINTS, capsule_radii

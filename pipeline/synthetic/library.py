@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,15 +63,20 @@ def synthetic_sequence(k: int, objects: list[SyntheticObject], seed: int,
     own copy.
     """
     key = (k, seed, tuple(o.prepared.object_id for o in objects), capture_noise)
-    if key not in _SEQUENCES:
-        if len(_SEQUENCES) >= _MAX_SEQUENCES:
-            _SEQUENCES.pop(next(iter(_SEQUENCES)))  # the oldest
-        _SEQUENCES[key] = _synthetic_sequence(k, objects, seed, queries, capture_noise)
-    return copy.deepcopy(_SEQUENCES[key])
+    with _LOCK:
+        made = _SEQUENCES.get(key)
+    if made is None:
+        made = _synthetic_sequence(k, objects, seed, queries, capture_noise)
+        with _LOCK:
+            while len(_SEQUENCES) >= _MAX_SEQUENCES:
+                _SEQUENCES.pop(next(iter(_SEQUENCES)))  # the oldest
+            _SEQUENCES[key] = made
+    return copy.deepcopy(made)
 
 
 _SEQUENCES: dict[tuple, RawSequence] = {}
 _MAX_SEQUENCES = 512
+_LOCK = threading.Lock()  # builds in threads of one process share the cache
 
 
 def _synthetic_sequence(k: int, objects: list[SyntheticObject], seed: int, queries: dict[str, MeshQuery] | None,

@@ -58,3 +58,29 @@ def test_parametric_coordinates_give_the_true_correspondence(library):
 def test_unknown_category():
     with pytest.raises(ValueError, match="category: unknown 'sofa'"):
         generate_instance("sofa", 0, 0)
+
+
+def test_synthetic_objects_and_sequences_are_made_once_and_each_call_gets_a_copy():
+    """The per-process caches of the synthetic library: a second call returns what a fresh
+    generation gives, and changing what one call returned does not reach the next."""
+    from pipeline.synthetic import library as L
+
+    first = L.synthetic_objects(1, 5, ("box", "bottle"))
+    L._synthetic_object.cache_clear()
+    fresh = L.synthetic_objects(1, 5, ("box", "bottle"))  # generated again
+    again = L.synthetic_objects(1, 5, ("box", "bottle"))  # from the cache
+    for a, b, c in zip(first, fresh, again):
+        assert a.prepared.object_id == b.prepared.object_id == c.prepared.object_id
+        np.testing.assert_array_equal(b.prepared.sdf_grid, c.prepared.sdf_grid)
+    again[0].prepared.sdf_grid[...] = 9.0
+    again[0].instance.vertices[...] = 0.0
+    later = L.synthetic_objects(1, 5, ("box", "bottle"))
+    np.testing.assert_array_equal(later[0].prepared.sdf_grid, fresh[0].prepared.sdf_grid)
+    np.testing.assert_array_equal(later[0].instance.vertices, fresh[0].instance.vertices)
+
+    seq = L.synthetic_sequence(0, later, 5)
+    L._SEQUENCES.clear()
+    made = L.synthetic_sequence(0, later, 5)
+    np.testing.assert_array_equal(seq.joints, made.joints)
+    made.joints[...] = 0.0
+    np.testing.assert_array_equal(L.synthetic_sequence(0, later, 5).joints, seq.joints)
