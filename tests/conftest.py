@@ -150,7 +150,7 @@ def pytest_sessionfinish(session, exitstatus):
     import sys
 
     path, matrix = os.environ.get("LIGHT_HOI_FAULT_TABLE"), sys.modules.get("test_matrix")
-    if not path or matrix is None:
+    if not path or matrix is None or not matrix.OUTCOMES:  # (under xdist: the worker that ran it)
         return
     lines = ["| case | command | exit | outcome |", "|---|---|---|---|"]
     for name, rows in matrix.OUTCOMES.items():
