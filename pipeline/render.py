@@ -172,7 +172,7 @@ def render(scene: Scene, camera: Camera, supersample: int = 2, ground_extent=Non
         shade = 0.38 + 0.62 * np.clip(n[front] @ LIGHT, 0, 1)
         colours = (np.asarray(OBJECT)[None] * shade[:, None]).astype(int)
         # plain Python values in one conversion each (Pillow takes flat [x0, y0, x1, ...] lists)
-        for d, poly, c in zip(depth.mean(1).tolist(), px.reshape(len(px), -1).tolist(), colours.tolist()):
+        for d, poly, c in zip(depth.mean(1).tolist(), px.reshape(-1, 6).tolist(), colours.tolist()):
             prims.append((d, 0, (poly, tuple(c))))
     if scene.joints is not None:
         prims.extend(_skeleton_prims(cam, np.asarray(scene.joints, float), scene.contacts))

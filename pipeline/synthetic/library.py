@@ -37,7 +37,7 @@ def synthetic_objects(instances_per_category: int, seed: int = 0,
     return [copy.deepcopy(_synthetic_object(cat, i, seed)) for cat in cats for i in range(instances_per_category)]
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=128)  # the demo's 72 objects fit
 def _synthetic_object(category: str, index: int, seed: int) -> SyntheticObject:
     inst, samples = generate_instance(category, index, seed)
     prepared = prepare_object(inst.vertices, inst.faces, name=inst.name, category=category, source="synthetic",
@@ -62,7 +62,8 @@ def synthetic_sequence(k: int, objects: list[SyntheticObject], seed: int,
     Made once per process for the same (k, seed, objects, capture_noise); each call returns its
     own copy.
     """
-    key = (k, seed, tuple(o.prepared.object_id for o in objects), capture_noise)
+    key = (k, seed, tuple((o.prepared.object_id, o.prepared.name, o.instance.params_json()) for o in objects),
+           capture_noise)
     with _LOCK:
         made = _SEQUENCES.get(key)
     if made is None:

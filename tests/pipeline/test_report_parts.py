@@ -150,6 +150,11 @@ def test_render_draws_the_object_and_the_skeleton():
         assert (bones.sum() > 20) == want_body
     with pytest.raises(ValueError, match=r"scene\.joints: expected shape \(52, 3\)"):
         render(Scene(np.zeros((22, 3))), cam)
+    # an open mesh seen from behind: no face turned to the camera, only the ground is drawn
+    tri = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    for faces in ([[0, 1, 2]], [[0, 2, 1]]):
+        img = np.asarray(render(Scene(None, tri, np.array(faces)), Camera((0.3, 0.3, -3.0), (0.3, 0.3, 0.0), 40, 80, 60)))
+        assert img.shape == (60, 80, 3)
 
 
 def test_code_version_ignores_modules_that_only_look_at_data(tmp_path):

@@ -196,6 +196,7 @@ def test_torch_threads_blocks_overlapping_in_threads_keep_their_count():
     from pipeline.torch_threads import torch_threads
 
     before = torch.get_num_threads()
+    torch.set_num_threads(2)  # not 1 (as under the test workers): the blocks must change something
     seen, inside, release = [], threading.Event(), threading.Event()
 
     def worker():
@@ -204,14 +205,17 @@ def test_torch_threads_blocks_overlapping_in_threads_keep_their_count():
             release.wait(5)
             seen.append(torch.get_num_threads())
 
-    t = threading.Thread(target=worker)
-    t.start()
-    inside.wait(5)
-    with torch_threads(1):
-        pass  # leaving this block must not change the count the worker runs with
-    release.set()
-    t.join()
-    assert seen == [1] and torch.get_num_threads() == before
+    try:
+        t = threading.Thread(target=worker)
+        t.start()
+        inside.wait(5)
+        with torch_threads(1):
+            pass  # leaving this block must not change the count the worker runs with
+        release.set()
+        t.join()
+        assert seen == [1] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_near_term_keeps_near_hands_at_their_distance_and_far_hands_clear(data):
