@@ -45,7 +45,7 @@ def test_a_build_killed_in_each_stage_keeps_the_committed_dataset_then_completes
     path.write_text(yaml.safe_dump(CHANGED))
     env = dict(os.environ, PREFECT_API_URL=PREFECT_API_URL.value())  # the harness's server
     proc = subprocess.Popen([sys.executable, str(HERE / "kill_stages.py"), str(path), *STAGES], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     # meanwhile, on the other core, the uninterrupted build of the changed recipe to compare with
     other = tmp_path / "uninterrupted"
     other.mkdir()
@@ -54,8 +54,8 @@ def test_a_build_killed_in_each_stage_keeps_the_committed_dataset_then_completes
         run_augment(Recipe.load(other / "recipe.yaml", CATEGORIES), "threads", 1)
         stdout, stderr = proc.communicate(timeout=600)
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        if proc.poll() is None:  # with the attempt it forked (its own process group)
+            os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
     attempts = [json.loads(ln) for ln in stdout.splitlines() if ln.startswith("{")]
     assert [a["stage"] for a in attempts] == STAGES + ["none"], stdout + stderr[-3000:]
