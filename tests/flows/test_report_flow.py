@@ -118,8 +118,12 @@ def test_a_build_whose_checks_fail_prints_one_line_and_no_traceback(augmented_da
     # schema (a first run's migration costs 20-40 s and prints nothing with or without it)
     (tmp_path / "prefect").mkdir()
     harness_db = PREFECT_SERVER_DATABASE_CONNECTION_URL.value().split(":///", 1)[1]
-    with sqlite3.connect(harness_db) as src, sqlite3.connect(tmp_path / "prefect" / "prefect.db") as dst:
+    src, dst = sqlite3.connect(harness_db), sqlite3.connect(tmp_path / "prefect" / "prefect.db")
+    try:
         src.backup(dst)
+    finally:  # (a connection's own `with` commits; it does not close)
+        src.close()
+        dst.close()
     r = subprocess.run([sys.executable, "-m", "flows.cli", "augment", str(recipe), "--runner", "threads"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
