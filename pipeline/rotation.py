@@ -152,11 +152,14 @@ def axis_angle_to_matrix_torch(aa):
     theta2 = (aa * aa).sum(-1, keepdim=True)
     theta = theta2.clamp_min(1e-12).sqrt()
     small = theta2 < 1e-8
-    # sin(t)/t and (1 - cos t)/t^2 with their series near 0
+    # cos t, sin(t)/t and (1 - cos t)/t^2 with their series near 0
+    cos = torch.cos(theta)
+    c = torch.where(small, 1 - theta2 / 2, cos)
     a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
-    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / theta2.clamp_min(1e-12))
+    b = torch.where(small, 0.5 - theta2 / 24, (1 - cos) / theta2.clamp_min(1e-12))
     x, y, z = aa.unbind(-1)
     zero = torch.zeros_like(x)
     K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(aa.shape[:-1] + (3, 3))
-    eye = torch.eye(3, dtype=aa.dtype, device=aa.device).expand_as(K)
-    return eye + a[..., None] * K + b[..., None] * (K @ K)
+    eye = torch.eye(3, dtype=aa.dtype, device=aa.device)
+    # K K = w w^T - t^2 I, so R = I + a K + b K K = cos(t) I + a K + b w w^T (no matrix product)
+    return c[..., None] * eye + a[..., None] * K + b[..., None] * (aa[..., :, None] * aa[..., None, :])

@@ -56,20 +56,40 @@ def leg_poles(source: np.ndarray) -> np.ndarray:
 class Adjuster:
     """Adjusted joints from bounded raw parameters, for a batch of source motions.
 
-    source: (N, T, 52, 3) tensor; poles (N, T, 2, 3) from :func:`leg_poles`."""
+    source: (N, T, 52, 3) tensor; poles (N, T, 2, 3) from :func:`leg_poles`.
+
+    Both arms, all ten fingers and both legs are solved together (a side axis of 2, a finger axis
+    of 5), and the rotation chain is applied to the bone vectors from the fingertips inwards (each
+    rotation turns every bone below it in one batched product) rather than multiplied out: a
+    pose is a few dozen tensor operations, not a few per joint (each operation on the CPU costs
+    tens of microseconds, mostly overhead, and the optimisation evaluates a pose every
+    iteration)."""
 
     def __init__(self, source: torch.Tensor, poles: torch.Tensor, max_root_vertical: float,
                  max_root_horizontal: float, max_arm_angle: float, max_finger_angle: float):
-        self.S = source
+        self.S = S = source
         self.poles = poles
         self.root_bound = torch.tensor([max_root_horizontal, max_root_vertical, max_root_horizontal],
                                        dtype=source.dtype)
         self.arm_bound = max_arm_angle
         self.finger_bound = max_finger_angle
-        S = source
-        self.leg_len = {s: ((S[..., LEG[s][1], :] - S[..., LEG[s][0], :]).norm(dim=-1).mean(1, keepdim=True),
-                            (S[..., LEG[s][2], :] - S[..., LEG[s][1], :]).norm(dim=-1).mean(1, keepdim=True))
-                        for s in SIDES}  # (N, 1) each
+        self.root_joints = S[..., ROOT_MOVED, :]  # (N, T, R, 3)
+        sh, el, wr = (torch.as_tensor(_ARM_COLS[:, k]) for k in range(3))
+        f1, f2, f3 = (torch.as_tensor(_FINGER_COLS[..., k]) for k in range(3))  # (2, 5) each
+        # the source bones that the rotations turn: (N, T, 2, 3) per arm bone, (N, T, 2, 5, 3) per finger bone
+        self.v_el = S[..., el, :] - S[..., sh, :]
+        self.v_wr = S[..., wr, :] - S[..., el, :]
+        self.v_f1 = S[..., f1, :] - S[..., wr, :][..., None, :]
+        self.v_f23 = torch.stack([S[..., f2, :] - S[..., f1, :], S[..., f3, :] - S[..., f2, :]], -2)  # (N, T, 2, 5, 2, 3)
+        hip, knee, ankle = (torch.as_tensor(_LEG_COLS[:, k]) for k in range(3))
+        self.ankle = S[..., ankle, :]  # (N, T, 2, 3)
+        self.foot_from_ankle = S[..., torch.as_tensor(_FOOT_COLS), :] - self.ankle
+        self.leg_len = ((S[..., knee, :] - S[..., hip, :]).norm(dim=-1).mean(1, keepdim=True),
+                        (S[..., ankle, :] - S[..., knee, :]).norm(dim=-1).mean(1, keepdim=True))  # (N, 1, 2) each
+        # where the shoulders and hips sit among the root-moved joints
+        where = {j: n for n, j in enumerate(ROOT_MOVED)}
+        self._sh = torch.as_tensor([where[j] for j in _ARM_COLS[:, 0]])
+        self._hip = torch.as_tensor([where[j] for j in _LEG_COLS[:, 0]])
 
     def parameters(self, N: int, T: int) -> dict[str, torch.Tensor]:
         """Zero raw parameters (the source pose): root (N, T, 3), arm (N, T, 2, 3, 3),
@@ -84,48 +104,50 @@ class Adjuster:
     def __call__(self, p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """Adjusted joints (N, T, 52, 3) and the leg over-stretch (N, T, 2) in metres (0 when the
         IK reaches the source ankle)."""
-        S = self.S
-        o = self.root_offset(p)
-        cols = [None] * 52
-        moved = S[..., ROOT_MOVED, :] + o[..., None, :]
-        for n, j in enumerate(ROOT_MOVED):
-            cols[j] = moved[..., n, :]
-        arm = axis_angle_to_matrix_torch(self.arm_bound * torch.tanh(p["arm"]))  # (N, T, 2, 3, 3, 3)
-        fing = axis_angle_to_matrix_torch(self.finger_bound * torch.tanh(p["finger"]))  # (N, T, 2, 5, 3, 3)
-        for si, s in enumerate(SIDES):
-            sh, el, wr = ARM[s]
-            R1 = arm[:, :, si, 0]
-            R2 = R1 @ arm[:, :, si, 1]
-            R3 = R2 @ arm[:, :, si, 2]
-            cols[el] = cols[sh] + _turn(R1, S[..., el, :] - S[..., sh, :])
-            cols[wr] = cols[el] + _turn(R2, S[..., wr, :] - S[..., el, :])
-            for fi, (k1, k2, k3) in enumerate(FINGERS[s]):
-                R4 = R3 @ fing[:, :, si, fi]
-                cols[k1] = cols[wr] + _turn(R3, S[..., k1, :] - S[..., wr, :])
-                cols[k2] = cols[k1] + _turn(R4, S[..., k2, :] - S[..., k1, :])
-                cols[k3] = cols[k2] + _turn(R4, S[..., k3, :] - S[..., k2, :])
-        stretch = []
-        for si, s in enumerate(SIDES):
-            hip, knee, ankle = LEG[s]
-            foot = J[f"{s}_foot"]
-            L1, L2 = self.leg_len[s]
-            cols[knee], cols[ankle], over = _two_bone(cols[hip], S[..., ankle, :], L1, L2, self.poles[:, :, si])
-            cols[foot] = S[..., foot, :] + (cols[ankle] - S[..., ankle, :])
-            stretch.append(over)
-        return torch.stack(cols, dim=-2), torch.stack(stretch, -1)
+        moved = self.root_joints + self.root_offset(p)[..., None, :]  # (N, T, R, 3)
+        A = axis_angle_to_matrix_torch(self.arm_bound * torch.tanh(p["arm"]))  # (N, T, 2, 3, 3, 3)
+        F = axis_angle_to_matrix_torch(self.finger_bound * torch.tanh(p["finger"]))  # (N, T, 2, 5, 3, 3)
+        # the chain shoulder A0, elbow A1, wrist A2, finger base F, applied to bone vectors from
+        # the hand outwards: a finger's outer bones are turned by A0 A1 A2 F, its first bone by
+        # A0 A1 A2, the hand by A0 A1, the upper arm by A0
+        N, T = moved.shape[:2]
+        u = torch.cat([self.v_f1[..., None, :], _turn_rows(F, self.v_f23)], -2).reshape(N, T, 2, 15, 3)
+        w = torch.cat([self.v_wr[..., None, :], _turn_rows(A[:, :, :, 2], u)], -2)  # (N, T, 2, 16, 3)
+        z = torch.cat([self.v_el[..., None, :], _turn_rows(A[:, :, :, 1], w)], -2)  # (N, T, 2, 17, 3)
+        Z = _turn_rows(A[:, :, :, 0], z)  # the world-frame bones: upper arm, forearm, 5 x 3 finger bones
+        el = moved[..., self._sh, :] + Z[..., 0, :]  # (N, T, 2, 3)
+        wr = el + Z[..., 1, :]
+        fingers = wr[..., None, None, :] + Z[..., 2:, :].reshape(N, T, 2, 5, 3, 3).cumsum(-2)  # (N, T, 2, 5, 3, 3)
+        knee, ankle, over = _two_bone(moved[..., self._hip, :], self.ankle, *self.leg_len, self.poles)
+        foot = ankle + self.foot_from_ankle
+        parts = [moved, el, wr, fingers.reshape(N, T, 30, 3), knee, ankle, foot]
+        return torch.cat(parts, dim=-2)[..., _ORDER, :], over
 
 
-def _turn(R: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """R (..., 3, 3) applied to v (..., 3)."""
-    return (R @ v[..., None])[..., 0]
+# the joint of each column of the concatenation in Adjuster.__call__, and the permutation back
+_ARM_COLS = np.array([ARM[s] for s in SIDES])  # (2, 3): shoulder, elbow, wrist
+_FINGER_COLS = np.array([FINGERS[s] for s in SIDES])  # (2, 5, 3)
+_LEG_COLS = np.array([LEG[s] for s in SIDES])  # (2, 3): hip, knee, ankle
+_FOOT_COLS = np.array([J[f"{s}_foot"] for s in SIDES])
+_CONCAT = np.concatenate([ROOT_MOVED, _ARM_COLS[:, 1], _ARM_COLS[:, 2], _FINGER_COLS.ravel(), _LEG_COLS[:, 1],
+                          _LEG_COLS[:, 2], _FOOT_COLS])
+assert sorted(_CONCAT.tolist()) == list(range(52)), "every joint exactly once"
+_ORDER = torch.as_tensor(np.argsort(_CONCAT))
+
+
+def _turn_rows(R: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """R (..., 3, 3) applied to each of the vectors v (..., K, 3) -> (..., K, 3): one batched
+    matmul, which beats a broadcast multiply-and-sum (and its backward) once K vectors share a
+    matrix."""
+    return v @ R.transpose(-1, -2)
 
 
 def _two_bone(root: torch.Tensor, target: torch.Tensor, a: torch.Tensor, b: torch.Tensor,
               pole: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Two-bone IK: a chain of lengths a, b (N, 1) from root towards target (N, T, 3), bending to
-    the side of ``pole``. Returns the middle joint, the end joint (the target, or the point of
-    the root-target line at full reach when the target is too far) and how far the target was
-    beyond reach (N, T). Both bones keep their lengths exactly."""
+    """Two-bone IK: chains of lengths a, b (N, 1, L) from root towards target (N, T, L, 3), bending
+    to the side of ``pole`` (N, T, L, 3); L legs. Returns the middle joints, the end joints (the
+    target, or the point of the root-target line at full reach when the target is too far) and
+    how far each target was beyond reach (N, T, L). Both bones keep their lengths exactly."""
     d_vec = target - root
     d = d_vec.norm(dim=-1).clamp_min(1e-9)
     u = d_vec / d[..., None]

@@ -106,7 +106,7 @@ def sdf_lookup(grid: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, points: t
     grid box (as :func:`pipeline.objects.sample_sdf_grid`)."""
     N, M = points.shape[:2]
     lo3, hi3 = lo[:, None, :], hi[:, None, :]
-    inside = torch.minimum(torch.maximum(points, lo3), hi3)
+    inside = torch.clamp(points, lo3, hi3)
     g = 2.0 * (inside - lo3) / (hi3 - lo3) - 1.0  # (N, M, 3) as (x, y, z)
     vol = grid.permute(0, 3, 2, 1)[:, None]  # (N, 1, z, y, x): grid_sample reads (x, y, z) as (W, H, D)
     val = F.grid_sample(vol, g.reshape(N, M, 1, 1, 3), mode="bilinear", padding_mode="border",
@@ -174,7 +174,11 @@ class _Batch:
         self.cp = t(cat("contact_points", 3))
         self.cnrm = t(cat("contact_normals", 3))
         self.coff = t(cat("contact_offsets", 3))
+        self.cq = self.cp + self.coff  # where the joint sits, target frame
         self.csn = t(cat("contact_source_normals", 3))
+        # rows of the (N * T)-flattened pose tensors and of the (N * T * 52)-flattened joints
+        self.c_nt = self.cn * T + self.ct
+        self.c_ntj = self.c_nt * 52 + self.cj
         self.ka = torch.as_tensor(CAPSULE_JOINTS[:, 0])
         self.kb = torch.as_tensor(CAPSULE_JOINTS[:, 1])
 
@@ -187,7 +191,7 @@ class _Objective:
         self.weights = {k: getattr(w, k) for k in TERMS}
         self.adjuster = Adjuster(b.S, b.poles, config.max_root_vertical, config.max_root_horizontal,
                                  config.max_arm_angle, config.max_finger_angle)
-        self.cands: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self.cands: dict[str, torch.Tensor] | None = None
 
     def pose(self, v: dict[str, torch.Tensor]):
         R = rot6d_to_matrix_torch(v["r6"])  # (N, T, 3, 3)
@@ -214,7 +218,14 @@ class _Objective:
                 dd = segment_distance_torch(pts, a[n[sl], t[sl], k[sl]][:, None], bb[n[sl], t[sl], k[sl]][:, None])
                 q, p = torch.nonzero(dd < reach[n[sl], 0, k[sl]][:, None], as_tuple=True)
                 keep.append(torch.stack([n[sl][q], t[sl][q], k[sl][q], p]))
-            self.cands = tuple(torch.cat(keep, 1)) if keep else None
+            if not keep or not sum(x.shape[1] for x in keep):
+                self.cands = None
+                return
+            n, t, k, p = torch.cat(keep, 1)
+            nt = n * b.T + t
+            # what terms() reads, as rows of the flattened tensors, and the constants per candidate
+            self.cands = {"n": n, "nt": nt, "ja": nt * 52 + b.ka[k], "jb": nt * 52 + b.kb[k],
+                          "local": b.obj_pts[n, p], "radius": b.radii[n, k], "allow": b.allow[n, t, k]}
 
     def terms(self, v: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Unweighted terms, each (N,)."""
@@ -222,19 +233,22 @@ class _Objective:
         N, T = b.N, b.T
         m = b.mask
         R, tr, J, stretch = self.pose(v)
+        Rf, trf, Jf = R.reshape(N * T, 3, 3), tr.reshape(N * T, 3), J.reshape(N * T * 52, 3)
         out = {}
         # contacts
-        x = J[b.cn, b.ct, b.cj]  # (C, 3)
-        Rc = R[b.cn, b.ct]  # (C, 3, 3)
-        n_w = (Rc @ b.cnrm[..., None])[..., 0]
-        q = (Rc @ (b.cp + b.coff)[..., None])[..., 0] + tr[b.cn, b.ct]
+        x = Jf.index_select(0, b.c_ntj)  # (C, 3)
+        Rc = Rf.index_select(0, b.c_nt)  # (C, 3, 3)
+        n_w = _turn(Rc, b.cnrm)
+        q = _turn(Rc, b.cq) + trf.index_select(0, b.c_nt)
         zeros = torch.zeros(N, dtype=b.dtype)
         out["con"] = zeros.index_add(0, b.cn, ((x - q) ** 2).sum(-1)) / b.frames
         out["normal"] = zeros.index_add(0, b.cn, 1.0 - (n_w * b.csn).sum(-1)) / b.frames
         # body proxy points against the object's signed distance
         mids = (J[:, :, b.ka] + J[:, :, b.kb]) / 2
         proxy = torch.cat([J, mids], 2)  # (N, T, 52 + K, 3)
-        local = torch.einsum("ntmi,ntij->ntmj", proxy - tr[:, :, None], R)  # R^T (x - t)
+        d = proxy - tr[:, :, None]
+        # R^T (x - t), one component at a time (a batched matmul costs a call per frame here)
+        local = d[..., 0:1] * R[:, :, None, 0] + d[..., 1:2] * R[:, :, None, 1] + d[..., 2:3] * R[:, :, None, 2]
         M = proxy.shape[2]
         sdf = sdf_lookup(b.grid, b.lo, b.hi, local.reshape(N, T * M, 3)).reshape(N, T, M)
         colli = (torch.relu(b.margin - sdf) ** 2 * m[..., None]).sum((1, 2))
@@ -242,12 +256,12 @@ class _Objective:
         out["near"] = (((hand_sdf - b.near_d) ** 2) * b.near
                        + torch.relu(self.cfg.near_distance - hand_sdf) ** 2 * b.clear).sum((1, 2)) / b.frames
         # object points against the capsules
-        if self.cands is not None and len(self.cands[0]):
-            n, t, k, p = self.cands
-            pts = (R[n, t] @ b.obj_pts[n, p][..., None])[..., 0] + tr[n, t]  # (Q, 3)
-            d = segment_distance_torch(pts, J[n, t, b.ka[k]], J[n, t, b.kb[k]]) - b.radii[n, k]
-            pen = torch.relu(torch.relu(-d) - b.allow[n, t, k]) ** 2
-            colli = colli + zeros.index_add(0, n, pen)
+        if self.cands is not None:
+            c = self.cands
+            pts = _turn(Rf.index_select(0, c["nt"]), c["local"]) + trf.index_select(0, c["nt"])  # (Q, 3)
+            d = segment_distance_torch(pts, Jf.index_select(0, c["ja"]), Jf.index_select(0, c["jb"])) - c["radius"]
+            pen = torch.relu(torch.relu(-d) - c["allow"]) ** 2
+            colli = colli + zeros.index_add(0, c["n"], pen)
         out["colli"] = colli / b.frames
         # staying near the initial motion
         out["init"] = ((((tr - b.t0) ** 2).sum(-1) + 0.1 * ((v["r6"] - b.r6_0) ** 2).sum(-1)) * m).sum(1) / b.frames
@@ -263,7 +277,7 @@ class _Objective:
         else:
             out["acc"] = zeros
         # ground and support
-        low = ((R[:, :, 1:2, :] @ b.hull[:, None].transpose(-1, -2))[..., 0, :]).min(-1).values + tr[..., 1]  # (N, T)
+        low = (R[:, :, 1, :] @ b.hull.transpose(-1, -2)).min(-1).values + tr[..., 1]  # (N, T)
         below = torch.relu(-low) ** 2 + (torch.relu(-J[..., 1]) ** 2).sum(-1)
         out["ground"] = (below * m).sum(1) / b.frames
         out["support"] = (((low - b.rest_h) ** 2) * b.rest).sum(1) / b.frames
@@ -272,6 +286,12 @@ class _Objective:
 
     def total(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
         return sum(self.weights[k] * terms[k] for k in TERMS)
+
+
+def _turn(R: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """R (..., 3, 3) applied to v (..., 3), broadcasting (a multiply and a sum: cheaper than a
+    batched matmul of 3x3 matrices on the CPU)."""
+    return (R * v[..., None, :]).sum(-1)
 
 
 def solve(problems: list[PairProblem], config: RetargetConfig = RetargetConfig(),

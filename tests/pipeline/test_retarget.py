@@ -12,9 +12,9 @@ from pipeline.objects import sample_sdf_grid
 from pipeline.retarget import RetargetConfig, RetargetItem, correspondence_for, gate_reasons, retarget
 from pipeline.retarget.config import ConfigError
 from pipeline.retarget.dataset import load_dataset
-from pipeline.retarget.kinematics import Adjuster, leg_poles
+from pipeline.retarget.kinematics import ARM, FINGERS, LEG, ROOT_MOVED, SIDES, Adjuster, leg_poles
 from pipeline.retarget.optimise import sdf_lookup
-from pipeline.skeleton import bone_lengths
+from pipeline.skeleton import JOINT_INDEX, bone_lengths
 from schemas.recipe import QualitySpec
 
 FAST = RetargetConfig(iterations=60)
@@ -54,6 +54,68 @@ def test_adjuster_returns_the_source_at_zero_and_keeps_bone_lengths(data):
     assert np.abs(bl1 - bl0).max() < 1e-6
     assert float(adj.root_offset(p).abs().max()) <= 0.25
     assert (stretch >= 0).all()
+
+
+def _reference_pose(S, poles, p, bounds):
+    """The adjusted pose written joint by joint and frame by frame in numpy (scipy's rotation
+    vectors, the knee by the law of cosines): what the vectorised Adjuster must equal.
+    S (T, 52, 3), poles (T, 2, 3), p the raw parameters of one pair (numpy) -> (T, 52, 3)."""
+    from scipy.spatial.transform import Rotation
+
+    root_h, root_v, arm_b, finger_b = bounds
+    T = len(S)
+    out = np.zeros_like(S)
+    rot = lambda v: Rotation.from_rotvec(v).as_matrix()  # noqa: E731
+    thigh = {s: np.linalg.norm(S[:, LEG[s][1]] - S[:, LEG[s][0]], axis=1).mean() for s in SIDES}
+    shank = {s: np.linalg.norm(S[:, LEG[s][2]] - S[:, LEG[s][1]], axis=1).mean() for s in SIDES}
+    for f in range(T):
+        o = np.array([root_h, root_v, root_h]) * np.tanh(p["root"][f])
+        for j in ROOT_MOVED:
+            out[f, j] = S[f, j] + o
+        for si, s in enumerate(SIDES):
+            sh, el, wr = ARM[s]
+            A = [rot(arm_b * np.tanh(p["arm"][f, si, k])) for k in range(3)]
+            R1, R2, R3 = A[0], A[0] @ A[1], A[0] @ A[1] @ A[2]
+            out[f, el] = out[f, sh] + R1 @ (S[f, el] - S[f, sh])
+            out[f, wr] = out[f, el] + R2 @ (S[f, wr] - S[f, el])
+            for fi, (k1, k2, k3) in enumerate(FINGERS[s]):
+                R4 = R3 @ rot(finger_b * np.tanh(p["finger"][f, si, fi]))
+                out[f, k1] = out[f, wr] + R3 @ (S[f, k1] - S[f, wr])
+                out[f, k2] = out[f, k1] + R4 @ (S[f, k2] - S[f, k1])
+                out[f, k3] = out[f, k2] + R4 @ (S[f, k3] - S[f, k2])
+            hip, knee, ankle = LEG[s]
+            a, b = thigh[s], shank[s]
+            d_vec = S[f, ankle] - out[f, hip]
+            d = np.linalg.norm(d_vec)
+            reach = min(max(d, abs(a - b) + 1e-6), a + b - 1e-6)
+            u = d_vec / d
+            cos_hip = (a * a + reach * reach - b * b) / (2 * a * reach)
+            side = poles[f, si] - (poles[f, si] @ u) * u
+            side /= np.linalg.norm(side)
+            out[f, knee] = out[f, hip] + a * (cos_hip * u + np.sqrt(max(1 - cos_hip ** 2, 0.0)) * side)
+            out[f, ankle] = S[f, ankle] if d <= reach else out[f, hip] + reach * u
+            foot = JOINT_INDEX[f"{s}_foot"]
+            out[f, foot] = S[f, foot] + out[f, ankle] - S[f, ankle]
+    return out
+
+
+def test_adjuster_equals_the_joint_by_joint_reference(data):
+    """Random parameters of two pairs at once (large enough to bend every chain and to stretch a
+    leg out of reach): the vectorised pose equals the loop over joints and frames."""
+    recs = data[0][:2]
+    T = 12
+    S = np.stack([r.joints[:T] for r in recs])
+    poles = np.stack([leg_poles(r.joints[:T]) for r in recs])
+    bounds = (0.15, 0.25, 1.0, 0.5)
+    adj = Adjuster(torch.tensor(S), torch.tensor(poles), bounds[1], bounds[0], bounds[2], bounds[3])
+    g = torch.Generator().manual_seed(3)
+    p = {k: torch.randn(v.shape, generator=g, dtype=torch.float64) for k, v in adj.parameters(2, T).items()}
+    p["root"][0, :3, 1] = 5.0  # the pelvis lifted by the whole bound: the legs cannot reach
+    J, stretch = adj(p)
+    assert float(stretch.max()) > 0.05  # the out-of-reach branch is exercised
+    for i in range(2):
+        want = _reference_pose(S[i], poles[i], {k: v[i].numpy() for k, v in p.items()}, bounds)
+        np.testing.assert_allclose(J[i].numpy(), want, atol=1e-9)
 
 
 def test_sdf_lookup_matches_the_numpy_grid(data):
