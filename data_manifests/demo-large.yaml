@@ -1,5 +1,6 @@
-# The larger embedded recipe: the full figures of the earlier notes (120 sequences x 2 targets;
-# `light-hoi augment data_manifests/demo-large.yaml`, about 1.2x the time of demo.yaml).
+# The larger embedded recipe: the full figures of the earlier notes (120 sequences x 2 targets,
+# 100-step correspondence models, 150 optimisation iterations;
+# `light-hoi augment data_manifests/demo-large.yaml`: 2.4x the augmented items of demo.yaml).
 name: demo-large
 output: ../out/demo-large      # relative to this file
 seed: 0

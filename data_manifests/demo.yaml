@@ -1,5 +1,6 @@
 # The embedded default: procedural objects and HOI motions, nothing downloaded. Sized so that
-# `make demo` finishes in about 8 minutes on 2 cores; demo-large.yaml has 120 sequences.
+# `make demo` finishes in about 8 minutes on the slower 2-core machines of our kind (100 sequences,
+# one augmented target each); demo-large.yaml has 120 sequences with two targets each.
 name: demo
 output: ../out/demo            # relative to this file
 seed: 0
@@ -19,17 +20,20 @@ category_map:
   table: [table]
   bottle: [bottle]
   mug: [mug]
-targets_per_sequence: 2
+targets_per_sequence: 1
 split:
   by: sequence
   test_fraction: 0.2
   val_fraction: 0.0
-# per-category correspondence training (lighter than the correspondence benchmark's 400 steps)
+# per-category correspondence training (lighter than the correspondence benchmark's 400 steps):
+# 50 steps give the same refined correspondence error as 100 on chair, mug and table (0.0185,
+# 0.0119, 0.0188 against 0.0185, 0.0123, 0.0187; benchmarks/bench_correspondence.py) in half the time
 correspondence:
-  steps: 100
+  steps: 50
 # retargeting optimisation (pipeline.retarget.RetargetConfig); defaults elsewhere. 100 iterations
 # (demo-large.yaml: 150): on 18 demo pairs the same gate outcome (16/18 accepted against 15/18),
-# mean contact-distance error 2.8 mm against 2.3 mm, in 0.75x the iterations
+# mean contact-distance error 2.8 mm against 2.3 mm; in the whole two-target build 160 of 200
+# accepted against 162
 retarget:
   iterations: 100
 quality:
