@@ -108,8 +108,8 @@ class Adjuster:
         A = axis_angle_to_matrix_torch(self.arm_bound * torch.tanh(p["arm"]))  # (N, T, 2, 3, 3, 3)
         F = axis_angle_to_matrix_torch(self.finger_bound * torch.tanh(p["finger"]))  # (N, T, 2, 5, 3, 3)
         # the chain shoulder A0, elbow A1, wrist A2, finger base F, applied to bone vectors from
-        # the hand outwards: a finger's outer bones are turned by A0 A1 A2 F, its first bone by
-        # A0 A1 A2, the hand by A0 A1, the upper arm by A0
+        # the fingertips inwards: a finger's outer bones are turned by A0 A1 A2 F, the bone from
+        # the wrist to its base by A0 A1 A2, the forearm by A0 A1, the upper arm by A0
         N, T = moved.shape[:2]
         u = torch.cat([self.v_f1[..., None, :], _turn_rows(F, self.v_f23)], -2).reshape(N, T, 2, 15, 3)
         w = torch.cat([self.v_wr[..., None, :], _turn_rows(A[:, :, :, 2], u)], -2)  # (N, T, 2, 16, 3)

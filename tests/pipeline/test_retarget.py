@@ -207,6 +207,56 @@ def test_results_are_deterministic_and_nearly_independent_of_the_batch(data):
     assert alone.accepted == first[0].accepted
 
 
+def test_loss_terms_of_a_padded_batch_equal_each_pair_alone(data, monkeypatch):
+    """Two pairs of different lengths optimised together (the shorter padded): at the same
+    perturbed parameters each pair's every term, its collision candidates included, equals the
+    term of that pair alone -- the flattened row indices address each pair's own frames."""
+    import pipeline.retarget.pairs as pairs_module
+    from pipeline.retarget.optimise import TERMS, _Batch, _Objective
+
+    problems = []
+
+    class Captured(Exception):
+        pass
+
+    def capture(ps, config, inject_lr=None):
+        problems.extend(ps)
+        raise Captured
+
+    monkeypatch.setattr(pairs_module, "solve", capture)
+    a, b = _pair(data, "box"), _pair(data, "bottle")
+    for r, s, t in (a, b):
+        with pytest.raises(Captured):  # each pair's problem as the optimiser receives it
+            retarget([RetargetItem(r, s, t, correspondence_for(None, None, s, t))], FAST)
+    assert len(problems) == 2 and problems[0].num_frames != problems[1].num_frames
+    g = torch.Generator().manual_seed(0)
+    noise = []
+    for p in problems:
+        T = p.num_frames
+        noise.append({"root": torch.randn(T, 3, generator=g), "arm": torch.randn(T, 2, 3, 3, generator=g),
+                      "finger": torch.randn(T, 2, 5, 3, generator=g), "r6": 0.05 * torch.randn(T, 6, generator=g),
+                      "t": 0.03 * torch.randn(T, 3, generator=g)})
+
+    def terms(idx):
+        batch = _Batch([problems[i] for i in idx])
+        obj = _Objective(batch, FAST)
+        v = obj.adjuster.parameters(batch.N, batch.T)
+        v["r6"], v["t"] = batch.r6_0.clone(), batch.t0.clone()
+        for n, i in enumerate(idx):
+            T = problems[i].num_frames
+            for k, x in noise[i].items():
+                v[k][n, :T] += 0.3 * x if k in ("root", "arm", "finger") else x
+        obj.refresh(v)
+        return {k: x.numpy() for k, x in obj.terms(v).items()}, obj.cands
+
+    both, cands = terms([0, 1])
+    assert cands is not None and set(cands["n"].tolist()) == {0, 1}  # both pairs meet their capsules
+    for n in range(2):
+        alone, _ = terms([n])
+        for k in TERMS:
+            np.testing.assert_allclose(both[k][n], alone[k][0], rtol=2e-4, atol=1e-8, err_msg=k)
+
+
 def test_gate_reasons_name_each_threshold():
     spec = QualitySpec()
     good = {"penetration": 0.001, "floating": 0.0, "ch_f1": 0.99, "contact_distance_error": 0.002,
