@@ -289,8 +289,8 @@ class _Objective:
 
 
 def _turn(R: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """R (..., 3, 3) applied to v (..., 3), broadcasting (a multiply and a sum: cheaper than a
-    batched matmul of 3x3 matrices on the CPU)."""
+    """R (..., 3, 3) applied to v (..., 3), broadcasting: a multiply and a sum (one matrix per
+    vector; as fast as a batched matmul of 3x1 columns, without the reshapes)."""
     return (R * v[..., None, :]).sum(-1)
 
 
