@@ -171,10 +171,8 @@ class _Batch:
 
         self.ct = torch.as_tensor(cat("contact_frames", 1).ravel().astype(np.int64))
         self.cj = torch.as_tensor(cat("contact_joints", 1).ravel().astype(np.int64))
-        self.cp = t(cat("contact_points", 3))
         self.cnrm = t(cat("contact_normals", 3))
-        self.coff = t(cat("contact_offsets", 3))
-        self.cq = self.cp + self.coff  # where the joint sits, target frame
+        self.cq = t(cat("contact_points", 3)) + t(cat("contact_offsets", 3))  # where the joint sits, target frame
         self.csn = t(cat("contact_source_normals", 3))
         # rows of the (N * T)-flattened pose tensors and of the (N * T * 52)-flattened joints
         self.c_nt = self.cn * T + self.ct
