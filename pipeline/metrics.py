@@ -142,7 +142,7 @@ def surface_samples(surface_points: np.ndarray, count: int = BODY_SAMPLES) -> np
 
 @dataclass(frozen=True)
 class StablePoses:
-    """The stable resting poses of a solid (trimesh's: faces of its convex hull over which its
+    """The stable resting poses of a solid (the faces of its convex hull over which its
     centre of mass, uniform density, lies). S poses."""
 
     up: np.ndarray  # (S, 3) unit object-frame direction that points up in each pose
@@ -171,12 +171,25 @@ class StablePoses:
 _STABLE_CACHE: dict[bytes, StablePoses] = {}
 
 
+def solid_centroid(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """The centre of mass (3,) of the uniform solid a closed, outward-oriented surface bounds
+    (vertices (V, 3), faces (F, 3)): the volume-weighted centroids of the tetrahedra each face
+    makes with the origin. A zero-volume surface gives its vertices' mean."""
+    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]
+    vol = np.einsum("fi,fi->f", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) / 6.0  # signed, (F,)
+    total = vol.sum()
+    if abs(total) < 1e-15:
+        return np.asarray(vertices, dtype=np.float64).mean(0)
+    return (vol[:, None] * tri.sum(1)).sum(0) / (4.0 * total)
+
+
 def stable_poses(solid_vertices: np.ndarray, solid_faces: np.ndarray) -> StablePoses:
     """The stable resting poses of the watertight solid (vertices (V, 3), faces (F, 3), mesh frame);
-    cached per mesh."""
+    cached per mesh. A pose per plane of the convex hull over whose face the centre of mass
+    projects (the quasi-static sinks of trimesh's ``compute_stable_poses``, found directly: a
+    face's triangles that share its plane are one pose)."""
     import hashlib
 
-    import trimesh
     from scipy.spatial import ConvexHull
 
     v = np.ascontiguousarray(solid_vertices, dtype=np.float64)
@@ -185,23 +198,39 @@ def stable_poses(solid_vertices: np.ndarray, solid_faces: np.ndarray) -> StableP
     cached = _STABLE_CACHE.get(key)  # one lookup: another thread may clear the cache meanwhile
     if cached is not None:
         return cached
-    mesh = trimesh.Trimesh(v, f, process=False)
-    transforms, _ = trimesh.poses.compute_stable_poses(mesh, n_samples=1)
-    com = np.asarray(mesh.center_mass)
+    com = solid_centroid(v, f)
     size = float(np.linalg.norm(np.ptp(v, 0)))
+    hull = ConvexHull(v)
+    n, off = hull.equations[:, :3], hull.equations[:, 3]  # outward unit normals: n . x + off <= 0 inside
+    depth = -(n @ com + off)  # (H,) the centre of mass's height over each hull plane
+    tri = v[hull.simplices]  # (H, 3, 3)
+    proj = com + depth[:, None] * n  # ... and its foot on each plane
+    # barycentric coordinates of the foot in its triangle, by sub-triangle areas along the normal
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    area2 = np.einsum("hk,hk->h", np.cross(b - a, c - a), n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bary = np.stack([np.einsum("hk,hk->h", np.cross(c - b, proj - b), n),
+                         np.einsum("hk,hk->h", np.cross(a - c, proj - c), n),
+                         np.einsum("hk,hk->h", np.cross(b - a, proj - a), n)], 1) / area2[:, None]
+    # (simplices come in either orientation: the sign cancels)
+    over = (np.abs(area2) > 1e-18) & (bary >= -1e-9).all(1)  # the foot inside (or on an edge of) the triangle
     ups, heights, areas = [], [], []
-    for T in transforms:
-        ups.append(T[:3, :3].T @ np.array([0.0, 0.0, 1.0]))  # trimesh rests poses on z = 0
-        placed = v @ T[:3, :3].T + T[:3, 3]
-        heights.append(float((T[:3, :3] @ com + T[:3, 3])[2] - placed[:, 2].min()))
-        foot = placed[placed[:, 2] < placed[:, 2].min() + 1e-3 * size][:, :2]
+    for h in np.flatnonzero(over):
+        up = -n[h]
+        if any(float(u @ up) > 1.0 - 1e-6 for u in ups):  # another triangle of a face already found
+            continue
+        ups.append(up)
+        heights.append(float(depth[h]))
+        reach = v @ n[h]
+        foot = v[reach > reach.max() - 1e-3 * size]
+        e1 = np.cross(n[h], [1.0, 0.0, 0.0] if abs(n[h][0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        flat = np.stack([foot @ e1, foot @ np.cross(n[h], e1)], 1)
         try:
-            areas.append(float(ConvexHull(foot).volume))  # a 2-D hull's volume is its area
+            areas.append(float(ConvexHull(flat).volume))  # a 2-D hull's volume is its area
         except Exception:  # noqa: BLE001 -- fewer than 3 or collinear support points
             areas.append(0.0)
-    up = np.asarray(ups, dtype=np.float64).reshape(-1, 3)
-    poses = StablePoses(up / np.maximum(np.linalg.norm(up, axis=1, keepdims=True), 1e-12),
-                        np.asarray(heights), np.asarray(areas), size)
+    poses = StablePoses(np.asarray(ups, dtype=np.float64).reshape(-1, 3), np.asarray(heights), np.asarray(areas), size)
     if len(_STABLE_CACHE) > 256:
         _STABLE_CACHE.clear()
     _STABLE_CACHE[key] = poses

@@ -70,6 +70,73 @@ def test_the_stable_poses_of_a_box_and_their_symmetries():
     assert stable_poses(box.vertices, box.faces) is poses  # cached per mesh
 
 
+def test_a_prism_does_not_rest_on_the_side_its_centre_of_mass_overhangs():
+    """A prism over the obtuse triangle A (0, 0), B (1, 0), C (3, 0.5), 0.2 deep: the centroid's x
+    (4/3) lies beyond side AB, so the prism topples off AB; it rests on AC, BC and its two ends."""
+    tri = np.array([[0.0, 0.0], [1.0, 0.0], [3.0, 0.5]])
+    prism = trimesh.convex.convex_hull(np.concatenate([np.c_[tri, np.zeros(3)], np.c_[tri, np.full(3, 0.2)]]))
+    v, f = np.asarray(prism.vertices), np.asarray(prism.faces)
+    np.testing.assert_allclose(metrics.solid_centroid(v, f), [4 / 3, 1 / 6, 0.1], atol=1e-12)
+    poses = stable_poses(v, f)
+
+    def resting_on(a, b):  # up: the unit normal of side ab, pointing into the triangle
+        d = tri[b] - tri[a]
+        n = np.array([-d[1], d[0], 0.0]) / np.linalg.norm(d)
+        return n if n[:2] @ (tri.mean(0) - tri[a]) > 0 else -n
+
+    want = [resting_on(0, 2), resting_on(1, 2), [0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]
+    cos = poses.up @ np.asarray(want).T
+    assert len(poses.up) == 4 and np.allclose(np.sort(cos.max(0)), 1.0), poses.up
+    assert (poses.up @ resting_on(0, 1)).max() < 0.99  # not on AB
+    ends = np.abs(poses.up[:, 2]) > 0.99
+    np.testing.assert_allclose(poses.com_height[ends], 0.1, atol=1e-12)
+    np.testing.assert_allclose(poses.support_area[ends], 0.25, atol=1e-12)  # the triangle's area
+    ac = int(np.argmax(poses.up @ resting_on(0, 2)))
+    c = tri.mean(0)  # the centroid's distance to the line through A (the origin) and C
+    np.testing.assert_allclose(poses.com_height[ac], abs(tri[2, 0] * c[1] - tri[2, 1] * c[0]) / np.linalg.norm(tri[2]))
+    np.testing.assert_allclose(poses.support_area[ac], np.linalg.norm(tri[2]) * 0.2)
+
+
+def _trimesh_stable_poses(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The slow reference: trimesh's quasi-static toppling graph (``compute_stable_poses``, the
+    centre of mass not sampled), each pose's up direction (S, 3), centre-of-mass height (S,) and
+    support area (S,) measured on the placed mesh."""
+    from scipy.spatial import ConvexHull
+
+    mesh = trimesh.Trimesh(v, f, process=False)
+    transforms, _ = trimesh.poses.compute_stable_poses(mesh, n_samples=1)
+    size = float(np.linalg.norm(np.ptp(v, 0)))
+    ups, heights, areas = [], [], []
+    for T4 in transforms:
+        ups.append(T4[2, :3])  # the object-frame direction trimesh turns onto +z
+        placed = v @ T4[:3, :3].T + T4[:3, 3]
+        heights.append(float((T4[:3, :3] @ mesh.center_mass + T4[:3, 3])[2] - placed[:, 2].min()))
+        foot = placed[placed[:, 2] < placed[:, 2].min() + 1e-3 * size][:, :2]
+        areas.append(float(ConvexHull(foot).volume) if len(foot) >= 3 else 0.0)
+    return np.asarray(ups), np.asarray(heights), np.asarray(areas)
+
+
+def test_stable_poses_equal_trimesh_toppling_graph(chair):
+    """The direct test (hull faces the centre of mass projects onto) against trimesh's toppling
+    graph, on the chair, a tilted ring, a cylinder and random hulls: the same poses, one to one."""
+    rng = np.random.default_rng(0)
+    ring = trimesh.creation.annulus(0.03, 0.05, 0.1, sections=20)
+    ring.apply_transform(trimesh.transformations.rotation_matrix(0.3, [1.0, 0.0, 0.0]))
+    meshes = [ring, trimesh.creation.cylinder(0.1, 0.3, sections=24)]
+    meshes += [trimesh.convex.convex_hull(rng.normal(size=(30, 3)) * [0.3, 0.2, 0.1]) for _ in range(3)]
+    for v, f in [chair, *((m.vertices, m.faces) for m in meshes)]:
+        v, f = np.asarray(v, dtype=np.float64), np.asarray(f)
+        up, height, area = _trimesh_stable_poses(v, f)
+        poses = stable_poses(v, f)
+        assert len(poses.up) == len(up) > 0
+        cos = poses.up @ up.T
+        match = cos.argmax(1)
+        assert sorted(match) == list(range(len(up))) and cos.max(1).min() > np.cos(np.radians(0.01))
+        np.testing.assert_allclose(poses.com_height, height[match], atol=1e-9)
+        np.testing.assert_allclose(poses.support_area, area[match], atol=1e-9)
+        np.testing.assert_allclose(metrics.solid_centroid(v, f), trimesh.Trimesh(v, f).center_mass, atol=1e-12)
+
+
 def test_a_chair_standing_upright_is_plausible(chair):
     v, f = chair
     R, t = resting(v, UP)
