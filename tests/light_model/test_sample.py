@@ -169,9 +169,9 @@ def test_ddim_with_eta_one_over_all_levels_matches_ddpm_in_distribution():
     sched = NoiseSchedule(ScheduleConfig(levels=500))  # all 500 levels (fewer shrink the variance)
     mu, s = 0.7, 0.4
     den = _Gaussian(sched, mu, s)
-    N = 100
+    N, T = 20, 5  # 20 samples of 5 frames (each sample's noise is drawn apart: few samples, long ones)
     cond = Condition(torch.zeros(N, 1, 8), torch.zeros(N, 1, dtype=torch.bool), torch.zeros(N, 6145),
-                     torch.zeros(N, 13), torch.ones(N, 1, dtype=torch.bool))
+                     torch.zeros(N, 13), torch.ones(N, T, dtype=torch.bool))
     outs = {}
     for name, kw in {"ddim1": dict(method="ddim", eta=1.0), "ddpm": dict(method="ddpm"),
                      "ddim0": dict(method="ddim", eta=0.0)}.items():

@@ -110,10 +110,15 @@ def test_training_is_deterministic_and_checkpoints_round_trip(chairs, tmp_path):
 
 
 def test_trained_model_beats_the_baselines_on_held_out_chairs(chairs):
-    ck = train_canonicaliser(chairs[:4], TrainConfig(steps=60, points=128))
-    rep = evaluate_category(ck.model, chairs[:4], chairs[4:], max_pairs=4)
-    assert rep.mean("network") < 0.05
-    assert rep.mean("network") * 2 < min(rep.mean("nearest"), rep.mean("pca"))
+    """The network alone (no refinement search, which finds a good map from any frame) puts a
+    held-out chair in the category's frame; untrained (or up to ~70 steps here) it is 170-180
+    degrees off and no better than the baselines."""
+    ck = train_canonicaliser(chairs[:4], TrainConfig(steps=120, points=64, lr=4e-3))
+    rep = evaluate_category(ck.model, chairs[:4], chairs[4:], max_pairs=2)
+    assert np.median(rep.canonical_angles_deg) < 10.0, rep.canonical_angles_deg
+    baseline = min(rep.mean("nearest"), rep.mean("pca"))
+    assert rep.mean("network_no_refine") < 0.1 and rep.mean("network_no_refine") * 3 < baseline
+    assert rep.mean("network") < 0.05 and rep.mean("network") * 5 < baseline
 
 
 def test_pair_error_is_the_best_over_symmetries():
