@@ -1,4 +1,8 @@
 VENV ?= .venv
+# Python caches compiled modules, and pytest its rewritten test modules, in __pycache__ (git ignores
+# it): where the environment sets PYTHONDONTWRITEBYTECODE, every pytest worker and every CLI
+# subprocess of every run would compile them again (3 s of each worker's start here).
+unexport PYTHONDONTWRITEBYTECODE
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 

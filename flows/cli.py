@@ -86,6 +86,8 @@ def cmd_corr_train(args) -> int:
     held = args.held_out if args.held_out is not None else (len(clouds) // 5 if len(clouds) >= 5 else 0)
     if held < 0 or held >= len(clouds):
         raise ValueError(f"--held-out: must be in [0, {len(clouds) - 1}] for {len(clouds)} {args.category} objects")
+    if args.threads < 1:
+        raise ValueError(f"--threads: must be at least 1, got {args.threads}")
     train = clouds[: len(clouds) - held]
     con.say(f"training the {args.category} canonicaliser on {len(train)} objects ({held} held out)")
     with con.progress(args.steps, f"{args.category} canonicaliser", "step") as bar:
@@ -93,7 +95,8 @@ def cmd_corr_train(args) -> int:
             bar.set(step, f"loss {loss:.4f}")
             con.detail(f"  step {step}: loss {loss:.4f}")
 
-        ck = train_canonicaliser(train, TrainConfig(steps=args.steps, seed=args.seed), progress=report)
+        ck = train_canonicaliser(train, TrainConfig(steps=args.steps, seed=args.seed, threads=args.threads),
+                                 progress=report)
     ck.save(args.out)
     con.say(f"done in {ck.seconds:.1f} s: model {ck.model_id} -> {args.out}")
     return 0
@@ -423,6 +426,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--held-out", type=int, default=None,
                    help="objects (last by name) kept out of training for evaluation; default 20%% from 5 objects up")
+    s.add_argument("--threads", type=int, default=2,
+                   help="torch threads (default 2: the same bits on any machine; another count may change them)")
     s.set_defaults(func=cmd_corr_train)
     s = csub.add_parser("eval", help="correspondence error against the ground truth, with baselines", parents=[common])
     s.add_argument("--dataset", required=True)

@@ -92,12 +92,50 @@ def train_tiny_run(dataset: Path, out: Path, length: int = 24) -> Path:
 
 
 @pytest.fixture(scope="session")
-def prefect_harness():
-    """The one Prefect test harness of the session (a temporary database and server)."""
-    from prefect.testing.utilities import prefect_test_harness
+def prefect_harness(request):
+    """The one Prefect test harness of the session (a temporary database and server).
 
-    with prefect_test_harness(server_startup_timeout=120):
-        yield
+    The harness migrates a new SQLite database on every start (117 migrations: 10-15 s of its
+    20-25 s here). Its migrated, still empty database is kept in pytest's cache, one per Prefect
+    version, and copied into the next harness's temporary folder before its server starts, which
+    then has nothing to migrate. The copy is made through the harness's own ``mkdtemp``; a Prefect
+    whose harness no longer calls it simply migrates again."""
+    import shutil
+    import sqlite3
+
+    import prefect
+    import prefect.testing.utilities as harness_module
+    from prefect.settings import PREFECT_SERVER_DATABASE_CONNECTION_URL
+
+    template = request.config.cache.mkdir("prefect-db") / f"prefect-{prefect.__version__}.db"
+    made = getattr(harness_module, "mkdtemp", None)
+
+    def seeded_mkdtemp(*args, **kwargs):
+        folder = made(*args, **kwargs)
+        if template.is_file():
+            shutil.copyfile(template, Path(folder) / "prefect-test.db")
+        return folder
+
+    if made is not None:
+        harness_module.mkdtemp = seeded_mkdtemp
+    try:
+        with harness_module.prefect_test_harness(server_startup_timeout=120):
+            if made is not None:
+                harness_module.mkdtemp = made
+            if not template.is_file():  # keep the migrated schema, before any test writes a run
+                db = PREFECT_SERVER_DATABASE_CONNECTION_URL.value().split(":///", 1)[1]
+                part = template.with_name(f"{template.name}.{os.getpid()}")
+                src, dst = sqlite3.connect(db), sqlite3.connect(part)
+                try:
+                    src.backup(dst)
+                finally:  # (a connection's own `with` commits; it does not close)
+                    src.close()
+                    dst.close()
+                os.replace(part, template)  # whole, whichever worker writes it last
+            yield
+    finally:
+        if made is not None:
+            harness_module.mkdtemp = made
 
 
 AUGMENT_RECIPE = {

@@ -15,7 +15,7 @@ def test_train_and_eval_commands(tmp_path, capsys):
     ingest(Recipe.load(recipe, CATEGORIES).with_output(out))
     ckpt = tmp_path / "mug.pt"
     assert main(["correspondence", "train", "--dataset", str(out), "--category", "mug", "--out", str(ckpt),
-                 "--steps", "20", "--held-out", "1"]) == 0
+                 "--steps", "20", "--held-out", "1", "--threads", "1"]) == 0
     assert ckpt.is_file() and "model corr-" in capsys.readouterr().out
     assert main(["correspondence", "eval", "--dataset", str(out), "--ckpt", str(ckpt), "--pairs", "3"]) == 0
     text = capsys.readouterr().out
@@ -31,6 +31,9 @@ def test_train_and_eval_commands(tmp_path, capsys):
     assert main(["correspondence", "train", "--dataset", str(out), "--category", "sofa", "--out",
                  str(tmp_path / "x.pt")]) == 2
     assert "sofa" in capsys.readouterr().err
+    assert main(["correspondence", "train", "--dataset", str(out), "--category", "mug", "--out",
+                 str(tmp_path / "x.pt"), "--threads", "0"]) == 2
+    assert "--threads: must be at least 1" in capsys.readouterr().err and not (tmp_path / "x.pt").exists()
 
 
 def test_eval_on_a_real_mesh_folder_reports_ground_truth_free_figures(tmp_path, capsys):
@@ -57,7 +60,7 @@ def test_eval_on_a_real_mesh_folder_reports_ground_truth_free_figures(tmp_path, 
     ingest(Recipe.load(recipe, CATEGORIES).with_output(out))
     ckpt = tmp_path / "crate.pt"
     assert main(["correspondence", "train", "--dataset", str(out), "--category", "crate", "--out", str(ckpt),
-                 "--steps", "20", "--held-out", "1"]) == 0
+                 "--steps", "20", "--held-out", "1", "--threads", "1"]) == 0
     capsys.readouterr()
     assert main(["correspondence", "eval", "--dataset", str(out), "--ckpt", str(ckpt), "--pairs", "2"]) == 0
     text = capsys.readouterr().out

@@ -15,7 +15,7 @@ def test_retarget_one_pair_writes_the_row_and_reports(tiny_dataset, tmp_path, ca
     tgt = next(o for o in objects.values() if o.category == "bottle" and o.object_id != rec.object_id)
     ckpt = tmp_path / "bottle.pt"
     assert main(["correspondence", "train", "--dataset", str(tiny_dataset), "--category", "bottle",
-                 "--out", str(ckpt), "--steps", "10", "--held-out", "0"]) == 0
+                 "--out", str(ckpt), "--steps", "10", "--held-out", "0", "--threads", "1"]) == 0
     settings = tmp_path / "s.yaml"
     settings.write_text(yaml.safe_dump({"retarget": {"iterations": 60}}))
     out = tmp_path / "r.parquet"

@@ -11,7 +11,7 @@ from pipeline.correspondence.frames import cube_rotations, pca_frame, rotation_a
 from pipeline.correspondence.model import Canonicaliser, CanonicaliserConfig, canonical_rotation, subsample_index
 from pipeline.synthetic.library import synthetic_objects
 
-SMALL = TrainConfig(steps=4, points=64, model=CanonicaliserConfig(width=32, head=32, points=128))
+SMALL = TrainConfig(steps=4, points=64, threads=1, model=CanonicaliserConfig(width=32, head=32, points=128))
 
 
 @pytest.fixture(scope="module")
@@ -113,7 +113,7 @@ def test_trained_model_beats_the_baselines_on_held_out_chairs(chairs):
     """The network alone (no refinement search, which finds a good map from any frame) puts a
     held-out chair in the category's frame; untrained (or up to ~70 steps here) it is 170-180
     degrees off and no better than the baselines."""
-    ck = train_canonicaliser(chairs[:4], TrainConfig(steps=120, points=64, lr=4e-3))
+    ck = train_canonicaliser(chairs[:4], TrainConfig(steps=120, points=64, lr=4e-3, threads=1))
     rep = evaluate_category(ck.model, chairs[:4], chairs[4:], max_pairs=2)
     assert np.median(rep.canonical_angles_deg) < 10.0, rep.canonical_angles_deg
     baseline = min(rep.mean("nearest"), rep.mean("pca"))
