@@ -26,17 +26,26 @@ from prefect.states import Failed
 
 from pipeline import augment as A
 from pipeline import report as R
+from pipeline.ingest import run_jobs
 from pipeline.shards.dataset import BuildLock, Dataset
 from pipeline.shards.files import resolve
 from schemas.recipe import Recipe
 
 TASK = dict(cache_policy=NONE, persist_result=False, retries=0)
 ITEMS_PER_TASK = 4
+SOURCE_PARTS = 8  # tasks per kind of sources job (objects, synthetic sequences, rows): all workers busy
 
 
 @task(name="sources", **TASK)
-def sources_task(recipe: Recipe, out: str) -> A.SourceStage:
-    return A.build_sources(recipe, out, _previous(out))
+def sources_task(fn: Callable, jobs: list[tuple]) -> list:
+    return run_jobs(fn, jobs)
+
+
+def _spread(fn: Callable, jobs: list[tuple]) -> list:
+    """The sources stage's mapper: the jobs in SOURCE_PARTS contiguous parts, one task each on
+    the flow's task runner; the results in the jobs' order."""
+    futures = [sources_task.submit(fn, part) for part in A.partition(jobs, SOURCE_PARTS)]
+    return [r for f in futures for r in f.result()]
 
 
 @task(name="correspondence-model", **TASK)
@@ -106,7 +115,7 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
         previous, note = A.previous_build(out)
         if note:
             say(note)
-        stage = sources_task(recipe, out)
+        stage = A.build_sources(recipe, out, previous, mapper=_spread)
         records, objects = A.load_stage(stage.folder)
         models = A.plan_models(records, objects, settings.correspondence)
         items = A.plan_items(recipe, settings, records, objects, models)

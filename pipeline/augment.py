@@ -50,7 +50,7 @@ from schemas.recipe import QualitySpec, Recipe
 from .contacts import MeshQuery
 from .correspondence.clouds import cloud_of
 from .correspondence.train import Checkpoint, TrainConfig, model_key, train_canonicaliser, train_config_from_dict
-from .ingest import dataset_counts, feature_stats, source_records
+from .ingest import Mapper, dataset_counts, feature_stats, run_jobs, source_records
 from .objects import PreparedObject
 from .records import SequenceRecord, objects_from_table, objects_table, records_from_table, sequences_table
 from .retarget import RetargetConfig, RetargetItem, correspondence_for, retarget
@@ -171,8 +171,10 @@ class SourceStage:
     repairs: list[str]
 
 
-def build_sources(recipe: Recipe, out: str, previous: Dataset | None, progress=None) -> SourceStage:
-    """Run (or reuse) the sources stage; its tables land in ``<out>/.staging/sources-<key>/``."""
+def build_sources(recipe: Recipe, out: str, previous: Dataset | None, progress=None,
+                  mapper: Mapper = run_jobs) -> SourceStage:
+    """Run (or reuse) the sources stage; its tables land in ``<out>/.staging/sources-<key>/``.
+    ``mapper`` runs its per-object and per-sequence jobs (:func:`pipeline.ingest.source_records`)."""
     key = source_stage_key(recipe)
     folder = Path(out) / STAGING / f"sources-{key}"
     meta = folder / "meta.json"
@@ -193,7 +195,7 @@ def build_sources(recipe: Recipe, out: str, previous: Dataset | None, progress=N
     else:
         rejected, repairs = [], []
         # rows carry no recipe hash: a recipe change that leaves the sources alone must not change them
-        lib, records, inputs = source_records(recipe, rejected, repairs, None)
+        lib, records, inputs = source_records(recipe, rejected, repairs, None, mapper=mapper)
         objects = objects_table(sorted(lib.objects.values(), key=lambda o: o.object_id))
         seqs = sequences_table(sorted(records, key=lambda r: r.sequence_id))
         say(f"sources: {seqs.num_rows} sequences, {objects.num_rows} objects, {len(rejected)} inputs rejected")

@@ -38,12 +38,25 @@ from .sources.omomo import load_records, read_omomo_record
 from .sources.record import RawSequence
 from .sources.smplh import SmplhUnavailable
 from .splits import held_out_objects, sequence_split
-from .synthetic.library import SyntheticObject, synthetic_objects, synthetic_sequence
+from .synthetic.library import SyntheticObject, synthetic_object, synthetic_sequence
+from .synthetic.shapes import CATEGORIES
 from .synthetic.motion import Infeasible
 from .version import code_version
 
 USER_LICENCE = "user-supplied (see the source's own licence)"
 Progress = Callable[[str], None]
+# runs ``fn(*job)`` for every job and returns the results in the jobs' order: ``run_jobs`` here, in
+# this process; the augment flow's spreads the jobs over its task runner's workers
+Mapper = Callable[[Callable, list[tuple]], list]
+
+
+def run_jobs(fn: Callable, jobs: list[tuple]) -> list:
+    """``[fn(*job) for job in jobs]`` with the BLAS under numpy on one thread: the same bits
+    whichever process runs a job and whatever runs beside it."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):
+        return [fn(*job) for job in jobs]
 
 
 @dataclass
@@ -72,55 +85,71 @@ class IngestReport:
     seconds: float
 
 
-def load_libraries(recipe: Recipe, rejected: list[RejectedInput], repairs: list[str]) -> Library:
-    """Step 1: every object library of the recipe, prepared (normalisation, samples, SDF, BPS)."""
+def load_libraries(recipe: Recipe, rejected: list[RejectedInput], repairs: list[str],
+                   mapper: Mapper = run_jobs) -> Library:
+    """Step 1: every object library of the recipe, prepared (normalisation, samples, SDF, BPS),
+    one job per object (``mapper``)."""
     lib = Library()
     for spec in recipe.objects:
         if spec.kind == "synthetic":
-            objs = synthetic_objects(spec.instances_per_category, spec.seed, spec.categories)
+            cats = spec.categories or CATEGORIES
+            objs = mapper(synthetic_object, [(c, i, spec.seed) for c in cats for i in range(spec.instances_per_category)])
             lib.synthetic.extend(objs)
             for o in objs:
                 lib.add(o.prepared, f"synthetic:{spec.seed}:{o.prepared.name}")
             continue
-        for entry in list_mesh_folder(spec.path, spec.category_map):
-            obj = _read_object(str(entry.path), entry.name, entry.category, MESH_UNITS[spec.unit],
-                               rejected, repairs, spec.up_axis or "y")
-            if obj is not None:
+        entries = list_mesh_folder(spec.path, spec.category_map)
+        jobs = [(str(e.path), e.name, e.category, MESH_UNITS[spec.unit], spec.up_axis or "y") for e in entries]
+        for entry, (obj, reason, fixed) in zip(entries, mapper(read_object, jobs)):
+            if obj is None:
+                rejected.append(RejectedInput(str(entry.path), reason))
+            else:
+                repairs.extend(fixed)
                 lib.add(obj, str(entry.path))
     return lib
 
 
-def _read_object(path: str, name: str, category: str, scale: float, rejected: list[RejectedInput],
-                 repairs: list[str], up_axis: str = "y") -> PreparedObject | None:
+def read_object(path: str, name: str, category: str, scale: float, up_axis: str = "y"
+                ) -> tuple[PreparedObject | None, str | None, list[str]]:
+    """A library mesh read and prepared: (the object, None, the repairs made), or (None, the
+    reason it was refused, [])."""
     try:
         mesh = read_mesh(path, scale, up_axis)
         obj = prepare_object(mesh.vertices, mesh.faces, name=name, category=category,
                              source="mesh_file", licence=USER_LICENCE, solid=mesh.solid)
     except (MeshError, ValueError, RuntimeError) as exc:  # RuntimeError: a geometry library refusing the mesh
-        rejected.append(RejectedInput(path, str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"))
-        return None
-    repairs.extend(f"{path}: {r}" for r in mesh.repairs)
-    return obj
+        return None, str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}", []
+    return obj, None, [f"{path}: {r}" for r in mesh.repairs]
+
+
+def _synthetic_job(k: int, objects: list[SyntheticObject], seed: int, capture_noise) -> RawSequence | str:
+    """The ``k``-th synthetic sequence, or why it cannot be made."""
+    try:
+        return synthetic_sequence(k, objects, seed, None, capture_noise)
+    except Infeasible as exc:
+        return str(exc)
 
 
 def read_sources(recipe: Recipe, lib: Library, rejected: list[RejectedInput],
-                 progress: Progress | None = None) -> list[RawSequence]:
+                 progress: Progress | None = None, mapper: Mapper = run_jobs) -> list[RawSequence]:
     """Step 2: every sequence of every source, canonicalised (y up, 30 fps; the source's
     ``up_axis`` says what is up in its files). A file that cannot be read is rejected with its
-    reason; a missing SMPL-H folder stops the build."""
+    reason; a missing SMPL-H folder stops the build. Synthetic sequences are one job each
+    (``mapper``)."""
     out: list[RawSequence] = []
     for spec in recipe.sources:
         name = spec.name or spec.kind
         up = spec.up_axis  # None: the reader's default (joints_npz: each file's own entry)
         if spec.kind == "synthetic":
-            queries: dict[str, MeshQuery] = {}
-            for k in range(spec.num_sequences):
-                try:
-                    out.append(synthetic_sequence(k, lib.synthetic, spec.seed, queries, spec.capture_noise))
-                except Infeasible as exc:
-                    rejected.append(RejectedInput(f"synthetic:{spec.seed}:{k}", str(exc)))
-                if progress and (k + 1) % 25 == 0:
-                    progress(f"generated {k + 1}/{spec.num_sequences} synthetic sequences")
+            made = mapper(_synthetic_job, [(k, lib.synthetic, spec.seed, spec.capture_noise)
+                                           for k in range(spec.num_sequences)])
+            for k, raw in enumerate(made):
+                if isinstance(raw, str):
+                    rejected.append(RejectedInput(f"synthetic:{spec.seed}:{k}", raw))
+                else:
+                    out.append(raw)
+            if progress:
+                progress(f"generated {spec.num_sequences} synthetic sequences ({len(made) - len(out)} infeasible)")
             continue
         if spec.kind == "joints_npz":
             jobs = [(str(p), lambda p=p: read_joints_npz(p, name, up_axis=up)) for p in list_joints_npz(spec.path)]
@@ -158,8 +187,11 @@ def resolve_objects(raws: list[RawSequence], lib: Library, rejected: list[Reject
         else:
             key = (raw.mesh.path, raw.mesh.scale, raw.mesh.category)
             if key not in cache:
-                obj = _read_object(raw.mesh.path, Path(raw.mesh.path).stem, raw.mesh.category,
-                                   raw.mesh.scale, rejected, repairs)
+                obj, reason, fixed = read_object(raw.mesh.path, Path(raw.mesh.path).stem, raw.mesh.category,
+                                                 raw.mesh.scale)
+                if obj is None:
+                    rejected.append(RejectedInput(raw.mesh.path, reason))
+                repairs.extend(fixed)
                 cache[key] = None if obj is None else lib.add(obj, raw.mesh.path)
             oid = cache[key]
             if oid is None:
@@ -169,8 +201,11 @@ def resolve_objects(raws: list[RawSequence], lib: Library, rejected: list[Reject
     return out
 
 
-def source_record(raw: RawSequence, obj: PreparedObject, query: MeshQuery, recipe_hash: str | None) -> SequenceRecord:
-    """Step 4: contacts, foot contacts, hand scalars and quality metrics of one source sequence."""
+def source_record(raw: RawSequence, obj: PreparedObject, query: MeshQuery | None, recipe_hash: str | None) -> SequenceRecord:
+    """Step 4: contacts, foot contacts, hand scalars and quality metrics of one source sequence
+    (``query``: the object's solid for distance queries, None to make it here)."""
+    if query is None:
+        query = MeshQuery(*obj.solid)
     dist = joint_object_distances(query, raw.joints, raw.obj_R, raw.obj_t)
     hand_rot = raw.hand_rot if raw.hand_rot is not None else hand_rotation_scalars(raw.joints)
     sid = sequence_content_id(raw.joints, raw.obj_R, raw.obj_t, obj.object_id, raw.texts)
@@ -255,21 +290,19 @@ def write_tables(location: str, name: str, recipe_hash: str, shards: ShardSpec, 
 
 
 def source_records(recipe: Recipe, rejected: list[RejectedInput], repairs: list[str], recipe_hash: str | None,
-                   progress: Progress | None = None) -> tuple[Library, list[SequenceRecord], list[InputEntry]]:
+                   progress: Progress | None = None, mapper: Mapper = run_jobs
+                   ) -> tuple[Library, list[SequenceRecord], list[InputEntry]]:
     """Steps 1-5: the recipe's libraries and source rows (with their splits) and the lock inputs.
-    Duplicated sequences are rejected with the origin of the first."""
-    lib = load_libraries(recipe, rejected, repairs)
-    raws = read_sources(recipe, lib, rejected, progress)
+    Duplicated sequences are rejected with the origin of the first. The objects, the synthetic
+    sequences and the rows are jobs of ``mapper`` (any mapper: the same rows)."""
+    lib = load_libraries(recipe, rejected, repairs, mapper)
+    raws = read_sources(recipe, lib, rejected, progress, mapper)
     pairs = resolve_objects(raws, lib, rejected, repairs)
-    queries: dict[str, MeshQuery] = {}
+    made = mapper(source_record, [(raw, lib.objects[oid], None, recipe_hash) for raw, oid in pairs])
     records: list[SequenceRecord] = []
     inputs = [InputEntry("object", oid, oid, lib.origins[oid]) for oid in lib.objects]
     seen: dict[str, str] = {}
-    for raw, oid in pairs:
-        obj = lib.objects[oid]
-        if oid not in queries:
-            queries[oid] = MeshQuery(*obj.solid)
-        rec = source_record(raw, obj, queries[oid], recipe_hash)
+    for (raw, _), rec in zip(pairs, made):
         if rec.sequence_id in seen:
             rejected.append(RejectedInput(raw.origin, f"duplicate of {seen[rec.sequence_id]}"))
             continue

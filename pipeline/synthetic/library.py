@@ -34,7 +34,12 @@ def synthetic_objects(instances_per_category: int, seed: int = 0,
     process (builds, tests and notebooks that ask again get it in milliseconds) and every call
     returns its own copy."""
     cats = categories or CATEGORIES
-    return [copy.deepcopy(_synthetic_object(cat, i, seed)) for cat in cats for i in range(instances_per_category)]
+    return [synthetic_object(cat, i, seed) for cat in cats for i in range(instances_per_category)]
+
+
+def synthetic_object(category: str, index: int, seed: int = 0) -> SyntheticObject:
+    """The ``index``-th object of ``category`` (made once per process; each call returns its own copy)."""
+    return copy.deepcopy(_synthetic_object(category, index, seed))
 
 
 @functools.lru_cache(maxsize=128)  # the demo's 72 objects fit
