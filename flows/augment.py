@@ -33,7 +33,7 @@ from schemas.recipe import Recipe
 
 TASK = dict(cache_policy=NONE, persist_result=False, retries=0)
 ITEMS_PER_TASK = 4
-SOURCE_PARTS = 8  # tasks per kind of sources job (objects, synthetic sequences, rows): all workers busy
+PARTS_PER_WORKER = 2  # sources tasks per worker and kind of job (objects, synthetic sequences, rows)
 
 
 @task(name="sources", **TASK)
@@ -41,11 +41,16 @@ def sources_task(fn: Callable, jobs: list[tuple]) -> list:
     return run_jobs(fn, jobs)
 
 
-def _spread(fn: Callable, jobs: list[tuple]) -> list:
-    """The sources stage's mapper: the jobs in SOURCE_PARTS contiguous parts, one task each on
-    the flow's task runner; the results in the jobs' order."""
-    futures = [sources_task.submit(fn, part) for part in A.partition(jobs, SOURCE_PARTS)]
-    return [r for f in futures for r in f.result()]
+def spread(parts: int) -> Callable[[Callable, list[tuple]], list]:
+    """The sources stage's mapper: the jobs in ``parts`` contiguous parts, one task each on the
+    flow's task runner; the results in the jobs' order. (On 2 cores, the demo's sources stage:
+    52.6 s in 4 parts, 57.8 s in 8, 52-60 s in the flow's own process; the workers' start-up,
+    ~15 s, is paid there instead of in the models stage.)"""
+    def mapper(fn: Callable, jobs: list[tuple]) -> list:
+        futures = [sources_task.submit(fn, part) for part in A.partition(jobs, parts)]
+        return [r for f in futures for r in f.result()]
+
+    return mapper
 
 
 @task(name="correspondence-model", **TASK)
@@ -99,10 +104,11 @@ def _previous(out: str) -> Dataset | None:
 
 @flow(name="augment", log_prints=False)
 def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
-                 progress: Callable[[str, int, int, str], None] | None = None) -> dict:
+                 progress: Callable[[str, int, int, str], None] | None = None, source_parts: int = 4) -> dict:
     """Full or incremental build of ``recipe`` at ``recipe.output``. ``say`` gets a line per
     stage; ``progress(stage, done, total, note)`` the counts of the long stages ("models",
-    "retarget"), reported through ``say`` when it is None."""
+    "retarget"), reported through ``say`` when it is None; ``source_parts``: tasks per kind of
+    sources job."""
     say = say or (lambda m: None)
     if progress is None:
         def progress(stage, done, total, note):
@@ -115,7 +121,9 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
         previous, note = A.previous_build(out)
         if note:
             say(note)
-        stage = A.build_sources(recipe, out, previous, mapper=_spread)
+        t_src = time.perf_counter()
+        stage = A.build_sources(recipe, out, previous, mapper=spread(source_parts),
+                                progress=lambda m: say(f"{m} ({time.perf_counter() - t_src:.1f} s)"))
         records, objects = A.load_stage(stage.folder)
         models = A.plan_models(records, objects, settings.correspondence)
         items = A.plan_items(recipe, settings, records, objects, models)
@@ -234,8 +242,9 @@ def run_augment(recipe: Recipe, runner: str = "processes", workers: int | None =
     resolve(str(recipe.output))
     A.previous_build(str(recipe.output))  # a dataset of a newer format is refused before Prefect starts
     with prefect_api():
+        parts = PARTS_PER_WORKER * (8 if runner == "dask" and address else workers or os.cpu_count() or 1)
         state = augment_flow.with_options(task_runner=task_runner(runner, workers, address))(
-            recipe, say, progress, return_state=True)
+            recipe, say, progress, parts, return_state=True)
     if state.is_failed():
         data = state.result(raise_on_failure=False)
         if isinstance(data, dict) and "checks_failed" in data:

@@ -39,6 +39,48 @@ def test_two_ingests_give_byte_identical_shards(tiny_recipe_path, tiny_dataset, 
     assert (tiny_dataset / "lock.json").read_text() == (tmp_path / "again" / "lock.json").read_text()
 
 
+def test_the_source_rows_do_not_depend_on_the_mapper(tmp_path):
+    """The jobs of the sources stage spread as the flow spreads them (contiguous parts, here run
+    last part first, each job and result through pickle as across a process boundary): the same
+    objects, rows, rejections and repairs, in the same order, as in this process -- with a mesh
+    library that has a bad mesh and a repaired one beside the synthetic objects and sequences."""
+    import pickle
+
+    from pipeline.augment import partition
+    from pipeline.records import objects_table, sequences_table
+
+    lib = tmp_path / "meshes" / "box"
+    lib.mkdir(parents=True)
+    trimesh.creation.box(extents=[0.3, 0.2, 0.4]).export(lib / "good.obj")
+    (lib / "garbage.ply").write_bytes(b"ply\nthis is not a mesh\x00\x01")
+    holed = trimesh.creation.box(extents=[0.4, 0.3, 0.2])
+    trimesh.Trimesh(holed.vertices, holed.faces[1:], process=False).export(lib / "holed.obj")  # a missing face
+    recipe = load(write_recipe(tmp_path, objects=[{"kind": "synthetic", "instances_per_category": 1,
+                                                   "categories": ["box", "mug"]},
+                                                  {"kind": "mesh_folder", "path": "meshes"}],
+                               sources=[{"kind": "synthetic", "num_sequences": 5, "seed": 0}]))
+    calls = []
+
+    def spread(fn, jobs):
+        parts = partition(jobs, 3)
+        calls.append((fn.__name__, [len(p) for p in parts]))
+        done = {i: pickle.loads(pickle.dumps(ingest_mod.run_jobs(fn, pickle.loads(pickle.dumps(p)))))
+                for i, p in reversed(list(enumerate(parts)))}
+        return [r for i in range(len(parts)) for r in done[i]]
+
+    runs = {}
+    for name, mapper in (("here", ingest_mod.run_jobs), ("spread", spread)):
+        rejected, repairs = [], []
+        lib_, records, inputs = ingest_mod.source_records(recipe, rejected, repairs, None, mapper=mapper)
+        runs[name] = (objects_table(list(lib_.objects.values())), sequences_table(records), inputs, rejected, repairs)
+    assert [c[0] for c in calls] == ["synthetic_object", "read_object", "_synthetic_job", "source_record"]
+    here, spread_ = runs["here"], runs["spread"]
+    assert here[0].equals(spread_[0]) and here[1].equals(spread_[1])
+    assert here[2:] == spread_[2:]
+    assert [Path(r.origin).name for r in here[3]] == ["garbage.ply"] and here[4]  # refused; repaired
+    assert here[1].num_rows == 5 and len(here[0]) == 4
+
+
 def test_tiny_dataset_validates_and_reads_back(tiny_dataset):
     res = validate(str(tiny_dataset))
     assert res.ok, res.problems
