@@ -242,7 +242,10 @@ def run_augment(recipe: Recipe, runner: str = "processes", workers: int | None =
     resolve(str(recipe.output))
     A.previous_build(str(recipe.output))  # a dataset of a newer format is refused before Prefect starts
     with prefect_api():
-        parts = PARTS_PER_WORKER * (8 if runner == "dask" and address else workers or os.cpu_count() or 1)
+        if runner == "dask" and address:  # a cluster's size is not known here
+            parts = PARTS_PER_WORKER * (workers or 8)
+        else:
+            parts = PARTS_PER_WORKER * (workers or os.cpu_count() or 1)
         state = augment_flow.with_options(task_runner=task_runner(runner, workers, address))(
             recipe, say, progress, parts, return_state=True)
     if state.is_failed():

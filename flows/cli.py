@@ -82,12 +82,12 @@ def cmd_corr_train(args) -> int:
     from pipeline.correspondence import TrainConfig, clouds_from_dataset, train_canonicaliser
 
     con = Console.of(args)
+    if args.threads < 1:
+        raise ValueError(f"--threads: must be at least 1, got {args.threads}")
     clouds = clouds_from_dataset(args.dataset, args.category)
     held = args.held_out if args.held_out is not None else (len(clouds) // 5 if len(clouds) >= 5 else 0)
     if held < 0 or held >= len(clouds):
         raise ValueError(f"--held-out: must be in [0, {len(clouds) - 1}] for {len(clouds)} {args.category} objects")
-    if args.threads < 1:
-        raise ValueError(f"--threads: must be at least 1, got {args.threads}")
     train = clouds[: len(clouds) - held]
     con.say(f"training the {args.category} canonicaliser on {len(train)} objects ({held} held out)")
     with con.progress(args.steps, f"{args.category} canonicaliser", "step") as bar:

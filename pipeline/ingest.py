@@ -53,9 +53,9 @@ Mapper = Callable[[Callable, list[tuple]], list]
 def run_jobs(fn: Callable, jobs: list[tuple]) -> list:
     """``[fn(*job) for job in jobs]`` with the BLAS under numpy on one thread: the same bits
     whichever process runs a job and whatever runs beside it."""
-    from threadpoolctl import threadpool_limits
+    from .torch_threads import blas_threads
 
-    with threadpool_limits(limits=1):
+    with blas_threads(1):
         return [fn(*job) for job in jobs]
 
 
@@ -149,7 +149,8 @@ def read_sources(recipe: Recipe, lib: Library, rejected: list[RejectedInput],
                 else:
                     out.append(raw)
             if progress:
-                progress(f"generated {spec.num_sequences} synthetic sequences ({len(made) - len(out)} infeasible)")
+                infeasible = sum(isinstance(raw, str) for raw in made)
+                progress(f"generated {spec.num_sequences} synthetic sequences ({infeasible} infeasible)")
             continue
         if spec.kind == "joints_npz":
             jobs = [(str(p), lambda p=p: read_joints_npz(p, name, up_axis=up)) for p in list_joints_npz(spec.path)]

@@ -99,16 +99,38 @@ def prefect_harness(request):
     20-25 s here). Its migrated, still empty database is kept in pytest's cache, one per Prefect
     version, and copied into the next harness's temporary folder before its server starts, which
     then has nothing to migrate. The copy is made through the harness's own ``mkdtemp``; a Prefect
-    whose harness no longer calls it simply migrates again."""
+    whose harness no longer calls it simply migrates again, a template its server cannot start
+    from is dropped (and the harness started without it), and one that cannot be kept is not."""
+    import prefect
+    import prefect.testing.utilities as harness_module
+
+    cache = getattr(request.config, "cache", None)  # None under -p no:cacheprovider
+    template = None if cache is None else cache.mkdir("prefect-db") / f"prefect-{prefect.__version__}.db"
+    made = getattr(harness_module, "mkdtemp", None)
+    if template is None or made is None:
+        with harness_module.prefect_test_harness(server_startup_timeout=120):
+            yield
+        return
+    harness = _seeded_harness(harness_module, made, template)
+    try:
+        next(harness)
+    except Exception:  # noqa: BLE001 -- e.g. a template of a changed schema: start as Prefect does
+        if not template.is_file():
+            raise
+        template.unlink(missing_ok=True)
+        harness = _seeded_harness(harness_module, made, template)
+        next(harness)
+    yield
+    next(harness, None)
+
+
+def _seeded_harness(harness_module, made, template: Path):
+    """A generator: starts the harness with ``template`` copied in (when there is one), keeps its
+    migrated database as the template (when there is none), yields once, then stops it."""
     import shutil
     import sqlite3
 
-    import prefect
-    import prefect.testing.utilities as harness_module
     from prefect.settings import PREFECT_SERVER_DATABASE_CONNECTION_URL
-
-    template = request.config.cache.mkdir("prefect-db") / f"prefect-{prefect.__version__}.db"
-    made = getattr(harness_module, "mkdtemp", None)
 
     def seeded_mkdtemp(*args, **kwargs):
         folder = made(*args, **kwargs)
@@ -116,26 +138,26 @@ def prefect_harness(request):
             shutil.copyfile(template, Path(folder) / "prefect-test.db")
         return folder
 
-    if made is not None:
-        harness_module.mkdtemp = seeded_mkdtemp
+    harness_module.mkdtemp = seeded_mkdtemp
     try:
         with harness_module.prefect_test_harness(server_startup_timeout=120):
-            if made is not None:
-                harness_module.mkdtemp = made
+            harness_module.mkdtemp = made
             if not template.is_file():  # keep the migrated schema, before any test writes a run
-                db = PREFECT_SERVER_DATABASE_CONNECTION_URL.value().split(":///", 1)[1]
                 part = template.with_name(f"{template.name}.{os.getpid()}")
-                src, dst = sqlite3.connect(db), sqlite3.connect(part)
                 try:
-                    src.backup(dst)
-                finally:  # (a connection's own `with` commits; it does not close)
-                    src.close()
-                    dst.close()
-                os.replace(part, template)  # whole, whichever worker writes it last
+                    db = PREFECT_SERVER_DATABASE_CONNECTION_URL.value().split(":///", 1)[1]
+                    src, dst = sqlite3.connect(db), sqlite3.connect(part)
+                    try:
+                        src.backup(dst)
+                    finally:  # (a connection's own `with` commits; it does not close)
+                        src.close()
+                        dst.close()
+                    os.replace(part, template)  # whole, whichever worker writes it last
+                except (OSError, sqlite3.Error):  # a cache that cannot be written: migrate next time
+                    part.unlink(missing_ok=True)
             yield
     finally:
-        if made is not None:
-            harness_module.mkdtemp = made
+        harness_module.mkdtemp = made
 
 
 AUGMENT_RECIPE = {

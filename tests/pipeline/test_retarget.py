@@ -330,6 +330,55 @@ def test_torch_threads_blocks_overlapping_in_threads_keep_their_count():
         torch.set_num_threads(before)
 
 
+def test_blas_limit_of_overlapping_blocks_holds_until_the_last_leaves(monkeypatch):
+    """The BLAS limit is process-wide: a block that leaves first must not lift it under another
+    still running (the sources jobs of a thread-pool runner); the last to leave restores it.
+    (threadpoolctl replaced by a recorder: OpenBLAS may ignore a limit set from a second thread
+    once the first has set one, so its own count cannot show the order of events.)"""
+    import threading
+
+    import threadpoolctl
+
+    from pipeline.torch_threads import blas_threads
+
+    events = []
+
+    class Limit:
+        def __init__(self, limits):
+            events.append(("set", limits))
+
+        def restore_original_limits(self):
+            events.append(("restore",))
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.restore_original_limits()
+
+    monkeypatch.setattr(threadpoolctl, "threadpool_limits", Limit)
+    inside, release = threading.Event(), threading.Event()
+
+    def worker():
+        with blas_threads(1):
+            inside.set()
+            release.wait(5)
+            events.append(("worker done",))
+
+    t = threading.Thread(target=worker)
+    t.start()
+    inside.wait(5)
+    with blas_threads(1):
+        events.append(("main done",))
+    release.set()
+    t.join()
+    assert events == [("set", 1), ("main done",), ("worker done",), ("restore",)]
+    events.clear()
+    with blas_threads(2):  # alone again: its own limit, restored on leaving
+        pass
+    assert events == [("set", 2), ("restore",)]
+
+
 def test_near_term_keeps_near_hands_at_their_distance_and_far_hands_clear(data):
     """The ``near`` term against a numpy reference: hand joints near the source object keep their
     source distance, those farther than ``near_distance`` are held at least that far from the target
