@@ -6,8 +6,9 @@ the committed one, the report goes to ``reports/failed-build/`` and the staged i
 a rerun (with the problem fixed or a threshold changed) reuses them.
 
 Wiring only; the stages are :mod:`pipeline.augment`. Tasks pass small references (paths, keys,
-counts); everything that must persist is written into the dataset folder, never into Prefect's
-result store (tasks have no cache policy and do not persist results).
+counts), except the sources stage's jobs, whose objects and rows travel to and from the workers;
+everything that must persist is written into the dataset folder, never into Prefect's result
+store (tasks have no cache policy and do not persist results).
 """
 
 from __future__ import annotations
