@@ -202,12 +202,9 @@ def resolve_objects(raws: list[RawSequence], lib: Library, rejected: list[Reject
     return out
 
 
-def source_record(raw: RawSequence, obj: PreparedObject, query: MeshQuery | None, recipe_hash: str | None) -> SequenceRecord:
-    """Step 4: contacts, foot contacts, hand scalars and quality metrics of one source sequence
-    (``query``: the object's solid for distance queries, None to make it here)."""
-    if query is None:
-        query = MeshQuery(*obj.solid)
-    dist = joint_object_distances(query, raw.joints, raw.obj_R, raw.obj_t)
+def source_record(raw: RawSequence, obj: PreparedObject, recipe_hash: str | None) -> SequenceRecord:
+    """Step 4: contacts, foot contacts, hand scalars and quality metrics of one source sequence."""
+    dist = joint_object_distances(MeshQuery(*obj.solid), raw.joints, raw.obj_R, raw.obj_t)
     hand_rot = raw.hand_rot if raw.hand_rot is not None else hand_rotation_scalars(raw.joints)
     sid = sequence_content_id(raw.joints, raw.obj_R, raw.obj_t, obj.object_id, raw.texts)
     quality = Quality(metrics.motion_quality(dist, raw.joints, obj.vertices, raw.obj_R, raw.obj_t, raw.fps, obj))
@@ -299,7 +296,7 @@ def source_records(recipe: Recipe, rejected: list[RejectedInput], repairs: list[
     lib = load_libraries(recipe, rejected, repairs, mapper)
     raws = read_sources(recipe, lib, rejected, progress, mapper)
     pairs = resolve_objects(raws, lib, rejected, repairs)
-    made = mapper(source_record, [(raw, lib.objects[oid], None, recipe_hash) for raw, oid in pairs])
+    made = mapper(source_record, [(raw, lib.objects[oid], recipe_hash) for raw, oid in pairs])
     records: list[SequenceRecord] = []
     inputs = [InputEntry("object", oid, oid, lib.origins[oid]) for oid in lib.objects]
     seen: dict[str, str] = {}

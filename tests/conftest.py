@@ -124,6 +124,18 @@ def prefect_harness(request):
     next(harness, None)
 
 
+def copy_sqlite(src, dst) -> None:
+    """A consistent copy of the SQLite database ``src`` (a server may have it open) at ``dst``."""
+    import sqlite3
+
+    a, b = sqlite3.connect(src), sqlite3.connect(dst)
+    try:
+        a.backup(b)
+    finally:  # (a connection's own `with` commits; it does not close)
+        a.close()
+        b.close()
+
+
 def _seeded_harness(harness_module, made, template: Path):
     """A generator: starts the harness with ``template`` copied in (when there is one), keeps its
     migrated database as the template (when there is none), yields once, then stops it."""
@@ -145,13 +157,7 @@ def _seeded_harness(harness_module, made, template: Path):
             if not template.is_file():  # keep the migrated schema, before any test writes a run
                 part = template.with_name(f"{template.name}.{os.getpid()}")
                 try:
-                    db = PREFECT_SERVER_DATABASE_CONNECTION_URL.value().split(":///", 1)[1]
-                    src, dst = sqlite3.connect(db), sqlite3.connect(part)
-                    try:
-                        src.backup(dst)
-                    finally:  # (a connection's own `with` commits; it does not close)
-                        src.close()
-                        dst.close()
+                    copy_sqlite(PREFECT_SERVER_DATABASE_CONNECTION_URL.value().split(":///", 1)[1], part)
                     os.replace(part, template)  # whole, whichever worker writes it last
                 except (OSError, sqlite3.Error):  # a cache that cannot be written: migrate next time
                     part.unlink(missing_ok=True)

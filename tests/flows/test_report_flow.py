@@ -102,13 +102,12 @@ def test_a_build_whose_checks_fail_prints_one_line_and_no_traceback(augmented_da
     with none of the tests' Prefect settings, as a user runs it: Prefect's own temporary server in
     a Prefect home of its own. Exit 1, one line naming the failed check and the report's path,
     nothing from Prefect."""
-    import sqlite3
     import subprocess
     import sys
 
     from prefect.settings import PREFECT_SERVER_DATABASE_CONNECTION_URL
 
-    from conftest import ROOT
+    from conftest import ROOT, copy_sqlite
 
     folder = _copy(augmented_dataset, tmp_path / "c")
     recipe = write_augment_recipe(folder, checks=IMPOSSIBLE)
@@ -117,13 +116,7 @@ def test_a_build_whose_checks_fail_prints_one_line_and_no_traceback(augmented_da
     # the home of a user who has run a build before: its database holds the harness's migrated
     # schema (a first run's migration costs 20-40 s and prints nothing with or without it)
     (tmp_path / "prefect").mkdir()
-    harness_db = PREFECT_SERVER_DATABASE_CONNECTION_URL.value().split(":///", 1)[1]
-    src, dst = sqlite3.connect(harness_db), sqlite3.connect(tmp_path / "prefect" / "prefect.db")
-    try:
-        src.backup(dst)
-    finally:  # (a connection's own `with` commits; it does not close)
-        src.close()
-        dst.close()
+    copy_sqlite(PREFECT_SERVER_DATABASE_CONNECTION_URL.value().split(":///", 1)[1], tmp_path / "prefect" / "prefect.db")
     r = subprocess.run([sys.executable, "-m", "flows.cli", "augment", str(recipe), "--runner", "threads"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
