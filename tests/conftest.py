@@ -67,16 +67,42 @@ def tiny_recipe_path(tmp_path_factory) -> Path:
     return write_recipe(tmp_path_factory.mktemp("recipe"))
 
 
+def built_once(tmp_path_factory, name: str, build) -> Path:
+    """The folder ``build(folder)`` filled, once for the whole test run. Under pytest-xdist the
+    workers share it: the first to ask builds it in the run's temporary folder (the parent of the
+    workers' own) holding a file lock, and the others wait for it and read it; a build that failed
+    is tried again by the next worker that asks (and fails its tests there too). Without xdist: in
+    this session's temporary folder."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        folder = tmp_path_factory.mktemp(name)
+        build(folder)
+        return folder
+    import shutil
+
+    from filelock import FileLock
+
+    root = tmp_path_factory.getbasetemp().parent
+    folder, done = root / name, root / f"{name}.done"
+    with FileLock(str(root / f"{name}.lock")):
+        if not done.is_file():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            build(folder)
+            done.touch()
+    return folder
+
+
 @pytest.fixture(scope="session")
-def tiny_dataset(tiny_recipe_path, tmp_path_factory) -> Path:
-    """The tiny recipe ingested once for the session (read-only for tests: copy before changing)."""
+def tiny_dataset(tmp_path_factory) -> Path:
+    """The tiny recipe ingested once for the test run (read-only for tests: copy before changing)."""
     from pipeline.ingest import ingest
     from pipeline.synthetic.shapes import CATEGORIES
     from schemas.recipe import Recipe
 
-    out = tmp_path_factory.mktemp("tiny") / "ds"
-    ingest(Recipe.load(tiny_recipe_path, CATEGORIES).with_output(out))
-    return out
+    def build(folder: Path) -> None:
+        ingest(Recipe.load(write_recipe(folder / "recipe"), CATEGORIES).with_output(folder / "ds"))
+
+    return built_once(tmp_path_factory, "tiny", build) / "ds"
 
 
 def train_tiny_run(dataset: Path, out: Path, length: int = 24) -> Path:
@@ -170,35 +196,59 @@ AUGMENT_RECIPE = {
     "name": "aug-report",
     "output": "out",
     "seed": 0,
-    "objects": [{"kind": "synthetic", "instances_per_category": 3, "categories": ["box", "bottle"]}],
+    "objects": [{"kind": "synthetic", "instances_per_category": 3, "categories": ["box", "bottle"]},
+                {"kind": "mesh_folder", "path": "meshes"}],
     "sources": [{"kind": "synthetic", "num_sequences": 4}],
     "targets_per_sequence": 2,
     "correspondence": {"steps": 5},
-    "retarget": {"iterations": 20, "min_iterations": 10},
+    "retarget": {"iterations": 10, "min_iterations": 5},
     "shards": {"target_bytes": 1 << 20, "row_group_rows": 4},
 }
+CRATE = (0.46, 0.24, 0.34)  # the extents of the library's one mesh file, meshes/box/crate.obj
+
+
+def write_box(path: Path, extents) -> None:
+    """A box mesh of ``extents`` standing on the ground (y up) at ``path``."""
+    import trimesh
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    m = trimesh.creation.box(extents=extents)
+    m.apply_translation([0, extents[1] / 2, 0])
+    m.export(path)
 
 
 def write_augment_recipe(folder: Path, **overrides) -> Path:
-    """A small augmentation recipe (box + bottle, 4 sequences x 2 targets) written to ``folder``."""
+    """The small augmentation recipe (3 synthetic boxes and bottles and a mesh library of one box,
+    the crate; 4 sequences x 2 targets) written to ``folder``, with the crate unless the folder has
+    a mesh library already."""
     folder.mkdir(parents=True, exist_ok=True)
+    if not (folder / "meshes").exists():
+        write_box(folder / "meshes" / "box" / "crate.obj", CRATE)
     path = folder / "recipe.yaml"
     path.write_text(yaml.safe_dump({**AUGMENT_RECIPE, **overrides}))
     return path
 
 
 @pytest.fixture(scope="session")
-def augmented_dataset(tmp_path_factory, prefect_harness) -> Path:
-    """The small augmentation recipe built once through the flow, with its report (read-only
-    for tests: copy the folder before changing anything). Returns the recipe's folder; the
-    dataset is ``<folder>/out``."""
+def augmented_dataset(tmp_path_factory, request) -> Path:
+    """The small augmentation recipe built once for the test run through the flow, with its
+    report (read-only for tests: copy the folder before changing anything). Returns the recipe's
+    folder; the dataset is ``<folder>/out``, the flow's counts are in ``<folder>/build.json``. The
+    Prefect harness is started only where the build runs (under xdist, another worker may have
+    built it): a test that reads the flow run's own records must build something itself."""
+    import json
+
     from flows.augment import run_augment
     from pipeline.synthetic.shapes import CATEGORIES
     from schemas.recipe import Recipe
 
-    folder = tmp_path_factory.mktemp("augmented")
-    run_augment(Recipe.load(write_augment_recipe(folder), CATEGORIES), "threads", 2)
-    return folder
+    def build(folder: Path) -> None:
+        request.getfixturevalue("prefect_harness")
+        r = run_augment(Recipe.load(write_augment_recipe(folder), CATEGORIES), "threads", 2)
+        keep = ("counts", "computed", "reused", "resumed", "removed", "models_trained", "status")
+        (folder / "build.json").write_text(json.dumps({k: r[k] for k in keep}))
+
+    return built_once(tmp_path_factory, "augmented", build)
 
 
 _SLOW_FIXTURES = {"prefect_harness", "augmented_dataset", "browser"}  # a flow build or a browser

@@ -1,6 +1,7 @@
 """The augment flow: full build, incremental rebuilds (compared with from-scratch builds),
 resume after SIGKILL, Dask, a second build refused, bad recipes refused before any work."""
 
+import json
 import os
 import shutil
 import signal
@@ -10,9 +11,9 @@ import time
 from pathlib import Path
 
 import pytest
-import trimesh
 import yaml
 
+from conftest import AUGMENT_RECIPE, write_augment_recipe, write_box
 from flows.augment import run_augment
 from pipeline.augment import STAGING
 from pipeline.shards.dataset import BuildLock, BuildLocked, Dataset
@@ -20,34 +21,11 @@ from pipeline.synthetic.shapes import CATEGORIES
 from schemas.errors import RecipeError
 from schemas.recipe import Recipe
 
-BASE = {
-    "name": "aug-test",
-    "output": "out",
-    "seed": 0,
-    "objects": [{"kind": "synthetic", "instances_per_category": 3, "categories": ["box", "bottle"]},
-                {"kind": "mesh_folder", "path": "meshes"}],
-    "sources": [{"kind": "synthetic", "num_sequences": 4}],
-    "targets_per_sequence": 2,
-    "correspondence": {"steps": 5},
-    "retarget": {"iterations": 10, "min_iterations": 5},
-    "shards": {"target_bytes": 1 << 20, "row_group_rows": 4},
-}
-
-
-def _box(path: Path, extents) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    m = trimesh.creation.box(extents=extents)
-    m.apply_translation([0, extents[1] / 2, 0])
-    m.export(path)
+BASE = AUGMENT_RECIPE  # conftest: 3 synthetic boxes and bottles, a mesh library of one box (the crate)
 
 
 def _recipe(folder: Path, **over) -> Recipe:
-    folder.mkdir(parents=True, exist_ok=True)
-    if not (folder / "meshes").exists():
-        _box(folder / "meshes" / "box" / "crate.obj", (0.46, 0.24, 0.34))
-    raw = {**BASE, **over}
-    (folder / "recipe.yaml").write_text(yaml.safe_dump(raw))
-    return Recipe.load(folder / "recipe.yaml", CATEGORIES)
+    return Recipe.load(write_augment_recipe(folder, **over), CATEGORIES)
 
 
 def _build(recipe: Recipe, runner: str = "threads", workers: int = 2) -> dict:
@@ -75,12 +53,14 @@ def _scratch(tmp_path: Path, name: str, **over) -> list[tuple[str, str]]:
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory, prefect_harness):
-    """The base recipe built once (threads, 2 workers); the last item is the built files, kept
-    because later tests change that build."""
+def built(augmented_dataset, tmp_path_factory, prefect_harness):
+    """The base recipe's build (conftest's augmented_dataset, built once for the run with threads
+    and 2 workers) copied for this module, whose tests change it; the last item is the built files,
+    kept from before any change."""
     tmp = tmp_path_factory.mktemp("aug")
-    recipe = _recipe(tmp / "main")
-    r = _build(recipe)
+    shutil.copytree(augmented_dataset, tmp / "main")
+    recipe = Recipe.load(tmp / "main" / "recipe.yaml", CATEGORIES)
+    r = json.loads((tmp / "main" / "build.json").read_text())
     return tmp, recipe, r, _files(recipe.output)
 
 
@@ -117,7 +97,7 @@ def test_incremental_rebuilds_equal_from_scratch_builds(built, tmp_path):
     crate_ids = {o.object_id for o in _objects(out) if o.name == "crate"}
     uses_crate = [k for k, e in before.items() if e.kind == "augmented" and e.object_id in crate_ids]
     assert uses_crate, "the test needs items that target the crate"
-    _box(crate, (0.5, 0.26, 0.36))
+    write_box(crate, (0.5, 0.26, 0.36))
     r = _build(recipe)
     assert r["computed"] == len(uses_crate) and r["removed"] == len(uses_crate)
 
@@ -157,7 +137,6 @@ def _objects(out):
 def test_sigkill_half_way_then_resume_equals_an_uninterrupted_build(built, tmp_path):
     """The base recipe built in a child process killed after two items, then resumed here: the
     same bytes as the module's uninterrupted build of that recipe."""
-    _box(tmp_path / "meshes" / "box" / "crate.obj", (0.46, 0.24, 0.34))
     recipe = _recipe(tmp_path)
     from prefect.settings import PREFECT_API_URL
 
@@ -206,7 +185,7 @@ def test_a_second_build_on_the_same_output_is_refused(built):
 def test_bad_recipes_are_refused_before_any_work(tmp_path, over, field):
     folder = tmp_path / "r"
     folder.mkdir()
-    _box(folder / "meshes" / "box" / "crate.obj", (0.4, 0.2, 0.3))
+    write_box(folder / "meshes" / "box" / "crate.obj", (0.4, 0.2, 0.3))
     (folder / "recipe.yaml").write_text(yaml.safe_dump({**BASE, **over}))
     with pytest.raises(RecipeError, match=field.replace(".", r"\.").replace("[", r"\[").replace("]", r"\]")):
         recipe = Recipe.load(folder / "recipe.yaml", CATEGORIES)

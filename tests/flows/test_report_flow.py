@@ -63,7 +63,7 @@ def test_build_writes_a_self_contained_report(augmented_dataset):
     assert s["changes"] is None  # a first build
 
 
-def test_a_failing_check_leaves_the_previous_build_committed(augmented_dataset, tmp_path):
+def test_a_failing_check_leaves_the_previous_build_committed(augmented_dataset, prefect_harness, tmp_path):
     folder = _copy(augmented_dataset, tmp_path / "b")
     out = folder / "out"
     lock_before = (out / "lock.json").read_bytes()
@@ -97,7 +97,7 @@ def test_a_failing_check_leaves_the_previous_build_committed(augmented_dataset, 
     assert "augmented items reused" in html
 
 
-def test_a_build_whose_checks_fail_prints_one_line_and_no_traceback(augmented_dataset, tmp_path):
+def test_a_build_whose_checks_fail_prints_one_line_and_no_traceback(augmented_dataset, prefect_harness, tmp_path):
     """Through the command line in its own process (the test harness keeps Prefect's log to itself),
     with none of the tests' Prefect settings, as a user runs it: Prefect's own temporary server in
     a Prefect home of its own. Exit 1, one line naming the failed check and the report's path,
@@ -139,6 +139,7 @@ def test_report_command_regenerates_and_fails_on_a_failing_check(augmented_datas
         assert f"  {c['status']:<4} {c['name']}:" in out, c["name"]
     strict = tmp_path / "strict.yaml"
     raw = yaml.safe_load((augmented_dataset / "recipe.yaml").read_text())
+    raw["objects"] = [{**o, "path": str(augmented_dataset / o["path"])} if "path" in o else o for o in raw["objects"]]
     strict.write_text(yaml.safe_dump({**raw, "checks": IMPOSSIBLE}))
     assert main(["report", ds, "--recipe", str(strict), "--out", str(tmp_path / "r2"), "--no-pictures"]) == 1
     out = capsys.readouterr().out
@@ -233,10 +234,14 @@ def test_ingest_is_checked_too_and_a_failed_first_build_leaves_nothing_committed
     assert not (out / STAGING).exists()
 
 
-def test_the_report_is_attached_to_the_flow_run_as_artifacts(augmented_dataset):
+def test_the_report_is_attached_to_the_flow_run_as_artifacts(augmented_dataset, prefect_harness, tmp_path):
+    """A rebuild here (everything reused; under xdist the shared build may have run on another
+    worker's Prefect server) attaches its report to its flow run on this one."""
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
 
+    folder = _copy(augmented_dataset, tmp_path / "a")
+    assert run_augment(Recipe.load(folder / "recipe.yaml", CATEGORIES), "threads", 1)["computed"] == 0
     keys = ["data-quality-report", "data-quality-checks"]
     with get_client(sync_client=True) as client:
         arts = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=keys)))
