@@ -32,6 +32,18 @@ for _service in ("SCHEDULER", "LATE_RUNS", "FOREMAN", "CANCELLATION_CLEANUP", "P
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.fixture(scope="session", autouse=True)
+def text_cache(tmp_path_factory) -> Path:
+    """The text encoder's disk cache of this test run (never the user's), shared by the xdist
+    workers and the processes the tests start."""
+    from light_model.text import CACHE_ENV
+
+    root = tmp_path_factory.getbasetemp()
+    folder = (root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root) / "text-cache"
+    os.environ[CACHE_ENV] = str(folder)
+    return folder
+
+
 def write_recipe(folder: Path, **overrides) -> Path:
     """A small synthetic recipe (2 objects per category, 12 sequences) written to ``folder``."""
     raw = {

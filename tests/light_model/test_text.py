@@ -1,10 +1,18 @@
 """The frozen text encoder: offline loading of the packaged MiniLM and of a local folder, per-token
-features with a padding mask, features independent of the batch, the cache."""
+features with a padding mask, features independent of the batch, the in-memory cache, the disk cache of a caption set."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 
-from light_model.text import TextEncoder, encoder_folder
+from light_model.text import CACHE_ENV, TextEncoder, encoder_folder
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -49,3 +57,69 @@ def test_bad_sources_are_named(tmp_path):
         encoder_folder(str(tmp_path / "distilbert"))
     with pytest.raises(ValueError, match="captions"):
         TextEncoder.encode(None, "not a list")  # type: ignore[arg-type]
+
+
+CAPTIONS = ["a person lifts a box", "someone carries the mug to the table", "a human pushes a chair",
+            "a person lifts a box", "pick up the bottle, then put it down slowly"]
+
+
+def _fresh(monkeypatch, folder, **kw) -> TextEncoder:
+    monkeypatch.setenv(CACHE_ENV, str(folder))
+    return TextEncoder(**kw)
+
+
+def test_a_caption_set_is_read_back_from_the_disk_cache_bit_for_bit(encoder, monkeypatch, tmp_path):
+    first = _fresh(monkeypatch, tmp_path / "c")
+    assert first.encode_all(CAPTIONS) == "computed"
+    files = list((tmp_path / "c" / "text").glob("*.pt"))
+    assert len(files) == 1 and not list((tmp_path / "c" / "text").glob("*.tmp"))
+    again = _fresh(monkeypatch, tmp_path / "c")
+    assert again.encode_all(list(reversed(CAPTIONS))) == "cached"  # the same set, in any order
+    assert again.dim == 384 and again.cached == 4
+    a, b = first.encode(CAPTIONS), again.encode(CAPTIONS)
+    assert torch.equal(a.features, b.features) and torch.equal(a.mask, b.mask)
+    # the set is computed in one sorted pass whatever was encoded before: the same bits as the cache
+    used = TextEncoder()
+    used.encode(["a person lifts a box"])  # alone: no padding, which moves its values by rounding
+    monkeypatch.setenv(CACHE_ENV, "off")
+    assert used.encode_all(CAPTIONS) == "computed"
+    assert torch.equal(used.encode(CAPTIONS).features, a.features)
+
+
+def test_another_set_or_setting_is_a_miss_and_a_bad_file_is_recomputed(encoder, monkeypatch, tmp_path):
+    base = _fresh(monkeypatch, tmp_path / "c")
+    base.encode_all(CAPTIONS)
+    assert _fresh(monkeypatch, tmp_path / "c").encode_all(CAPTIONS[:3]) == "computed"
+    assert _fresh(monkeypatch, tmp_path / "c", max_tokens=4).encode_all(CAPTIONS) == "computed"
+    assert len(list((tmp_path / "c" / "text").glob("*.pt"))) == 3
+    # a truncated entry is a miss, computed and written again whole
+    path = sorted((tmp_path / "c" / "text").glob("*.pt"), key=lambda p: p.stat().st_mtime_ns)[0]
+    path.write_bytes(path.read_bytes()[:200])
+    again = _fresh(monkeypatch, tmp_path / "c")
+    assert again.encode_all(CAPTIONS) == "computed"
+    assert torch.equal(again.encode(CAPTIONS).features, base.encode(CAPTIONS).features)
+    assert _fresh(monkeypatch, tmp_path / "c").encode_all(CAPTIONS) == "cached"
+    # off: nothing written
+    assert _fresh(monkeypatch, "off").encode_all(CAPTIONS) == "computed"
+    assert not (Path("off") / "text").exists()
+
+
+def test_an_unwritable_cache_costs_nothing_but_the_cache(encoder, monkeypatch, tmp_path):
+    (tmp_path / "file").write_text("not a folder")
+    said = _fresh(monkeypatch, tmp_path / "file").encode_all(CAPTIONS)
+    assert said.startswith("computed (not cached")
+
+
+def test_a_cached_set_needs_neither_transformers_nor_the_weights(encoder, monkeypatch, tmp_path):
+    """In a new process whose captions are all cached, transformers is never imported."""
+    _fresh(monkeypatch, tmp_path / "c").encode_all(CAPTIONS)
+    code = ("import sys, json\nfrom light_model.text import TextEncoder\n"
+            "e = TextEncoder()\nsaid = e.encode_all(json.loads(sys.argv[1]))\n"
+            "f = e.encode(json.loads(sys.argv[1])).features\n"
+            "print(said, e.loaded, 'transformers' in sys.modules, e.dim, tuple(f.shape))\n")
+    env = dict(os.environ, **{CACHE_ENV: str(tmp_path / "c")})
+    r = subprocess.run([sys.executable, "-c", code, json.dumps(CAPTIONS)], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    n = int(encoder.encode(CAPTIONS).features.shape[1])
+    assert r.stdout.strip() == f"cached False False 384 (5, {n}, 384)", r.stdout
