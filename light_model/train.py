@@ -419,7 +419,8 @@ class Trainer:
         self.val_data = self._val_data(dataset)
         self.text = TextEncoder(config.text.encoder, config.text.max_tokens)
         caps = self.train_data.captions() + (self.val_data.captions() if self.val_data is not None else [])
-        self.text.encode_all(caps)  # every caption once, in a fixed order (resume gives the same bits)
+        # every caption once, in a fixed order (resume gives the same bits), or read from the text cache
+        self.say(f"text features: {self.text.encode_all(caps)}")
         if config.model.text_dim != self.text.dim:
             config = replace(config, model=replace(config.model, text_dim=self.text.dim))
             self.config = config

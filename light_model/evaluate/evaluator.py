@@ -254,7 +254,7 @@ def train_evaluator(dataset: str | os.PathLike, out: str | os.PathLike, config: 
     mean, std = allf.mean(0), np.maximum(allf.std(0), 1e-3)
     captions = sorted({c for m in train for c in m.texts})
     cap_index = {c: i for i, c in enumerate(captions)}
-    enc.encode_all(captions)
+    say(f"text features: {enc.encode_all(captions)}")
     sim = sentence_similarity(enc, captions)
     say(f"evaluator: {len(train)} motions, {len(captions)} distinct captions, "
         f"{int(((sim > config.duplicate_threshold).sum() - len(captions)) / 2)} near-duplicate caption pairs masked")

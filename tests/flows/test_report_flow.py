@@ -240,15 +240,20 @@ def test_the_report_is_attached_to_the_flow_run_as_artifacts(augmented_dataset, 
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
 
+    keys = ["data-quality-report", "data-quality-checks"]
+
+    def artifacts():
+        with get_client(sync_client=True) as client:
+            return client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=keys)))
+
+    earlier = {a.id for a in artifacts()}  # other tests' builds on this server
     folder = _copy(augmented_dataset, tmp_path / "a")
     assert run_augment(Recipe.load(folder / "recipe.yaml", CATEGORIES), "threads", 1)["computed"] == 0
-    keys = ["data-quality-report", "data-quality-checks"]
-    with get_client(sync_client=True) as client:
-        arts = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=keys)))
+    arts = [a for a in artifacts() if a.id not in earlier]
     md = [a for a in arts if a.key == keys[0] and "# aug-report" in a.data]
     tables = [a for a in arts if a.key == keys[1]]
-    assert md and md[0].type == "markdown" and md[0].flow_run_id is not None
+    assert len(md) == 1 and md[0].type == "markdown" and md[0].flow_run_id is not None
     assert "| mean_ch_f1 |" in md[0].data and "| all | accepted |" in md[0].data
-    assert tables and tables[0].type == "table"
+    assert len(tables) == 1 and tables[0].type == "table" and tables[0].flow_run_id == md[0].flow_run_id
     rows = json.loads(tables[0].data) if isinstance(tables[0].data, str) else tables[0].data
     assert {"acceptance_rate", "checksums"} <= {r["name"] for r in rows}

@@ -68,13 +68,18 @@ def _fresh(monkeypatch, folder, **kw) -> TextEncoder:
     return TextEncoder(**kw)
 
 
+def _entries(folder: Path) -> set[Path]:
+    return set((folder / "text").glob("*.pt"))
+
+
 def test_a_caption_set_is_read_back_from_the_disk_cache_bit_for_bit(encoder, monkeypatch, tmp_path):
     first = _fresh(monkeypatch, tmp_path / "c")
-    assert first.encode_all(CAPTIONS) == "computed"
-    files = list((tmp_path / "c" / "text").glob("*.pt"))
-    assert len(files) == 1 and not list((tmp_path / "c" / "text").glob("*.tmp"))
+    said = first.encode_all(CAPTIONS)
+    files = _entries(tmp_path / "c")
+    assert len(files) == 1 and said == f"4 captions: computed, cached ({next(iter(files))})"
+    assert not list((tmp_path / "c" / "text").glob("*.tmp"))
     again = _fresh(monkeypatch, tmp_path / "c")
-    assert again.encode_all(list(reversed(CAPTIONS))) == "cached"  # the same set, in any order
+    assert again.encode_all(list(reversed(CAPTIONS))).startswith("4 captions: cached (")  # the same set, any order
     assert again.dim == 384 and again.cached == 4
     a, b = first.encode(CAPTIONS), again.encode(CAPTIONS)
     assert torch.equal(a.features, b.features) and torch.equal(a.mask, b.mask)
@@ -82,44 +87,65 @@ def test_a_caption_set_is_read_back_from_the_disk_cache_bit_for_bit(encoder, mon
     used = TextEncoder()
     used.encode(["a person lifts a box"])  # alone: no padding, which moves its values by rounding
     monkeypatch.setenv(CACHE_ENV, "off")
-    assert used.encode_all(CAPTIONS) == "computed"
+    assert used.encode_all(CAPTIONS) == "4 captions: computed"
     assert torch.equal(used.encode(CAPTIONS).features, a.features)
 
 
 def test_another_set_or_setting_is_a_miss_and_a_bad_file_is_recomputed(encoder, monkeypatch, tmp_path):
-    base = _fresh(monkeypatch, tmp_path / "c")
+    c = tmp_path / "c"
+    base = _fresh(monkeypatch, c)
     base.encode_all(CAPTIONS)
-    assert _fresh(monkeypatch, tmp_path / "c").encode_all(CAPTIONS[:3]) == "computed"
-    assert _fresh(monkeypatch, tmp_path / "c", max_tokens=4).encode_all(CAPTIONS) == "computed"
-    assert len(list((tmp_path / "c" / "text").glob("*.pt"))) == 3
+    (entry,) = _entries(c)
+    for other in (dict(captions=CAPTIONS[:3]), dict(max_tokens=4)):
+        enc = _fresh(monkeypatch, c, **{k: v for k, v in other.items() if k != "captions"})
+        assert ": computed, cached" in enc.encode_all(other.get("captions", CAPTIONS)), other
+    torch.set_num_threads(torch.get_num_threads() + 1)  # another thread count may round otherwise
+    try:
+        assert ": computed, cached" in _fresh(monkeypatch, c).encode_all(CAPTIONS)
+    finally:
+        torch.set_num_threads(torch.get_num_threads() - 1)
+    assert len(_entries(c)) == 4
     # a truncated entry is a miss, computed and written again whole
-    path = sorted((tmp_path / "c" / "text").glob("*.pt"), key=lambda p: p.stat().st_mtime_ns)[0]
-    path.write_bytes(path.read_bytes()[:200])
-    again = _fresh(monkeypatch, tmp_path / "c")
-    assert again.encode_all(CAPTIONS) == "computed"
+    entry.write_bytes(entry.read_bytes()[:200])
+    again = _fresh(monkeypatch, c)
+    assert ": computed, cached" in again.encode_all(CAPTIONS)
     assert torch.equal(again.encode(CAPTIONS).features, base.encode(CAPTIONS).features)
-    assert _fresh(monkeypatch, tmp_path / "c").encode_all(CAPTIONS) == "cached"
-    # off: nothing written
-    assert _fresh(monkeypatch, "off").encode_all(CAPTIONS) == "computed"
-    assert not (Path("off") / "text").exists()
+    assert ": cached" in _fresh(monkeypatch, c).encode_all(CAPTIONS)
+    # off: nothing written anywhere
+    before = _entries(c)
+    assert _fresh(monkeypatch, "off").encode_all(CAPTIONS) == "4 captions: computed"
+    assert _entries(c) == before
 
 
 def test_an_unwritable_cache_costs_nothing_but_the_cache(encoder, monkeypatch, tmp_path):
     (tmp_path / "file").write_text("not a folder")
-    said = _fresh(monkeypatch, tmp_path / "file").encode_all(CAPTIONS)
-    assert said.startswith("computed (not cached")
+    enc = _fresh(monkeypatch, tmp_path / "file")
+    assert enc.encode_all(CAPTIONS).startswith("4 captions: computed (not cached: ")
+    assert enc.cached == 4
+    # a write that fails inside torch.save (a full disk): no half-written entry is left
+    import light_model.text as text_module
+
+    def full(obj, fh):
+        fh.write(b"partial")
+        raise RuntimeError("PytorchStreamWriter failed writing file data/0")
+
+    monkeypatch.setattr(text_module.torch, "save", full)
+    said = _fresh(monkeypatch, tmp_path / "c").encode_all(CAPTIONS)
+    assert said == "4 captions: computed (not cached: PytorchStreamWriter failed writing file data/0)"
+    assert not list((tmp_path / "c" / "text").iterdir())
 
 
 def test_a_cached_set_needs_neither_transformers_nor_the_weights(encoder, monkeypatch, tmp_path):
     """In a new process whose captions are all cached, transformers is never imported."""
     _fresh(monkeypatch, tmp_path / "c").encode_all(CAPTIONS)
-    code = ("import sys, json\nfrom light_model.text import TextEncoder\n"
-            "e = TextEncoder()\nsaid = e.encode_all(json.loads(sys.argv[1]))\n"
+    code = ("import sys, json, torch\nfrom light_model.text import TextEncoder\n"
+            "torch.set_num_threads(int(sys.argv[2]))\n"
+            "e = TextEncoder()\nsaid = e.encode_all(json.loads(sys.argv[1])).split(' (')[0]\n"
             "f = e.encode(json.loads(sys.argv[1])).features\n"
             "print(said, e.loaded, 'transformers' in sys.modules, e.dim, tuple(f.shape))\n")
     env = dict(os.environ, **{CACHE_ENV: str(tmp_path / "c")})
-    r = subprocess.run([sys.executable, "-c", code, json.dumps(CAPTIONS)], cwd=ROOT, env=env, capture_output=True,
-                       text=True, timeout=300)
+    r = subprocess.run([sys.executable, "-c", code, json.dumps(CAPTIONS), str(torch.get_num_threads())], cwd=ROOT,
+                       env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     n = int(encoder.encode(CAPTIONS).features.shape[1])
-    assert r.stdout.strip() == f"cached False False 384 (5, {n}, 384)", r.stdout
+    assert r.stdout.strip() == f"4 captions: cached False False 384 (5, {n}, 384)", r.stdout
