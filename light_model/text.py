@@ -199,14 +199,15 @@ class TextEncoder:
             self._cache.update(zip(todo, got))
             self._dim = int(got[0].shape[-1])
             return f"{said}: cached ({path})"
-        self._compute(todo)  # the whole set in one sorted pass, even captions at hand: its batches do not depend on what came before
+        # the whole set in one sorted pass, captions at hand included: its batches never depend on the past
+        self._compute(todo)
         tmp = path.with_name(f"{path.name}.{uuid.uuid4().hex}.tmp")
         try:
             folder.mkdir(parents=True, exist_ok=True)
             with open(tmp, "wb") as fh:  # (a file object: torch's own writer raises RuntimeError, not OSError)
                 torch.save({"captions": todo, "features": [self._cache[c] for c in todo]}, fh)
             os.replace(tmp, path)  # whole or not at all, whichever process writes it last
-        except (OSError, RuntimeError) as e:  # a full or read-only cache costs the next run the encoder, nothing else
+        except (OSError, RuntimeError) as e:  # a full or read-only cache costs the next run the encoder only
             return f"{said}: computed (not cached: {getattr(e, 'strerror', None) or e})"
         finally:
             with contextlib.suppress(OSError):

@@ -1,5 +1,6 @@
 """The frozen text encoder: offline loading of the packaged MiniLM and of a local folder, per-token
-features with a padding mask, features independent of the batch, the in-memory cache, the disk cache of a caption set."""
+features with a padding mask, features independent of the batch, the in-memory cache, the disk
+cache of a caption set."""
 
 import json
 import os
