@@ -163,8 +163,7 @@ class TextEncoder:
         """Features (N, S, D) and mask (N, S) of ``captions``: each caption's own tokens (padding
         never leaks into them; the batch a caption was computed in moves its values by rounding
         only, ~1e-6)."""
-        if isinstance(captions, str) or not all(isinstance(c, str) for c in captions):
-            raise ValueError("captions: expected a list of strings")
+        _check_captions(captions)
         todo = sorted({c for c in captions if c not in self._cache})
         if todo:
             self._compute(todo)
@@ -185,8 +184,7 @@ class TextEncoder:
         thread count, max_tokens, the torch, transformers and tokenizers versions) encoded this
         same set before. Returns what happened, for the log: "N captions: cached (path)",
         "...: computed, cached (path)", "...: computed (not cached: why)" or "...: computed"."""
-        if isinstance(captions, str) or not all(isinstance(c, str) for c in captions):
-            raise ValueError("captions: expected a list of strings")
+        _check_captions(captions)
         todo = sorted(set(captions))
         said = f"{len(todo)} captions"
         folder = cache_folder()
@@ -228,6 +226,11 @@ class TextEncoder:
     def cached(self) -> int:
         """Distinct captions encoded so far."""
         return len(self._cache)
+
+
+def _check_captions(captions) -> None:
+    if isinstance(captions, str) or not all(isinstance(c, str) for c in captions):
+        raise ValueError("captions: expected a list of strings")
 
 
 def _read(path: Path, captions: list[str]) -> list[torch.Tensor] | None:
