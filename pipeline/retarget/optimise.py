@@ -212,7 +212,9 @@ class _Objective:
             keep = []
             for s in range(0, len(n), 4096):
                 sl = slice(s, s + 4096)
-                pts = (R[n[sl], t[sl]][:, None] @ b.obj_pts[n[sl]][..., None])[..., 0] + tr[n[sl], t[sl]][:, None]
+                # (S, P, 3): each candidate's object points turned by its frame's rotation, one
+                # product per candidate (not per point)
+                pts = b.obj_pts[n[sl]] @ R[n[sl], t[sl]].transpose(-1, -2) + tr[n[sl], t[sl]][:, None]
                 dd = segment_distance_torch(pts, a[n[sl], t[sl], k[sl]][:, None], bb[n[sl], t[sl], k[sl]][:, None])
                 q, p = torch.nonzero(dd < reach[n[sl], 0, k[sl]][:, None], as_tuple=True)
                 keep.append(torch.stack([n[sl][q], t[sl][q], k[sl][q], p]))

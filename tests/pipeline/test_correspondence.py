@@ -22,10 +22,23 @@ def chairs():
 def test_chamfer_against_slow_reference():
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=(2, 30, 3)), rng.normal(size=(2, 45, 3))
-    got = chamfer(torch.from_numpy(a), torch.from_numpy(b)).numpy()
+    b[1, :30] = a[1]  # every point of a[1] is a point of b[1]: its half of the distance is 0
+    ta, tb = torch.from_numpy(a).requires_grad_(True), torch.from_numpy(b).requires_grad_(True)
+    got = chamfer(ta, tb)
+    got.sum().backward()
+    got = got.detach()
     for n in range(2):
         d = ((a[n][:, None] - b[n][None]) ** 2).sum(-1)
-        assert np.isclose(got[n], d.min(1).mean() + d.min(0).mean())
+        assert np.isclose(float(got[n]), d.min(1).mean() + d.min(0).mean())
+        # the gradient: each point pulled towards its nearest point of the other cloud
+        ia, ib = d.argmin(1), d.argmin(0)
+        ga, gb = np.zeros_like(a[n]), np.zeros_like(b[n])
+        np.add.at(ga, np.arange(30), 2 * (a[n] - b[n][ia]) / 30)
+        np.add.at(gb, ia, -2 * (a[n] - b[n][ia]) / 30)
+        np.add.at(gb, np.arange(45), 2 * (b[n] - a[n][ib]) / 45)
+        np.add.at(ga, ib, -2 * (b[n] - a[n][ib]) / 45)
+        assert np.allclose(ta.grad[n].numpy(), ga, atol=1e-9) and np.allclose(tb.grad[n].numpy(), gb, atol=1e-9)
+    assert float(got[1]) >= 0 and np.isclose(float(got[1]), ((b[1][30:, None] - a[1][None]) ** 2).sum(-1).min(1).sum() / 45)
 
 
 def test_pca_frame_is_equivariant_and_proper(chairs):
