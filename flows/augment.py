@@ -149,7 +149,7 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
         if moved:
             say(f"retrained models differ from the previous build's: {len(moved)} reused items are computed")
         t_rt = time.perf_counter()
-        chunks = A.partition(plan.compute, max(1, -(-len(plan.compute) // ITEMS_PER_TASK)))
+        chunks = A.retarget_tasks(plan.compute, ITEMS_PER_TASK)
         futures = [retarget_task.submit(out, stage.folder, c, settings) for c in chunks]
         if futures:
             progress("retarget", 0, len(plan.compute), "")

@@ -23,8 +23,10 @@ times):
 - **commit**: the lock (the commit point), info and stats -- unless a fail-level check failed, in
   which case the written shards are dropped and the staged items kept.
 
-Items are retargeted one pair per optimisation (batch size 1): a result then depends only on its
-own inputs, so an incremental build equals a from-scratch build byte for byte.
+Items are retargeted in batches of pairs of one frame bucket (:func:`retarget_tasks`,
+:func:`pipeline.retarget.optimise.padded_frames`): a result is the same bits in any such batch, so
+it depends only on its own inputs and an incremental build equals a from-scratch build byte for
+byte.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import hashlib
 import json
 import os
 import shutil
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +49,6 @@ from schemas.errors import DatasetError, RecipeError
 from schemas.manifest import LOCK_FILE, InputEntry, ItemEntry, Lock, RejectedInput, Stats
 from schemas.recipe import QualitySpec, Recipe
 
-from .contacts import MeshQuery
 from .correspondence.clouds import cloud_of
 from .correspondence.train import Checkpoint, TrainConfig, model_key, train_canonicaliser, train_config_from_dict
 from .ingest import Mapper, dataset_counts, feature_stats, run_jobs, source_records
@@ -317,6 +318,7 @@ class Item:
     category: str
     source_model: str
     target_model: str
+    frames: int = 0  # the source sequence's frames (which items batch together); not part of the key
 
 
 def _rank(seed: int, sequence_id: str, obj: PreparedObject) -> str:
@@ -344,7 +346,9 @@ def plan_items(recipe: Recipe, settings: Settings, records: list[SequenceRecord]
                objects: dict[str, PreparedObject], models: dict[str, ModelPlan]) -> list[Item]:
     """Every work item of the recipe, sorted by key."""
     held = held_out_objects(recipe.split, {i: (o.name, o.category) for i, o in objects.items()}, recipe.seed)
-    common = _sha([asdict(settings.retarget), asdict(settings.quality), code_version()])
+    # the batch size is left out: it changes how fast items are made, not what they are
+    rt = {k: v for k, v in asdict(settings.retarget).items() if k != "batch_size"}
+    common = _sha([rt, asdict(settings.quality), code_version()])
     items = []
     sizes = {oid: object_size(o) for oid, o in objects.items()}
     for rec in records:
@@ -359,7 +363,7 @@ def plan_items(recipe: Recipe, settings: Settings, records: list[SequenceRecord]
         for tgt in pool[: recipe.targets_per_sequence]:
             sm, tm = models[rec.object_category].model_id, models[tgt.category].model_id
             key = _sha([rec.sequence_id, rec.split, tgt.object_id, sm, tm, common])[:32]
-            items.append(Item(key, rec.sequence_id, tgt.object_id, rec.object_category, sm, tm))
+            items.append(Item(key, rec.sequence_id, tgt.object_id, rec.object_category, sm, tm, rec.num_frames))
     return sorted(items, key=lambda i: i.key)
 
 
@@ -382,25 +386,31 @@ def run_items(out: str, stage_folder: str, items: list[Item], settings: Settings
 def _run_items(out: str, stage_folder: str, items: list[Item], settings: Settings) -> list[dict]:
     records, objects = load_stage(stage_folder)
     by_id = {r.sequence_id: r for r in records}
-    queries: dict[str, MeshQuery] = {}
-    out_rows = []
+    rows: dict[str, dict] = {}
+    todo: list[Item] = []
     for it in items:
-        path = item_file(out, it.key)
-        if path.is_file():
-            out_rows.append({"key": it.key, "staged": True})
-            continue
+        if item_file(out, it.key).is_file():
+            rows[it.key] = {"key": it.key, "staged": True}
+        else:
+            todo.append(it)
+    work = []
+    for it in todo:
         rec, tgt = by_id[it.source_id], objects[it.target_id]
         src = objects[rec.object_id]
         corr = correspondence_for(load_model(out, it.source_model), load_model(out, it.target_model), src, tgt)
-        ri = RetargetItem(rec, src, tgt, corr, it.source_model, key=it.key)
-        res = retarget([ri], replace(settings.retarget, batch_size=1), settings.quality, None, queries)[0]
+        work.append(RetargetItem(rec, src, tgt, corr, it.source_model, key=it.key))
+
+    def keep(i: int, res) -> None:  # each result staged as soon as its batch is done
+        path = item_file(out, todo[i].key)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp")
         pq.write_table(sequences_table([res.record]), tmp)
         os.replace(tmp, path)
-        out_rows.append({"key": it.key, "accepted": res.accepted, "reason": res.record.quality.reject_reason,
-                         "seconds": round(res.seconds, 3)})
-    return out_rows
+        rows[todo[i].key] = {"key": todo[i].key, "accepted": res.accepted,
+                             "reason": res.record.quality.reject_reason, "seconds": round(res.seconds, 3)}
+
+    retarget(work, settings.retarget, settings.quality, None, {}, on_result=keep)
+    return [rows[it.key] for it in items]
 
 
 # --------------------------------------------------------------------------- plan summary and commit
@@ -446,6 +456,20 @@ def recompute_if_retrained_differs(out: str, plan: BuildPlan, previous: Dataset 
         plan.reuse = [i for i in plan.reuse if i not in moved]
         plan.compute = sorted(plan.compute + moved, key=lambda i: i.key)
     return moved
+
+
+def retarget_tasks(items: list[Item], per_task: int) -> list[list[Item]]:
+    """The retargeting stage's tasks: items grouped by frame bucket (the items one optimisation
+    can batch, :func:`pipeline.retarget.optimise.padded_frames`), each bucket's run (sorted by
+    key) cut into tasks of at most ``per_task`` items, the longest buckets first (their tasks
+    take longest)."""
+    from .retarget.optimise import padded_frames
+
+    buckets: dict[int, list[Item]] = {}
+    for it in sorted(items, key=lambda i: i.key):
+        buckets.setdefault(padded_frames(it.frames), []).append(it)
+    return [run[k:k + per_task] for _, run in sorted(buckets.items(), reverse=True)
+            for k in range(0, len(run), per_task)]
 
 
 def partition(items: list[Item], chunks: int) -> list[list[Item]]:

@@ -26,7 +26,12 @@ over the pair's frames:
 - ``ground``: no object point and no joint below the ground; ``support``: where the source object
   rests on the ground the target rests on it too; ``reach``: the legs are not over-stretched.
 
-Shapes: N pairs, T frames (padded to the longest), C contacts, K capsules, P object points,
+Pairs are padded to a whole number of ``FRAME_BUCKET`` frames (:func:`padded_frames`), alone or in
+a batch, and a batch's pairs share that length: every pair's computation is then the same, bit
+for bit, alone or next to any pairs of its bucket (tested), so batching pairs for speed (1.4x on 4
+pairs here) leaves every result as it is.
+
+Shapes: N pairs, T frames (padded: ``padded_frames`` of the longest), C contacts, K capsules, P object points,
 H hull points, G the signed-distance grid's resolution.
 """
 
@@ -48,6 +53,13 @@ from .kinematics import Adjuster
 TERMS = ("con", "near", "normal", "colli", "init", "human", "acc", "ground", "support", "reach")
 VELOCITY_FACTOR = 0.1  # weight of velocity against acceleration inside ``acc``
 WARMUP = 10  # iterations of linear learning-rate warm-up
+FRAME_BUCKET = 16  # pairs are padded to a multiple of this many frames
+
+
+def padded_frames(frames: int) -> int:
+    """The length a pair of ``frames`` frames is optimised at: the next multiple of
+    ``FRAME_BUCKET`` (pairs of one bucket batch together without changing one another's bits)."""
+    return -(-int(frames) // FRAME_BUCKET) * FRAME_BUCKET
 
 
 @dataclass
@@ -119,7 +131,7 @@ class _Batch:
 
     def __init__(self, problems: list[PairProblem], dtype=torch.float32):
         self.N = N = len(problems)
-        self.T = T = max(p.num_frames for p in problems)
+        self.T = T = padded_frames(max(p.num_frames for p in problems))
         self.dtype = dtype
         lens = np.array([p.num_frames for p in problems])
 
@@ -277,7 +289,11 @@ class _Objective:
         else:
             out["acc"] = zeros
         # ground and support
-        low = (R[:, :, 1, :] @ b.hull.transpose(-1, -2)).min(-1).values + tr[..., 1]  # (N, T)
+        # the height of each hull point, one component at a time: a matrix product's rounding
+        # would depend on the batch's padded hull size, and so on the pair's batch partners
+        h = b.hull[:, None]  # (N, 1, H, 3)
+        up = R[:, :, 1, None, :]  # (N, T, 1, 3)
+        low = (up[..., 0] * h[..., 0] + up[..., 1] * h[..., 1] + up[..., 2] * h[..., 2]).min(-1).values + tr[..., 1]
         below = torch.relu(-low) ** 2 + (torch.relu(-J[..., 1]) ** 2).sum(-1)
         out["ground"] = (below * m).sum(1) / b.frames
         out["support"] = (((low - b.rest_h) ** 2) * b.rest).sum(1) / b.frames
@@ -297,6 +313,9 @@ def _turn(R: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 def solve(problems: list[PairProblem], config: RetargetConfig = RetargetConfig(),
           inject_lr: float | None = None) -> list[PairSolution]:
     """Optimise a batch of pairs together; returns one :class:`PairSolution` per problem, in order.
+    A pair's solution is the same bits in any batch whose pairs share its :func:`padded_frames`
+    (a batch of pairs of several lengths is padded to its longest: each pair's result then moves
+    by rounding, well under a centimetre).
 
     A pair whose loss becomes non-finite or grows past ``config.divergence_factor`` times its
     initial value (or times 1, when it started below 1) is stopped, restored to its initial trajectory and reported as diverged; the
@@ -345,10 +364,19 @@ def _solve(problems: list[PairProblem], config: RetargetConfig, inject_lr: float
                 done_at[i] = it
             alive &= ~bad
             _freeze(v, opt, bad, b, restore=True)
-            continue
-        loss = (per_pair * alive).sum()
+            if not bool(alive.any()):
+                break
+            # the others take this iteration's step as they would alone
+            terms = obj.terms(v)
+            per_pair = obj.total(terms)
+            now = per_pair.detach()
+        loss = torch.where(alive, per_pair, 0.0).sum()
         opt.zero_grad()
         loss.backward()
+        if not bool(alive.all()):
+            with torch.no_grad():  # a stopped pair never moves (a non-finite loss would give it NaN gradients)
+                for x in v.values():
+                    x.grad[~alive] = 0.0
         # a short warm-up (Adam's first steps move every parameter by about the learning rate),
         # then cosine decay to a tenth
         scale = min(1.0, (it + 1) / WARMUP) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * it / max(config.iterations, 1))))

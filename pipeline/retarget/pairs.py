@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,7 +30,7 @@ from .config import RetargetConfig
 from .contacts import SourceContacts, contact_offsets, degenerate_reason, map_points, source_contacts
 from .gate import gate_reasons
 from .kinematics import leg_poles
-from .optimise import PairProblem, PairSolution, solve
+from .optimise import PairProblem, PairSolution, padded_frames, solve
 from .placement import centred_placement, hull_points, initial_placement, resting_frames
 
 
@@ -224,10 +225,14 @@ def _check_item(i: int, item: RetargetItem) -> None:
 
 def retarget(items: list[RetargetItem], config: RetargetConfig = RetargetConfig(),
              quality: QualitySpec = QualitySpec(), recipe_hash: str | None = None,
-             queries: dict[str, MeshQuery] | None = None, inject_lr: float | None = None) -> list[RetargetResult]:
+             queries: dict[str, MeshQuery] | None = None, inject_lr: float | None = None,
+             on_result: Callable[[int, RetargetResult], None] | None = None) -> list[RetargetResult]:
     """Retarget every item; one result per item, in order, accepted or rejected with its reasons.
 
-    Items are optimised ``config.batch_size`` at a time. ``queries`` caches a
+    Items are optimised up to ``config.batch_size`` at a time, each batch holding items of one
+    frame bucket (:func:`~.optimise.padded_frames`, in the order they come): a result is then the
+    same bits whatever the batch size and whichever items share its batch. ``on_result(i, result)``
+    is called as each item's result is made (a caller can keep it at once); ``queries`` caches a
     :class:`~pipeline.contacts.MeshQuery` per object id across calls."""
     for i, it in enumerate(items):
         _check_item(i, it)
@@ -239,20 +244,24 @@ def retarget(items: list[RetargetItem], config: RetargetConfig = RetargetConfig(
         return queries[obj.object_id]
 
     results: list[RetargetResult | None] = [None] * len(items)
-    pending: list[tuple[int, PairProblem, SourceContacts, dict, float]] = []
+    # the problems waiting for their batch, per frame bucket (dicts keep the buckets' first-seen order)
+    pending: dict[int, list[tuple[int, PairProblem, SourceContacts, dict, float]]] = {}
 
-    def flush() -> None:
-        if not pending:
-            return
+    def done(i: int, result: RetargetResult) -> None:
+        results[i] = result
+        if on_result is not None:
+            on_result(i, result)
+
+    def flush(bucket: int) -> None:
+        batch = pending.pop(bucket)
         t0 = time.perf_counter()
-        sols = solve([p for _, p, _, _, _ in pending], config, inject_lr)
-        share = (time.perf_counter() - t0) / len(pending)
-        for (i, _, contacts, src_metrics, prep_s), sol in zip(pending, sols):
+        sols = solve([p for _, p, _, _, _ in batch], config, inject_lr)
+        share = (time.perf_counter() - t0) / len(batch)
+        for (i, _, contacts, src_metrics, prep_s), sol in zip(batch, sols):
             t1 = time.perf_counter()
-            results[i] = _finish(items[i], sol, contacts, src_metrics, config, quality, recipe_hash,
-                                 q(items[i].target_object))
-            results[i].seconds = prep_s + share + time.perf_counter() - t1
-        pending.clear()
+            res = _finish(items[i], sol, contacts, src_metrics, config, quality, recipe_hash, q(items[i].target_object))
+            res.seconds = prep_s + share + time.perf_counter() - t1
+            done(i, res)
 
     for i, item in enumerate(items):
         t0 = time.perf_counter()
@@ -265,13 +274,16 @@ def retarget(items: list[RetargetItem], config: RetargetConfig = RetargetConfig(
                                             item.source_object, sq, src.fps)
         problem, why = build_problem(item, contacts, sq, tq, config)
         if problem is None:
-            results[i] = _rejected_early(item, contacts, src_metrics, config, quality, recipe_hash, tq, why)
-            results[i].seconds = time.perf_counter() - t0
+            res = _rejected_early(item, contacts, src_metrics, config, quality, recipe_hash, tq, why)
+            res.seconds = time.perf_counter() - t0
+            done(i, res)
             continue
-        pending.append((i, problem, contacts, src_metrics, time.perf_counter() - t0))
-        if len(pending) >= config.batch_size:
-            flush()
-    flush()
+        bucket = padded_frames(problem.num_frames)
+        pending.setdefault(bucket, []).append((i, problem, contacts, src_metrics, time.perf_counter() - t0))
+        if len(pending[bucket]) >= config.batch_size:
+            flush(bucket)
+    for bucket in list(pending):
+        flush(bucket)
     return results  # type: ignore[return-value]
 
 

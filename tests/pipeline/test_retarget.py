@@ -192,19 +192,54 @@ def test_a_diverging_optimisation_is_stopped_and_rejected(data):
     assert np.isfinite(bad.record.joints).all() and np.isfinite(bad.record.obj_t).all()
 
 
+def _first(rec, n):
+    """The record's first n frames (metrics cleared: they are measured again)."""
+    per_frame = {k: getattr(rec, k)[:n] for k in ("joints", "hand_rot", "obj_R", "obj_t", "contacts", "foot_contacts")}
+    return dataclasses.replace(rec, **per_frame, quality=dataclasses.replace(rec.quality, metrics={}))
+
+
+def _same(x, y) -> bool:
+    return (np.array_equal(x.record.joints, y.record.joints) and np.array_equal(x.record.obj_R, y.record.obj_R)
+            and np.array_equal(x.record.obj_t, y.record.obj_t) and x.record.quality == y.record.quality)
+
+
 @pytest.mark.slow
-def test_results_are_deterministic_and_nearly_independent_of_the_batch(data):
-    a = _pair(data, "box")
-    b = _pair(data, "bottle")
-    items = [RetargetItem(r, s, t, correspondence_for(None, None, s, t)) for r, s, t in (a, b)]
-    first, again = retarget(items, FAST), retarget(items, FAST)
-    for x, y in zip(first, again):  # same batch, same bytes
-        assert np.array_equal(x.record.joints, y.record.joints) and np.array_equal(x.record.obj_t, y.record.obj_t)
-    # another batch (padding, float32 reduction order) moves a result by well under a centimetre;
-    # flows plan batches from item keys, so a rebuild reproduces the bytes
-    alone = retarget(items[:1], FAST)[0]
-    assert np.abs(alone.record.joints - first[0].record.joints).max() < 5e-3
-    assert alone.accepted == first[0].accepted
+def test_a_result_is_the_same_bits_in_any_batch_of_its_frame_bucket(data, monkeypatch):
+    """Pairs of three lengths of one frame bucket: each one's result alone equals its result in
+    a batch with the others, bit for bit, also next to a pair whose loss is not finite (stopped as
+    diverged at once) -- what lets the flows batch pairs without builds depending on the batching."""
+    import pipeline.retarget.pairs as pairs_module
+    from pipeline.retarget.optimise import FRAME_BUCKET, padded_frames, solve
+
+    config = dataclasses.replace(FAST, iterations=30, min_iterations=10)
+    top = padded_frames(min(r.num_frames for r in data[0]) - FRAME_BUCKET)
+    lengths = (top, top - 3, top - FRAME_BUCKET + 1)
+    assert len({padded_frames(n) for n in lengths}) == 1
+    items = []
+    for (rec, src, tgt), n in zip((_pair(data, "box"), _pair(data, "bottle"), _pair(data, "box")), lengths):
+        items.append(RetargetItem(_first(rec, n), src, tgt, correspondence_for(None, None, src, tgt)))
+    problems = []
+    monkeypatch.setattr(pairs_module, "solve", lambda ps, c, lr=None: problems.extend(ps) or solve(ps, c, lr))
+    alone = [retarget([it], config)[0] for it in items]
+    monkeypatch.undo()
+    assert all(r.solution is not None and not r.solution.diverged for r in alone) and len(problems) == 3
+    seen = []
+    together = retarget(items, dataclasses.replace(config, batch_size=8), on_result=lambda i, r: seen.append(i))
+    assert sorted(seen) == [0, 1, 2]
+    for a, b in zip(alone, together):
+        assert _same(a, b)
+    assert _same(retarget(items[:2], dataclasses.replace(config, batch_size=2))[1], alone[1])
+    # a pair of another bucket is not batched with them (it would pad them)
+    other = RetargetItem(_first(items[0].source, top + 1), items[0].source_object, items[0].target_object,
+                         items[0].correspondence)
+    assert _same(retarget([other, items[2]], dataclasses.replace(config, batch_size=8))[1], alone[2])
+    # a partner whose loss is not finite is stopped at once; the others go on as alone
+    broken = dataclasses.replace(problems[1], hull=np.full_like(problems[1].hull, np.nan))
+    sols = solve([problems[0], broken, problems[2]], config)
+    assert sols[1].diverged and "at iteration 0" in sols[1].diverged and np.isfinite(sols[1].joints).all()
+    for n in (0, 2):
+        assert np.array_equal(sols[n].joints, alone[n].solution.joints)
+        assert np.array_equal(sols[n].obj_t, alone[n].solution.obj_t)
 
 
 def test_loss_terms_of_a_padded_batch_equal_each_pair_alone(data, monkeypatch):
@@ -414,7 +449,8 @@ def test_near_term_keeps_near_hands_at_their_distance_and_far_hands_clear(data):
     for moved in (False, True):
         v["t"] = onto if moved else b.t0.clone()
         got = float(obj.terms(v)["near"][0])
-        R, t, J, _ = (x.detach().numpy()[0] if torch.is_tensor(x) else x for x in obj.pose(v))
+        T = rec.num_frames  # the batch is padded to a whole frame bucket
+        R, t, J, _ = (x.detach().numpy()[0, :T] if torch.is_tensor(x) else x for x in obj.pose(v))
         local = np.einsum("tji,tmj->tmi", R, J - t[:, None])  # R^T (x - t)
         d = sample_sdf_grid(tgt.sdf_grid, tgt.sdf_min, tgt.sdf_max, local)
         want = (np.where(problem.near_mask, (d - problem.near_distance) ** 2, 0)
