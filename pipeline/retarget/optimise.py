@@ -31,8 +31,8 @@ a batch, and a batch's pairs share that length: every pair's computation is then
 for bit, alone or next to any pairs of its bucket (tested), so batching pairs for speed (1.4x on 4
 pairs here) leaves every result as it is.
 
-Shapes: N pairs, T frames (padded: ``padded_frames`` of the longest), C contacts, K capsules, P object points,
-H hull points, G the signed-distance grid's resolution.
+Shapes: N pairs, T frames (``padded_frames`` of the longest), C contacts, K capsules, P object
+points, H hull points, G the signed-distance grid's resolution.
 """
 
 from __future__ import annotations
