@@ -116,8 +116,14 @@ def test_report_renders_without_errors_and_its_pictures_are_not_blank(browser, a
 
 
 def test_viewer_plays_and_its_slider_changes_the_frame(browser, augmented_dataset, tmp_path):
+    from pipeline.records import records_from_table
+
     ds = str(augmented_dataset / "out")
-    sid = next(e.sequence_id for e in Dataset.open(ds).lock.items if e.kind == "augmented")
+    # the augmented sequence whose first and last frames are farthest apart (body and object), so
+    # that the two frames must look different (another may end where it began)
+    rows = [r for r in records_from_table(Dataset.open(ds).read("sequences")) if r.provenance.kind == "augmented"]
+    sid = max(rows, key=lambda r: np.abs(r.joints[-1] - r.joints[0]).max() + np.abs(r.obj_t[-1] - r.obj_t[0]).max()
+              ).sequence_id
     out = tmp_path / "view.html"
     assert main(["view", ds, sid, "--out", str(out)]) == 0
     page, errors = _open(browser, out)
