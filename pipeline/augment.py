@@ -35,7 +35,7 @@ import hashlib
 import json
 import os
 import shutil
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -409,7 +409,10 @@ def _run_items(out: str, stage_folder: str, items: list[Item], settings: Setting
         rows[todo[i].key] = {"key": todo[i].key, "accepted": res.accepted,
                              "reason": res.record.quality.reject_reason, "seconds": round(res.seconds, 3)}
 
-    retarget(work, settings.retarget, settings.quality, None, {}, on_result=keep)
+    # batching leaves results as they are with one torch thread per optimisation (tested); with
+    # more, torch may split a reduction by the batch's size, so each pair is solved alone
+    config = settings.retarget if settings.retarget.threads == 1 else replace(settings.retarget, batch_size=1)
+    retarget(work, config, settings.quality, None, {}, on_result=keep)
     return [rows[it.key] for it in items]
 
 
@@ -473,7 +476,7 @@ def retarget_tasks(items: list[Item], per_task: int) -> list[list[Item]]:
 
 
 def partition(items: list[Item], chunks: int) -> list[list[Item]]:
-    """Split items (sorted by key) into at most ``chunks`` contiguous runs of near-equal size."""
+    """Split a list (in its order) into at most ``chunks`` contiguous runs of near-equal size."""
     chunks = max(1, min(chunks, len(items)))
     bounds = np.linspace(0, len(items), chunks + 1).round().astype(int)
     return [items[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]

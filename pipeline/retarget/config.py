@@ -60,7 +60,7 @@ class RetargetConfig:
     max_root_horizontal: float = 0.15
     max_arm_angle: float = 1.0  # radians, each of shoulder, elbow, wrist delta (per component)
     max_finger_angle: float = 0.5  # radians, each finger's base
-    batch_size: int = 8  # pairs optimised together (of one frame bucket: a result does not depend on it)
+    batch_size: int = 8  # pairs optimised together (of one frame bucket: with threads 1, results do not depend on it)
     threads: int = 1  # torch threads per optimisation; fixed so results do not depend on the machine
     min_mapped_spread: float = 0.25  # mapped contact spread / source spread below this: degenerate
     min_confidence: float = 0.05  # mean correspondence confidence of contacts below this: degenerate
