@@ -24,9 +24,13 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "ERROR")
 # the test server's periodic services (schedules, late runs, workers, cleanup, automations) have
-# nothing to do here but poll its database on the cores the tests use
+# nothing to do here but poll its database on the cores the tests use; and no test reads the
+# events or task runs that the event persister and task run recorder would write from every task's
+# events (1.1 s of the server's CPU per build of the small augmentation recipe: 1.4 s with them,
+# 0.25 s without; flow runs and artifacts are written by the API itself and are kept)
 for _service in ("SCHEDULER", "LATE_RUNS", "FOREMAN", "CANCELLATION_CLEANUP", "PAUSE_EXPIRATIONS", "REPOSSESSOR",
-                 "CLEANUP_RECONCILER", "DB_VACUUM", "TRIGGERS", "EVENT_LOGGER"):
+                 "CLEANUP_RECONCILER", "DB_VACUUM", "TRIGGERS", "EVENT_LOGGER", "EVENT_PERSISTER",
+                 "TASK_RUN_RECORDER"):
     os.environ.setdefault(f"PREFECT_SERVER_SERVICES_{_service}_ENABLED", "false")
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -93,20 +93,18 @@ def test_incremental_rebuilds_equal_from_scratch_builds(built, tmp_path):
     assert r["reused"] == len([e for e in before.values() if e.kind == "augmented"])
     assert _items(out) == before and _files(out) == files
 
-    # one object mesh changed: exactly that object's items recomputed
+    # one object mesh changed and one source sequence added, in one build: exactly that object's
+    # items and the new sequence's computed, every other item reused. Compared with a from-scratch
+    # build of both changes: a stale reused row or a wrong recomputed one shows here.
     crate = tmp / "main" / "meshes" / "box" / "crate.obj"
     crate_ids = {o.object_id for o in _objects(out) if o.name == "crate"}
     uses_crate = [k for k, e in before.items() if e.kind == "augmented" and e.object_id in crate_ids]
     assert uses_crate, "the test needs items that target the crate"
     write_box(crate, (0.5, 0.26, 0.36))
-    r = _build(recipe)
-    assert r["computed"] == len(uses_crate) and r["removed"] == len(uses_crate)
-
-    # one source sequence added: only its items computed. Compared with a from-scratch build of
-    # both changes: the crate's recomputed rows are kept in this build, so a wrong one shows here.
     recipe = _recipe(tmp / "main", sources=[{"kind": "synthetic", "num_sequences": 5}])
     r = _build(recipe)
-    assert r["computed"] == 2 and r["reused"] == 8 and r["models_trained"] == 0
+    assert r["removed"] == len(uses_crate) and r["computed"] == len(uses_crate) + 2
+    assert r["reused"] == 8 - len(uses_crate) and r["models_trained"] == 0
     assert _files(out) == _scratch(tmp, "scratch_seq", sources=[{"kind": "synthetic", "num_sequences": 5}])
 
     # a retargeting weight changed and an object removed, in one build: every other item

@@ -256,7 +256,8 @@ def test_resume_continues_exactly(tiny_dataset, tmp_path):
 def test_a_run_killed_mid_epoch_resumes_exactly(tiny_dataset, tmp_path):
     cfg = tmp_path / "cfg.yaml"
     cfg.write_text(yaml.safe_dump(_short(run={"ckpt_every": 3, "log_every": 3, "val_every": 1000})))
-    common = ["--dataset", str(tiny_dataset), "--config", str(cfg), "--steps", "60", "--quiet"]
+    steps = 30  # a kill lands near step 6; a step takes ~0.1 s here
+    common = ["--dataset", str(tiny_dataset), "--config", str(cfg), "--steps", str(steps), "--quiet"]
     # the uninterrupted run goes on beside the one to kill (their numbers do not depend on timing),
     # each process on one of the two cores (every run of the test with the same thread count)
     env = dict(os.environ, OMP_NUM_THREADS="1")
@@ -277,7 +278,7 @@ def test_a_run_killed_mid_epoch_resumes_exactly(tiny_dataset, tmp_path):
         child.send_signal(signal.SIGKILL)
         assert child.wait(60) == -signal.SIGKILL
         ckpt = load_checkpoint(run / CHECKPOINT)
-        assert 6 <= ckpt["step"] < 60 and ckpt["samplers"][0]["position"] > 0, ckpt["samplers"]
+        assert 6 <= ckpt["step"] < steps and ckpt["samplers"][0]["position"] > 0, ckpt["samplers"]
         again = _cli("train", "--out", str(run), "--dataset", str(tiny_dataset), "--resume", "--quiet", env=env)
         assert again.returncode == 0, again.stderr
         assert whole.wait(300) == 0, whole.stderr.read()

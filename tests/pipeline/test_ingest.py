@@ -213,7 +213,8 @@ def test_sigkilled_build_leaves_a_readable_dataset(tiny_dataset, tmp_path):
     copy = tmp_path / "ds"
     shutil.copytree(tiny_dataset, copy)
     # new objects and many small shards: the build spends a while writing files before its commit
-    bigger = write_recipe(tmp_path / "r2", sources=[{"kind": "synthetic", "num_sequences": 30, "seed": 0}],
+    # (30 files in about a second here, against a poll every 20 ms)
+    bigger = write_recipe(tmp_path / "r2", sources=[{"kind": "synthetic", "num_sequences": 12, "seed": 0}],
                           objects=[{"kind": "synthetic", "instances_per_category": 3, "seed": 0}],
                           shards={"target_bytes": 16384, "row_group_rows": 1})
     old_files = set(data_files(copy))
