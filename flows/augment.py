@@ -14,6 +14,7 @@ store (tasks have no cache policy and do not persist results).
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import os
 import time
@@ -201,6 +202,14 @@ def task_runner(kind: str, workers: int | None = None, address: str | None = Non
     raise ValueError(f"runner: expected threads, processes or dask, got {kind!r}")
 
 
+@functools.lru_cache(maxsize=None)
+def _flow(runner: str, workers: int | None, address: str | None):
+    """The flow with the task runner of ``runner`` (one per configuration: Prefect builds the
+    parameter schema of every ``with_options`` copy, 65 ms here; each run enters a duplicate of the
+    runner, never the runner itself)."""
+    return augment_flow.with_options(task_runner=task_runner(runner, workers, address))
+
+
 _SERVER = None  # this process's temporary Prefect server, started once, stopped at exit
 
 
@@ -215,7 +224,7 @@ def prefect_api():
     global _SERVER
     from prefect.settings import PREFECT_API_URL, temporary_settings
 
-    url = PREFECT_API_URL.value()
+    url = configured = PREFECT_API_URL.value()
     if not url:
         if _SERVER is None:
             from prefect.server.api.server import SubprocessASGIServer
@@ -226,8 +235,11 @@ def prefect_api():
     old = os.environ.get("PREFECT_API_URL")
     os.environ["PREFECT_API_URL"] = url
     try:
-        with temporary_settings(updates={PREFECT_API_URL: url}):
+        if url == configured:  # the settings name it already (a copy of them costs 70 ms here)
             yield url
+        else:
+            with temporary_settings(updates={PREFECT_API_URL: url}):
+                yield url
     finally:
         if old is None:
             os.environ.pop("PREFECT_API_URL", None)
@@ -247,8 +259,7 @@ def run_augment(recipe: Recipe, runner: str = "processes", workers: int | None =
             parts = PARTS_PER_WORKER * (workers or 8)
         else:
             parts = PARTS_PER_WORKER * (workers or os.cpu_count() or 1)
-        state = augment_flow.with_options(task_runner=task_runner(runner, workers, address))(
-            recipe, say, progress, parts, return_state=True)
+        state = _flow(runner, workers, address)(recipe, say, progress, parts, return_state=True)
     if state.is_failed():
         data = state.result(raise_on_failure=False)
         if isinstance(data, dict) and "checks_failed" in data:
