@@ -40,7 +40,7 @@ def evaluator(gt, tmp_path_factory):
     cfg = folder / "ev.yaml"
     cfg.write_text(yaml.safe_dump({"width": 64, "ff": 128, "max_frames": 60, "warmup_steps": 20}))
     out = folder / "ev.pt"
-    assert main(["evaluator", "train", "--dataset", str(gt), "--out", str(out), "--steps", "150",
+    assert main(["evaluator", "train", "--dataset", str(gt), "--out", str(out), "--steps", "80",
                  "--config", str(cfg), "--quiet"]) == 0
     return out
 
@@ -54,10 +54,10 @@ def test_the_evaluator_ranks_matching_text_above_random_text(evaluator, capsys):
     ck = torch.load(evaluator, weights_only=False)
     rp = ck["training"]["r_precision_train"]
     assert rp is not None and len(rp) == 3
-    assert rp[2] > 0.5  # top-3 at batch 32; chance is 3/32 = 0.094
+    assert rp[2] > 0.5  # top-3 at batch 32 (0.84 after these 80 steps here); chance is 3/32 = 0.094
     assert rp[0] <= rp[1] <= rp[2]
     assert ck["layout"]["features"] == 549 and ck["dataset"]["lock_sha256"]
-    assert ck["config"]["max_frames"] == 60 and ck["config"]["steps"] == 150
+    assert ck["config"]["max_frames"] == 60 and ck["config"]["steps"] == 80
 
 
 def test_a_dataset_against_itself_scores_fid_zero_and_contact_f1_one(gt, evaluator, tmp_path, capsys):

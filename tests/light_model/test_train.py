@@ -202,9 +202,9 @@ def test_overfits_four_windows(four_sequences, tmp_path, monkeypatch):
 
     board = _Board()
     monkeypatch.setattr(train_module, "tensorboard_writer", lambda run_dir: board)
-    steps = 200
+    steps = 120  # final loss 0.025, 0.021 of the first, here
     cfg = train_config("tiny", {"data": {"length": 64, "start": "first"}, "loss": {"text_dropout": 0.0},
-                                "optim": {"batch_size": 4, "lr": 3e-3, "warmup_steps": 10, "decay_steps": steps},
+                                "optim": {"batch_size": 4, "lr": 5e-3, "warmup_steps": 10, "decay_steps": steps},
                                 "run": {"log_every": 10, "val_split": "none", "ckpt_every": steps}})
     r = train(four_sequences, tmp_path / "run", cfg, steps=steps, say=lambda m: None)
     logs = [x for x in _records(tmp_path / "run") if x["kind"] == "train"]
