@@ -5,10 +5,12 @@ shards), commit. A fail-level check stops the build before the commit: the previ
 the committed one, the report goes to ``reports/failed-build/`` and the staged items are kept, so
 a rerun (with the problem fixed or a threshold changed) reuses them.
 
-Wiring only; the stages are :mod:`pipeline.augment`. Tasks pass small references (paths, keys,
-counts), except the sources stage's jobs, whose objects and rows travel to and from the workers;
-everything that must persist is written into the dataset folder, never into Prefect's result
-store (tasks have no cache policy and do not persist results).
+Wiring only; the stages are :mod:`pipeline.augment`. Tasks pass small references (the dataset's
+location, keys, the sources stage's file list, counts), except the sources stage's jobs, whose
+objects and rows travel to and from the workers; everything that must persist is written into the
+dataset's own store (a folder or a bucket), never into Prefect's result store (tasks have no cache
+policy and do not persist results), so workers need no disk in common with the flow. The build
+holds the output's lease (:mod:`pipeline.shards.lease`) from its first step to its commit.
 """
 
 from __future__ import annotations
@@ -29,8 +31,9 @@ from prefect.states import Failed
 from pipeline import augment as A
 from pipeline import report as R
 from pipeline.ingest import run_jobs
-from pipeline.shards.dataset import BuildLock, Dataset
-from pipeline.shards.files import resolve
+from pipeline.shards.dataset import Dataset
+from pipeline.shards.files import check_location, is_uri, join, resolve
+from pipeline.shards.lease import DEFAULT_TTL, BuildLease, check_lease
 from schemas.recipe import Recipe
 
 TASK = dict(cache_policy=NONE, persist_result=False, retries=0)
@@ -56,13 +59,13 @@ def spread(parts: int) -> Callable[[Callable, list[tuple]], list]:
 
 
 @task(name="correspondence-model", **TASK)
-def model_task(out: str, stage_folder: str, plan: A.ModelPlan, settings: A.Settings) -> str:
-    return A.ensure_model(out, stage_folder, plan, settings.correspondence)
+def model_task(out: str, stage: A.SourceStage, plan: A.ModelPlan, settings: A.Settings) -> str:
+    return A.ensure_model(out, stage, plan, settings.correspondence)
 
 
 @task(name="retarget", **TASK)
-def retarget_task(out: str, stage_folder: str, items: list[A.Item], settings: A.Settings) -> list[dict]:
-    return A.run_items(out, stage_folder, items, settings)
+def retarget_task(out: str, stage: A.SourceStage, items: list[A.Item], settings: A.Settings) -> list[dict]:
+    return A.run_items(out, stage, items, settings)
 
 
 @task(name="write-shards", **TASK)
@@ -95,9 +98,9 @@ def _artifacts(report: R.Report) -> None:
 
 
 @task(name="commit", **TASK)
-def commit_task(out: str, pending: A.PendingBuild) -> str:
-    """Commit the build and publish its report in ``reports/``."""
-    return R.publish_staged(out, lambda: A.commit_pending(out, pending))
+def commit_task(out: str, pending: A.PendingBuild, lease: BuildLease) -> str:
+    """Commit the build (its lease renewed first) and publish its report in ``reports/``."""
+    return R.publish_staged(out, lambda: A.commit_pending(out, pending, lease))
 
 
 def _previous(out: str) -> Dataset | None:
@@ -106,11 +109,13 @@ def _previous(out: str) -> Dataset | None:
 
 @flow(name="augment", log_prints=False)
 def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
-                 progress: Callable[[str, int, int, str], None] | None = None, source_parts: int = 4) -> dict:
+                 progress: Callable[[str, int, int, str], None] | None = None, source_parts: int = 4,
+                 lease: bool = True, lease_ttl: float = DEFAULT_TTL) -> dict:
     """Full or incremental build of ``recipe`` at ``recipe.output``. ``say`` gets a line per
     stage; ``progress(stage, done, total, note)`` the counts of the long stages ("models",
     "retarget"), reported through ``say`` when it is None; ``source_parts``: tasks per kind of
-    sources job."""
+    sources job; ``lease``: hold the output's build lease (``lease_ttl`` seconds after its last
+    heartbeat)."""
     say = say or (lambda m: None)
     if progress is None:
         def progress(stage, done, total, note):
@@ -118,30 +123,38 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
     t0 = time.perf_counter()
     out = str(recipe.output)
     settings = A.check_recipe(recipe)
-    Path(out).mkdir(parents=True, exist_ok=True)
-    with BuildLock(out):
+    if not is_uri(out):
+        Path(out).mkdir(parents=True, exist_ok=True)
+    with BuildLease(out, lease_ttl, enabled=lease) as claim:
         previous, note = A.previous_build(out)
         if note:
             say(note)
         t_src = time.perf_counter()
         stage = A.build_sources(recipe, out, previous, mapper=spread(source_parts),
                                 progress=lambda m: say(f"{m} ({time.perf_counter() - t_src:.1f} s)"))
-        records, objects = A.load_stage(stage.folder)
-        models = A.plan_models(records, objects, settings.correspondence)
-        items = A.plan_items(recipe, settings, records, objects, models)
+        index, objects = A.stage_index(out, stage), A.stage_objects(out, stage)
+        models = A.plan_models(index, objects, settings.correspondence)
+        items = A.plan_items(recipe, settings, index, objects, models)
         plan = A.classify(out, items, previous)
         # every model an item uses is an input of the build: one deleted since the last build is
         # trained again (training is deterministic: the same bytes)
         need = sorted({i.source_model for i in plan.items} | {i.target_model for i in plan.items})
         trained = [m for m in models.values() if m.model_id in need and m.model_id != A.PCA_MODEL
-                   and not A.model_path(out, m.model_id).is_file()]
+                   and not A.model_exists(out, m.model_id)]
         on_disk = set(need) - {m.model_id for m in trained} - {A.PCA_MODEL}
-        idle = A.sources_without_contact(records)
+        idle = A.sources_without_contact(index)
         say(f"plan: {len(items)} items -- reuse {len(plan.reuse)}, resume {len(plan.resume)}, "
             f"compute {len(plan.compute)}, remove {len(plan.remove)}; "
             f"correspondence models: train {len(trained)}, reuse {len(on_disk)}"
             + (f"; {idle} source sequences without contact are not augmented" if idle else ""))
-        futures = [model_task.submit(out, stage.folder, m, settings) for m in trained]
+        if A.unchanged(recipe, previous, stage, plan, trained):
+            summary = R.committed_summary(out) or {}
+            say("nothing to rebuild: the committed dataset is this recipe's, every file as its lock lists")
+            return {"counts": previous.info.counts, "reused": len(plan.reuse), "resumed": 0, "computed": 0,
+                    "removed": 0, "models_trained": 0, "seconds": time.perf_counter() - t0, "retarget_seconds": 0.0,
+                    "report": join(resolve(out)[1], R.REPORTS), "status": summary.get("status", "pass"), "output": out,
+                    "unchanged": True}
+        futures = [model_task.submit(out, stage, m, settings) for m in trained]
         if futures:
             progress("models", 0, len(futures), "")
         for k, f in enumerate(futures):
@@ -151,7 +164,7 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
             say(f"retrained models differ from the previous build's: {len(moved)} reused items are computed")
         t_rt = time.perf_counter()
         chunks = A.retarget_tasks(plan.compute, ITEMS_PER_TASK)
-        futures = [retarget_task.submit(out, stage.folder, c, settings) for c in chunks]
+        futures = [retarget_task.submit(out, stage, c, settings) for c in chunks]
         if futures:
             progress("retarget", 0, len(plan.compute), "")
         done = rejected = 0
@@ -169,14 +182,14 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
             # raises ChecksFailed for the caller
             return Failed(message="checks failed, build not committed",
                           data={"checks_failed": checked["failed"], "report": R.reject_staged(out)})
-        report = commit_task(out, pending)
+        report = commit_task(out, pending, claim)
         counts = pending.counts
         say(f"report: {checked['status']} ({checked['seconds']:.1f} s)")
     seconds = time.perf_counter() - t0
     return {"counts": counts, "reused": len(plan.reuse), "resumed": len(plan.resume),
             "computed": len(plan.compute), "removed": len(plan.remove), "models_trained": len(trained),
             "seconds": seconds, "retarget_seconds": retarget_s, "report": report, "status": checked["status"],
-            "output": out}
+            "output": out, "unchanged": False}
 
 
 def task_runner(kind: str, workers: int | None = None, address: str | None = None):
@@ -249,17 +262,21 @@ def prefect_api():
 
 def run_augment(recipe: Recipe, runner: str = "processes", workers: int | None = None,
                 address: str | None = None, say: Callable[[str], None] | None = None,
-                progress: Callable[[str, int, int, str], None] | None = None) -> dict:
-    """Run the flow with the chosen task runner (checks the recipe before starting Prefect)."""
+                progress: Callable[[str, int, int, str], None] | None = None, lease: bool = True,
+                lease_ttl: float = DEFAULT_TTL) -> dict:
+    """Run the flow with the chosen task runner (checks the recipe and the output's store before
+    starting Prefect)."""
+    check_location(str(recipe.output))  # an unreachable store, a missing bucket, refused credentials
     A.check_recipe(recipe)
-    resolve(str(recipe.output))
     A.previous_build(str(recipe.output))  # a dataset of a newer format is refused before Prefect starts
+    if lease:
+        check_lease(str(recipe.output))  # a store without an exclusive create is refused before Prefect starts
     with prefect_api():
         if runner == "dask" and address:  # a cluster's size is not known here
             parts = PARTS_PER_WORKER * (workers or 8)
         else:
             parts = PARTS_PER_WORKER * (workers or os.cpu_count() or 1)
-        state = _flow(runner, workers, address)(recipe, say, progress, parts, return_state=True)
+        state = _flow(runner, workers, address)(recipe, say, progress, parts, lease, lease_ttl, return_state=True)
     if state.is_failed():
         data = state.result(raise_on_failure=False)
         if isinstance(data, dict) and "checks_failed" in data:

@@ -24,7 +24,8 @@ def cmd_ingest(args) -> int:
     con = Console.of(args)
     recipe = _recipe(args.recipe, args.out)
     con.say(f"ingest {recipe.name} -> {recipe.output}")
-    report = ingest(recipe, progress=lambda msg: con.detail(f"  {msg}"))
+    report = ingest(recipe, progress=lambda msg: con.detail(f"  {msg}"), lease=not args.no_lease,
+                    lease_ttl=args.lease_ttl)
     for r in report.rejected:
         con.say(f"  rejected {r.origin}: {r.reason}")
     for r in report.repairs:
@@ -207,7 +208,8 @@ def cmd_augment(args) -> int:
         if done >= total:
             bars.pop(stage).close()
 
-    r = run_augment(recipe, args.runner, args.workers, args.dask_address, say=con.say, progress=progress)
+    r = run_augment(recipe, args.runner, args.workers, args.dask_address, say=con.say, progress=progress,
+                    lease=not args.no_lease, lease_ttl=args.lease_ttl)
     c = r["counts"]
     con.say(f"done: {c['sequences']} sequences ({c['by_kind'].get('source', 0)} source, "
             f"{c['augmented_accepted']} augmented accepted, {c['augmented_rejected']} rejected); "
@@ -408,7 +410,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("ingest", help="build a dataset of source sequences and objects from a recipe", parents=[common])
     s.add_argument("recipe")
-    s.add_argument("--out", help="dataset location (overrides the recipe's output)")
+    s.add_argument("--out", help="dataset location: a folder or a store URI (overrides the recipe's output)")
+    _lease_options(s)
     s.set_defaults(func=cmd_ingest)
     s = sub.add_parser("info", help="counts of a dataset", parents=[common])
     s.add_argument("dataset")
@@ -437,10 +440,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_corr_eval)
     s = sub.add_parser("augment", help="build (or rebuild incrementally) the augmented dataset of a recipe", parents=[common])
     s.add_argument("recipe")
-    s.add_argument("--out", help="dataset location (overrides the recipe's output)")
+    s.add_argument("--out", help="dataset location: a folder or a store URI (overrides the recipe's output)")
     s.add_argument("--runner", choices=("threads", "processes", "dask"), default="processes")
     s.add_argument("--workers", type=int, default=None, help="local workers (default: all cores)")
     s.add_argument("--dask-address", help="scheduler address for --runner dask (default: a local cluster)")
+    _lease_options(s)
     s.set_defaults(func=cmd_augment)
     s = sub.add_parser("report", help="(re)make a dataset's data-quality report; exit 1 when a fail-level check fails", parents=[common])
     s.add_argument("dataset")
@@ -536,6 +540,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _lease_options(s) -> None:
+    from pipeline.shards.lease import DEFAULT_TTL
+
+    s.add_argument("--no-lease", action="store_true",
+                   help="build without claiming the output (for stores with no exclusive create: make sure "
+                        "no other build writes there)")
+    s.add_argument("--lease-ttl", type=float, default=DEFAULT_TTL,
+                   help=f"seconds a killed build's claim on the output lasts after its last heartbeat "
+                        f"(default {DEFAULT_TTL:.0f})")
+
+
 def main(argv: list[str] | None = None) -> int:
     from pipeline.report import ChecksFailed
 
@@ -549,7 +564,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc.args[0] if isinstance(exc, KeyError) and exc.args else exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # a clear line for known failure kinds, not a traceback
-        from pipeline.shards.dataset import BuildLocked
+        from pipeline.shards.lease import BuildLocked
         from pipeline.sources.smplh import SmplhUnavailable
 
         if isinstance(exc, (BuildLocked, SmplhUnavailable, FileNotFoundError)):

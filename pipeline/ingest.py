@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,14 +26,16 @@ from .contacts import MeshQuery, contact_labels, foot_contacts, joint_object_dis
 from .objects import PreparedObject, prepare_object
 from .records import Provenance, Quality, SequenceRecord, objects_table, sequence_content_id, sequences_table
 from .rotation import matrix_to_rot6d
-from .shards.dataset import BuildLock, commit, committed_lock, discard_written, refuse_newer_format
-from .shards.files import resolve
+from .shards.dataset import commit, committed_lock, discard_written, refuse_newer_format
+from .shards.files import check_location, resolve
+from .shards.lease import DEFAULT_TTL, BuildLease
 from .shards.stats import STAT_FEATURES, compute, merge
 from .shards.writer import ParquetSettings, write_table_shards
 from .skeleton import hand_rotation_scalars
 from .sources.interact import read_interact_sequence, sequence_dirs
 from .sources.joints_npz import list_joints_npz, read_joints_npz
-from .sources.meshes import MeshError, list_mesh_folder, read_mesh
+from .sources import remote
+from .sources.meshes import MESH_SUFFIXES, MeshEntry, MeshError, category_mapping, list_mesh_folder, read_mesh
 from .sources.omomo import load_records, read_omomo_record
 from .sources.record import RawSequence
 from .sources.smplh import SmplhUnavailable
@@ -44,6 +46,7 @@ from .synthetic.motion import Infeasible
 from .version import code_version
 
 USER_LICENCE = "user-supplied (see the source's own licence)"
+CHUNK = 128  # sequences whose rows are made together: the most rows a build holds at once
 Progress = Callable[[str], None]
 # runs ``fn(*job)`` for every job and returns the results in the jobs' order: ``run_jobs`` here, in
 # this process; the augment flow's spreads the jobs over its task runner's workers
@@ -88,7 +91,8 @@ class IngestReport:
 def load_libraries(recipe: Recipe, rejected: list[RejectedInput], repairs: list[str],
                    mapper: Mapper = run_jobs) -> Library:
     """Step 1: every object library of the recipe, prepared (normalisation, samples, SDF, BPS),
-    one job per object (``mapper``)."""
+    one job per object (``mapper``). A library on a store is listed here and each mesh is read
+    by its job (:mod:`pipeline.sources.remote`)."""
     lib = Library()
     for spec in recipe.objects:
         if spec.kind == "synthetic":
@@ -98,21 +102,54 @@ def load_libraries(recipe: Recipe, rejected: list[RejectedInput], repairs: list[
             for o in objs:
                 lib.add(o.prepared, f"synthetic:{spec.seed}:{o.prepared.name}")
             continue
-        entries = list_mesh_folder(spec.path, spec.category_map)
+        entries = library_entries(spec.path, spec.category_map)
         jobs = [(str(e.path), e.name, e.category, MESH_UNITS[spec.unit], spec.up_axis or "y") for e in entries]
         for entry, (obj, reason, fixed) in zip(entries, mapper(read_object, jobs)):
+            origin = remote.plain(str(entry.path))
             if obj is None:
-                rejected.append(RejectedInput(str(entry.path), reason))
+                rejected.append(RejectedInput(origin, reason))
             else:
                 repairs.extend(fixed)
-                lib.add(obj, str(entry.path))
+                lib.add(obj, origin)
     return lib
+
+
+def library_entries(root, category_map=None) -> list[MeshEntry]:
+    """The meshes of a library folder (local, or on a store: then each entry's path is its URI),
+    sorted by path; categories as :func:`pipeline.sources.meshes.list_mesh_folder` gives them."""
+    mapping = {}
+    if category_map is not None:
+        fs, path = resolve(str(category_map))
+        with fs.open_input_stream(path) as f:
+            mapping = category_mapping(f.read().decode(), remote.plain(str(category_map)))
+    if not remote.is_uri(root):
+        return list_mesh_folder(root, mapping=mapping)
+    out = []
+    for rel, _ in remote.list_tree(str(root)):
+        if Path(rel).suffix.lower() not in MESH_SUFFIXES:
+            continue
+        parent = rel.rsplit("/", 1)[0].rsplit("/", 1)[-1] if "/" in rel else None
+        cat = mapping.get(rel, mapping.get(Path(rel).stem, parent))
+        out.append(MeshEntry(remote.child(str(root), rel), Path(rel).stem, cat or "uncategorised"))
+    return out
 
 
 def read_object(path: str, name: str, category: str, scale: float, up_axis: str = "y"
                 ) -> tuple[PreparedObject | None, str | None, list[str]]:
     """A library mesh read and prepared: (the object, None, the repairs made), or (None, the
-    reason it was refused, [])."""
+    reason it was refused, []). ``path``: a local file, or a store URI (fetched into a temporary
+    folder of the process that runs this)."""
+    if remote.is_uri(path):
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="light-hoi-mesh-") as tmp:
+            try:
+                local = str(remote.fetch(path, tmp))
+            except OSError as exc:
+                return None, f"cannot read it from the store ({str(exc).splitlines()[0]})", []
+            obj, reason, fixed = read_object(local, name, category, scale, up_axis)
+        name_of = remote.plain(path)
+        return obj, None if reason is None else reason.replace(local, name_of), [r.replace(local, name_of) for r in fixed]
     try:
         mesh = read_mesh(path, scale, up_axis)
         obj = prepare_object(mesh.vertices, mesh.faces, name=name, category=category,
@@ -131,38 +168,46 @@ def _synthetic_job(k: int, objects: list[SyntheticObject], seed: int, capture_no
 
 
 def read_sources(recipe: Recipe, lib: Library, rejected: list[RejectedInput],
-                 progress: Progress | None = None, mapper: Mapper = run_jobs) -> list[RawSequence]:
+                 progress: Progress | None = None, mapper: Mapper = run_jobs, mirror: remote.Mirror | None = None,
+                 chunk: int = CHUNK) -> Iterator[list[RawSequence]]:
     """Step 2: every sequence of every source, canonicalised (y up, 30 fps; the source's
-    ``up_axis`` says what is up in its files). A file that cannot be read is rejected with its
-    reason; a missing SMPL-H folder stops the build. Synthetic sequences are one job each
-    (``mapper``)."""
-    out: list[RawSequence] = []
+    ``up_axis`` says what is up in its files), in lists of at most ``chunk`` in the sources' order.
+    A file that cannot be read is rejected with its reason; a missing SMPL-H folder stops the
+    build. Synthetic sequences are one job each (``mapper``). Sources on a store are read from
+    ``mirror``'s local copies (named by their URIs once :meth:`~pipeline.sources.remote.Mirror.name`
+    renames the origins)."""
+    mirror = mirror or remote.Mirror()
     for spec in recipe.sources:
         name = spec.name or spec.kind
         up = spec.up_axis  # None: the reader's default (joints_npz: each file's own entry)
         if spec.kind == "synthetic":
-            made = mapper(_synthetic_job, [(k, lib.synthetic, spec.seed, spec.capture_noise)
-                                           for k in range(spec.num_sequences)])
-            for k, raw in enumerate(made):
-                if isinstance(raw, str):
-                    rejected.append(RejectedInput(f"synthetic:{spec.seed}:{k}", raw))
-                else:
-                    out.append(raw)
+            infeasible = 0
+            for start in range(0, spec.num_sequences, chunk):
+                ks = range(start, min(start + chunk, spec.num_sequences))
+                made = mapper(_synthetic_job, [(k, lib.synthetic, spec.seed, spec.capture_noise) for k in ks])
+                out = []
+                for k, raw in zip(ks, made):
+                    if isinstance(raw, str):
+                        rejected.append(RejectedInput(f"synthetic:{spec.seed}:{k}", raw))
+                        infeasible += 1
+                    else:
+                        out.append(raw)
+                yield out
             if progress:
-                infeasible = sum(isinstance(raw, str) for raw in made)
                 progress(f"generated {spec.num_sequences} synthetic sequences ({infeasible} infeasible)")
             continue
+        path, smplh = mirror.local(spec.path), mirror.local(spec.smplh_dir)
         if spec.kind == "joints_npz":
-            jobs = [(str(p), lambda p=p: read_joints_npz(p, name, up_axis=up)) for p in list_joints_npz(spec.path)]
+            jobs = [(str(p), lambda p=p: read_joints_npz(p, name, up_axis=up)) for p in list_joints_npz(path)]
         elif spec.kind == "interact":
-            jobs = [(str(d), lambda d=d: read_interact_sequence(d, spec.smplh_dir, name, up_axis=up or "y"))
-                    for d in sequence_dirs(spec.path)]
+            jobs = [(str(d), lambda d=d: read_interact_sequence(d, smplh, name, up_axis=up or "y"))
+                    for d in sequence_dirs(path)]
         else:
-            recs = load_records(spec.path)
-            jobs = [(f"{spec.path}#{i}", lambda r=r, i=i: read_omomo_record(r, spec.mesh_dir, spec.smplh_dir,
-                                                                             f"{spec.path}#{i}", name,
-                                                                             up_axis=up or "z"))
+            recs, mesh_dir = load_records(path), mirror.local(spec.mesh_dir)
+            jobs = [(f"{path}#{i}", lambda r=r, i=i: read_omomo_record(r, mesh_dir, smplh, f"{path}#{i}", name,
+                                                                        up_axis=up or "z"))
                     for i, r in enumerate(recs)]
+        out = []
         for origin, job in jobs:
             try:
                 out.append(job())
@@ -170,7 +215,11 @@ def read_sources(recipe: Recipe, lib: Library, rejected: list[RejectedInput],
                 raise
             except (ValueError, OSError, KeyError) as exc:
                 rejected.append(RejectedInput(origin, str(exc)))
-    return out
+            if len(out) == chunk:
+                yield out
+                out = []
+        if out:
+            yield out
 
 
 def resolve_objects(raws: list[RawSequence], lib: Library, rejected: list[RejectedInput],
@@ -219,32 +268,52 @@ def source_record(raw: RawSequence, obj: PreparedObject, recipe_hash: str | None
     )
 
 
-def feature_stats(records: list[SequenceRecord]) -> dict:
-    """Mergeable statistics of the model features over all frames of ``records``."""
-    feats = {name: compute(np.zeros((0, d))) for name, d in STAT_FEATURES.items()}
-    for r in records:
-        parts = {"joints": r.joints.reshape(len(r.joints), -1), "hand_rot": r.hand_rot,
-                 "obj_rot6d": matrix_to_rot6d(r.obj_R), "obj_trans": r.obj_t}
-        for name, v in parts.items():
-            feats[name] = merge(feats[name], compute(np.asarray(v, dtype=np.float32)))
-    return feats
+class RowTally:
+    """Counts and feature statistics of sequence rows seen a few at a time, equal to those of all
+    the rows at once: the statistics are merged row by row in the order given (of every row, or
+    with ``accepted_only`` of the accepted ones)."""
 
+    def __init__(self, accepted_only: bool = False):
+        self.accepted_only = accepted_only
+        self.sequences = self.frames = self.accepted = 0
+        self.augmented_accepted = self.augmented_rejected = self.sources_without_contact = 0
+        self.by = {k: Counter() for k in ("by_category", "by_kind", "by_source", "by_split")}
+        self.features = {name: compute(np.zeros((0, d))) for name, d in STAT_FEATURES.items()}
 
-def dataset_counts(records: list[SequenceRecord], objects: list[PreparedObject], files: list[FileEntry],
-                   rejected: list[RejectedInput]) -> dict:
-    frames = sum(r.num_frames for r in records)
-    return {
-        "sequences": len(records), "objects": len(objects), "frames": frames,
-        "hours": round(frames / 30.0 / 3600.0, 4),
-        "by_category": dict(sorted(Counter(r.object_category for r in records).items())),
-        "objects_by_category": dict(sorted(Counter(o.category for o in objects).items())),
-        "by_kind": dict(sorted(Counter(r.provenance.kind for r in records).items())),
-        "by_source": dict(sorted(Counter(r.dataset for r in records).items())),
-        "by_split": dict(sorted(Counter(r.split for r in records).items())),
-        "accepted": sum(r.quality.accepted for r in records),
-        "rejected_inputs": len(rejected),
-        "bytes": sum(f.bytes for f in files),
-    }
+    def add(self, records: list[SequenceRecord]) -> "RowTally":
+        for r in records:
+            self.sequences += 1
+            self.frames += r.num_frames
+            self.accepted += bool(r.quality.accepted)
+            for key, value in (("by_category", r.object_category), ("by_kind", r.provenance.kind),
+                               ("by_source", r.dataset), ("by_split", r.split)):
+                self.by[key][value] += 1
+            if r.provenance.kind == "augmented":
+                self.augmented_accepted += bool(r.quality.accepted)
+                self.augmented_rejected += not r.quality.accepted
+            elif r.provenance.kind == "source" and r.quality.accepted and not np.asarray(r.contacts).any():
+                self.sources_without_contact += 1
+            if r.quality.accepted or not self.accepted_only:
+                parts = {"joints": r.joints.reshape(len(r.joints), -1), "hand_rot": r.hand_rot,
+                         "obj_rot6d": matrix_to_rot6d(r.obj_R), "obj_trans": r.obj_t}
+                for name, v in parts.items():
+                    self.features[name] = merge(self.features[name], compute(np.asarray(v, dtype=np.float32)))
+        return self
+
+    def counts(self, objects: list[PreparedObject], files: list[FileEntry], rejected: list[RejectedInput]) -> dict:
+        """The counts of ``info.json`` (the rows added, these objects, files and rejected inputs)."""
+        return {
+            "sequences": self.sequences, "objects": len(objects), "frames": self.frames,
+            "hours": round(self.frames / 30.0 / 3600.0, 4),
+            "by_category": dict(sorted(self.by["by_category"].items())),
+            "objects_by_category": dict(sorted(Counter(o.category for o in objects).items())),
+            "by_kind": dict(sorted(self.by["by_kind"].items())),
+            "by_source": dict(sorted(self.by["by_source"].items())),
+            "by_split": dict(sorted(self.by["by_split"].items())),
+            "accepted": self.accepted,
+            "rejected_inputs": len(rejected),
+            "bytes": sum(f.bytes for f in files),
+        }
 
 
 def write_dataset(recipe: Recipe, location: str, records: list[SequenceRecord], objects: list[PreparedObject],
@@ -284,55 +353,95 @@ def write_tables(location: str, name: str, recipe_hash: str, shards: ShardSpec, 
                               r.quality.reject_reason or "") for r in records),
         rejected_inputs=tuple(sorted(rejected, key=lambda r: (r.origin, r.reason))),
     )
-    return lock, dataset_counts(records, objects, files, rejected), Stats("", feature_stats(records))
+    tally = RowTally().add(records)
+    return lock, tally.counts(objects, files, rejected), Stats("", tally.features)
+
+
+def iter_source_records(recipe: Recipe, lib: Library, rejected: list[RejectedInput], repairs: list[str],
+                        inputs: list[InputEntry], recipe_hash: str | None, progress: Progress | None = None,
+                        mapper: Mapper = run_jobs, mirror: remote.Mirror | None = None, chunk: int = CHUNK
+                        ) -> Iterator[list[SequenceRecord]]:
+    """Steps 2-5 for the libraries ``lib`` (step 1): the recipe's source rows with their splits,
+    in lists of at most ``chunk`` in the sources' order (so a build holds no more rows than that at
+    once); each row's lock input is appended to ``inputs``. Duplicated sequences are rejected with
+    the origin of the first. The synthetic sequences and the rows are jobs of ``mapper`` (any
+    mapper: the same rows). An object's held-out status depends on itself alone
+    (:func:`pipeline.splits.held_out_objects`), so objects that later chunks bring leave the splits
+    of earlier ones as they are."""
+    seen: dict[str, str] = {}
+    for raws in read_sources(recipe, lib, rejected, progress, mapper, mirror, chunk):
+        pairs = resolve_objects(raws, lib, rejected, repairs)
+        made = mapper(source_record, [(raw, lib.objects[oid], recipe_hash) for raw, oid in pairs])
+        held = held_out_objects(recipe.split, {i: (o.name, o.category) for i, o in lib.objects.items()}, recipe.seed)
+        records: list[SequenceRecord] = []
+        for (raw, _), rec in zip(pairs, made):
+            if rec.sequence_id in seen:
+                rejected.append(RejectedInput(raw.origin, f"duplicate of {seen[rec.sequence_id]}"))
+                continue
+            seen[rec.sequence_id] = raw.origin
+            rec.split = sequence_split(recipe.split, rec.source_sequence_id, rec.object_id, held, recipe.seed)
+            records.append(rec)
+            inputs.append(InputEntry("sequence", rec.sequence_id, rec.sequence_id, raw.origin))
+        yield records
+
+
+def object_inputs(lib: Library) -> list[InputEntry]:
+    """The lock inputs of a library's objects."""
+    return [InputEntry("object", oid, oid, lib.origins[oid]) for oid in lib.objects]
+
+
+def named_by_uri(mirror: remote.Mirror, rejected: list[RejectedInput], repairs: list[str],
+                 inputs: list[InputEntry]) -> None:
+    """Origins that name ``mirror``'s local copies renamed (in place) by their URIs."""
+    if not mirror.copies:
+        return
+    rejected[:] = [RejectedInput(mirror.name(r.origin), mirror.name(r.reason)) for r in rejected]
+    repairs[:] = [mirror.name(r) for r in repairs]
+    inputs[:] = [InputEntry(e.kind, e.id, e.content_hash, mirror.name(e.origin)) for e in inputs]
 
 
 def source_records(recipe: Recipe, rejected: list[RejectedInput], repairs: list[str], recipe_hash: str | None,
                    progress: Progress | None = None, mapper: Mapper = run_jobs
                    ) -> tuple[Library, list[SequenceRecord], list[InputEntry]]:
-    """Steps 1-5: the recipe's libraries and source rows (with their splits) and the lock inputs.
-    Duplicated sequences are rejected with the origin of the first. The objects, the synthetic
-    sequences and the rows are jobs of ``mapper`` (any mapper: the same rows)."""
-    lib = load_libraries(recipe, rejected, repairs, mapper)
-    raws = read_sources(recipe, lib, rejected, progress, mapper)
-    pairs = resolve_objects(raws, lib, rejected, repairs)
-    made = mapper(source_record, [(raw, lib.objects[oid], recipe_hash) for raw, oid in pairs])
-    records: list[SequenceRecord] = []
-    inputs = [InputEntry("object", oid, oid, lib.origins[oid]) for oid in lib.objects]
-    seen: dict[str, str] = {}
-    for (raw, _), rec in zip(pairs, made):
-        if rec.sequence_id in seen:
-            rejected.append(RejectedInput(raw.origin, f"duplicate of {seen[rec.sequence_id]}"))
-            continue
-        seen[rec.sequence_id] = raw.origin
-        records.append(rec)
-        inputs.append(InputEntry("sequence", rec.sequence_id, rec.sequence_id, raw.origin))
-    held = held_out_objects(recipe.split, {i: (o.name, o.category) for i, o in lib.objects.items()}, recipe.seed)
-    for r in records:
-        r.split = sequence_split(recipe.split, r.source_sequence_id, r.object_id, held, recipe.seed)
+    """Steps 1-5 in memory: the recipe's libraries and source rows (with their splits) and the
+    lock inputs (:func:`iter_source_records`)."""
+    with remote.Mirror() as mirror:
+        lib = load_libraries(recipe, rejected, repairs, mapper)
+        seq_inputs: list[InputEntry] = []
+        records = [r for part in iter_source_records(recipe, lib, rejected, repairs, seq_inputs, recipe_hash,
+                                                     progress, mapper, mirror) for r in part]
+        inputs = object_inputs(lib) + seq_inputs
+        named_by_uri(mirror, rejected, repairs, inputs)
     return lib, records, inputs
 
 
-def ingest(recipe: Recipe, progress: Progress | None = None) -> IngestReport:
-    """Build the source dataset of ``recipe`` at ``recipe.output``."""
+def ingest(recipe: Recipe, progress: Progress | None = None, lease: bool = True,
+           lease_ttl: float = DEFAULT_TTL) -> IngestReport:
+    """Build the source dataset of ``recipe`` at ``recipe.output`` (in memory: the rows of every
+    source at once), holding the output's build lease (:mod:`pipeline.shards.lease`) unless
+    ``lease`` is False."""
     t0 = time.perf_counter()
     say = progress or (lambda msg: None)
     location = str(recipe.output)
     rejected: list[RejectedInput] = []
     repairs: list[str] = []
+    check_location(location)
     refuse_newer_format(location)  # before any work
-    with BuildLock(location):
+    with BuildLease(location, lease_ttl, enabled=lease) as claim:
         lib, records, inputs = source_records(recipe, rejected, repairs, recipe.content_hash(), progress)
         say(f"objects: {len(lib.objects)} prepared; sequences: {len(records)}; {len(rejected)} inputs rejected")
-        info, lock, status = checked_write(recipe, location, records, list(lib.objects.values()), inputs, rejected)
+        info, lock, status = checked_write(recipe, location, records, list(lib.objects.values()), inputs, rejected,
+                                           claim)
         say(f"report: {status}")
     return IngestReport(location, info, lock, rejected, repairs, time.perf_counter() - t0)
 
 
 def checked_write(recipe: Recipe, location: str, records: list[SequenceRecord], objects: list[PreparedObject],
-                  lock_inputs: list[InputEntry], rejected: list[RejectedInput]) -> tuple[Info, Lock, str]:
-    """:func:`write_shards`, the report and its checks, then the commit unless a fail-level check
-    failed (:class:`pipeline.report.ChecksFailed`; the committed dataset, if any, stays)."""
+                  lock_inputs: list[InputEntry], rejected: list[RejectedInput], lease: BuildLease | None = None
+                  ) -> tuple[Info, Lock, str]:
+    """:func:`write_shards`, the report and its checks (which read every file back), then the
+    commit (renewing ``lease`` first) unless a fail-level check failed
+    (:class:`pipeline.report.ChecksFailed`; the committed dataset, if any, stays)."""
     from .report import ChecksFailed, publish_staged, recipe_gate, reject_staged, stage_report
 
     fs, root = resolve(location)
@@ -343,5 +452,5 @@ def checked_write(recipe: Recipe, location: str, records: list[SequenceRecord], 
         discard_written(fs, root, lock, committed)
         raise ChecksFailed(report.failed, reject_staged(location))
     done: list[Info] = []
-    publish_staged(location, lambda: done.append(commit(fs, root, lock, counts, stats)))
+    publish_staged(location, lambda: done.append(commit(fs, root, lock, counts, stats, verified=True, lease=lease)))
     return done[0], lock, report.status

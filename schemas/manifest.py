@@ -52,22 +52,35 @@ def _require(raw: dict, name: str, where: str, kinds: tuple[type, ...]) -> Any:
 
 @dataclass(frozen=True)
 class FileEntry:
-    """One data file of the dataset, path relative to the dataset root."""
+    """One data file of the dataset, path relative to the dataset root.
+
+    ``segments``: (offset, first 32 hex digits of the sha256) of each byte range of the file
+    between the boundaries its Parquet footer names (header, each column chunk, footer), in order
+    and covering the file, so that a reader fetching part of a file from a store verifies exactly
+    the ranges it fetched. Empty in locks written before they were kept (the whole file is then
+    verified instead)."""
 
     path: str
     table: str  # "sequences" | "objects"
     sha256: str
     bytes: int
     rows: int
+    segments: tuple[tuple[int, str], ...] = ()
 
     @staticmethod
     def from_dict(raw: dict, where: str) -> "FileEntry":
+        segments = raw.get("segments", [])
+        if not isinstance(segments, list) or not all(
+                isinstance(s, list) and len(s) == 2 and isinstance(s[0], int) and isinstance(s[1], str)
+                for s in segments):
+            raise DatasetError(where, "field 'segments' must be a list of [offset, sha256 prefix]")
         return FileEntry(
             _require(raw, "path", where, (str,)),
             _require(raw, "table", where, (str,)),
             _require(raw, "sha256", where, (str,)),
             _require(raw, "bytes", where, (int,)),
             _require(raw, "rows", where, (int,)),
+            tuple((int(o), str(d)) for o, d in segments),
         )
 
 

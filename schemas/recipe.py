@@ -2,7 +2,9 @@
 
 A recipe is hand-written YAML. :func:`Recipe.from_dict` checks every field and raises
 :class:`~schemas.errors.RecipeError` naming the first bad one (``sources[1].path``), so a bad recipe is
-refused before any work starts. Relative paths are resolved against the recipe's folder.
+refused before any work starts. Relative paths are resolved against the recipe's folder; a
+location with a scheme (``s3://bucket/prefix?endpoint_override=...``, ``gs://...``) is kept as the
+string it is (a store URI: :mod:`pipeline.shards.files`), its existence checked where it is read.
 """
 
 from __future__ import annotations
@@ -39,12 +41,30 @@ def _choice(where: str, value: Any, choices: tuple[str, ...]) -> str:
     return value
 
 
-def _path(where: str, value: Any, base: Path, must_exist: bool = True) -> Path:
+def is_uri(value: str | Path) -> bool:
+    """Whether a location names a store (``scheme://...``) rather than a local path; ``file://``
+    is a local path."""
+    text = str(value)
+    return "://" in text and not text.lower().startswith("file://")
+
+
+def location(value: str | Path, base: Path | None = None) -> str | Path:
+    """A store URI as it is; a local path (``file://`` or plain) resolved against ``base``."""
+    text = str(value)
+    if is_uri(text):
+        return text
+    if text.lower().startswith("file://"):
+        text = text[len("file://"):]
+    path = Path(text)
+    return (path if path.is_absolute() or base is None else base / path).resolve()
+
+
+def _path(where: str, value: Any, base: Path, must_exist: bool = True) -> Path | str:
     if not isinstance(value, str) or not value:
         raise RecipeError(where, f"must be a path string, got {value!r}")
-    path = Path(value)
-    if not path.is_absolute():
-        path = (base / path).resolve()
+    path = location(value, base)
+    if isinstance(path, str):
+        return path  # a store URI: checked where it is read
     if must_exist and not path.exists():
         raise RecipeError(where, f"path does not exist: {path}")
     return path
@@ -117,12 +137,12 @@ class SourceSpec:
     DEFAULT_UP_AXIS = {"interact": "y", "omomo": "z"}
 
     kind: str
-    path: Path | None = None  # folder or file; not used by ``synthetic``
+    path: Path | str | None = None  # folder or file (a local path, or a store URI); not used by ``synthetic``
     num_sequences: int = 0  # synthetic: how many to generate
     seed: int = 0  # synthetic: generator seed
-    smplh_dir: Path | None = None  # interact/omomo: folder of SMPL-H model files, used only when given
+    smplh_dir: Path | str | None = None  # interact/omomo: folder of SMPL-H model files, used only when given
     name: str = ""  # dataset name written to each row; defaults to the kind
-    mesh_dir: Path | None = None  # omomo: folder of the object meshes
+    mesh_dir: Path | str | None = None  # omomo: folder of the object meshes
     up_axis: str | None = field(default=None, metadata={"omit_if_none": True})  # "y", "z", "auto"; None: the kind's default
     # synthetic: capture noise added to the procedural motion; None (the default) adds none and is
     # left out of the recipe's content, so recipes without it keep their hash
@@ -175,12 +195,12 @@ class ObjectSpec:
     """One object library: the embedded procedural one or a folder of meshes."""
 
     kind: str
-    path: Path | None = None
+    path: Path | str | None = None  # mesh_folder: a local folder or a store URI
     instances_per_category: int = 0  # synthetic
     seed: int = 0  # synthetic
     categories: tuple[str, ...] = ()  # synthetic: which families; empty = all
     unit: str = "m"  # mesh_folder: unit of the files
-    category_map: Path | None = None  # mesh_folder: optional YAML/JSON {file stem or path: category}
+    category_map: Path | str | None = None  # mesh_folder: optional YAML/JSON {file stem or path: category}
     # mesh_folder: the axis the library's meshes call up: "y" (stored as they are), "z" (turned
     # y-up when read), "auto" (from each mesh's stable poses: pipeline.sources.meshes.turn_y_up); None: "y".
     # Only the stored frame depends on it: the quality gate and the placement do not.
@@ -319,7 +339,7 @@ class Recipe:
     """A whole dataset recipe. ``path`` is the YAML file it came from (None when built in code)."""
 
     name: str
-    output: Path
+    output: Path | str  # a local folder, or a store URI
     sources: tuple[SourceSpec, ...]
     objects: tuple[ObjectSpec, ...]
     seed: int = 0
@@ -414,7 +434,9 @@ class Recipe:
         return self.size_ratio.get(category, self.size_ratio["default"])
 
     def with_output(self, output: str | Path) -> "Recipe":
-        return dataclasses.replace(self, output=Path(output).resolve())
+        """The recipe writing to ``output`` (a store URI as it is, a local path resolved against
+        the working directory)."""
+        return dataclasses.replace(self, output=location(output))
 
     def content(self) -> dict:
         """JSON-able content of the recipe that determines the build (not where it is written)."""

@@ -59,14 +59,23 @@ class Checkpoint:
         """``corr-`` + 16 hex digits of (category, training objects, settings, code version)."""
         return model_key(self.category, self.object_ids, self.config, self.code_version)
 
+    def to_bytes(self) -> bytes:
+        """The checkpoint as the bytes of a torch file of tensors and plain values (the same
+        model gives the same bytes)."""
+        import io
+
+        buf = io.BytesIO()
+        torch.save({"state_dict": self.model.state_dict(), "category": self.category,
+                    "object_ids": self.object_ids, "config": asdict(self.config),
+                    "code_version": self.code_version, "losses": self.losses,
+                    "model_id": self.model_id}, buf)
+        return buf.getvalue()
+
     def save(self, path: str | Path) -> None:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp")
-        torch.save({"state_dict": self.model.state_dict(), "category": self.category,
-                    "object_ids": self.object_ids, "config": asdict(self.config),
-                    "code_version": self.code_version, "losses": self.losses,
-                    "model_id": self.model_id}, tmp)
+        tmp.write_bytes(self.to_bytes())
         tmp.replace(path)
 
     @staticmethod
@@ -74,15 +83,23 @@ class Checkpoint:
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"checkpoint: file not found: {path}")
+        return Checkpoint.from_bytes(path.read_bytes(), str(path))
+
+    @staticmethod
+    def from_bytes(data: bytes, where: str) -> "Checkpoint":
+        """The checkpoint in ``data`` (read with ``weights_only``: tensors and plain values only);
+        ValueError naming ``where`` for anything else."""
+        import io
+
         try:
-            raw = torch.load(path, map_location="cpu", weights_only=True)
+            raw = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
             cfg = dict(raw["config"])
             cfg["model"] = CanonicaliserConfig(**cfg["model"])
             config = TrainConfig(**cfg)
             model = Canonicaliser(config.model)
             model.load_state_dict(raw["state_dict"])
         except Exception as exc:  # noqa: BLE001 -- truncated, another kind of file, another version
-            raise ValueError(f"checkpoint {path}: not a correspondence checkpoint "
+            raise ValueError(f"checkpoint {where}: not a correspondence checkpoint "
                              f"({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
         model.eval()
         return Checkpoint(model, raw["category"], list(raw["object_ids"]), config, raw["code_version"],

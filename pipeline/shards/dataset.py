@@ -1,17 +1,18 @@
-"""A dataset folder as a whole: the commit protocol, opening and reading a committed dataset, and
-the build lock that keeps two builds off one output.
+"""A dataset folder as a whole: the commit protocol, and opening and reading a committed dataset.
 
-Commit protocol (schemas.manifest): data files are content-addressed and written through
-temporary names; ``lock.json`` is replaced atomically and is the commit point; ``info.json`` and
-``stats.json`` follow and carry the lock's sha256; files the new lock no longer lists are removed
-only after the commit. A build killed at any moment leaves the previous dataset readable.
+Commit protocol (schemas.manifest; the same on local disks and object stores): data files are
+content-addressed and written whole under their final names (:mod:`pipeline.shards.files`: a
+rename on a local disk, one PUT on a store); ``lock.json`` is the commit point, written in one
+piece only after every file it lists is there with its size and sha256 (and, when a build holds a
+lease, after the lease is renewed); ``info.json`` and ``stats.json`` follow and carry the lock's
+sha256; files the new lock no longer lists are removed only after the commit. A build killed at
+any moment leaves the previous dataset readable. The build lease is :mod:`pipeline.shards.lease`.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import socket
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -21,16 +22,25 @@ import pyarrow.fs as pafs
 from schemas.errors import DatasetError
 from schemas.manifest import INFO_FILE, LOCK_FILE, STATS_FILE, FileEntry, Info, Lock, Stats
 
-from .files import atomic_write, exists, join, read_bytes, resolve, sha256
+from .files import atomic_write, exists, join, read_bytes, resolve, sha256, verify_files
 from .reader import iter_shard_batches, read_shard
 
 DATA_DIRS = ("sequences", "objects")
-BUILD_LOCK = ".build.lock"
 
 
-def commit(fs: pafs.FileSystem, root: str, lock: Lock, counts: dict, stats: Stats) -> Info:
-    """Commit a build whose data files are already written: lock, then info and stats, then
-    remove data files the lock does not list. Returns the info written."""
+def commit(fs: pafs.FileSystem, root: str, lock: Lock, counts: dict, stats: Stats, verified: bool = False,
+           lease=None) -> Info:
+    """Commit a build whose data files are already written: check every file the lock lists (its
+    size, and its sha256 by the store's checksum; read back as well unless ``verified``: the
+    build's report read every one back), renew ``lease`` (a :class:`~pipeline.shards.lease.BuildLease`,
+    or None), then the lock, info and stats, then remove data files the lock does not list.
+    Returns the info written; DatasetError (nothing committed) when a file is not as listed."""
+    problems = verify_files(fs, root, lock.files, full=not verified)
+    if problems:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise DatasetError(problems[0].split(":", 1)[0], f"not committed: {problems[0].split(': ', 1)[1]}{more}")
+    if lease is not None:
+        lease.renew()
     lock_text = lock.to_json().encode()
     lock_sha = sha256(lock_text)
     atomic_write(fs, join(root, LOCK_FILE), lock_text)
@@ -151,60 +161,3 @@ def committed_lock(location: str | os.PathLike) -> Lock | None:
         return Dataset.open(location).lock
     except (DatasetError, OSError):
         return None
-
-
-class BuildLocked(RuntimeError):
-    """Another build holds this output."""
-
-
-class BuildLock:
-    """Exclusive claim on a dataset location for the duration of a build (local file systems).
-
-    The claim is a file created exclusively, holding host and pid; a claim whose process is gone
-    is taken over. On other file systems no claim is made (object stores have no exclusive create).
-    """
-
-    def __init__(self, location: str | os.PathLike):
-        self.fs, self.root = resolve(location)
-        self.path = join(self.root, BUILD_LOCK)
-        self.held = False
-
-    def __enter__(self) -> "BuildLock":
-        if not isinstance(self.fs, pafs.LocalFileSystem):
-            return self
-        os.makedirs(self.root, exist_ok=True)
-        me = {"host": socket.gethostname(), "pid": os.getpid()}
-        for _ in range(2):
-            try:
-                with open(self.path, "x") as fh:
-                    json.dump(me, fh)
-                self.held = True
-                return self
-            except FileExistsError:
-                try:
-                    other = json.loads(open(self.path).read() or "{}")
-                except (OSError, json.JSONDecodeError):
-                    other = {}
-                if other.get("host") == me["host"] and not _alive(other.get("pid", -1)):
-                    os.unlink(self.path)  # its process is gone: a stale claim
-                    continue
-                raise BuildLocked(f"another build (host {other.get('host')}, pid {other.get('pid')}) is "
-                                  f"writing {self.root}; wait for it or remove {self.path} if it is dead")
-        raise BuildLocked(f"could not claim {self.root}")
-
-    def __exit__(self, *exc) -> None:
-        if self.held:
-            os.unlink(self.path)
-            self.held = False
-
-
-def _alive(pid: int) -> bool:
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True

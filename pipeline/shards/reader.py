@@ -1,11 +1,20 @@
 """Shard reader: sha256 and size checked against the lock, column subsets, streaming batches, and
 errors that name the corrupt or truncated file. Shards of an older format version are read in
-this code's schema (:func:`schemas.arrow.upgrade`: the fields added since read as null)."""
+this code's schema (:func:`schemas.arrow.upgrade`: the fields added since read as null).
+
+Whole files (:func:`read_shard`) are fetched and their sha256 checked. For random access on a
+store (:func:`open_shard`, :func:`iter_shard_batches`) a shard is read by byte range, never
+downloaded whole: each range is served from whole segments (the lock's per-segment digests,
+:class:`schemas.manifest.FileEntry`) fetched on demand and checked before any byte of them is
+used, so only the column chunks a reader asks for (and the footer) cross the network."""
 
 from __future__ import annotations
 
+import bisect
 import hashlib
+import io
 import threading
+from collections import OrderedDict
 from collections.abc import Iterator
 
 import pyarrow as pa
@@ -16,7 +25,93 @@ from schemas.arrow import columns_added_since, file_version, upgrade
 from schemas.errors import DatasetError
 from schemas.manifest import FileEntry
 
-from .files import join
+from .files import is_local, join
+
+SEGMENT_CACHE_BYTES = 64 * 1024 * 1024  # verified segments a shard open on a store keeps
+
+
+class SegmentFile(io.RawIOBase):
+    """A shard on a store as a seekable binary file whose every byte was verified: reads are
+    served from whole segments of ``entry`` (fetched by range, the touching missing ones in one
+    request, each checked against its digest; the last ``cache_bytes`` of them kept)."""
+
+    def __init__(self, fs: pafs.FileSystem, root: str, entry: FileEntry, cache_bytes: int = SEGMENT_CACHE_BYTES):
+        super().__init__()
+        self.entry = entry
+        try:
+            self._raw = fs.open_input_file(join(root, entry.path))
+        except FileNotFoundError:
+            raise DatasetError(entry.path, "missing: listed in the lock but not on disk") from None
+        size = self._raw.size()
+        if size != entry.bytes:
+            kind = "truncated" if size < entry.bytes else "longer than recorded"
+            raise DatasetError(entry.path, f"{kind}: {size} bytes on disk, {entry.bytes} in the lock")
+        self._starts = [o for o, _ in entry.segments]
+        if not self._starts or self._starts[0] != 0 or self._starts != sorted(set(self._starts)) or self._starts[-1] >= size:
+            raise DatasetError(entry.path, "the lock's segments do not cover the file")
+        self._ends = self._starts[1:] + [size]
+        self._digests = [d for _, d in entry.segments]
+        self._size, self._pos, self._cache_bytes = size, 0, cache_bytes
+        self._cache: OrderedDict[int, bytes] = OrderedDict()
+        self.fetched = 0  # bytes fetched from the store
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        self._pos = {0: 0, 1: self._pos, 2: self._size}[whence] + offset
+        return self._pos
+
+    def readinto(self, buffer) -> int:
+        end = min(self._pos + len(buffer), self._size)
+        if end <= self._pos:
+            return 0
+        data = self._range(self._pos, end)
+        buffer[: len(data)] = data
+        self._pos = end
+        return len(data)
+
+    def _range(self, a: int, b: int) -> bytes:
+        first = bisect.bisect_right(self._starts, a) - 1
+        last = bisect.bisect_left(self._starts, b) - 1
+        missing = [i for i in range(first, last + 1) if i not in self._cache]
+        k = 0
+        while k < len(missing):  # runs of touching segments, one request each
+            j = k
+            while j + 1 < len(missing) and missing[j + 1] == missing[j] + 1:
+                j += 1
+            lo, hi = missing[k], missing[j]
+            blob = self._raw.read_at(self._ends[hi] - self._starts[lo], self._starts[lo])
+            self.fetched += len(blob)
+            for i in range(lo, hi + 1):
+                part = blob[self._starts[i] - self._starts[lo]: self._ends[i] - self._starts[lo]]
+                if hashlib.sha256(part).hexdigest()[: len(self._digests[i])] != self._digests[i]:
+                    raise DatasetError(self.entry.path, f"corrupt: bytes {self._starts[i]}-{self._ends[i]} differ "
+                                                        "from the lock's digest of them")
+                self._cache[i] = part
+            k = j + 1
+        data = b"".join(self._cache[i] for i in range(first, last + 1))
+        for i in range(first, last + 1):
+            self._cache.move_to_end(i)
+        while len(self._cache) > 1 and sum(len(v) for v in self._cache.values()) > self._cache_bytes:
+            self._cache.popitem(last=False)
+        return data[a - self._starts[first]: b - self._starts[first]]
+
+    def close(self) -> None:
+        if not self.closed:
+            self._raw.close()
+        super().close()
+
+
+def _streamed(fs: pafs.FileSystem, entry: FileEntry, verify: bool) -> bool:
+    """Whether ``entry`` is read by verified range rather than fetched whole."""
+    return verify and not is_local(fs) and bool(entry.segments)
 
 
 def _fetch(fs: pafs.FileSystem, root: str, entry: FileEntry) -> pa.Buffer:
@@ -93,14 +188,13 @@ def read_shard(fs: pafs.FileSystem, root: str, entry: FileEntry, columns: list[s
 def iter_shard_batches(fs: pafs.FileSystem, root: str, entry: FileEntry, columns: list[str] | None = None,
                        batch_size: int = 64, verify: bool = True) -> Iterator[pa.RecordBatch]:
     """Stream record batches of one shard. The file is verified before the first batch is
-    yielded, so no unverified row reaches the caller."""
-    data = _fetch(fs, root, entry)
-    if verify:
-        _check_digest(entry, hashlib.sha256(memoryview(data)).hexdigest())
+    yielded (on a store: each range as it is fetched), so no unverified row reaches the caller."""
+    pf = open_shard(fs, root, entry, verify)
     try:
-        pf = pq.ParquetFile(pa.BufferReader(data))
         for batch in pf.iter_batches(batch_size=batch_size, columns=_present(entry, pf.schema_arrow, columns)):
             yield upgrade(entry.table, batch, columns) if entry.table in ("sequences", "objects") else batch
+    except DatasetError:
+        raise
     except (pa.ArrowException, OSError, ValueError) as exc:
         raise DatasetError(entry.path, f"unreadable Parquet: {exc}") from None
 
@@ -108,7 +202,13 @@ def iter_shard_batches(fs: pafs.FileSystem, root: str, entry: FileEntry, columns
 def open_shard(fs: pafs.FileSystem, root: str, entry: FileEntry, verify: bool = True) -> pq.ParquetFile:
     """The shard as a ``ParquetFile`` for random access by row group, over the very bytes whose
     sha256 and size were checked against the lock (on a local disk a memory map of the immutable
-    file, so opening costs one pass of hashing and no copy)."""
+    file, so opening costs one pass of hashing and no copy; on a store a :class:`SegmentFile`,
+    which fetches and verifies only the ranges read)."""
+    if _streamed(fs, entry, verify):
+        try:
+            return pq.ParquetFile(SegmentFile(fs, root, entry))
+        except (pa.ArrowException, OSError) as exc:
+            raise DatasetError(entry.path, f"unreadable Parquet: {exc}") from None
     data = _fetch(fs, root, entry)
     if verify:
         _check_digest(entry, hashlib.sha256(memoryview(data)).hexdigest())

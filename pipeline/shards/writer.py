@@ -1,13 +1,19 @@
 """Shard writer: explicit schema, zstd, page checksums, deterministic bytes, size-based rollover,
-content-addressed names written through a temporary file."""
+content-addressed names. On a local disk a shard is written to a temporary file in its folder and
+renamed to its name; on a store it is spooled locally (in memory up to 16 MiB, then a temporary
+file) and stored under its name in one PUT (:func:`pipeline.shards.files.put_file`). Each file's
+entry lists the sha256 of its segments (header, every column chunk, footer), so a reader on a store
+can verify the byte ranges it fetches (:mod:`pipeline.shards.reader`)."""
 
 from __future__ import annotations
 
 import hashlib
 import queue
+import tempfile
 import threading
 import uuid
 from dataclasses import dataclass
+from typing import BinaryIO
 
 import pyarrow as pa
 import pyarrow.fs as pafs
@@ -15,9 +21,11 @@ import pyarrow.parquet as pq
 
 from schemas.manifest import FileEntry
 
-from .files import exists, join
+from .files import exists, is_local, join, put_file
 
 DEFAULT_TARGET_BYTES = 128 * 1024 * 1024
+SPOOL_BYTES = 16 * 1024 * 1024  # a shard bound for a store is kept in memory up to this size
+SEGMENT_DIGEST = 32  # hex digits of each segment's sha256 kept in the lock (128 bits)
 
 
 @dataclass(frozen=True)
@@ -52,13 +60,37 @@ def conform(table: pa.Table, schema: pa.Schema, what: str) -> pa.Table:
     return pa.Table.from_arrays(cols, schema=schema)
 
 
+def segment_digests(f: BinaryIO, size: int) -> tuple[tuple[int, str], ...]:
+    """(offset, sha256 prefix) of each segment of the Parquet file ``f`` (seekable, ``size``
+    bytes): the segments run between the boundaries its footer names (the header's end, every
+    column chunk's start and end, the footer's start), so together they cover the file."""
+    f.seek(0)
+    meta = pq.read_metadata(f)
+    bounds = {0, 4, size}
+    for g in range(meta.num_row_groups):
+        rg = meta.row_group(g)
+        for c in range(rg.num_columns):
+            col = rg.column(c)
+            start = col.dictionary_page_offset if col.has_dictionary_page else col.data_page_offset
+            bounds.update((start, start + col.total_compressed_size))
+    bounds = sorted(b for b in bounds if 0 <= b <= size)
+    out = []
+    f.seek(0)
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        out.append((a, hashlib.sha256(f.read(b - a)).hexdigest()[:SEGMENT_DIGEST]))
+    return tuple(out)
+
+
 class _HashingSink:
-    """A file-like sink for ParquetWriter: bytes go straight to a temporary file while a second
-    thread hashes them (hashlib releases the GIL), so checksumming overlaps encoding."""
+    """A file-like sink for ParquetWriter: bytes go straight to a temporary file (a local
+    temporary next to the shard, or a spool for a store) while a second thread hashes them
+    (hashlib releases the GIL), so checksumming overlaps encoding."""
 
     def __init__(self, fs: pafs.FileSystem, path: str):
         self.path = path
-        self._out = fs.open_output_stream(path)
+        self.local = is_local(fs)
+        self._out = fs.open_output_stream(path) if self.local else \
+            tempfile.SpooledTemporaryFile(max_size=SPOOL_BYTES, prefix="light-hoi-shard-")
         self._hash = hashlib.sha256()
         self._queue: queue.Queue = queue.Queue(maxsize=64)
         self._thread = threading.Thread(target=self._digest, daemon=True)
@@ -92,12 +124,17 @@ class _HashingSink:
         """Called by ParquetWriter.close(); the file stays open until :meth:`finish`."""
 
     def finish(self) -> tuple[str, int]:
-        """Close the file; returns (sha256 hex digest, size)."""
+        """Close the file (a spool stays open for :meth:`spool`); returns (sha256 hex digest, size)."""
         self._queue.put(None)
         self._thread.join()
-        self._out.close()
+        if self.local:
+            self._out.close()
         self.closed = True
         return self._hash.hexdigest(), self._pos
+
+    def spool(self) -> BinaryIO:
+        """The bytes written, as a readable file (a store's spool; the local temporary reopened)."""
+        return open(self.path, "rb") if self.local else self._out
 
     def abort(self) -> None:
         if not self.closed:
@@ -154,7 +191,8 @@ class ShardWriter:
 
     def _write_group(self, group: pa.Table) -> None:
         if self._writer is None:
-            self.fs.create_dir(join(self.root, self.table), recursive=True)
+            if is_local(self.fs):  # (a store has no folders to make)
+                self.fs.create_dir(join(self.root, self.table), recursive=True)
             tmp = join(self.root, self.table, f".tmp-{uuid.uuid4().hex}.parquet")
             self._sink = _HashingSink(self.fs, tmp)
             self._writer = pq.ParquetWriter(self._sink, self.schema, **self.settings.writer_kwargs())
@@ -165,18 +203,30 @@ class ShardWriter:
             self._finish_file()
 
     def _finish_file(self) -> None:
-        """Close the current file and rename it to its content-addressed name."""
+        """Close the current file and give it its content-addressed name (a rename, or one PUT)."""
         try:
             self._writer.close()
             digest, size = self._sink.finish()
+            rel = f"{self.table}/part-{len(self.entries):05d}-{digest[:16]}.parquet"
+            path = join(self.root, rel)
+            info = self.fs.get_file_info(path)
+            there = info.type == pafs.FileType.File and info.size == size  # the same bytes: a committed shard
+            spool = self._sink.spool()
+            try:
+                segments = segment_digests(spool, size)
+                if self._sink.local:
+                    self.fs.move(self._sink.path, path)
+                elif not there:
+                    spool.seek(0)
+                    put_file(self.fs, path, spool, size, digest)
+            finally:
+                spool.close()
         except BaseException:
             self.abort()
             raise
-        rel = f"{self.table}/part-{len(self.entries):05d}-{digest[:16]}.parquet"
-        if not exists(self.fs, join(self.root, rel)):  # else the same bytes are there (a committed shard)
+        if not there:
             self.created.append(rel)
-        self.fs.move(self._sink.path, join(self.root, rel))
-        self.entries.append(FileEntry(rel, self.table, digest, size, self._rows))
+        self.entries.append(FileEntry(rel, self.table, digest, size, self._rows, segments))
         self._writer, self._sink, self._rows = None, None, 0
 
     def abort(self) -> None:
@@ -190,7 +240,9 @@ class ShardWriter:
                     self._writer.close()  # into the aborted sink: frees the writer, writes nothing
                 except Exception:  # noqa: BLE001 -- the file is being dropped
                     pass
-            if exists(self.fs, self._sink.path):
+            if not self._sink.local:
+                self._sink.spool().close()
+            elif exists(self.fs, self._sink.path):
                 self.fs.delete_file(self._sink.path)
         self._writer, self._sink, self._rows = None, None, 0
 

@@ -310,24 +310,29 @@ def turn_y_up(mesh: CleanMesh, up_axis: str) -> CleanMesh:
 
 @dataclass(frozen=True)
 class MeshEntry:
-    path: Path
+    path: Path | str  # a local file, or a store URI
     name: str
     category: str
 
 
-def list_mesh_folder(root: str | Path, category_map: str | Path | None = None) -> list[MeshEntry]:
-    """Meshes under ``root``, sorted by path. A mesh's category is its parent folder's name unless
-    ``category_map`` (JSON or YAML: {file stem or relative path: category}) names it."""
-    root = Path(root)
-    mapping = {}
-    if category_map is not None:
-        text = Path(category_map).read_text()
-        if str(category_map).endswith(".json"):
-            mapping = json.loads(text)
-        else:
-            import yaml
+def category_mapping(text: str, name: str) -> dict:
+    """A category map file's {file stem or relative path: category} (JSON when ``name`` ends in
+    .json, else YAML)."""
+    if name.endswith(".json"):
+        return json.loads(text)
+    import yaml
 
-            mapping = yaml.safe_load(text) or {}
+    return yaml.safe_load(text) or {}
+
+
+def list_mesh_folder(root: str | Path, category_map: str | Path | None = None,
+                     mapping: dict | None = None) -> list[MeshEntry]:
+    """Meshes under ``root``, sorted by path. A mesh's category is its parent folder's name unless
+    ``category_map`` (JSON or YAML: {file stem or relative path: category}; or that ``mapping``
+    itself) names it."""
+    root = Path(root)
+    if mapping is None:
+        mapping = category_mapping(Path(category_map).read_text(), str(category_map)) if category_map else {}
     out = []
     for p in sorted(root.rglob("*")):
         if p.suffix.lower() not in MESH_SUFFIXES or not p.is_file():

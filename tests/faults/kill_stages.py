@@ -51,10 +51,10 @@ def _kill_after(module, name: str, calls: int = 1, when=lambda *a, **k: True) ->
 
 # the step after which each stage is killed: its work done, its result not yet passed on
 STAGES = {
-    "sources": lambda: _kill_after(A, "source_records"),  # rows made, staging tables not written
+    "sources": lambda: _kill_after(A, "_write_part"),  # a part of the rows staged, the stage not complete
     "models": lambda: _kill_after(A, "train_canonicaliser"),  # trained, not saved
     "retarget": lambda: _kill_after(A, "retarget", calls=2),  # one item staged, the second computed
-    "write": lambda: _kill_after(A, "write_table_shards"),  # every shard written, nothing committed
+    "write": lambda: _kill_after(A, "write_build"),  # every shard written, nothing committed
     "report": lambda: _kill_after(R, "stage_report"),  # the report staged, the commit not begun
     # inside the commit: the new lock written, info and stats not yet
     "commit": lambda: _kill_after(D, "atomic_write", when=lambda fs, path, data: path.endswith(D.LOCK_FILE)),

@@ -27,7 +27,7 @@ import trimesh
 import yaml
 
 from flows.cli import main
-from pipeline.shards.dataset import BuildLock
+from pipeline.shards.lease import BuildLease
 
 BASE = {"name": "fault", "output": "out", "seed": 0, "targets_per_sequence": 1, "correspondence": {"steps": 3},
         "retarget": {"iterations": 4, "min_iterations": 2}, "shards": {"target_bytes": 1 << 20, "row_group_rows": 4}}
@@ -305,7 +305,7 @@ CASES: dict[str, Case] = {
     # concurrency: a build holds the output (this process's claim, alive) while others come
     "another build holds the output": Case(None, (
         ("augment", 2, "another build"), ("validate", 0, "OK: 4 sequences"), ("info", 0, "sequences 4"),
-        ("report", 0, "report warn"), ("view", 0, "wrote")), fault=lambda out: BuildLock(str(out)).__enter__()),
+        ("report", 0, "report warn"), ("view", 0, "wrote")), fault=lambda out: BuildLease(str(out)).__enter__()),
     "lock of a newer format": Case(None, (
         ("validate", 1, "format version"), ("info", 2, "format version"), ("report", 2, "format version"),
         ("view", 2, "format version"), ("augment", 2, "is newer than this code's"),
@@ -408,9 +408,11 @@ def test_fault_matrix(name, committed, run_dir, prefect_harness, tmp_path):
             assert _sha(f / "out" / "lock.json") == lock, (name, command)
         if command in ("augment", "ingest") and rc != 0 and (f / "out").is_dir():
             # nothing half-written is left: no temporaries, no shard the committed lock does not list
+            # (the staging area keeps finished work for the next attempt, by design)
             listed = {x["path"] for x in _lock(f / "out")["files"]} if lock else set()
             stray = [p for p in (f / "out").rglob("*") if p.is_file() and (".tmp" in p.name or (
-                p.parent.name in ("objects", "sequences") and f"{p.parent.name}/{p.name}" not in listed))]
+                p.parent.parent == f / "out" and p.parent.name in ("objects", "sequences")
+                and f"{p.parent.name}/{p.name}" not in listed))]
             assert not stray, (name, command, stray)
     if case.same_lock:
         assert _sha(f / "out" / "lock.json") == initial, name

@@ -17,7 +17,8 @@ import yaml
 from conftest import AUGMENT_RECIPE, write_augment_recipe, write_box
 from flows.augment import run_augment
 from pipeline.augment import STAGING
-from pipeline.shards.dataset import BuildLock, BuildLocked, Dataset
+from pipeline.shards.dataset import Dataset
+from pipeline.shards.lease import BuildLease, BuildLocked
 from pipeline.synthetic.shapes import CATEGORIES
 from schemas.errors import RecipeError
 from schemas.recipe import Recipe
@@ -167,7 +168,7 @@ def test_dask_local_cluster_gives_the_same_bytes(built, tmp_path):
 
 def test_a_second_build_on_the_same_output_is_refused(built):
     _, recipe, _, _ = built
-    with BuildLock(str(recipe.output)):
+    with BuildLease(str(recipe.output)):
         with pytest.raises(BuildLocked, match="build"):
             _build(recipe)
 
@@ -202,9 +203,9 @@ def test_items_reused_with_a_model_retrained_to_other_bytes_are_computed(tmp_pat
     from schemas.manifest import InputEntry
 
     out = str(tmp_path)
-    A.model_path(out, "m-same").parent.mkdir(parents=True)
-    A.model_path(out, "m-same").write_bytes(b"same")
-    A.model_path(out, "m-new").write_bytes(b"retrained")
+    Path(A.model_path(out, "m-same")).parent.mkdir(parents=True)
+    Path(A.model_path(out, "m-same")).write_bytes(b"same")
+    Path(A.model_path(out, "m-new")).write_bytes(b"retrained")
     previous = SimpleNamespace(lock=SimpleNamespace(inputs=[
         InputEntry("model", "m-same", hashlib.sha256(b"same").hexdigest()),
         InputEntry("model", "m-new", hashlib.sha256(b"old bytes").hexdigest())]))

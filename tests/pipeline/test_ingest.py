@@ -17,7 +17,8 @@ from conftest import ROOT, write_recipe, write_still_npz
 from pipeline import ingest as ingest_mod
 from pipeline.ingest import ingest
 from pipeline.records import objects_from_table, sequence_arrays
-from pipeline.shards.dataset import BuildLock, BuildLocked, Dataset
+from pipeline.shards.dataset import Dataset
+from pipeline.shards.lease import BuildLease, BuildLocked
 from pipeline.synthetic.shapes import CATEGORIES
 from pipeline.validate import validate
 from schemas.recipe import Recipe
@@ -237,13 +238,13 @@ def test_sigkilled_build_leaves_a_readable_dataset(tiny_dataset, tmp_path):
     res = validate(str(copy))
     assert res.ok, res.problems
     # the stale claim of the killed build does not block the next one
-    with BuildLock(copy):
+    with BuildLease(copy):
         pass
 
 
 def test_second_build_on_the_same_output_is_refused(tiny_recipe_path, tmp_path):
     out = tmp_path / "busy"
-    with BuildLock(out):
+    with BuildLease(out):
         with pytest.raises(BuildLocked, match="another build"):
             ingest(load(tiny_recipe_path, out))
 
@@ -253,9 +254,8 @@ def test_targets_keep_to_the_recipes_size_range(tmp_path):
     source object's is within the recipe's size_ratio: no two-hand box lift put on a tiny cube."""
     import dataclasses
 
-    from pipeline.augment import ModelPlan, object_size, plan_items, settings_of
+    from pipeline.augment import ModelPlan, SourceRow, object_size, plan_items, settings_of
     from pipeline.objects import prepare_object
-    from pipeline.records import Provenance, Quality, SequenceRecord
 
     boxes = {}
     for edge in (0.45, 0.5, 0.3, 0.04, 1.2):  # metres
@@ -264,14 +264,7 @@ def test_targets_keep_to_the_recipes_size_range(tmp_path):
                            num_samples=256, sdf_resolution=8)
         boxes[o.object_id] = o
     src = next(o for o in boxes.values() if o.name == "cube0.45")
-    T = 4
-    contacts = np.zeros((T, 52), bool)
-    contacts[1, 20] = True
-    rec = SequenceRecord(sequence_id="s", source_sequence_id="s", dataset="t", split="train", texts=[], fps=30.0,
-                         joints=np.zeros((T, 52, 3), np.float32), hand_rot=np.zeros((T, 30), np.float32),
-                         obj_R=np.tile(np.eye(3), (T, 1, 1)), obj_t=np.zeros((T, 3)), object_id=src.object_id,
-                         object_category="box", contacts=contacts, foot_contacts=np.zeros((T, 4), bool),
-                         provenance=Provenance("source"), quality=Quality({}, True, None))
+    rec = SourceRow("s", "train", 4, src.object_id, "box", accepted=True, has_contact=True)
     recipe = write_recipe(tmp_path, objects=[{"kind": "synthetic", "instances_per_category": 1}],
                           sources=[{"kind": "synthetic", "num_sequences": 1}])
     recipe = dataclasses.replace(load(recipe), targets_per_sequence=10)

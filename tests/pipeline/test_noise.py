@@ -191,8 +191,9 @@ def test_ingest_path_applies_the_option(objects):
     lib.synthetic.extend(objects)
     for o in objects:
         lib.add(o.prepared, o.prepared.name)
-    plain = read_sources(_recipe(), lib, [])
-    noisy = read_sources(_recipe(capture_noise={"hand_depth": False, "foot_slide": 0.0}), lib, [])
+    plain = [r for part in read_sources(_recipe(), lib, []) for r in part]
+    noisy = [r for part in read_sources(_recipe(capture_noise={"hand_depth": False, "foot_slide": 0.0}), lib, [])
+             for r in part]
     assert len(plain) == len(noisy) == 2
     assert np.array_equal(plain[0].joints, synthetic_sequence(0, objects, 0).joints)
     k1 = synthetic_sequence(1, objects, 0, capture_noise=CaptureNoise(hand_depth=None, foot_slide=0.0))
