@@ -152,7 +152,7 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
             say("nothing to rebuild: the committed dataset is this recipe's, every file as its lock lists")
             return {"counts": previous.info.counts, "reused": len(plan.reuse), "resumed": 0, "computed": 0,
                     "removed": 0, "models_trained": 0, "seconds": time.perf_counter() - t0, "retarget_seconds": 0.0,
-                    "report": join(resolve(out)[1], R.REPORTS), "status": summary.get("status", "pass"), "output": out,
+                    "report": shown(out, join(resolve(out)[1], R.REPORTS)), "status": summary.get("status", "pass"), "output": out,
                     "unchanged": True}
         futures = [model_task.submit(out, stage, m, settings) for m in trained]
         if futures:
@@ -182,7 +182,7 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
             # raises ChecksFailed for the caller
             return Failed(message="checks failed, build not committed",
                           data={"checks_failed": checked["failed"], "report": R.reject_staged(out)})
-        report = commit_task(out, pending, claim)
+        report = shown(out, commit_task(out, pending, claim))
         counts = pending.counts
         say(f"report: {checked['status']} ({checked['seconds']:.1f} s)")
     seconds = time.perf_counter() - t0
@@ -190,6 +190,15 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
             "computed": len(plan.compute), "removed": len(plan.remove), "models_trained": len(trained),
             "seconds": seconds, "retarget_seconds": retarget_s, "report": report, "status": checked["status"],
             "output": out, "unchanged": False}
+
+
+def shown(location: str, path: str) -> str:
+    """A path inside the dataset at ``location`` as a user names it (a store's URI, no query)."""
+    if not is_uri(location):
+        return path
+    from pipeline.sources.remote import plain
+
+    return plain(location).rstrip("/") + path[len(resolve(location)[1]):]
 
 
 def task_runner(kind: str, workers: int | None = None, address: str | None = None):

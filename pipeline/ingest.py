@@ -27,7 +27,7 @@ from .objects import PreparedObject, prepare_object
 from .records import Provenance, Quality, SequenceRecord, objects_table, sequence_content_id, sequences_table
 from .rotation import matrix_to_rot6d
 from .shards.dataset import commit, committed_lock, discard_written, refuse_newer_format
-from .shards.files import check_location, resolve
+from .shards.files import check_location, make_dirs, resolve
 from .shards.lease import DEFAULT_TTL, BuildLease
 from .shards.stats import STAT_FEATURES, compute, merge
 from .shards.writer import ParquetSettings, write_table_shards
@@ -339,7 +339,7 @@ def write_tables(location: str, name: str, recipe_hash: str, shards: ShardSpec, 
     lock, counts and stats to commit them with (:func:`pipeline.shards.dataset.commit`); ``name``
     and ``recipe_hash`` say what built them (a recipe, or a sampling run's settings)."""
     fs, root = resolve(location)
-    fs.create_dir(root, recursive=True)
+    make_dirs(fs, root)
     objects = sorted(objects, key=lambda o: o.object_id)
     records = sorted(records, key=lambda r: r.sequence_id)
     files = write_table_shards(fs, root, [("objects", OBJECT_SCHEMA, objects_table(objects)),

@@ -288,3 +288,149 @@ def pytest_sessionfinish(session, exitstatus):
     for name, rows in matrix.OUTCOMES.items():
         lines += [f"| {name} | {command} | {rc} | {line.replace('|', '/')} |" for command, rc, line in rows]
     Path(path).write_text("\n".join(lines) + "\n")
+
+
+class S3Server:
+    """A real S3 endpoint on localhost (moto's server mode, a process of its own)."""
+
+    def __init__(self, port: int, auth: bool = False):
+        import subprocess
+        import sys
+        import time
+        import urllib.request
+
+        self.port = port
+        self.endpoint = f"127.0.0.1:{port}"
+        env = dict(os.environ, **({"INITIAL_NO_AUTH_ACTION_COUNT": "0"} if auth else {}))
+        self.proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                                     env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                urllib.request.urlopen(f"http://{self.endpoint}/moto-api/", timeout=1)
+                return
+            except OSError:
+                if self.proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError("moto's S3 server did not start")
+                time.sleep(0.1)
+
+    def client(self):
+        import boto3
+
+        return boto3.client("s3", endpoint_url=f"http://{self.endpoint}", region_name="us-east-1")
+
+    def bucket(self, name: str) -> str:
+        """Create bucket ``name`` (if new); returns its ``s3://`` URI (no prefix, no query)."""
+        client = self.client()
+        if name not in {b["Name"] for b in client.list_buckets().get("Buckets", [])}:
+            client.create_bucket(Bucket=name)
+        return f"s3://{name}"
+
+    def uri(self, bucket: str, prefix: str = "") -> str:
+        """The location of ``prefix`` in ``bucket`` on this server (the bucket made if new)."""
+        self.bucket(bucket)
+        return f"s3://{bucket}/{prefix}?endpoint_override={self.endpoint}&scheme=http"
+
+    def keys(self, bucket: str, prefix: str = "") -> dict[str, bytes]:
+        """Every object under ``prefix`` -> its bytes."""
+        client, out = self.client(), {}
+        for page in client.get_paginator("list_objects_v2").paginate(Bucket=bucket, Prefix=prefix):
+            for obj in page.get("Contents", []):
+                out[obj["Key"][len(prefix):].lstrip("/")] = client.get_object(Bucket=bucket, Key=obj["Key"])["Body"].read()
+        return out
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(10)
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="session")
+def s3():
+    """moto's S3 server for the session (each xdist worker its own), with test credentials in
+    the environment, which pyarrow, boto3 and the processes the tests start read."""
+    os.environ.setdefault("AWS_ACCESS_KEY_ID", "testing")
+    os.environ.setdefault("AWS_SECRET_ACCESS_KEY", "testing")
+    os.environ.setdefault("AWS_DEFAULT_REGION", "us-east-1")
+    server = S3Server(free_port())
+    yield server
+    server.stop()
+
+
+class FaultProxy:
+    """An HTTP proxy in front of an S3 endpoint that answers ``507 XMinioStorageFull`` (what an
+    S3-compatible store whose disks are full answers) to every PUT whose path (``/bucket/key``)
+    matches the regular expression ``refuse``, and passes everything else through."""
+
+    def __init__(self, upstream: str, refuse: str | None = None):
+        import http.client
+        import re
+        import threading
+        from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+        proxy = self
+        self.refuse = refuse
+        self.refused = 0
+
+        class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *args):  # quiet
+                pass
+
+            def _body(self) -> bytes:
+                if self.headers.get("Transfer-Encoding", "").lower() == "chunked":
+                    data = b""
+                    while (size := int(self.rfile.readline().split(b";")[0], 16)) > 0:
+                        data += self.rfile.read(size)
+                        self.rfile.readline()
+                    self.rfile.readline()
+                    return data
+                return self.rfile.read(int(self.headers.get("Content-Length") or 0))
+
+            def _reply(self, status: int, headers: list[tuple[str, str]], body: bytes, head: bool = False) -> None:
+                self.send_response(status)
+                for k, v in headers:
+                    if k.lower() not in ("transfer-encoding", "connection", "content-length"):
+                        self.send_header(k, v)
+                self.send_header("Content-Length", str(len(body)) if not head else
+                                 dict((k.lower(), v) for k, v in headers).get("content-length", "0"))
+                self.end_headers()
+                if not head:
+                    self.wfile.write(body)
+
+            def _forward(self) -> None:
+                body = self._body()
+                path = self.path.split("?", 1)[0]
+                if self.command == "PUT" and proxy.refuse and re.search(proxy.refuse, path):
+                    proxy.refused += 1
+                    xml = (b"<?xml version='1.0' encoding='UTF-8'?><Error><Code>XMinioStorageFull</Code><Message>"
+                           b"Storage backend has reached its minimum free drive threshold.</Message></Error>")
+                    self._reply(507, [("Content-Type", "application/xml")], xml)
+                    return
+                conn = http.client.HTTPConnection(upstream, timeout=60)
+                headers = {k: v for k, v in self.headers.items() if k.lower() not in ("transfer-encoding", "expect")}
+                if body or self.command in ("PUT", "POST"):
+                    headers["Content-Length"] = str(len(body))
+                conn.request(self.command, self.path, body=body, headers=headers)
+                resp = conn.getresponse()
+                data = resp.read()
+                self._reply(resp.status, resp.getheaders(), data, head=self.command == "HEAD")
+                conn.close()
+
+            do_GET = do_PUT = do_POST = do_DELETE = do_HEAD = _forward
+
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.endpoint = f"127.0.0.1:{self.server.server_port}"
+        threading.Thread(target=self.server.serve_forever, daemon=True).start()
+
+    def stop(self) -> None:
+        self.server.shutdown()
+        self.server.server_close()

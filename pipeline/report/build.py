@@ -25,7 +25,7 @@ from schemas.checks import ChecksSpec
 from ..records import records_from_table
 from ..render import Scene, fit_camera, grid_image, png_bytes, render, scene_points, world_vertices
 from ..shards.columns import to_frames
-from ..shards.files import atomic_write, join, read_bytes, resolve
+from ..shards.files import atomic_write, delete_file, delete_tree, join, make_dirs, move_file, read_bytes, resolve
 from ..skeleton import HAND_JOINTS
 from ..validate import ValidationResult, validate_files
 from . import checks as C
@@ -377,10 +377,11 @@ def _metric_values(rows: list[dict]) -> dict[str, dict[str, list[float]]]:
     return out
 
 
-def write_report(report: Report, folder: str) -> dict[str, str]:
-    """Write the report's files into ``folder`` (each replaced atomically); returns their paths."""
-    fs, root = resolve(folder)
-    fs.create_dir(root, recursive=True)
+def write_report(report: Report, folder: str, fs: pafs.FileSystem | None = None) -> dict[str, str]:
+    """Write the report's files into ``folder`` (a location; or, with ``fs``, a path in that file
+    system), each replaced whole; returns their paths."""
+    fs, root = resolve(folder) if fs is None else (fs, folder)
+    make_dirs(fs, root)
     s = report.summary
     files = {
         "index.html": report.html.encode(),
@@ -440,16 +441,13 @@ def keep_previous(location: str) -> None:
         lock = read_bytes(fs, join(root, LOCK_FILE))
     except Exception:  # noqa: BLE001 -- first build
         return
-    fs.create_dir(join(root, REPORTS, PREVIOUS), recursive=True)
+    make_dirs(fs, join(root, REPORTS, PREVIOUS))
     atomic_write(fs, join(root, REPORTS, PREVIOUS, LOCK_FILE), lock)
     try:
         summary = read_bytes(fs, join(root, REPORTS, "summary.json"))
         atomic_write(fs, join(root, REPORTS, PREVIOUS, "summary.json"), summary)
     except Exception:  # noqa: BLE001 -- a dataset without a report: changes without metric shifts
-        try:
-            fs.delete_file(join(root, REPORTS, PREVIOUS, "summary.json"))
-        except Exception:  # noqa: BLE001 -- nothing to remove
-            pass
+        delete_file(fs, join(root, REPORTS, PREVIOUS, "summary.json"))
 
 
 class ChecksFailed(RuntimeError):
@@ -498,7 +496,7 @@ def report_dataset(location: str, spec: ChecksSpec | None = None, quality_gate: 
     counts = ds.info.counts if ds.info is not None else {}
     facts = gather(location, ds.lock, counts, True, prev_lock, prev_summary, gate)
     report = make_report(facts, spec, pictures=pictures, progress=progress)
-    return report, write_report(report, folder or join(ds.root, REPORTS))
+    return report, (write_report(report, folder) if folder else write_report(report, join(ds.root, REPORTS), ds.fs))
 
 
 # --------------------------------------------------------------------------- gating a commit
@@ -528,25 +526,21 @@ def stage_report(location: str, lock: Lock, counts: dict, spec: ChecksSpec, qual
     facts = gather(location, lock, counts, committed=False, previous_lock=prev,
                    previous_summary=committed_summary(location) if prev else None, quality_gate=quality_gate)
     report = make_report(facts, spec, pictures=pictures, commit_on_pass=True)
-    write_report(report, join(root, *STAGED))
+    write_report(report, join(root, *STAGED), fs)
     return report
 
 
 def _move_files(fs, src: str, dst: str) -> None:
     """Move every file of folder ``src`` into folder ``dst`` (replacing), then remove ``src``."""
-    fs.create_dir(dst, recursive=True)
-    for info in fs.get_file_info(pafs.FileSelector(src, recursive=False)):
+    make_dirs(fs, dst)
+    for info in fs.get_file_info(pafs.FileSelector(src, recursive=False, allow_not_found=True)):
         if info.type == pafs.FileType.File:
-            target = join(dst, info.base_name)
-            if fs.get_file_info(target).type == pafs.FileType.File:
-                fs.delete_file(target)  # not every filesystem's move replaces
-            fs.move(info.path, target)
-    fs.delete_dir(src)
+            move_file(fs, info.path, join(dst, info.base_name))
+    delete_tree(fs, src)
 
 
 def _remove_dir(fs, path: str) -> None:
-    if fs.get_file_info(path).type == pafs.FileType.Directory:
-        fs.delete_dir(path)
+    delete_tree(fs, path)
 
 
 def publish_staged(location: str, commit) -> str:
@@ -564,7 +558,7 @@ def publish_staged(location: str, commit) -> str:
     staging = join(root, STAGED[0])
     if fs.get_file_info(staging).type == pafs.FileType.Directory and \
             not fs.get_file_info(pafs.FileSelector(staging)):
-        fs.delete_dir(staging)  # an ingest leaves nothing else staged
+        delete_tree(fs, staging)  # an ingest leaves nothing else staged
     return reports
 
 

@@ -22,7 +22,8 @@ import pyarrow.fs as pafs
 from schemas.errors import DatasetError
 from schemas.manifest import INFO_FILE, LOCK_FILE, STATS_FILE, FileEntry, Info, Lock, Stats
 
-from .files import atomic_write, exists, join, read_bytes, resolve, sha256, verify_files
+from .files import (atomic_write, check_location, delete_file, exists, is_local, join, read_bytes, resolve, sha256,
+                    verify_files)
 from .reader import iter_shard_batches, read_shard
 
 DATA_DIRS = ("sequences", "objects")
@@ -59,12 +60,8 @@ def discard_written(fs: pafs.FileSystem, root: str, written: Lock, committed: Lo
     keep = {f.path for f in committed.files} if committed is not None else set()
     removed = []
     for f in written.files:
-        if f.path not in keep:
-            try:
-                fs.delete_file(join(root, f.path))
-                removed.append(f.path)
-            except FileNotFoundError:
-                pass
+        if f.path not in keep and delete_file(fs, join(root, f.path)):
+            removed.append(f.path)
     return removed
 
 
@@ -79,7 +76,7 @@ def remove_unlisted(fs: pafs.FileSystem, root: str, lock: Lock) -> list[str]:
         for info in fs.get_file_info(pafs.FileSelector(base, recursive=False)):
             rel = f"{d}/{info.base_name}"
             if info.type == pafs.FileType.File and rel not in keep:
-                fs.delete_file(info.path)
+                delete_file(fs, info.path)
                 removed.append(rel)
     return removed
 
@@ -98,8 +95,17 @@ class Dataset:
 
     @staticmethod
     def open(location: str | os.PathLike) -> "Dataset":
+        """The dataset committed at ``location``: DatasetError when there is none (or its lock is
+        unreadable), StoreError when its store cannot be reached (named as such)."""
         fs, root = resolve(location)
-        if not exists(fs, join(root, LOCK_FILE)):
+        try:
+            present = exists(fs, join(root, LOCK_FILE))
+        except OSError:
+            check_location(location)  # an unreachable store or refused credentials, said in one line
+            raise
+        if not present:
+            if not is_local(fs):
+                check_location(location)  # a missing bucket is not a missing dataset
             raise DatasetError(LOCK_FILE, f"no committed dataset at {location} (lock.json missing)")
         text = read_bytes(fs, join(root, LOCK_FILE))
         lock = Lock.from_json(text.decode())

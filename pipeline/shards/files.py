@@ -169,21 +169,55 @@ def list_files(fs: pafs.FileSystem, folder: str) -> dict[str, int]:
     return {i.base_name: i.size for i in infos if i.type == pafs.FileType.File}
 
 
+def make_dirs(fs: pafs.FileSystem, folder: str) -> None:
+    """Create ``folder`` (and its parents) on a local disk; a store has no folders (a marker
+    object would be listed as a file of the dataset), so nothing is made there."""
+    if is_local(fs):
+        fs.create_dir(folder, recursive=True)
+
+
 def delete_tree(fs: pafs.FileSystem, folder: str) -> None:
-    """Remove ``folder`` and everything under it (nothing when it is absent)."""
+    """Remove ``folder`` and everything under it (nothing when it is absent). On S3 the objects
+    are deleted by prefix (pyarrow's own delete leaves a folder marker object behind)."""
     if is_local(fs):
         shutil.rmtree(folder, ignore_errors=True)
+    elif is_s3(fs):
+        bucket, key = bucket_key(folder)
+        client = s3_client(fs)
+        for page in client.get_paginator("list_objects_v2").paginate(Bucket=bucket, Prefix=key.rstrip("/") + "/"):
+            keys = [{"Key": o["Key"]} for o in page.get("Contents", [])]
+            if keys:
+                client.delete_objects(Bucket=bucket, Delete={"Objects": keys, "Quiet": True})
     elif fs.get_file_info(folder).type == pafs.FileType.Directory:
         fs.delete_dir(folder)
 
 
 def delete_file(fs: pafs.FileSystem, path: str) -> bool:
     """Remove one file; False when it was not there."""
+    if is_s3(fs):  # (pyarrow's own delete of a folder's last file leaves a marker object behind)
+        if not is_file(fs, path):
+            return False
+        bucket, key = bucket_key(path)
+        s3_client(fs).delete_object(Bucket=bucket, Key=key)
+        return True
     try:
         fs.delete_file(path)
         return True
     except FileNotFoundError:
         return False
+
+
+def move_file(fs: pafs.FileSystem, src: str, dst: str) -> None:
+    """Move one file over ``dst`` (a rename locally; a copy and a delete on a store)."""
+    if is_s3(fs):
+        sb, sk = bucket_key(src)
+        db, dk = bucket_key(dst)
+        s3_client(fs).copy_object(Bucket=db, Key=dk, CopySource={"Bucket": sb, "Key": sk})
+        delete_file(fs, src)
+        return
+    if is_file(fs, dst) and not is_local(fs):
+        fs.delete_file(dst)  # not every file system's move replaces
+    fs.move(src, dst)
 
 
 def sha256(data: bytes | memoryview) -> str:

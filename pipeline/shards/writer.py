@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 
 from schemas.manifest import FileEntry
 
-from .files import exists, is_local, join, put_file
+from .files import delete_file, exists, is_local, join, make_dirs, put_file
 
 DEFAULT_TARGET_BYTES = 128 * 1024 * 1024
 SPOOL_BYTES = 16 * 1024 * 1024  # a shard bound for a store is kept in memory up to this size
@@ -191,8 +191,7 @@ class ShardWriter:
 
     def _write_group(self, group: pa.Table) -> None:
         if self._writer is None:
-            if is_local(self.fs):  # (a store has no folders to make)
-                self.fs.create_dir(join(self.root, self.table), recursive=True)
+            make_dirs(self.fs, join(self.root, self.table))
             tmp = join(self.root, self.table, f".tmp-{uuid.uuid4().hex}.parquet")
             self._sink = _HashingSink(self.fs, tmp)
             self._writer = pq.ParquetWriter(self._sink, self.schema, **self.settings.writer_kwargs())
@@ -284,7 +283,7 @@ def write_table_shards(fs: pafs.FileSystem, root: str, tables: list[tuple[str, p
     except BaseException:
         for path in created:
             try:
-                fs.delete_file(join(root, path))
+                delete_file(fs, join(root, path))
             except OSError:
                 pass
         raise

@@ -1,0 +1,294 @@
+"""Datasets on object storage, against a real S3 endpoint (moto's server, conftest ``s3``): a build
+into S3 equals the local build byte for byte; every command reads (and where it writes, writes) an
+S3 dataset; a flipped byte is caught; the build lease; a build killed mid-retarget on S3 resumes
+to the same bytes; bad locations and a store that refuses writes half-way."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from conftest import ROOT, free_port
+from flows.cli import main
+from pipeline.shards.dataset import Dataset
+from pipeline.shards.lease import BuildLease, BuildLocked
+
+DATA = ("lock.json", "info.json", "stats.json")
+LAPSE = 3.3  # seconds for a 2 s claim to lapse (the store's clock counts whole seconds)
+
+
+def _local_files(folder: Path) -> dict[str, bytes]:
+    """The committed dataset's files (lock, info, stats, shards, models) by relative path."""
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*")
+            if p.is_file() and (p.name in DATA or p.parent.name in ("objects", "sequences", "models"))}
+
+
+def _store_files(s3, bucket: str, prefix: str) -> dict[str, bytes]:
+    return {k: v for k, v in s3.keys(bucket, prefix).items()
+            if k in DATA or k.split("/")[0] in ("objects", "sequences", "models")}
+
+
+def _run(*args) -> tuple[int, str, str]:
+    import contextlib
+    import io
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main([str(a) for a in args])
+    return rc, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def on_s3(augmented_dataset, s3, prefect_harness):
+    """The shared augmentation recipe built into S3 (with the recipe file of the local build, so the
+    inputs are named alike): (recipe folder, S3 location)."""
+    uri = s3.uri("built", "aug")
+    rc, out, err = _run("augment", augmented_dataset / "recipe.yaml", "--runner", "threads", "--workers", "2",
+                        "--out", uri)
+    assert rc == 0, out + err
+    return augmented_dataset, uri
+
+
+def test_a_build_into_s3_equals_the_local_build_byte_for_byte(on_s3, s3):
+    folder, uri = on_s3
+    local, store = _local_files(folder / "out"), _store_files(s3, "built", "aug")
+    assert set(store) == set(local) and len(local) > 5
+    assert all(store[k] == local[k] for k in local), [k for k in local if store[k] != local[k]]
+    everything = s3.keys("built", "aug")
+    assert not [k for k in everything if k.startswith(".staging") or k.endswith("/") or not k], sorted(everything)
+    assert {"reports/index.html", "reports/checks.json"} <= set(everything)
+
+
+def test_commands_read_and_write_s3_datasets(on_s3, s3, tmp_path):
+    folder, uri = on_s3
+    ds = Dataset.open(uri)
+    source = next(e for e in ds.lock.items if e.kind == "source")
+    augmented = next(e.sequence_id for e in ds.lock.items if e.kind == "augmented")
+    assert _run("validate", uri)[:2] == (0, f"OK: 12 sequences, 7 objects, {len(ds.lock.files)} files verified\n")
+    assert "sequences 12" in _run("info", uri)[1]
+    rc, out, _ = _run("report", uri, "--no-pictures", "--out", s3.uri("built", "report-again"))
+    assert rc == 0 and "reports" not in s3.keys("built", "report-again") and \
+        "index.html" in s3.keys("built", "report-again")
+    assert _run("view", uri, augmented, "--out", tmp_path / "v.html")[0] == 0
+    assert _run("correspondence", "train", "--dataset", uri, "--category", "box", "--steps", "2", "--threads", "1",
+                "--out", tmp_path / "c.pt")[0] == 0
+    assert _run("correspondence", "eval", "--dataset", uri, "--ckpt", tmp_path / "c.pt", "--pairs", "2")[0] == 0
+    assert _run("retarget", "--dataset", uri, "--sequence", source.sequence_id, "--target", source.object_id,
+                "--model", tmp_path / "c.pt", "--settings", _settings(tmp_path), "--out", tmp_path / "r.npz")[0] == 0
+    (tmp_path / "t.yaml").write_text(yaml.safe_dump({
+        "model": {"width": 32, "ff": 64}, "data": {"length": 24, "split": None},
+        "optim": {"batch_size": 4, "warmup_steps": 1}, "run": {"val_split": "none", "ckpt_every": 100, "workers": 2}}))
+    rc, out, err = _run("train", "--dataset", uri, "--out", tmp_path / "run", "--steps", "3", "--config", tmp_path / "t.yaml")
+    assert rc == 0, out + err
+    samples = s3.uri("built", "samples")
+    rc, out, err = _run("sample", "--ckpt", tmp_path / "run", "--test-set", uri, "--split", "train", "--num", "2",
+                        "--steps", "2", "--out", samples)
+    assert rc == 0 and "wrote 8 samples" in out, out + err
+    assert _run("validate", samples)[0] == 0
+    rc, out, err = _run("sample", "--ckpt", tmp_path / "run", "--text", "a person lifts a box", "--object",
+                        source.object_id, "--dataset", uri, "--steps", "2", "--out", s3.uri("built", "one"))
+    assert rc == 0, out + err
+    (tmp_path / "ev.yaml").write_text(yaml.safe_dump({"batch_size": 4, "width": 32, "ff": 64, "latent": 16}))
+    rc, out, err = _run("evaluator", "train", "--dataset", uri, "--out", tmp_path / "ev.pt", "--steps", "2",
+                        "--config", tmp_path / "ev.yaml")
+    assert rc == 0, out + err
+    rc, out, err = _run("eval", "--dataset", uri, "--samples", samples, "--evaluator", tmp_path / "ev.pt",
+                        "--split", "train", "--rprecision-batch", "4", "--out", tmp_path / "e")
+    assert rc == 0 and (tmp_path / "e.md").is_file(), out + err
+
+
+def _settings(tmp_path: Path) -> Path:
+    path = tmp_path / "rt.yaml"
+    path.write_text(yaml.safe_dump({"retarget": {"iterations": 4, "min_iterations": 2}}))
+    return path
+
+
+def test_training_reads_an_s3_dataset_by_verified_range(on_s3, s3):
+    """The trainer's loader fetches a shard's column chunks it needs, not the file; each range is
+    checked against the lock's segment digests, so a flipped byte is refused where it is read."""
+    from light_model.data import WindowConfig, WindowDataset
+    from pipeline.shards.reader import SegmentFile
+
+    _, uri = on_s3
+    ds = WindowDataset(uri, WindowConfig(length=24, split=None))
+    assert len(ds.rows) == 12 and ds[0]["x"].shape == (24, 195)
+    entry = max(Dataset.open(uri).files("sequences"), key=lambda e: e.bytes)
+    fs, root = Dataset.open(uri).fs, Dataset.open(uri).root
+    import pyarrow.parquet as pq
+
+    f = SegmentFile(fs, root, entry)
+    pq.ParquetFile(f).read_row_group(0, columns=["sequence_id", "num_frames"])
+    assert 0 < f.fetched < entry.bytes / 2, (f.fetched, entry.bytes)
+
+
+def test_a_flipped_byte_in_an_s3_shard_is_caught(on_s3, s3):
+    folder, uri = on_s3
+    copy = s3.uri("flipped", "aug")
+    client = s3.client()
+    for key, data in s3.keys("built", "aug").items():
+        client.put_object(Bucket="flipped", Key=f"aug/{key}", Body=data)
+    entry = max(Dataset.open(copy).files("sequences"), key=lambda e: e.bytes)
+    data = bytearray(client.get_object(Bucket="flipped", Key=f"aug/{entry.path}")["Body"].read())
+    data[len(data) // 2] ^= 0x01
+    client.put_object(Bucket="flipped", Key=f"aug/{entry.path}", Body=bytes(data))
+    rc, out, _ = _run("validate", copy)
+    assert rc == 1 and f"FAIL {entry.path}: corrupt" in out, out
+    from light_model.data import WindowConfig, WindowDataset
+    from schemas.errors import DatasetError
+
+    with pytest.raises(DatasetError, match="corrupt"):
+        ds = WindowDataset(copy, WindowConfig(length=24, split=None))
+        for i in range(len(ds)):
+            ds[i]
+
+
+def test_the_build_lease_on_s3(s3, tmp_path, prefect_harness):
+    """A second build is refused while another holds the lease; a killed holder's claim lapses
+    after its ttl and is then taken over; a holder whose claim was taken over cannot commit."""
+    uri = s3.uri("lease", "ds")
+    holder = BuildLease(uri, ttl=2.0).__enter__()
+    try:
+        recipe = tmp_path / "r.yaml"
+        recipe.write_text(yaml.safe_dump({"name": "l", "output": uri, "objects": [{"kind": "synthetic",
+                          "instances_per_category": 1, "categories": ["box"]}],
+                          "sources": [{"kind": "synthetic", "num_sequences": 1}]}))
+        rc, out, err = _run("augment", recipe, "--runner", "threads", "--workers", "1")
+        assert rc == 2 and "another build" in err and len(err.strip().splitlines()) == 1, out + err
+        time.sleep(2.5)  # the holder's heartbeat keeps the claim alive past its ttl
+        with pytest.raises(BuildLocked, match="another build"):
+            BuildLease(uri, ttl=2.0).__enter__()
+    finally:
+        holder.release()
+    # a holder that is SIGKILLed: its claim stays until it lapses, then a build takes it over
+    code = ("import sys,time; sys.path.insert(0, %r); from pipeline.shards.lease import BuildLease; "
+            "BuildLease(%r, ttl=2.0).__enter__(); print('held', flush=True); time.sleep(60)") % (str(ROOT), uri)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    with pytest.raises(BuildLocked, match="lapses in"):
+        BuildLease(uri, ttl=2.0).__enter__()
+    time.sleep(LAPSE)
+    taker = BuildLease(uri, ttl=2.0).__enter__()
+    taker._stop.set()  # its heartbeat stops (a process that hangs): after its ttl another takes over
+    time.sleep(LAPSE)
+    other = BuildLease(uri, ttl=30.0).__enter__()
+    with pytest.raises(BuildLocked, match="lost its lease"):
+        taker.renew()
+    other.release()
+    assert "ds/.build.lock" not in s3.keys("lease")
+
+
+def test_a_build_killed_mid_retarget_on_s3_resumes_to_the_same_bytes(on_s3, s3, prefect_harness):
+    from prefect.settings import PREFECT_API_URL
+
+    folder, built_uri = on_s3
+    uri = s3.uri("killed", "aug")
+    args = [sys.executable, "-m", "flows.cli", "augment", str(folder / "recipe.yaml"), "--runner", "threads",
+            "--workers", "1", "--lease-ttl", "2", "--out", uri]
+    env = dict(os.environ, PREFECT_API_URL=PREFECT_API_URL.value())
+    proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    client, deadline = s3.client(), time.monotonic() + 300
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            staged = client.list_objects_v2(Bucket="killed", Prefix="aug/.staging/items/").get("KeyCount", 0)
+            if staged:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stdout.read()
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert "lock.json" not in s3.keys("killed", "aug")
+    time.sleep(LAPSE)  # the killed build's claim lapses
+    rc, out, err = _run("augment", folder / "recipe.yaml", "--runner", "threads", "--workers", "2", "--out", uri)
+    assert rc == 0 and "resume" in out, out + err
+    resumed = int(out.split("resume ")[1].split(",")[0])
+    assert resumed >= 1, out
+    assert _store_files(s3, "killed", "aug") == _store_files(s3, "built", "aug")
+
+
+def _bad_locations(s3, auth) -> dict[str, tuple[str, str]]:
+    ep = s3.endpoint
+    s3.bucket("bad")
+    s3.client().put_object(Bucket="bad", Key="notjson/lock.json", Body=b"{not json")
+    return {
+        "unknown scheme": ("foo://bucket/ds", "not a location this code can open"),
+        "unknown query key": (f"s3://bad/ds?endpoint_override={ep}&scheme=http&colour=red", "unknown query key 'colour'"),
+        "unreachable endpoint": (f"s3://bad/ds?endpoint_override=127.0.0.1:{free_port()}&scheme=http", "store unreachable"),
+        "missing bucket": (f"s3://nobucket/ds?endpoint_override={ep}&scheme=http", "bucket 'nobucket' does not exist"),
+        "credentials refused": (f"s3://bad/ds?endpoint_override={auth.endpoint}&scheme=http", "refused (HTTP 403)"),
+    }
+
+
+@pytest.fixture(scope="module")
+def auth_s3():
+    """An S3 server that refuses every request's credentials."""
+    from conftest import S3Server
+
+    server = S3Server(free_port(), auth=True)
+    yield server
+    server.stop()
+
+
+def test_bad_locations_are_one_line_exit_2(s3, auth_s3, tmp_path, tiny_recipe_path):
+    for name, (loc, text) in _bad_locations(s3, auth_s3).items():
+        for args in (["validate", loc], ["info", loc], ["ingest", tiny_recipe_path, "--out", loc],
+                     ["augment", tiny_recipe_path, "--runner", "threads", "--out", loc],
+                     ["view", loc, "seq-x", "--out", tmp_path / "v.html"]):
+            rc, out, err = _run(*args)
+            assert rc == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1, (name, args, out, err)
+            assert text in err and "Traceback" not in out + err, (name, args, err)
+
+
+def test_a_lock_that_is_not_json_on_s3(s3, tmp_path, prefect_harness):
+    uri = s3.uri("notjson", "ds")
+    s3.client().put_object(Bucket="notjson", Key="ds/lock.json", Body=b"{not json")
+    rc, out, _ = _run("validate", uri)
+    assert rc == 1 and "FAIL lock.json: not valid JSON" in out
+    rc, _, err = _run("info", uri)
+    assert rc == 2 and "lock.json: not valid JSON" in err
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text(yaml.safe_dump({"name": "nj", "output": uri, "objects": [{"kind": "synthetic",
+                      "instances_per_category": 1, "categories": ["box"]}],
+                      "sources": [{"kind": "synthetic", "num_sequences": 1}]}))
+    rc, out, err = _run("augment", recipe, "--runner", "threads", "--workers", "1")
+    assert rc == 0 and "previous dataset not reusable (lock.json: not valid JSON" in out, out + err
+    assert _run("validate", uri)[0] == 0  # the build replaced what could not be read
+
+
+def test_a_store_without_exclusive_create_refuses_a_lease(tiny_recipe_path):
+    rc, _, err = _run("ingest", tiny_recipe_path, "--out", "mock:///somewhere/ds")
+    assert rc == 2 and "offers no exclusive create" in err and "--no-lease" in err
+
+
+def test_a_store_that_refuses_writes_half_way(s3, tmp_path, prefect_harness):
+    """Staging and models are written, then every shard PUT is refused (a full quota): one line,
+    exit 2, nothing committed, no shard left behind; with the store's room back the build resumes."""
+    from conftest import FaultProxy, write_augment_recipe
+
+    proxy = FaultProxy(s3.endpoint, refuse=r"^/full/ds/(objects|sequences)/part-")
+    try:
+        uri = f"s3://full/ds?endpoint_override={proxy.endpoint}&scheme=http"
+        s3.bucket("full")
+        recipe = write_augment_recipe(tmp_path, targets_per_sequence=1)
+        rc, out, err = _run("augment", recipe, "--runner", "threads", "--workers", "2", "--out", uri)
+        assert rc == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1, out + err
+        assert "XMinioStorageFull" in err and "s3://full/ds/" in err, err
+        keys = s3.keys("full", "ds")
+        assert "lock.json" not in keys and not [k for k in keys if k.startswith(("objects/", "sequences/"))], sorted(keys)
+        assert [k for k in keys if k.startswith(".staging/items/")], sorted(keys)  # the finished work is kept
+        proxy.refuse = None
+        rc, out, err = _run("augment", recipe, "--runner", "threads", "--workers", "2", "--out", uri)
+        assert rc == 0 and "resume 4" in out, out + err
+    finally:
+        proxy.stop()
