@@ -9,7 +9,8 @@ what an earlier run of the same recipe made when its inputs are unchanged:
 - a sample set: reused when its ``made-from.json`` names the same checkpoint sha256 and settings.
 
 Everything goes under the recipe's ``output``: dataset/, evaluator.pt, runs/, samples/,
-ablation.md, ablation.json.
+ablation.md, ablation.json. An ``output`` on a store takes the datasets (dataset/, samples/) and
+the tables; the models and the evaluator, trained on this machine, go to the local ``work`` folder.
 """
 
 from __future__ import annotations
@@ -46,33 +47,36 @@ def _train_run(spec, dataset: str, lock_sha: str, config_name: str, seed: int, r
     return run_dir
 
 
-def _sample_set(spec, dataset: str, run_dir: Path, mode: str, root: Path, say) -> Path:
+def _sample_set(spec, dataset: str, run_dir: Path, mode: str, say) -> str:
     from light_model.generate import generate_for_dataset, load_run
     from light_model.guidance import preset
     from light_model.sample import SamplerConfig
+    from pipeline.shards.files import atomic_write, delete_tree, is_file, join, read_bytes, resolve
 
-    out = root / "samples" / f"{run_dir.name}-{mode}"
+    name = f"{run_dir.name}-{mode}"
+    out = spec.place(f"samples/{name}")
     run = load_run(run_dir)
     g = replace(preset(spec.guidance_preset, **spec.guidance_overrides), mode=mode)
     sampler = SamplerConfig(steps=spec.sample_steps, guidance=g)
     made = {"checkpoint_sha256": run.sha256, "sampler": sampler.to_dict(), "repeats": spec.repeats, "dataset": dataset}
-    marker = out / "made-from.json"
-    if marker.is_file() and json.loads(marker.read_text()) == made:
-        say(f"  {out.name}: reused")
+    fs, root = resolve(out)
+    marker = join(root, "made-from.json")
+    if is_file(fs, marker) and json.loads(read_bytes(fs, marker)) == made:
+        say(f"  {name}: reused")
         return out
-    if out.exists():
-        shutil.rmtree(out)
+    delete_tree(fs, root)
     r = generate_for_dataset(run, dataset, out, sampler, num=spec.repeats, batch=spec.sample_batch, say=lambda m: None)
-    marker.write_text(json.dumps(made, indent=1))
-    say(f"  {out.name}: {r.samples} samples in {r.seconds:.0f} s")
+    atomic_write(fs, marker, json.dumps(made, indent=1).encode())
+    say(f"  {name}: {r.samples} samples in {r.seconds:.0f} s")
     return out
 
 
 def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], None] = print,
-                 runner: str = "processes", workers: int | None = None) -> dict:
+                 runner: str = "processes", workers: int | None = None, work: str | None = None) -> dict:
     """Run (or bring up to date) the ablation of ``recipe_path``; returns ``markdown``, ``path``
     (ablation.md), ``seconds`` and the per-step ``timings``. ``runner``, ``workers``: the
-    dataset build's task runner (as ``light-hoi augment``)."""
+    dataset build's task runner (as ``light-hoi augment``); ``out`` / ``work``: the recipe's
+    output (a folder or a store URI) and local work folder, overridden."""
     from flows.augment import run_augment
     from light_model.evaluate import ablate as A
     from light_model.evaluate.evaluator import evaluator_config, load_evaluator, train_evaluator
@@ -80,10 +84,12 @@ def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], 
     from pipeline.shards.dataset import Dataset
 
     t0 = time.perf_counter()
+    from pipeline.shards.files import atomic_write, resolve
+
     spec = A.AblationSpec.load(recipe_path)
-    if out:
-        spec = spec.with_output(out)
-    root = spec.output
+    if out or work:
+        spec = spec.with_output(out or spec.output, work)
+    root = spec.work_folder()
     root.mkdir(parents=True, exist_ok=True)
     timings = {}
     recipe = spec.recipe()
@@ -127,7 +133,7 @@ def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], 
 
     say(f"4/5 samples: {spec.repeats} per test row")
     t = time.perf_counter()
-    samples = {(name, mode, seed): _sample_set(spec, dataset, runs[(name, seed)], mode, root, say)
+    samples = {(name, mode, seed): _sample_set(spec, dataset, runs[(name, seed)], mode, say)
                for name, mode in A.SAMPLE_SETS for seed in spec.seeds}
     timings["sample"] = time.perf_counter() - t
 
@@ -162,10 +168,12 @@ def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], 
     seconds = time.perf_counter() - t0
     parts.append("Timings: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in timings.items()) + f"; total {seconds / 60:.1f} min.")
     md = "\n".join(parts) + "\n"
-    path = root / "ablation.md"
-    path.write_text(md)
-    (root / "ablation.json").write_text(json.dumps({
+    path = spec.place("ablation.md")
+    fs, md_path = resolve(path)
+    atomic_write(fs, md_path, md.encode())
+    fs, js_path = resolve(spec.place("ablation.json"))
+    atomic_write(fs, js_path, json.dumps({
         "recipe": str(spec.path), "dataset": dataset, "lock_sha256": lock_sha, "timings": timings, "seconds": seconds,
         "subsets": {k: sorted(v) for k, v in subsets.items()},
-        "results": {"|".join(k): v for k, v in results.items()}}, indent=1))
-    return {"markdown": md, "path": str(path), "seconds": seconds, "timings": timings}
+        "results": {"|".join(k): v for k, v in results.items()}}, indent=1).encode())
+    return {"markdown": md, "path": path, "seconds": seconds, "timings": timings}

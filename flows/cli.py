@@ -260,6 +260,14 @@ def cmd_view(args) -> int:
     return 0
 
 
+def _inside(location: str, name: str) -> str:
+    """``name`` inside the folder ``location`` (a local path or a store URI)."""
+    from pipeline.sources.remote import child
+    from schemas.recipe import is_uri
+
+    return child(location, name) if is_uri(location) else os.path.join(location, name)
+
+
 def _yaml_mapping(path: str | None, option: str, what: str) -> dict:
     """The mapping in YAML file ``path`` ({} when None); ValueError naming ``option`` otherwise."""
     import yaml
@@ -383,7 +391,7 @@ def cmd_eval(args) -> int:
                         physical=PhysicalConfig(skating=args.skating, penetration=args.penetration))
     ev = load_evaluator(args.evaluator)
     table = evaluate(args.dataset, args.samples, ev, config, say=con.say)
-    md, js = write(table, args.out or os.path.join(args.samples[0], "eval"))
+    md, js = write(table, args.out or _inside(args.samples[0], "eval"))
     con.say(markdown(table))
     con.say(f"wrote {md} and {js}")
     return 0
@@ -394,7 +402,7 @@ def cmd_ablate(args) -> int:
     _quiet_prefect()
     from flows.ablate import run_ablation
 
-    r = run_ablation(args.recipe, args.out, say=con.say, runner=args.runner, workers=args.workers)
+    r = run_ablation(args.recipe, args.out, say=con.say, runner=args.runner, workers=args.workers, work=args.work)
     con.say(r["markdown"])
     con.say(f"wrote {r['path']} in {r['seconds'] / 60:.1f} min")
     return 0
@@ -532,7 +540,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_eval)
     s = sub.add_parser("ablate", help="the paper's comparisons from nothing: build, train, sample, evaluate", parents=[common])
     s.add_argument("recipe", help="ablation recipe (data_manifests/ablate-cpu.yaml)")
-    s.add_argument("--out", help="folder for everything it makes (overrides the recipe's output)")
+    s.add_argument("--out", help="folder (or store URI) for everything it makes (overrides the recipe's output)")
+    s.add_argument("--work", help="local folder for the models and the evaluator when the output is a store "
+                   "(overrides the recipe's work)")
     s.add_argument("--runner", choices=("threads", "processes", "dask"), default="processes",
                    help="the dataset build's task runner")
     s.add_argument("--workers", type=int, default=None, help="the build's local workers (default: all cores)")

@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from schemas.recipe import is_uri, location
+
 CONFIGS = {
     "separate+aug": {"model": {"tokens": "separate"}, "data": {"kinds": "source+augmented"}},
     "merged+aug": {"model": {"tokens": "merged_human"}, "data": {"kinds": "source+augmented"}},
@@ -61,7 +63,7 @@ def _section(where: str, raw: Any, keys: set[str]) -> dict:
 @dataclass(frozen=True)
 class AblationSpec:
     name: str
-    output: Path
+    output: Path | str  # a local folder, or a store URI (then the datasets go there, the models to ``work``)
     dataset: dict  # a dataset recipe's body (no name / output)
     base: Path  # the recipe file's folder (relative paths in ``dataset`` are from there)
     train_preset: str = "tiny"
@@ -77,6 +79,7 @@ class AblationSpec:
     sample_batch: int = 64
     rprecision_batch: int = 32
     path: Path | None = None
+    work: Path | None = None  # where models and the evaluator are trained (default: ``output`` when local)
 
     @staticmethod
     def load(path: str | Path) -> "AblationSpec":
@@ -87,7 +90,7 @@ class AblationSpec:
         if not p.is_file():
             raise ValueError(f"recipe: file not found: {p}")
         raw = yaml.safe_load(p.read_text()) or {}
-        raw = _section("recipe", raw, {"name", "output", "dataset", "train", "evaluator", "sample", "eval"})
+        raw = _section("recipe", raw, {"name", "output", "work", "dataset", "train", "evaluator", "sample", "eval"})
         for k in ("name", "output", "dataset"):
             if k not in raw:
                 raise ValueError(f"recipe.{k}: missing")
@@ -104,7 +107,8 @@ class AblationSpec:
         if not seeds or not all(isinstance(s, int) for s in seeds):
             raise ValueError(f"train.seeds: must be a non-empty list of integers, got {seeds!r}")
         spec = AblationSpec(
-            name=str(raw["name"]), output=(p.parent / raw["output"]).resolve(), dataset=ds, base=p.parent,
+            name=str(raw["name"]), output=location(str(raw["output"]), p.parent), dataset=ds, base=p.parent,
+            work=None if raw.get("work") is None else Path(location(str(raw["work"]), p.parent)),
             train_preset=tr.get("preset", "tiny"), train_steps=int(tr.get("steps", 400)), seeds=seeds,
             train_overrides=_section("train.overrides", tr.get("overrides"), {"model", "data", "schedule", "optim", "loss",
                                                                                "text", "run"}),
@@ -118,17 +122,35 @@ class AblationSpec:
             raise ValueError(f"train.steps: must be >= 1, got {spec.train_steps}")
         return spec
 
-    def with_output(self, output: str | Path) -> "AblationSpec":
+    def with_output(self, output: str | Path, work: str | Path | None = None) -> "AblationSpec":
         from dataclasses import replace
 
-        return replace(self, output=Path(output).resolve())
+        return replace(self, output=location(output), work=self.work if work is None else Path(location(work)))
+
+    def place(self, name: str) -> str:
+        """The location of ``name`` (``dataset``, ``samples/<set>``, ``ablation.md``) in the output."""
+        if is_uri(self.output):
+            from pipeline.sources.remote import child
+
+            return child(str(self.output), name)
+        return str(Path(self.output) / name)
+
+    def work_folder(self) -> Path:
+        """The local folder of the runs and the evaluator: ``work``, else the (local) output;
+        ValueError when the output is a store and no work folder is given."""
+        if self.work is not None:
+            return self.work
+        if is_uri(self.output):
+            raise ValueError(f"recipe.work: the output {self.output} is a store; give a local folder for the models "
+                             "and the evaluator (--work DIR, or work: in the recipe)")
+        return Path(self.output)
 
     def recipe(self):
         """The dataset recipe (schemas.recipe.Recipe), written to ``output/dataset``."""
         from pipeline.synthetic.shapes import CATEGORIES
         from schemas.recipe import Recipe
 
-        return Recipe.from_dict({**self.dataset, "name": f"{self.name}-data", "output": str(self.output / "dataset")},
+        return Recipe.from_dict({**self.dataset, "name": f"{self.name}-data", "output": self.place("dataset")},
                                 self.base, CATEGORIES, self.path)
 
     def train_overrides_for(self, config: str, seed: int) -> dict:

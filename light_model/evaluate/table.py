@@ -231,8 +231,23 @@ def markdown(table: dict, columns: tuple[str, ...] = METRICS, title: str | None 
     return "\n".join(lines) + "\n"
 
 
-def write(table: dict, out: str | os.PathLike, title: str | None = None) -> tuple[Path, Path]:
-    """``out``.md and ``out``.json (``out`` without suffix, or a folder: eval.md / eval.json in it)."""
+def write(table: dict, out: str | os.PathLike, title: str | None = None) -> tuple[Path | str, Path | str]:
+    """``out``.md and ``out``.json (``out`` without suffix, or a folder: eval.md / eval.json in it;
+    a store URI names the prefix of two objects)."""
+    from schemas.recipe import is_uri
+
+    if is_uri(out):
+        from pipeline.shards.files import atomic_write, resolve
+        from pipeline.sources.remote import plain
+
+        base, names = str(out), {}
+        for suffix, text in ((".md", markdown(table, title=title)), (".json", json.dumps(table, indent=1))):
+            head, _, query = base.partition("?")
+            loc = head + suffix + (f"?{query}" if query else "")
+            fs, path = resolve(loc)
+            atomic_write(fs, path, text.encode())
+            names[suffix] = plain(loc)
+        return names[".md"], names[".json"]
     out = Path(out)
     if out.suffix in (".md", ".json"):
         out = out.with_suffix("")

@@ -72,3 +72,23 @@ def test_a_recipe_without_unseen_objects_is_refused_in_one_line(tmp_path, capsys
     path.write_text(yaml.safe_dump(raw))
     assert main(["ablate", str(path)]) == 2
     assert "train: unknown key(s) ['typo']" in capsys.readouterr().err
+
+
+def test_an_ablation_onto_a_store_keeps_its_datasets_there(prefect_harness, s3, tmp_path, capsys):
+    """With an S3 output the build, the sample sets and the tables are on the store, the models and
+    the evaluator in the local work folder; without a work folder it is refused in one line."""
+    raw = json.loads(json.dumps(RECIPE))
+    raw["train"].update(steps=1, seeds=[0])
+    raw["sample"]["repeats"] = 1
+    path = tmp_path / "ablate.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    uri = s3.uri("ablate", "micro")
+    assert main(["ablate", str(path), "--out", uri]) == 2
+    assert "--work" in capsys.readouterr().err
+    assert main(["ablate", str(path), "--out", uri, "--work", str(tmp_path / "work"),
+                 "--runner", "threads", "--workers", "2"]) == 0
+    capsys.readouterr()
+    keys = s3.keys("ablate", "micro")
+    assert "Token separation" in keys["ablation.md"].decode() and "ablation.json" in keys
+    assert "dataset/lock.json" in keys and len([k for k in keys if k.endswith("/made-from.json")]) == 4
+    assert (tmp_path / "work" / "evaluator.pt").is_file() and len(list((tmp_path / "work" / "runs").iterdir())) == 3
