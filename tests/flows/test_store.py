@@ -292,3 +292,73 @@ def test_a_store_that_refuses_writes_half_way(s3, tmp_path, prefect_harness):
         assert rc == 0 and "resume 4" in out, out + err
     finally:
         proxy.stop()
+
+
+class DaskCluster:
+    """A Dask scheduler and ``workers`` single-threaded workers, each a process of its own in its
+    own empty working folder with its own temporary folder: nothing of the flow's disk is theirs."""
+
+    def __init__(self, root: Path, workers: int, env: dict):
+        port = free_port()
+        self.address = f"tcp://127.0.0.1:{port}"
+        self.procs = []
+        for name, args in [("scheduler", ["-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port",
+                                          str(port), "--no-dashboard"])] + \
+                [(f"worker{i}", ["-m", "distributed.cli.dask_worker", self.address, "--nthreads", "1", "--nworkers",
+                                 "1", "--no-dashboard", "--local-directory", "dask"]) for i in range(workers)]:
+            cwd = root / name
+            (cwd / "tmp").mkdir(parents=True)
+            self.procs.append(subprocess.Popen([sys.executable, *args], cwd=cwd, env={**env, "TMPDIR": str(cwd / "tmp")},
+                                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                               start_new_session=True))
+        from distributed import Client
+
+        with Client(self.address, timeout=60) as client:
+            client.wait_for_workers(workers, timeout=120)
+
+    def stop(self) -> None:
+        for p in reversed(self.procs):
+            os.killpg(p.pid, signal.SIGTERM)
+        for p in self.procs:
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+
+
+def test_a_dask_cluster_sharing_no_disk_builds_the_same_bytes(s3, tmp_path, prefect_harness):
+    """Sources (a mesh library) and output on S3; the scheduler and workers are processes started
+    apart from the flow, in empty folders of their own: the same dataset bytes as the threads
+    runner's build of the same recipe."""
+    from prefect.settings import PREFECT_API_URL
+
+    from conftest import AUGMENT_RECIPE, CRATE, write_box
+    from flows.augment import run_augment
+    from pipeline.synthetic.shapes import CATEGORIES
+    from schemas.recipe import Recipe
+
+    write_box(tmp_path / "meshes" / "box" / "crate.obj", CRATE)
+    s3.client().put_object(Bucket=s3.bucket("sources").split("/")[-1], Key="meshes/box/crate.obj",
+                           Body=(tmp_path / "meshes" / "box" / "crate.obj").read_bytes())
+    raw = {**AUGMENT_RECIPE, "objects": [AUGMENT_RECIPE["objects"][0], {"kind": "mesh_folder",
+                                                                        "path": s3.uri("sources", "meshes")}]}
+    path = tmp_path / "recipe.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    recipe = Recipe.load(path, CATEGORIES)
+    run_augment(recipe.with_output(s3.uri("cluster", "threads")), "threads", 2)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST")}
+    env.update(PREFECT_API_URL=PREFECT_API_URL.value(), PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    cluster = DaskCluster(tmp_path / "cluster", 2, env)
+    try:
+        r = run_augment(recipe.with_output(s3.uri("cluster", "dask")), "dask", 2, cluster.address)
+    finally:
+        cluster.stop()
+    assert r["computed"] == 8 and r["models_trained"] == 2
+    assert _store_files(s3, "cluster", "dask") == _store_files(s3, "cluster", "threads")
+    lock = json.loads(_store_files(s3, "cluster", "dask")["lock.json"])
+    crate = next(e for e in lock["inputs"] if e["kind"] == "object" and "crate" in e["origin"])
+    assert crate["origin"] == "s3://sources/meshes/box/crate.obj"
+    for name in ("worker0", "worker1"):  # the workers wrote nothing but their own scratch space
+        left = {p.relative_to(tmp_path / "cluster" / name).parts[0] for p in (tmp_path / "cluster" / name).rglob("*")}
+        assert left <= {"tmp", "dask"}, left
