@@ -181,7 +181,7 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
             # the run fails with the checks as its data, not with a traceback in the log; run_augment
             # raises ChecksFailed for the caller
             return Failed(message="checks failed, build not committed",
-                          data={"checks_failed": checked["failed"], "report": R.reject_staged(out)})
+                          data={"checks_failed": checked["failed"], "report": shown(out, R.reject_staged(out))})
         report = shown(out, commit_task(out, pending, claim))
         counts = pending.counts
         say(f"report: {checked['status']} ({checked['seconds']:.1f} s)")

@@ -455,11 +455,10 @@ def previous_build(out: str) -> tuple[Dataset | None, str]:
     if ds.lock.format_version < FORMAT_VERSION:
         return None, (f"previous dataset of format version {ds.lock.format_version} (this code writes "
                       f"{FORMAT_VERSION}: its rows lack measures): every item is computed")
-    listed = {d: list_files(fs, join(root, d)) for d in {f.path.split("/", 1)[0] for f in ds.lock.files}}
-    damaged = [f.path for f in ds.lock.files if listed[f.path.split("/", 1)[0]].get(f.path.split("/", 1)[1]) != f.bytes]
+    damaged = verify_files(fs, root, ds.lock.files)  # sizes; on a store its checksums too
     if damaged:
-        return None, (f"previous dataset damaged ({len(damaged)} of {len(ds.lock.files)} shards missing or "
-                      f"truncated, {damaged[0]} first): every item is computed")
+        return None, (f"previous dataset damaged ({len(damaged)} of {len(ds.lock.files)} shards missing, "
+                      f"truncated or changed; {damaged[0]} first): every item is computed")
     return ds, ""
 
 

@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 
 from schemas.manifest import FileEntry
 
-from .files import delete_file, exists, is_local, join, make_dirs, put_file
+from .files import delete_file, exists, is_local, join, make_dirs, put_file, verify_file
 
 DEFAULT_TARGET_BYTES = 128 * 1024 * 1024
 SPOOL_BYTES = 16 * 1024 * 1024  # a shard bound for a store is kept in memory up to this size
@@ -208,8 +208,12 @@ class ShardWriter:
             digest, size = self._sink.finish()
             rel = f"{self.table}/part-{len(self.entries):05d}-{digest[:16]}.parquet"
             path = join(self.root, rel)
-            info = self.fs.get_file_info(path)
-            there = info.type == pafs.FileType.File and info.size == size  # the same bytes: a committed shard
+            # the same bytes there already (a committed shard; on a store, checked by its checksum)
+            if self._sink.local:
+                info = self.fs.get_file_info(path)
+                there = info.type == pafs.FileType.File and info.size == size
+            else:
+                there = verify_file(self.fs, path, size, digest) is None
             spool = self._sink.spool()
             try:
                 segments = segment_digests(spool, size)

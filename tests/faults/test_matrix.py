@@ -5,6 +5,10 @@ command must end with its stated exit code -- 0 with a stated result, 1 for a fa
 one line naming the problem -- with no traceback, and a command that fails leaves the committed
 dataset's lock byte for byte as it was.
 
+The same faults on a dataset kept in S3 (moto's server, conftest ``s3``) are cases of their own
+(``S3: ...``): the dataset is a prefix of a bucket of its own, and the store's own faults (a
+missing bucket, an endpoint that does not answer, a store that refuses writes half-way) join them.
+
 ``LIGHT_HOI_FAULT_TABLE=FILE pytest tests/faults`` writes the outcomes as a markdown table (case x
 command -> exit code and the line that states the outcome; tests/conftest.py)."""
 
@@ -159,43 +163,109 @@ def recipe(**over):
 # --------------------------------------------------------------------------- faults on a committed build
 
 
-def _all_items_staged(f: Path, n: int) -> None:
-    staged = list((f / "out" / ".staging" / "items").glob("*.parquet"))
+class Where:
+    """The case's dataset: the folder ``f/out``, or (``store``) a prefix of a bucket of the S3
+    server reached at ``endpoint`` (the server itself, or a proxy in front of it)."""
+
+    def __init__(self, f: Path, s3=None, bucket: str | None = None, endpoint: str | None = None):
+        self.f, self.s3, self.bucket = f, s3, bucket
+        self.location = str(f / "out") if s3 is None else \
+            f"s3://{bucket}/out?endpoint_override={endpoint or s3.endpoint}&scheme=http"
+
+    def _client(self):
+        return self.s3.client()
+
+    def read(self, rel: str) -> bytes | None:
+        if self.s3 is None:
+            p = self.f / "out" / rel
+            return p.read_bytes() if p.is_file() else None
+        try:
+            return self._client().get_object(Bucket=self.bucket, Key=f"out/{rel}")["Body"].read()
+        except Exception:  # noqa: BLE001 -- not there (or no such bucket)
+            return None
+
+    def write(self, rel: str, data: bytes) -> None:
+        if self.s3 is None:
+            (self.f / "out" / rel).write_bytes(data)
+        else:
+            self._client().put_object(Bucket=self.bucket, Key=f"out/{rel}", Body=data)
+
+    def delete(self, rel: str) -> None:
+        if self.s3 is None:
+            (self.f / "out" / rel).unlink()
+        else:
+            self._client().delete_object(Bucket=self.bucket, Key=f"out/{rel}")
+
+    def files(self, prefix: str = "") -> list[str]:
+        if self.s3 is None:
+            root = self.f / "out"
+            return sorted(p.relative_to(root).as_posix() for p in (root / prefix).rglob("*") if p.is_file()) \
+                if (root / prefix).is_dir() else []
+        try:
+            return sorted(k for k in self.s3.keys(self.bucket, "out") if k.startswith(prefix))
+        except Exception:  # noqa: BLE001 -- no such bucket
+            return []
+
+    def upload(self, folder: Path) -> None:
+        """Copy the committed build in ``folder`` to the bucket (made here)."""
+        self.s3.bucket(self.bucket)
+        for p in folder.rglob("*"):
+            if p.is_file():
+                self.write(p.relative_to(folder).as_posix(), p.read_bytes())
+
+
+def _all_items_staged(w: Where, n: int) -> None:
+    staged = [k for k in w.files(".staging/items/") if k.endswith(".parquet")]
     assert len(staged) == n, f"{len(staged)} items staged, expected {n}"
 
 
-def _lock(out: Path) -> dict:
-    return json.loads((out / "lock.json").read_text())
+def _lock(w: Where) -> dict:
+    return json.loads(w.read("lock.json"))
 
 
-def shard_deleted(out: Path) -> None:
-    seq = next(x["path"] for x in _lock(out)["files"] if x["table"] == "sequences")
-    (out / seq).unlink()
+def shard_deleted(w: Where) -> None:
+    w.delete(next(x["path"] for x in _lock(w)["files"] if x["table"] == "sequences"))
 
 
-def model_deleted(out: Path) -> None:
-    for m in (out / "models").glob("*.pt"):
-        m.unlink()
+def model_deleted(w: Where) -> None:
+    for m in w.files("models/"):
+        w.delete(m)
 
 
-def newer_lock(out: Path) -> None:
-    lock = _lock(out)
+def newer_lock(w: Where) -> None:
+    lock = _lock(w)
     lock["format_version"] += 1
-    (out / "lock.json").write_text(json.dumps(lock))
+    w.write("lock.json", json.dumps(lock).encode())
 
 
-def truncated_shard(out: Path) -> None:
-    seq = out / next(x["path"] for x in _lock(out)["files"] if x["table"] == "sequences")
-    seq.write_bytes(seq.read_bytes()[:-100])
+def lock_not_json(w: Where) -> None:
+    w.write("lock.json", b"{not json")
+
+
+def truncated_shard(w: Where) -> None:
+    seq = next(x["path"] for x in _lock(w)["files"] if x["table"] == "sequences")
+    w.write(seq, w.read(seq)[:-100])
+
+
+def flipped_byte(w: Where) -> None:
+    seq = next(x["path"] for x in _lock(w)["files"] if x["table"] == "sequences")
+    data = bytearray(w.read(seq))
+    data[len(data) // 2] ^= 0x01
+    w.write(seq, bytes(data))
+
+
+def more_sequences(w: Where) -> None:
+    recipe = w.f / "recipe.yaml"
+    recipe.write_text(recipe.read_text().replace("num_sequences: 2", "num_sequences: 4"))
 
 
 # --------------------------------------------------------------------------- commands
 
 
-def _first(out: Path, kind: str = "source") -> str:
+def _first(w: Where, kind: str = "source") -> str:
     try:
-        return next(e["sequence_id"] for e in _lock(out)["items"] if e["kind"] == kind)
-    except (OSError, StopIteration, ValueError):
+        return next(e["sequence_id"] for e in _lock(w)["items"] if e["kind"] == kind)
+    except (OSError, StopIteration, ValueError, TypeError):
         return "seq-none"
 
 
@@ -203,22 +273,23 @@ TINY_MODEL = {"model": {"width": 32, "ff": 64}, "data": {"length": 24}, "optim":
               "run": {"val_split": "none", "ckpt_every": 100}}
 
 
-def argv(command: str, f: Path, run: Path | None) -> list[str]:
-    """The command line of ``command`` for the case folder ``f`` (dataset at ``f/out``)."""
-    out = str(f / "out")
+def argv(command: str, w: Where, run: Path | None) -> list[str]:
+    """The command line of ``command`` for the case's dataset ``w`` (its folder ``w.f``)."""
+    f, out = w.f, w.location
+    here = [] if w.s3 is None else ["--out", out]  # a build onto the store: the recipe's output replaced
     if command == "train":
         (f / "train.yaml").write_text(yaml.safe_dump(TINY_MODEL))
         return ["train", "--dataset", out, "--out", str(f / "run"), "--steps", "2", "--config", str(f / "train.yaml")]
     return {
-        "augment": ["augment", str(f / "recipe.yaml"), "--runner", "threads", "--workers", "1"],
-        "ingest": ["ingest", str(f / "recipe.yaml")],
+        "augment": ["augment", str(f / "recipe.yaml"), "--runner", "threads", "--workers", "1", *here],
+        "ingest": ["ingest", str(f / "recipe.yaml"), *here],
         "validate": ["validate", out], "info": ["info", out], "report": ["report", out, "--no-pictures"],
-        "view": ["view", out, _first(f / "out"), "--out", str(f / "view.html")],
+        "view": ["view", out, _first(w), "--out", str(f / "view.html")],
         "view-missing": ["view", out, "seq-nowhere", "--out", str(f / "view.html")],
         "correspondence": ["correspondence", "train", "--dataset", out, "--category", "box", "--steps", "2",
                            "--out", str(f / "corr.pt")],
         "correspondence-eval": ["correspondence", "eval", "--dataset", out, "--ckpt", str(f / "ev.pt")],
-        "retarget": ["retarget", "--dataset", out, "--sequence", _first(f / "out"), "--target", "obj-nowhere",
+        "retarget": ["retarget", "--dataset", out, "--sequence", _first(w), "--target", "obj-nowhere",
                      "--out", str(f / "one.npz")],
         "sample": ["sample", "--ckpt", str(run), "--test-set", out, "--split", "train", "--limit", "1", "--steps", "2",
                    "--out", str(f / "samples")],
@@ -232,10 +303,12 @@ def argv(command: str, f: Path, run: Path | None) -> list[str]:
 class Case:
     make: Callable[[Path], dict] | None  # writes inputs, returns recipe parts (None: a copy of the shared build)
     runs: tuple[tuple[str, int, str | tuple[str, ...]], ...]  # (command, exit code, text(s) its output must contain)
-    fault: Callable[[Path], None] | None = None  # applied to the copied build's output before the runs
+    fault: Callable[[Where], None] | None = None  # applied to the copied build's output before the runs
     limit_bytes: int | None = None  # largest file a command may write (a full disk), for the augment runs
     same_lock: bool = False  # after the runs, the lock is the one before the fault (a rebuild heals to the same bytes)
-    after: Callable[[Path], None] | None = None  # more checks on the case folder after the runs
+    after: Callable[[Where], None] | None = None  # more checks on the case's dataset after the runs
+    store: str | None = None  # on S3: "s3" (the server), "full" (through a proxy refusing shard writes),
+    #                           "no bucket" (a bucket that does not exist), "no endpoint" (nothing answers)
 
 
 SKIPS = "skip acceptance_rate"
@@ -305,28 +378,63 @@ CASES: dict[str, Case] = {
     # concurrency: a build holds the output (this process's claim, alive) while others come
     "another build holds the output": Case(None, (
         ("augment", 2, "another build"), ("validate", 0, "OK: 4 sequences"), ("info", 0, "sequences 4"),
-        ("report", 0, "report warn"), ("view", 0, "wrote")), fault=lambda out: BuildLease(str(out)).__enter__()),
+        ("report", 0, "report warn"), ("view", 0, "wrote")), fault=lambda w: BuildLease(w.location).__enter__()),
     "lock of a newer format": Case(None, (
         ("validate", 1, "format version"), ("info", 2, "format version"), ("report", 2, "format version"),
         ("view", 2, "format version"), ("augment", 2, "is newer than this code's"),
         ("ingest", 2, "is newer than this code's"), ("train", 2, "format version")), fault=newer_lock),
     "disk full while writing": Case(None, (
         ("augment", 2, "File too large"), ("validate", 0, "OK: 4 sequences")),
-        fault=lambda out: (out.parent / "recipe.yaml").write_text(
-            (out.parent / "recipe.yaml").read_text().replace("num_sequences: 2", "num_sequences: 4")),
+        fault=more_sequences,
         limit_bytes=1_000_000,  # the staged sources and items fit, the new 1.15 MB sequences shard does not
-        after=lambda f: _all_items_staged(f, 2)),  # both new items (2 are reused): the write failed in write-shards
+        after=lambda w: _all_items_staged(w, 2)),  # both new items (2 are reused): the write failed in write-shards
     "output not a folder": Case(recipe(output="recipe.yaml/out"), (
         ("augment", 2, "Not a directory"), ("ingest", 2, "Not a directory"))),
     "bad model inputs": Case(None, (
         ("sample", 2, "checkpoint"), ("eval", 2, "ev.pt"), ("correspondence-eval", 2, "not a correspondence checkpoint"),
         ("view-missing", 2, "no sequence 'seq-nowhere'"),
         ("retarget", 2, "obj-nowhere"))),
+    # the same faults on a dataset kept in S3, and the store's own
+    "S3: shard deleted between builds": Case(None, (
+        ("validate", 1, "missing: listed in the lock"), ("report", 1, "fail checksums"),
+        ("augment", 0, "previous dataset damaged"), ("validate", 0, "OK: 4 sequences")), fault=shard_deleted,
+        same_lock=True, store="s3"),
+    "S3: shard truncated": Case(None, (
+        ("validate", 1, "truncated"), ("augment", 0, "previous dataset damaged"), ("validate", 0, "OK")),
+        fault=truncated_shard, same_lock=True, store="s3"),
+    "S3: a flipped byte in a shard": Case(None, (
+        ("validate", 1, "corrupt: sha256"), ("report", 1, "fail checksums"),
+        ("augment", 0, "previous dataset damaged"), ("validate", 0, "OK: 4 sequences")),
+        fault=flipped_byte, same_lock=True, store="s3"),
+    "S3: model deleted between builds": Case(None, (
+        ("augment", 0, "1 models trained"), ("validate", 0, "OK: 4 sequences")), fault=model_deleted,
+        same_lock=True, store="s3"),
+    "S3: another build holds the lease": Case(None, (
+        ("augment", 2, "another build"), ("ingest", 2, "another build"), ("validate", 0, "OK: 4 sequences"),
+        ("view", 0, "wrote")), fault=lambda w: BuildLease(w.location).__enter__(), store="s3"),
+    "S3: lock of a newer format": Case(None, (
+        ("validate", 1, "format version"), ("info", 2, "format version"), ("augment", 2, "is newer than this code's"),
+        ("train", 2, "format version")), fault=newer_lock, store="s3"),
+    "S3: lock that is not JSON": Case(None, (
+        ("validate", 1, "lock.json: not valid JSON"), ("info", 2, "not valid JSON"), ("view", 2, "not valid JSON"),
+        ("augment", 0, "previous dataset not reusable"), ("validate", 0, "OK: 4 sequences")),
+        fault=lock_not_json, store="s3"),
+    "S3: store full while writing": Case(None, (
+        ("augment", 2, "XMinioStorageFull"), ("validate", 0, "OK: 4 sequences")), fault=more_sequences,
+        store="full", after=lambda w: _all_items_staged(w, 2)),
+    "S3: bucket missing": Case(None, (
+        ("augment", 2, "bucket 'missing-bucket' does not exist"), ("ingest", 2, "does not exist"),
+        ("validate", 2, "does not exist"), ("info", 2, "does not exist"), ("train", 2, "does not exist")),
+        store="no bucket"),
+    "S3: endpoint that does not answer": Case(None, (
+        ("augment", 2, "store unreachable"), ("validate", 2, "store unreachable"), ("view", 2, "store unreachable")),
+        store="no endpoint"),
 }
 
 
-def _sha(path: Path) -> str | None:
-    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+def _sha(w: Where) -> str | None:
+    data = w.read("lock.json")
+    return None if data is None else hashlib.sha256(data).hexdigest()
 
 
 @contextlib.contextmanager
@@ -357,7 +465,7 @@ def committed(tmp_path_factory, prefect_harness):
     """The two-sequence recipe built once (copied by the fault cases)."""
     f = tmp_path_factory.mktemp("committed")
     (f / "recipe.yaml").write_text(yaml.safe_dump({**BASE, **TWO}))
-    rc, _, err = run_command(argv("augment", f, None))
+    rc, _, err = run_command(argv("augment", Where(f), None))
     assert rc == 0, err
     return f
 
@@ -373,7 +481,7 @@ OUTCOMES: dict[str, list[tuple[str, int, str]]] = {}
 
 
 @pytest.mark.parametrize("name", list(CASES))
-def test_fault_matrix(name, committed, run_dir, prefect_harness, tmp_path):
+def test_fault_matrix(name, committed, run_dir, prefect_harness, tmp_path, request):
     case = CASES[name]
     f = tmp_path / "case"
     if case.make is None:
@@ -381,9 +489,38 @@ def test_fault_matrix(name, committed, run_dir, prefect_harness, tmp_path):
     else:
         f.mkdir()
         (f / "recipe.yaml").write_text(yaml.safe_dump({**BASE, **case.make(f)}))
-    initial = _sha(f / "out" / "lock.json")
+    w, proxy = _where(case, f, request)
+    try:
+        _run_case(name, case, f, w, run_dir)
+    finally:
+        if proxy is not None:
+            proxy.stop()
+
+
+def _where(case: Case, f: Path, request):
+    """The case's dataset (on S3: the committed build copied to a bucket of its own), and the proxy
+    its location goes through (or None)."""
+    if case.store is None:
+        return Where(f), None
+    from conftest import FaultProxy, free_port
+
+    s3 = request.getfixturevalue("s3")
+    bucket = "case-" + hashlib.sha256(f"{f}".encode()).hexdigest()[:12]
+    if case.store == "no bucket":
+        return Where(f, s3, "missing-bucket"), None
+    if case.store == "no endpoint":
+        return Where(f, s3, bucket, f"127.0.0.1:{free_port()}"), None
+    proxy = FaultProxy(s3.endpoint, refuse=rf"^/{bucket}/out/(objects|sequences)/part-") if case.store == "full" else None
+    w = Where(f, s3, bucket, None if proxy is None else proxy.endpoint)
+    w.upload(f / "out")
+    shutil.rmtree(f / "out")  # the dataset is the bucket's now
+    return w, proxy
+
+
+def _run_case(name: str, case: Case, f: Path, w: Where, run_dir: Path) -> None:
+    initial = _sha(w)
     if case.fault is not None:
-        case.fault(f / "out")
+        case.fault(w)
     if name == "bad model inputs":
         (f / "ev.pt").write_bytes(b"not a checkpoint")
         run = f / "badrun"
@@ -393,8 +530,8 @@ def test_fault_matrix(name, committed, run_dir, prefect_harness, tmp_path):
         run = run_dir
     seen = OUTCOMES.setdefault(name, [])
     for command, code, text in case.runs:
-        lock = _sha(f / "out" / "lock.json")
-        rc, out, err = run_command(argv(command, f, run), case.limit_bytes if command == "augment" else None)
+        lock = _sha(w)
+        rc, out, err = run_command(argv(command, w, run), case.limit_bytes if command == "augment" else None)
         said = out + err
         texts = (text,) if isinstance(text, str) else text
         seen.append((command, rc, _stated(err if rc == 2 else said, texts[0])))
@@ -405,19 +542,18 @@ def test_fault_matrix(name, committed, run_dir, prefect_harness, tmp_path):
         if rc == 2:
             assert len(err.strip().splitlines()) == 1 and err.startswith("error: "), (name, command, err)
         if rc != 0:  # a failing command changes no committed dataset
-            assert _sha(f / "out" / "lock.json") == lock, (name, command)
-        if command in ("augment", "ingest") and rc != 0 and (f / "out").is_dir():
+            assert _sha(w) == lock, (name, command)
+        if command in ("augment", "ingest") and rc != 0:
             # nothing half-written is left: no temporaries, no shard the committed lock does not list
             # (the staging area keeps finished work for the next attempt, by design)
-            listed = {x["path"] for x in _lock(f / "out")["files"]} if lock else set()
-            stray = [p for p in (f / "out").rglob("*") if p.is_file() and (".tmp" in p.name or (
-                p.parent.parent == f / "out" and p.parent.name in ("objects", "sequences")
-                and f"{p.parent.name}/{p.name}" not in listed))]
+            listed = {x["path"] for x in _lock(w)["files"]} if lock else set()
+            stray = [p for p in w.files() if ".tmp" in p.rsplit("/", 1)[-1] or (
+                p.count("/") == 1 and p.split("/")[0] in ("objects", "sequences") and p not in listed)]
             assert not stray, (name, command, stray)
     if case.same_lock:
-        assert _sha(f / "out" / "lock.json") == initial, name
+        assert _sha(w) == initial, name
     if case.after is not None:
-        case.after(f)
+        case.after(w)
 
 
 def _stated(text: str, want: str) -> str:
