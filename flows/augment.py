@@ -30,30 +30,30 @@ from prefect.states import Failed
 
 from pipeline import augment as A
 from pipeline import report as R
-from pipeline.ingest import run_jobs
 from pipeline.shards.dataset import Dataset
 from pipeline.shards.files import check_location, is_uri, join, resolve
 from pipeline.shards.lease import DEFAULT_TTL, BuildLease, check_lease
 from schemas.recipe import Recipe
 
-TASK = dict(cache_policy=NONE, persist_result=False, retries=0)
+TASK = dict(cache_policy=NONE, persist_result=False, cache_result_in_memory=False, retries=0)
 ITEMS_PER_TASK = 4
 PARTS_PER_WORKER = 2  # sources tasks per worker and kind of job (objects, synthetic sequences, rows)
 
 
 @task(name="sources", **TASK)
-def sources_task(fn: Callable, jobs: list[tuple]) -> list:
-    return run_jobs(fn, jobs)
+def sources_task(out: str, fn: Callable, jobs: list[tuple]) -> str:
+    return A.run_staged(out, fn, jobs)
 
 
-def spread(parts: int) -> Callable[[Callable, list[tuple]], list]:
+def spread(parts: int, out: str) -> Callable[[Callable, list[tuple]], list]:
     """The sources stage's mapper: the jobs in ``parts`` contiguous parts, one task each on the
-    flow's task runner; the results in the jobs' order. (On 2 cores, the demo's sources stage:
-    52.6 s in 4 parts, 57.8 s in 8, 52-60 s in the flow's own process; the workers' start-up,
-    ~15 s, is paid there instead of in the models stage.)"""
+    flow's task runner; the results in the jobs' order, handed back through the dataset's staging
+    (Prefect keeps what a task returns for as long as the flow runs). (On 2 cores, the demo's
+    sources stage: 52.6 s in 4 parts, 57.8 s in 8, 52-60 s in the flow's own process; the
+    workers' start-up, ~15 s, is paid there instead of in the models stage.)"""
     def mapper(fn: Callable, jobs: list[tuple]) -> list:
-        futures = [sources_task.submit(fn, part) for part in A.partition(jobs, parts)]
-        return [r for f in futures for r in f.result()]
+        futures = [sources_task.submit(out, fn, part) for part in A.partition(jobs, parts)]
+        return [r for f in futures for r in A.take_staged(out, f.result())]
 
     return mapper
 
@@ -130,7 +130,7 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
         if note:
             say(note)
         t_src = time.perf_counter()
-        stage = A.build_sources(recipe, out, previous, mapper=spread(source_parts),
+        stage = A.build_sources(recipe, out, previous, mapper=spread(source_parts, out),
                                 progress=lambda m: say(f"{m} ({time.perf_counter() - t_src:.1f} s)"))
         index, objects = A.stage_index(out, stage), A.stage_objects(out, stage)
         models = A.plan_models(index, objects, settings.correspondence)

@@ -259,6 +259,30 @@ def _write_part(fs, root: str, folder: str, table: str, schema: pa.Schema, rows:
     return [replace(e, path=f"{folder}/{e.path}") for e in w.close()]
 
 
+def run_staged(out: str, fn, jobs: list[tuple]) -> str:
+    """:func:`pipeline.ingest.run_jobs` with the results pickled into the build's staging, for a
+    task to hand back their path: the results of a stage's jobs cross to the flow once, and no
+    task runner holds them after (Prefect keeps what a task returns for the flow's lifetime)."""
+    import pickle
+    import uuid
+
+    results = run_jobs(fn, jobs)
+    fs, root = resolve(out)
+    path = join(root, STAGING, "jobs", f"{uuid.uuid4().hex}.pkl")
+    atomic_write(fs, path, pickle.dumps(results, protocol=pickle.HIGHEST_PROTOCOL))
+    return path
+
+
+def take_staged(out: str, path: str) -> list:
+    """The results :func:`run_staged` wrote to ``path`` (this build's own staging), removed there."""
+    import pickle
+
+    fs, _ = resolve(out)
+    data = read_bytes(fs, path)
+    delete_file(fs, path)
+    return pickle.loads(data)
+
+
 @dataclass(frozen=True)
 class SourceRow:
     """What planning needs of a source row (no per-frame data)."""
@@ -306,6 +330,7 @@ def _any_contact(column) -> list[bool]:
 
 _OPEN = threading.local()  # a ParquetFile reads through one position: each thread keeps its own
 OPEN_SHARDS = 8  # verified shards kept open per thread (the tasks a worker runs in turn share them)
+OPEN_CACHE_BYTES = 16 * 1024 * 1024  # of a shard on a store: the verified segments kept (a few row groups)
 
 
 def _open(fs, root: str, entry: FileEntry) -> pq.ParquetFile:
@@ -315,7 +340,7 @@ def _open(fs, root: str, entry: FileEntry) -> pq.ParquetFile:
         cache = _OPEN.files = OrderedDict()
     key = (fs.type_name, root, entry)
     if key not in cache:
-        cache[key] = open_shard(fs, root, entry)
+        cache[key] = open_shard(fs, root, entry, cache_bytes=OPEN_CACHE_BYTES)
         while len(cache) > OPEN_SHARDS:
             cache.popitem(last=False)
     cache.move_to_end(key)

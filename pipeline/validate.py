@@ -14,7 +14,7 @@ from schemas.errors import DatasetError
 
 from .shards.columns import to_frames
 from .shards.dataset import Dataset
-from .shards.reader import read_shard
+from .shards.reader import open_shard
 from .skeleton import bone_lengths
 
 BONE_TOLERANCE = 0.005  # metres a bone may vary within a sequence before it is reported
@@ -100,6 +100,20 @@ def _check_objects(path: str, table: pa.Table, out: list[str]) -> None:
             out.append(f"{where}: sdf_grid has {grid_len[i]} values, expected {int(res[i])}^3")
 
 
+def _check_rows(entry, t: pa.Table, lock, object_ids: set[str], objects_read: int, values: list[str],
+                result: ValidationResult) -> None:
+    """The value checks of one row group of ``entry``."""
+    if entry.table == "objects":
+        _check_objects(entry.path, t, values)
+        object_ids.update(t.column("object_id").to_pylist())
+        result.objects += t.num_rows
+    else:
+        # object references are only checkable when every objects shard could be read
+        complete = objects_read == len(lock.files_of("objects"))
+        _check_sequences(entry.path, t, object_ids if complete else None, values)
+        result.sequences += t.num_rows
+
+
 def validate(location: str) -> ValidationResult:
     """Every check on the dataset at ``location``; problems name the file they concern."""
     result = ValidationResult()
@@ -117,9 +131,10 @@ def validate(location: str) -> ValidationResult:
 def validate_files(fs, root: str, lock, counts: dict | None = None, on_table=None,
                    result: ValidationResult | None = None) -> ValidationResult:
     """The checks of :func:`validate` on the files a lock lists (committed or not yet: a build
-    checks its shards before it commits), one shard in memory at a time (objects first, for the
-    reference check). ``counts``: the info counts to compare with. ``on_table(entry, table)`` is
-    called with every shard that reads back with the right schema."""
+    checks its shards before it commits), each file's sha256 checked whole, then its rows checked
+    a row group at a time (objects first, for the reference check): one shard's bytes and one
+    row group's rows in memory. ``counts``: the info counts to compare with. ``on_table(entry,
+    table)`` is called with every row group of a shard that reads back with the right schema."""
     result = result or ValidationResult()
     version = lock.format_version  # an older dataset is checked against its own version's schemas
     for table in TABLES:
@@ -131,7 +146,7 @@ def validate_files(fs, root: str, lock, counts: dict | None = None, on_table=Non
     entries = sorted(lock.files, key=lambda e: (e.table != "objects", e.path))
     for entry in entries:
         try:
-            t = read_shard(fs, root, entry, as_stored=True)
+            pf = open_shard(fs, root, entry, whole=True)
         except DatasetError as exc:
             result.add("checksum", str(exc))
             continue
@@ -139,25 +154,25 @@ def validate_files(fs, root: str, lock, counts: dict | None = None, on_table=Non
         if entry.table not in TABLES:
             result.add("schema", f"{entry.path}: unknown table {entry.table!r}")
             continue
-        if not t.schema.equals(schema_for(entry.table, version), check_metadata=True):
+        if not pf.schema_arrow.equals(schema_for(entry.table, version), check_metadata=True):
             result.add("schema", f"{entry.path}: schema differs from the {entry.table} schema of format version {version}")
             continue
-        t = upgrade(entry.table, t)
-        if t.num_rows != entry.rows:
-            result.add("checksum", f"{entry.path}: {t.num_rows} rows, the lock says {entry.rows}")
+        rows = 0
+        try:
+            for g in range(pf.metadata.num_row_groups):
+                t = upgrade(entry.table, pf.read_row_group(g))
+                rows += t.num_rows
+                _check_rows(entry, t, lock, object_ids, objects_read, values, result)
+                if on_table is not None:
+                    on_table(entry, t)
+                del t
+        except (pa.ArrowException, OSError) as exc:
+            result.add("checksum", f"{entry.path}: unreadable Parquet: {exc}")
+            continue
         if entry.table == "objects":
-            _check_objects(entry.path, t, values)
-            object_ids.update(t.column("object_id").to_pylist())
-            result.objects += t.num_rows
             objects_read += 1
-        else:
-            # object references are only checkable when every objects shard could be read
-            complete = objects_read == len(lock.files_of("objects"))
-            _check_sequences(entry.path, t, object_ids if complete else None, values)
-            result.sequences += t.num_rows
-        if on_table is not None:
-            on_table(entry, t)
-        del t
+        if rows != entry.rows:
+            result.add("checksum", f"{entry.path}: {rows} rows, the lock says {entry.rows}")
     if counts is not None and result.files_checked == len(lock.files):
         for key, have in (("sequences", result.sequences), ("objects", result.objects)):
             if counts.get(key) != have:

@@ -199,14 +199,16 @@ def iter_shard_batches(fs: pafs.FileSystem, root: str, entry: FileEntry, columns
         raise DatasetError(entry.path, f"unreadable Parquet: {exc}") from None
 
 
-def open_shard(fs: pafs.FileSystem, root: str, entry: FileEntry, verify: bool = True) -> pq.ParquetFile:
+def open_shard(fs: pafs.FileSystem, root: str, entry: FileEntry, verify: bool = True,
+               cache_bytes: int = SEGMENT_CACHE_BYTES, whole: bool = False) -> pq.ParquetFile:
     """The shard as a ``ParquetFile`` for random access by row group, over the very bytes whose
     sha256 and size were checked against the lock (on a local disk a memory map of the immutable
     file, so opening costs one pass of hashing and no copy; on a store a :class:`SegmentFile`,
-    which fetches and verifies only the ranges read)."""
-    if _streamed(fs, entry, verify):
+    which fetches and verifies only the ranges read, keeping up to ``cache_bytes`` of them;
+    ``whole``: on a store too, the whole file fetched and its sha256 checked)."""
+    if _streamed(fs, entry, verify) and not whole:
         try:
-            return pq.ParquetFile(SegmentFile(fs, root, entry))
+            return pq.ParquetFile(SegmentFile(fs, root, entry, cache_bytes))
         except (pa.ArrowException, OSError) as exc:
             raise DatasetError(entry.path, f"unreadable Parquet: {exc}") from None
     data = _fetch(fs, root, entry)

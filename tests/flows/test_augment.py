@@ -160,10 +160,16 @@ def test_sigkill_half_way_then_resume_equals_an_uninterrupted_build(built, tmp_p
     assert _files(recipe.output) == built[3]
 
 
-def test_dask_local_cluster_gives_the_same_bytes(built, tmp_path):
-    b = _recipe(tmp_path / "b")
-    _build(b, runner="dask", workers=2)
-    assert _files(b.output) == built[3]  # the same recipe built with threads
+def test_the_dask_runner_is_a_local_cluster_of_single_threaded_processes_or_a_scheduler():
+    """``--runner dask``: a local cluster of ``--workers`` processes of one thread each, or the
+    scheduler at ``--dask-address`` (test_store builds on such a cluster, with workers started
+    apart, and compares the bytes with the threads runner's)."""
+    from flows.augment import task_runner
+
+    local = task_runner("dask", 3)
+    assert local.cluster_class is not None and local.cluster_kwargs["n_workers"] == 3
+    assert local.cluster_kwargs["threads_per_worker"] == 1 and local.cluster_kwargs["processes"]
+    assert task_runner("dask", 3, "tcp://10.0.0.1:8786").address == "tcp://10.0.0.1:8786"
 
 
 def test_a_second_build_on_the_same_output_is_refused(built):
