@@ -261,7 +261,15 @@ def _run_settings(run: LoadedRun, sampler: SamplerConfig) -> dict:
 
 
 def _check_out(out: str) -> None:
-    if os.path.exists(out) and os.listdir(out):
+    """``out`` must be a new or empty folder (a store's prefix with nothing under it)."""
+    from pipeline.shards.files import check_location, is_uri
+    from pipeline.sources.remote import list_tree
+
+    if is_uri(out):
+        check_location(out)
+        if list_tree(out):
+            raise ValueError(f"--out: {out} is not empty (samples go to a new location)")
+    elif os.path.exists(out) and os.listdir(out):
         raise ValueError(f"--out: {out} exists and is not empty (samples go to a new folder)")
 
 

@@ -66,6 +66,7 @@ from .objects import PreparedObject
 from .records import SequenceRecord, objects_from_table, objects_table, records_from_table, sequences_table
 from .retarget import RetargetConfig, RetargetItem, correspondence_for, retarget
 from .retarget.config import ConfigError
+from .shards.columns import to_frames
 from .shards.dataset import Dataset, commit, committed_lock, discard_written, refuse_newer_format
 from .shards.files import (atomic_write, delete_file, delete_tree, is_file, join, list_files, read_bytes, resolve,
                            verify_files)
@@ -229,7 +230,9 @@ def build_sources(recipe: Recipe, out: str, previous: Dataset | None, progress=N
     rows = 0
     with remote.Mirror() as mirror:
         lib = load_libraries(recipe, rejected, repairs, mapper)
-        for chunk in source_chunks(recipe, lib, rejected, repairs, seq_inputs, mapper, mirror):
+        # rows carry no recipe hash: a recipe change that leaves the sources alone must not change them
+        for chunk in iter_source_records(recipe, lib, rejected, repairs, seq_inputs, None, mapper=mapper,
+                                         mirror=mirror):
             parts += _write_part(fs, root, folder, "sequences", SEQUENCE_SCHEMA,
                                  sequences_table(sorted(chunk, key=lambda r: r.sequence_id)), settings)
             rows += len(chunk)
@@ -242,12 +245,6 @@ def build_sources(recipe: Recipe, out: str, previous: Dataset | None, progress=N
     stage = SourceStage(key, tuple(objects), tuple(parts), False, tuple(inputs), tuple(rejected), tuple(repairs))
     atomic_write(fs, meta, stage.to_json())  # last: the stage is complete
     return stage
-
-
-def source_chunks(recipe: Recipe, lib, rejected, repairs, inputs, mapper: Mapper, mirror) -> Iterator[list[SequenceRecord]]:
-    """The sources stage's rows, a chunk at a time (:func:`pipeline.ingest.iter_source_records`;
-    rows carry no recipe hash: a recipe change that leaves the sources alone must not change them)."""
-    yield from iter_source_records(recipe, lib, rejected, repairs, inputs, None, mapper=mapper, mirror=mirror)
 
 
 def _write_part(fs, root: str, folder: str, table: str, schema: pa.Schema, rows: pa.Table,
@@ -323,8 +320,7 @@ def stage_index(out: str, stage: SourceStage) -> list[SourceRow]:
 
 
 def _any_contact(column) -> list[bool]:
-    from .shards.columns import to_frames
-
+    """Per row of a ``contacts`` column: whether any (frame, joint) is in contact."""
     return [r is not None and bool(r.any()) for r in to_frames(column, 52)]
 
 

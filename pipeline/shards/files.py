@@ -96,11 +96,12 @@ def _s3(loc: str) -> tuple[pafs.FileSystem, str]:
     if region is None and endpoint is not None:
         region = "us-east-1"  # a store at an endpoint of its own: the region is a label
     root = f"{parts.netloc}/{parts.path.strip('/')}".rstrip("/")
-    return _s3_filesystem(endpoint, scheme or "https", region, parts.netloc), root
+    return _s3_filesystem(endpoint, scheme or "https", region, parts.netloc, os.getpid()), root
 
 
 @functools.lru_cache(maxsize=32)
-def _s3_filesystem(endpoint: str | None, scheme: str, region: str | None, bucket: str) -> pafs.S3FileSystem:
+def _s3_filesystem(endpoint: str | None, scheme: str, region: str | None, bucket: str, pid: int) -> pafs.S3FileSystem:
+    """(cached per process: a forked child, such as a DataLoader worker, makes its own clients)"""
     if region is None:  # AWS itself: the bucket's own region (one request)
         try:
             region = pafs.resolve_s3_region(bucket)
@@ -115,11 +116,11 @@ def s3_client(fs: pafs.S3FileSystem):
     """A boto3 S3 client for the same endpoint, region and credentials as ``fs`` (cached)."""
     kw = fs.__reduce__()[1][0]  # the file system's own constructor arguments
     return _client(kw.get("endpoint_override") or None, kw.get("scheme") or "https", kw.get("region") or None,
-                   kw.get("access_key"), kw.get("secret_key"), kw.get("session_token"))
+                   kw.get("access_key"), kw.get("secret_key"), kw.get("session_token"), os.getpid())
 
 
 @functools.lru_cache(maxsize=32)
-def _client(endpoint, scheme, region, access_key, secret_key, session_token):
+def _client(endpoint, scheme, region, access_key, secret_key, session_token, pid):
     import boto3
     from botocore.config import Config
 
@@ -354,6 +355,9 @@ def check_location(location: str | os.PathLike) -> None:
             s3_client(fs).head_bucket(Bucket=bucket)
         except Exception as exc:  # noqa: BLE001 -- botocore's errors, named below
             code = s3_error_code(exc)
+            if type(exc).__name__ in ("NoCredentialsError", "PartialCredentialsError"):
+                raise StoreError(loc, "no credentials for the store: set AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY "
+                                      "(or AWS_PROFILE)") from None
             if code in ("404", "NoSuchBucket", "NotFound"):
                 raise StoreError(loc, f"bucket {bucket!r} does not exist") from None
             if code in ("403", "AccessDenied", "InvalidAccessKeyId", "SignatureDoesNotMatch", "Forbidden"):

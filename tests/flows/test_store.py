@@ -93,6 +93,9 @@ def test_commands_read_and_write_s3_datasets(on_s3, s3, tmp_path):
                         "--steps", "2", "--out", samples)
     assert rc == 0 and "wrote 8 samples" in out, out + err
     assert _run("validate", samples)[0] == 0
+    rc, _, err = _run("sample", "--ckpt", tmp_path / "run", "--test-set", uri, "--split", "train", "--steps", "2",
+                      "--out", samples)
+    assert rc == 2 and "is not empty" in err, err
     rc, out, err = _run("sample", "--ckpt", tmp_path / "run", "--text", "a person lifts a box", "--object",
                         source.object_id, "--dataset", uri, "--steps", "2", "--out", s3.uri("built", "one"))
     assert rc == 0, out + err
@@ -362,3 +365,54 @@ def test_a_dask_cluster_sharing_no_disk_builds_the_same_bytes(s3, tmp_path, pref
     for name in ("worker0", "worker1"):  # the workers wrote nothing but their own scratch space
         left = {p.relative_to(tmp_path / "cluster" / name).parts[0] for p in (tmp_path / "cluster" / name).rglob("*")}
         assert left <= {"tmp", "dask"}, left
+
+
+def test_sequence_sources_on_s3_are_read_from_a_copy_and_named_by_their_uri(s3, tmp_path):
+    """A joints-npz source on S3 (with the meshes its files name, and one file that is not an npz):
+    the rows are those of the same files read locally, the inputs and the rejection are named by
+    their URIs, and the temporary copy is gone."""
+    import tempfile
+
+    from conftest import CRATE, write_box, write_still_npz
+
+    local = tmp_path / "seqs"
+    write_box(local / "box" / "crate.obj", CRATE)
+    write_still_npz(local / "s0.npz", "box/crate.obj", 40)
+    (local / "bad.npz").write_bytes(b"not an npz")
+    client = s3.client()
+    s3.bucket("seqsrc")
+    for p in local.rglob("*"):
+        if p.is_file():
+            client.put_object(Bucket="seqsrc", Key=f"seqs/{p.relative_to(local).as_posix()}", Body=p.read_bytes())
+    before = set(Path(tempfile.gettempdir()).glob("light-hoi-sources-*"))
+    results = {}
+    for name, path in (("local", str(local)), ("s3", s3.uri("seqsrc", "seqs"))):
+        recipe = tmp_path / f"{name}.yaml"
+        recipe.write_text(yaml.safe_dump({"name": "npz", "output": str(tmp_path / f"out-{name}"),
+                                          "objects": [{"kind": "synthetic", "instances_per_category": 1,
+                                                       "categories": ["box"]}],
+                                          "sources": [{"kind": "joints_npz", "path": path}]}))
+        rc, out, err = _run("ingest", recipe)
+        assert rc == 0 and "1 rejected" in out, out + err
+        results[name] = Dataset.open(str(tmp_path / f"out-{name}"))
+    local_ds, s3_ds = results["local"], results["s3"]
+    # the same rows (a row's id hashes its motion, object and captions; ingested rows also carry
+    # the recipe's hash, which names the source's path)
+    ids = [[(e.sequence_id, e.object_id) for e in ds.lock.items] for ds in (local_ds, s3_ds)]
+    assert ids[0] == ids[1] and len(ids[0]) == 1
+    origins = sorted(e.origin for e in s3_ds.lock.inputs if not e.origin.startswith("synthetic"))
+    assert origins == ["s3://seqsrc/seqs/box/crate.obj", "s3://seqsrc/seqs/s0.npz"], origins
+    assert [r.origin for r in s3_ds.lock.rejected_inputs] == ["s3://seqsrc/seqs/bad.npz"]
+    assert set(Path(tempfile.gettempdir()).glob("light-hoi-sources-*")) == before
+
+
+def test_no_credentials_at_all_is_one_line_exit_2(s3):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("AWS_")}
+    env.update(AWS_EC2_METADATA_DISABLED="true", AWS_SHARED_CREDENTIALS_FILE="/nonexistent",
+               AWS_CONFIG_FILE="/nonexistent")
+    uri = s3.uri("nocreds", "ds")
+    for args in (["validate", uri], ["augment", str(ROOT / "data_manifests" / "demo.yaml"), "--out", uri]):
+        p = subprocess.run([sys.executable, "-m", "flows.cli", *args], cwd=ROOT, env=env, capture_output=True,
+                           text=True, timeout=120)
+        assert p.returncode == 2 and p.stderr.startswith("error: ") and len(p.stderr.strip().splitlines()) == 1, p.stderr
+        assert "no credentials for the store" in p.stderr, p.stderr
