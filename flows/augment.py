@@ -103,6 +103,23 @@ def commit_task(out: str, pending: A.PendingBuild, lease: BuildLease) -> str:
     return R.publish_staged(out, lambda: A.commit_pending(out, pending, lease))
 
 
+def _release_memory() -> None:
+    """Hand the memory the last stage freed back to the system (Arrow's pool and the C heap keep
+    freed memory for reuse; the flow process runs for as long as the build, and what one stage
+    freed should not count against the next)."""
+    import ctypes
+    import gc
+
+    import pyarrow as pa
+
+    gc.collect()
+    pa.default_memory_pool().release_unused()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
 def _previous(out: str) -> Dataset | None:
     return A.previous_build(out)[0]
 
@@ -132,6 +149,7 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
         t_src = time.perf_counter()
         stage = A.build_sources(recipe, out, previous, mapper=spread(source_parts, out),
                                 progress=lambda m: say(f"{m} ({time.perf_counter() - t_src:.1f} s)"))
+        _release_memory()
         index, objects = A.stage_index(out, stage), A.stage_objects(out, stage)
         models = A.plan_models(index, objects, settings.correspondence)
         items = A.plan_items(recipe, settings, index, objects, models)
@@ -175,7 +193,9 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
             progress("retarget", done, len(plan.compute), f"{rejected} rejected")
         retarget_s = time.perf_counter() - t_rt
         pending = write_task(recipe, out, stage, plan, models)
+        _release_memory()
         checked = report_task(recipe, out, pending)
+        _release_memory()
         if checked["status"] == "fail":
             A.abandon_pending(out, pending)
             # the run fails with the checks as its data, not with a traceback in the log; run_augment

@@ -70,7 +70,7 @@ from .shards.columns import to_frames
 from .shards.dataset import Dataset, commit, committed_lock, discard_written, refuse_newer_format
 from .shards.files import (atomic_write, delete_file, delete_tree, is_file, join, list_files, read_bytes, resolve,
                            verify_files)
-from .shards.reader import open_shard, read_shard
+from .shards.reader import open_shard, read_shard, rows_by_id
 from .shards.writer import ParquetSettings, ShardWriter
 from .sources import remote
 from .splits import held_out_objects
@@ -362,23 +362,13 @@ def stage_rows(out: str, stage: SourceStage, ids: set[str]) -> dict[str, Sequenc
     """The stage's source rows of ``ids`` (read by row group: the groups whose id range can hold
     one of them)."""
     fs, root = resolve(out)
-    want = sorted(ids)
     found: dict[str, SequenceRecord] = {}
     for entry in stage.sequences:
-        pf = _open(fs, root, entry)
-        col = pf.schema_arrow.get_field_index("sequence_id")
-        for g in range(pf.metadata.num_row_groups):
-            st = pf.metadata.row_group(g).column(col).statistics
-            if st is not None and st.has_min_max:
-                lo, hi = st.min, st.max
-                if not any(lo <= i <= hi for i in want):
-                    continue
-            t = pf.read_row_group(g)
-            t = t.filter(pc.is_in(t.column("sequence_id"), pa.array(want)))
-            if stage.source_only:
-                t = t.filter(pc.equal(pc.struct_field(t.column("provenance"), "kind"), "source"))
-            for r in records_from_table(t):
-                found[r.sequence_id] = r
+        t = rows_by_id(_open(fs, root, entry), ids)
+        if stage.source_only:
+            t = t.filter(pc.equal(pc.struct_field(t.column("provenance"), "kind"), "source"))
+        for r in records_from_table(t):
+            found[r.sequence_id] = r
     missing = sorted(ids - found.keys())
     if missing:
         raise DatasetError(STAGING, f"source row {missing[0]} is not in the sources stage {stage.key}")

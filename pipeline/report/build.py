@@ -242,10 +242,8 @@ class Pictures:
         self._records: dict[str, object] = {}
 
     def load(self, sequence_ids) -> None:
-        """Read the full rows of ``sequence_ids`` (each shard once, the rows filtered)."""
-        import pyarrow.compute as pc
-
-        from ..shards.reader import read_shard
+        """Read the full rows of ``sequence_ids`` (of each shard the row groups that hold them)."""
+        from ..shards.reader import open_shard, rows_by_id
 
         want = sorted(set(sequence_ids) - set(self._records))
         by_shard: dict[str, list[str]] = {}
@@ -253,9 +251,8 @@ class Pictures:
             by_shard.setdefault(self.facts.shard_of[sid].path, []).append(sid)
         entries = {e.path: e for e in self.facts.lock.files}
         for path, ids in sorted(by_shard.items()):
-            t = read_shard(self.facts.fs, self.facts.root, entries[path], verify=False)  # verified by gather
-            t = t.filter(pc.is_in(t.column("sequence_id"), pa.array(ids)))
-            for rec in records_from_table(t):
+            pf = open_shard(self.facts.fs, self.facts.root, entries[path], verify=False)  # verified by gather
+            for rec in records_from_table(rows_by_id(pf, ids)):
                 self._records[rec.sequence_id] = rec
 
     def record(self, sequence_id: str):

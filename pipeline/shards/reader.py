@@ -18,6 +18,7 @@ from collections import OrderedDict
 from collections.abc import Iterator
 
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
@@ -109,9 +110,10 @@ class SegmentFile(io.RawIOBase):
         super().close()
 
 
-def _streamed(fs: pafs.FileSystem, entry: FileEntry, verify: bool) -> bool:
-    """Whether ``entry`` is read by verified range rather than fetched whole."""
-    return verify and not is_local(fs) and bool(entry.segments)
+def _streamed(fs: pafs.FileSystem, entry: FileEntry) -> bool:
+    """Whether ``entry`` is read by (verified) range rather than fetched whole: a shard on a store
+    whose lock entry lists its segments."""
+    return not is_local(fs) and bool(entry.segments)
 
 
 def _fetch(fs: pafs.FileSystem, root: str, entry: FileEntry) -> pa.Buffer:
@@ -206,7 +208,7 @@ def open_shard(fs: pafs.FileSystem, root: str, entry: FileEntry, verify: bool = 
     file, so opening costs one pass of hashing and no copy; on a store a :class:`SegmentFile`,
     which fetches and verifies only the ranges read, keeping up to ``cache_bytes`` of them;
     ``whole``: on a store too, the whole file fetched and its sha256 checked)."""
-    if _streamed(fs, entry, verify) and not whole:
+    if _streamed(fs, entry) and not whole:
         try:
             return pq.ParquetFile(SegmentFile(fs, root, entry, cache_bytes))
         except (pa.ArrowException, OSError) as exc:
@@ -218,3 +220,22 @@ def open_shard(fs: pafs.FileSystem, root: str, entry: FileEntry, verify: bool = 
         return pq.ParquetFile(pa.BufferReader(data))
     except (pa.ArrowException, OSError) as exc:
         raise DatasetError(entry.path, f"unreadable Parquet: {exc}") from None
+
+
+def rows_by_id(pf: pq.ParquetFile, ids, column: str = "sequence_id", columns: list[str] | None = None) -> pa.Table:
+    """The rows of ``pf`` whose ``column`` is one of ``ids``, read a row group at a time and only
+    from the row groups whose statistics (min and max of ``column``) can hold one of them: a few
+    rows of a large shard cost a few row groups, not the file."""
+    want = sorted(set(ids))
+    keep = pa.array(want, pa.string())
+    col = pf.schema_arrow.get_field_index(column)
+    parts = []
+    for g in range(pf.metadata.num_row_groups):
+        st = pf.metadata.row_group(g).column(col).statistics
+        if st is not None and st.has_min_max and not any(st.min <= i <= st.max for i in want):
+            continue
+        t = pf.read_row_group(g, columns=columns)
+        parts.append(t.filter(pc.is_in(t.column(column), keep)))
+    if not parts:
+        return pf.schema_arrow.empty_table() if columns is None else pf.schema_arrow.empty_table().select(columns)
+    return pa.concat_tables(parts)
