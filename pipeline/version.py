@@ -13,7 +13,7 @@ from pathlib import Path
 _PACKAGES = ("schemas", "pipeline")
 # read-only modules: they shape no row, model or shard (paths relative to the repository root)
 _LOOK_ONLY = ("pipeline/report/", "pipeline/render.py", "pipeline/viewer.py", "pipeline/validate.py",
-              "schemas/checks.py")
+              "pipeline/shards/lease.py", "schemas/checks.py")
 
 
 def source_digest(root: Path) -> str:

@@ -225,14 +225,6 @@ def sha256(data: bytes | memoryview) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def file_sha256(f: BinaryIO) -> str:
-    """sha256 of a binary file object read from where it stands to its end."""
-    h = hashlib.sha256()
-    for block in iter(lambda: f.read(1 << 20), b""):
-        h.update(block)
-    return h.hexdigest()
-
-
 def _b64(hex_digest: str) -> str:
     return base64.b64encode(bytes.fromhex(hex_digest)).decode()
 
@@ -240,22 +232,9 @@ def _b64(hex_digest: str) -> str:
 def atomic_write(fs: pafs.FileSystem, path: str, data) -> None:
     """Write ``data`` (bytes) to ``path`` whole: readers see the old file or the new one, never a
     partial one (module docstring: how each kind of store does it)."""
-    data = bytes(data)
-    if is_local(fs):
-        parent, name = path.rsplit("/", 1)
-        os.makedirs(parent, exist_ok=True)
-        tmp = f"{parent}/.tmp-{uuid.uuid4().hex}-{name}"
-        try:
-            with open(tmp, "wb") as out:
-                out.write(data)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-        return
     import io
 
+    data = bytes(data)
     put_file(fs, path, io.BytesIO(data), len(data), sha256(data))
 
 
@@ -283,7 +262,7 @@ def put_file(fs: pafs.FileSystem, path: str, f: BinaryIO, size: int, digest: str
         bucket, key = bucket_key(path)
         try:
             s3_client(fs).put_object(Bucket=bucket, Key=key, Body=f, ContentLength=size,
-                                     ChecksumSHA256=_b64(digest))
+                                     ChecksumAlgorithm="SHA256", ChecksumSHA256=_b64(digest))
         except Exception as exc:  # noqa: BLE001 -- botocore's errors: one line naming the object
             raise _s3_os_error(exc, "writing", path) from None
         return

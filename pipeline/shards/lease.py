@@ -118,7 +118,15 @@ class BuildLease:
             raise BuildLocked(f"{self.location}: this build holds no lease")
         with self._mutex:
             if self.lost is None:
-                self._beat()
+                try:  # strict: a commit needs a beat that reached the store just now
+                    ok = self._beat_local() if is_local(self.fs) else self._beat_s3()
+                except Exception as exc:  # noqa: BLE001 -- one line naming the store's answer
+                    raise BuildLocked(f"{self.location}: the lease could not be renewed before the "
+                                      f"commit ({type(exc).__name__}: {exc}); nothing was committed") from None
+                if ok:
+                    self._last_beat = time.monotonic()
+                else:
+                    self.lost = "another build took the claim over"
         if self.lost is not None:
             raise BuildLocked(f"{self.location}: this build lost its lease ({self.lost}); nothing was committed")
 
