@@ -165,6 +165,7 @@ def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], 
              f"{spec.sample_steps} DDIM steps, guidance preset {spec.guidance_preset}; evaluator {ev_path}.", ""]
     for name in A.COMPARISONS:
         parts.append(A.comparison_markdown(name, results, gt, command, spec.rprecision_batch))
+    verdicts = {name: A.claim_verdicts(name, results) for name in A.COMPARISONS}
     seconds = time.perf_counter() - t0
     parts.append("Timings: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in timings.items()) + f"; total {seconds / 60:.1f} min.")
     md = "\n".join(parts) + "\n"
@@ -175,5 +176,5 @@ def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], 
     atomic_write(fs, js_path, json.dumps({
         "recipe": str(spec.path), "dataset": dataset, "lock_sha256": lock_sha, "timings": timings, "seconds": seconds,
         "subsets": {k: sorted(v) for k, v in subsets.items()},
-        "results": {"|".join(k): v for k, v in results.items()}}, indent=1).encode())
-    return {"markdown": md, "path": path, "seconds": seconds, "timings": timings}
+        "verdicts": verdicts, "results": {"|".join(k): v for k, v in results.items()}}, indent=1).encode())
+    return {"markdown": md, "path": path, "seconds": seconds, "timings": timings, "verdicts": verdicts}

@@ -186,7 +186,13 @@ def _quiet_prefect() -> None:
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
     if "PREFECT_API_URL" not in os.environ:
         os.environ.setdefault("PREFECT_RESULTS_PERSIST_BY_DEFAULT", "false")
-        os.environ.setdefault("PREFECT_RESULTS_LOCAL_STORAGE_PATH", tempfile.mkdtemp(prefix="light-hoi-results-"))
+        if "PREFECT_RESULTS_LOCAL_STORAGE_PATH" not in os.environ:
+            import atexit
+            import shutil
+
+            results = tempfile.mkdtemp(prefix="light-hoi-results-")
+            atexit.register(shutil.rmtree, results, ignore_errors=True)  # this process's only: gone with it
+            os.environ["PREFECT_RESULTS_LOCAL_STORAGE_PATH"] = results
 
 
 def cmd_augment(args) -> int:
@@ -290,6 +296,16 @@ def cmd_train(args) -> int:
     config = None
     if preset is not None or overrides or not args.resume:
         config = train_config(preset or "tiny", overrides)
+    if args.dry_run:
+        from light_model.profile import profile
+
+        if config is None:
+            raise ValueError("--dry-run: give --preset or --config (the run's own config is not read)")
+        for line in profile(config, args.dataset, say=con.say).lines():
+            print(line)
+        return 0
+    if args.out is None:
+        raise ValueError("--out: required (the run folder), unless --dry-run")
     train(args.dataset, args.out, config, resume=args.resume, steps=args.steps, say=con.say, progress=con.bars,
           run={"workers": args.workers} if args.workers is not None else None)
     return 0
@@ -479,12 +495,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_retarget)
     s = sub.add_parser("train", help="train the diffusion-forcing model on a dataset (torchrun for several processes)", parents=[common])
     s.add_argument("--dataset", required=True)
-    s.add_argument("--out", required=True, help="run folder: config.yaml, metrics.jsonl, checkpoint.pt")
+    s.add_argument("--out", help="run folder: config.yaml, metrics.jsonl, checkpoint.pt (required unless --dry-run)")
     s.add_argument("--preset", choices=("tiny", "paper"), help="model and recipe (default tiny; with --resume, the run's)")
     s.add_argument("--config", help="YAML of overrides by section: seed, model, data, schedule, optim, loss, text, run")
     s.add_argument("--steps", type=int, help="stop after this many steps in all (default: the preset's optim.steps)")
     s.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     s.add_argument("--workers", type=int, help="DataLoader worker processes (default: the config's run.workers)")
+    s.add_argument("--dry-run", action="store_true",
+                   help="train nothing: parameters, FLOPs per window, a measured CPU step, the loader's windows/s "
+                        "with 0, 2, 4 workers, and the GPU time of the configured run")
     s.set_defaults(func=cmd_train)
     s = sub.add_parser("sample", help="generate HOI samples from a trained run into a new dataset (kind generated)", parents=[common])
     s.add_argument("--ckpt", required=True, help="run folder (or its checkpoint.pt)")

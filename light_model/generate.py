@@ -201,6 +201,7 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
     T = frames or run.config.data.length
     if not isinstance(T, int) or T < 2:
         raise ValueError(f"--frames: must be an integer >= 2, got {T!r}")
+    _check_frames(run, T)
     known_x = None
     if given is not None:
         if source is None:
@@ -252,6 +253,13 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
                                        [InputEntry("object", obj.object_id, obj.object_id, object_origin)], [])
     info = commit(fs, root, lock, counts, stats)
     return GenerateResult(out, len(records), time.perf_counter() - t0, evaluations, info)
+
+
+def _check_frames(run: LoadedRun, frames: int) -> None:
+    window = run.config.data.length
+    if frames > window:
+        raise ValueError(f"--frames: {frames} frames is longer than the model's {window}-frame training window "
+                         "(its positions were never trained past it)")
 
 
 def _run_settings(run: LoadedRun, sampler: SamplerConfig) -> dict:
@@ -319,6 +327,7 @@ def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, s
     sampler_obj = Sampler(run.model, run.schedule, sampler)
     enc = _text_encoder(run)
     cap = max_frames or run.config.data.length
+    _check_frames(run, cap)
     settings = {**_run_settings(run, sampler), "task": f"text; for the {split} rows of {dataset}",
                 "dataset_lock": ds.lock_sha256}
     recipe_hash = hashlib.sha256(json.dumps({**settings, "seed": seed, "num": num, "cap": cap},

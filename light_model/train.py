@@ -369,8 +369,17 @@ class TrainResult:
     validation: dict | None  # the last validation
 
 
+def uses_bf16(precision: str, device_type: str) -> bool:
+    """Whether the forward passes run under bf16 autocast: ``optim.precision`` "bf16", or "auto"
+    on a GPU."""
+    return precision == "bf16" or (precision == "auto" and device_type == "cuda")
+
+
 class _Distributed:
-    """This process's place in a torchrun launch (a world of one without it)."""
+    """This process's place in a torchrun launch (a world of one without it): its device (the
+    local rank's GPU when torch sees one and ``run.device`` allows it), the process-group backend
+    (nccl between GPUs, gloo on CPUs), and how batches travel to the device (pinned host memory
+    and non-blocking copies on a GPU)."""
 
     def __init__(self, device_pref: str):
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -379,11 +388,19 @@ class _Distributed:
         cuda = torch.cuda.is_available() and device_pref != "cpu"
         if device_pref == "cuda" and not torch.cuda.is_available():
             raise ValueError("run.device: 'cuda' asked for, but torch sees no GPU")
-        self.device = torch.device(f"cuda:{local}" if cuda else "cpu")
+        self.device = torch.device("cuda", local) if cuda else torch.device("cpu")
+        self.backend = "nccl" if cuda else "gloo"
+        self.pin_memory = self.non_blocking = cuda
         self.owned = False
         if self.world > 1 and not torch.distributed.is_initialized():
-            torch.distributed.init_process_group("nccl" if cuda else "gloo")
+            if cuda:
+                torch.cuda.set_device(self.device)  # nccl's collectives run on the current device
+            torch.distributed.init_process_group(self.backend)
             self.owned = True
+
+    def place(self, t: torch.Tensor) -> torch.Tensor:
+        """``t`` on this process's device (a non-blocking copy from pinned memory on a GPU)."""
+        return t.to(self.device, non_blocking=self.non_blocking)
 
     def gather(self, obj) -> list:
         if self.world == 1:
@@ -444,7 +461,7 @@ class Trainer:
         if d.world > 1:
             self.net = torch.nn.parallel.DistributedDataParallel(
                 self.model, device_ids=[d.device.index] if d.device.type == "cuda" else None)
-        self.autocast = (o.precision == "bf16" or (o.precision == "auto" and d.device.type == "cuda"))
+        self.autocast = uses_bf16(o.precision, d.device.type)
         self._val_batches = None
         self._board = None  # TensorBoard writer (rank 0, when tensorboard is installed), opened by run()
 
@@ -514,11 +531,11 @@ class Trainer:
     # --------------------------------------------------------------------------- one step
 
     def _inputs(self, batch: dict) -> dict:
-        dev = self.dist.device
+        put = self.dist.place
         text, text_mask = self.text.encode(list(batch["caption"]))  # cached: computed at the start
         keys = ("x", "mask", "contacts", "foot_contacts", "bps", "body_shape", "object_points")
-        out = {k: batch[k].to(dev) for k in keys}
-        out.update(text=text.to(dev), text_mask=text_mask.to(dev))
+        out = {k: put(batch[k]) for k in keys}
+        out.update(text=put(text), text_mask=put(text_mask))
         return out
 
     def train_step(self, batch: dict) -> dict[str, float]:
@@ -602,7 +619,7 @@ class Trainer:
         self.train_data.set_epoch(self.batches.sampler.epoch)  # before workers fork with the dataset
         return torch.utils.data.DataLoader(self.train_data, batch_sampler=self.batches,
                                            num_workers=self.config.run.workers,
-                                           persistent_workers=False)
+                                           pin_memory=self.dist.pin_memory, persistent_workers=False)
 
     def run(self, on_batch: Callable[[int, dict], None] | None = None) -> TrainResult:
         """Train from the current step to ``optim.steps``; ``on_batch(step, batch)`` sees every

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -18,6 +20,7 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 
 # Quiet, isolated Prefect for any test that runs a flow (issue: flows).
 _prefect_home = tempfile.mkdtemp(prefix="light-hoi-prefect-")
+atexit.register(shutil.rmtree, _prefect_home, ignore_errors=True)  # the test server's database and results
 os.environ.setdefault("PREFECT_HOME", _prefect_home)
 os.environ.setdefault("PREFECT_RESULTS_LOCAL_STORAGE_PATH", os.path.join(_prefect_home, "results"))
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")

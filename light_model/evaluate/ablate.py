@@ -34,17 +34,23 @@ CONFIGS = {
 }
 # (configuration, guidance mode) sample sets
 SAMPLE_SETS = (("separate+aug", "light"), ("separate+aug", "cfg"), ("merged+aug", "light"), ("separate+source", "light"))
+# each comparison: its rows (the baseline first, then what the paper claims is better), the test
+# subsets it is made on, and the metrics its claim is judged by (the paper's tables report them improved)
 COMPARISONS = {
     "guidance": {"title": "Pace-induced guidance (paper Table 1: LIGHT w/ and w/o guidance)",
                  "rows": [("w/o guidance (text CFG)", "separate+aug", "cfg"), ("w/ guidance", "separate+aug", "light")],
-                 "subsets": ("all",)},
+                 "subsets": ("all",), "claim": ("top3", "fid", "c_f1", "penetration")},
     "tokens": {"title": "Token separation (paper Table \"ablation of token separation\")",
                "rows": [("merged human token", "merged+aug", "light"), ("separate body / hand / object", "separate+aug", "light")],
-               "subsets": ("all",)},
+               "subsets": ("all",), "claim": ("top3", "fid", "c_f1")},
     "augmentation": {"title": "Augmented training data on unseen objects (paper Table \"with / without augmentation\")",
                      "rows": [("w/o augmentation", "separate+source", "light"), ("w/ augmentation", "separate+aug", "light")],
-                     "subsets": ("in-category", "cross-category")},
+                     "subsets": ("in-category", "cross-category"), "claim": ("top3", "fid", "c_f1", "penetration")},
 }
+# which way is better, for the metrics a claim can be judged by
+BETTER = {"top1": 1, "top2": 1, "top3": 1, "fid": -1, "mm_dist": -1, "fsr": -1, "penetration": -1,
+          "c_prec": 1, "c_rec": 1, "c_f1": 1}
+DECISIVE_SDS = 2.0  # a difference decides when it exceeds this many pooled seed standard deviations
 COLUMNS = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality", "fsr", "penetration", "contact",
            "c_prec", "c_rec", "c_f1")
 
@@ -192,6 +198,47 @@ def pooled(tables: list[dict], row_index: int) -> dict[str, tuple[float | None, 
     return out
 
 
+def verdict(base: tuple[float | None, float | None, int], new: tuple[float | None, float | None, int],
+            better: int) -> tuple[str, float | None]:
+    """Whether ``new`` beats ``base`` on a metric whose better direction is ``better`` (+1 higher,
+    -1 lower). Each is (mean over seeds, standard deviation of the per-seed means, seeds), as
+    :func:`pooled` gives. The rule: the difference of the means against the pooled seed standard
+    deviation sqrt((sd_a^2 + sd_b^2) / 2); "confirmed" when it is larger than
+    ``DECISIVE_SDS`` of them in the better direction, "contradicted" when in the other,
+    "undecided" otherwise or with fewer than 2 seeds on either side. Returns the verdict and the
+    difference in pooled standard deviations (None when there is no spread to measure it by)."""
+    (ma, sa, na), (mb, sb, nb) = base, new
+    if ma is None or mb is None or not (np.isfinite(ma) and np.isfinite(mb)) or na < 2 or nb < 2:
+        return "undecided", None
+    sd = float(np.sqrt((sa ** 2 + sb ** 2) / 2))
+    diff = (mb - ma) * better
+    if sd == 0:
+        return ("undecided", None) if diff == 0 else ("confirmed" if diff > 0 else "contradicted", None)
+    z = diff / sd
+    if z > DECISIVE_SDS:
+        return "confirmed", z
+    if z < -DECISIVE_SDS:
+        return "contradicted", z
+    return "undecided", z
+
+
+def claim_verdicts(name: str, results: dict[tuple[str, str, str], list[dict]]) -> dict[str, dict]:
+    """Per subset of comparison ``name``: the verdict of each claim metric and of the claim:
+    "confirmed" when some metric confirms it and none contradicts it, "contradicted" the other
+    way round, else "undecided"."""
+    comp = COMPARISONS[name]
+    (_, cfg_a, mode_a), (_, cfg_b, mode_b) = comp["rows"]
+    out = {}
+    for subset in comp["subsets"]:
+        a, b = pooled(results[(cfg_a, mode_a, subset)], 1), pooled(results[(cfg_b, mode_b, subset)], 1)
+        per = {k: verdict(a[k], b[k], BETTER[k]) for k in comp["claim"]}
+        kinds = {v for v, _ in per.values()}
+        overall = ("confirmed" if "confirmed" in kinds and "contradicted" not in kinds
+                   else "contradicted" if "contradicted" in kinds and "confirmed" not in kinds else "undecided")
+        out[subset] = {"verdict": overall, "metrics": {k: {"verdict": v, "sds": z} for k, (v, z) in per.items()}}
+    return out
+
+
 def comparison_markdown(name: str, results: dict[tuple[str, str, str], list[dict]], gt: dict[str, dict],
                         command: str, batch: int) -> str:
     """One comparison's table: per subset, the ground truth and each row (mean over seeds and
@@ -216,5 +263,10 @@ def comparison_markdown(name: str, results: dict[tuple[str, str, str], list[dict
             p = pooled(tabs, 1)
             lines.append("| " + " | ".join([subset, f"{label} ({len(tabs)} seeds)"] + [cell(p[k]) for k in COLUMNS]) + " |")
     lines += ["", "Mean over training seeds and sampling repeats; ± is the standard deviation between the seeds' "
-              "means (the spread that decides whether a difference is real at this size)."]
+              "means (the spread that decides whether a difference is real at this size).", ""]
+    for subset, v in claim_verdicts(name, results).items():
+        detail = ", ".join(f"{k.replace('top', 'R@')} {m['verdict']}" + (f" ({m['sds']:+.1f} sd)" if m["sds"] is not None else "")
+                           for k, m in v["metrics"].items())
+        lines.append(f"**Claim ({subset}): {v['verdict']}** — {detail}. Rule: a metric decides when the means differ "
+                     f"by more than {DECISIVE_SDS:g} pooled seed standard deviations (+: the paper's direction).")
     return "\n".join(lines) + "\n"

@@ -51,6 +51,12 @@ def test_one_command_makes_every_comparison_and_reruns_reuse_it(prefect_harness,
     assert sub["in-category"] and sub["cross-category"]
     assert set(sub["all"]) == set(sub["in-category"]) | set(sub["cross-category"])
     assert len(data["results"]["separate+aug|light|all"]) == 2  # one table per seed
+    assert set(data["verdicts"]) == {"guidance", "tokens", "augmentation"}
+    assert set(data["verdicts"]["augmentation"]) == {"in-category", "cross-category"}
+    for name, subsets in data["verdicts"].items():
+        for subset, v in subsets.items():
+            assert v["verdict"] in ("confirmed", "contradicted", "undecided")
+            assert f"**Claim ({subset}): {v['verdict']}**" in md
     assert "trained 3 steps" in out
     assert main(["ablate", str(path), "--runner", "threads", "--workers", "2"]) == 0
     again = capsys.readouterr().out

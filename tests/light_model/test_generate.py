@@ -102,6 +102,7 @@ def test_bad_input_is_one_line_and_writes_nothing(run, box_id, tmp_path, capsys)
         (["--text", "lift", "--object", box_id, "--m1", "body,face"], "must split"),
         (["--text", "lift", "--object", box_id, "--delta", "501"], "guidance.delta: must be in [0, 500]"),
         (["--text", "lift", "--object", box_id, "--delta", "-1"], "guidance.delta"),
+        (["--text", "lift", "--object", box_id, "--frames", "1000"], "longer than the model's 24-frame training window"),
     ]
     for i, (args, match) in enumerate(cases):
         out = tmp_path / f"out-{i}"
@@ -143,3 +144,26 @@ def test_a_given_object_motion_or_first_frames_are_kept(run, tiny_dataset, tmp_p
     code, _, err = _sample(capsys, "--ckpt", str(run), "--text", "x", "--given", "middle:3", "--from-sequence",
                            src.sequence_id, "--out", str(tmp_path / "bad"))
     assert code == 2 and "--given: expected object, human, first:K or last:K" in err and not (tmp_path / "bad").exists()
+
+
+def test_a_run_whose_dataset_is_gone_still_samples(tiny_dataset, tmp_path, capsys):
+    """Normalisation and the model live in the checkpoint: with the training dataset deleted a
+    mesh file still samples, and an object id names the missing dataset in one line."""
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_dataset, data)
+    run = train_tiny_run(data, tmp_path / "run")
+    oid = Dataset.open(data).read("objects", columns=["object_id"]).column("object_id")[0].as_py()
+    shutil.rmtree(data)
+    mesh = tmp_path / "crate.obj"
+    trimesh.creation.box((0.4, 0.3, 0.5)).export(mesh)
+    code, _, err = _sample(capsys, "--ckpt", str(run), "--text", "lift the crate", "--object", str(mesh),
+                           "--num", "1", "--steps", STEPS, "--out", str(tmp_path / "ok"))
+    assert code == 0, err
+    assert validate(str(tmp_path / "ok")).ok
+    code, _, err = _sample(capsys, "--ckpt", str(run), "--text", "lift it", "--object", oid,
+                           "--num", "1", "--steps", STEPS, "--out", str(tmp_path / "no"))
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert code == 2 and len(lines) == 1 and str(data) in lines[0], err
+    assert not (tmp_path / "no").exists()

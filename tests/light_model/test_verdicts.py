@@ -1,0 +1,42 @@
+"""The ablation's verdict rule: a difference decides when it is larger than two pooled seed
+standard deviations, in the paper's direction (confirmed) or against it (contradicted)."""
+
+import numpy as np
+import pytest
+
+from light_model.evaluate.ablate import COLUMNS, COMPARISONS, claim_verdicts, comparison_markdown, pooled, verdict
+
+
+def test_the_rule_on_known_answers():
+    assert verdict((0.50, 0.02, 3), (0.60, 0.02, 3), +1) == ("confirmed", pytest.approx(5.0))
+    assert verdict((0.60, 0.02, 3), (0.50, 0.02, 3), +1) == ("contradicted", pytest.approx(-5.0))
+    assert verdict((10.0, 1.0, 3), (7.0, 1.0, 3), -1) == ("confirmed", pytest.approx(3.0))  # FID: lower is better
+    # pooled sd sqrt((0.03^2 + 0.04^2) / 2) = 0.0354: a difference of 0.07 is 1.98 sd, undecided
+    v, z = verdict((0.50, 0.03, 3), (0.57, 0.04, 3), +1)
+    assert v == "undecided" and z == pytest.approx(0.07 / np.sqrt((0.03**2 + 0.04**2) / 2))
+    assert verdict((0.50, None, 1), (0.90, 0.01, 3), +1) == ("undecided", None)  # one seed: no spread
+    assert verdict((None, None, 0), (0.90, 0.01, 3), +1) == ("undecided", None)
+
+
+def _tables(values: dict[str, list[float]]) -> list[dict]:
+    """One evaluation table per seed whose sample row holds ``values[metric][seed]``."""
+    seeds = len(next(iter(values.values())))
+    return [{"rows": [{"metrics": {}}, {"metrics": {k: {"values": [values.get(k, [1.0] * seeds)[s]]} for k in COLUMNS}}]}
+            for s in range(seeds)]
+
+
+def test_claims_from_per_seed_tables():
+    base = {"top3": [0.30, 0.32, 0.31], "fid": [5.0, 5.2, 4.8], "c_f1": [0.5, 0.5, 0.5], "penetration": [0.01, 0.01, 0.01]}
+    better = {"top3": [0.60, 0.62, 0.61], "fid": [5.1, 4.9, 5.0], "c_f1": [0.5, 0.5, 0.5], "penetration": [0.01, 0.01, 0.01]}
+    worse = {**better, "top3": [0.10, 0.11, 0.12]}
+    mixed = {**better, "fid": [9.0, 9.1, 9.2]}
+    for new, want in ((better, "confirmed"), (worse, "contradicted"), (mixed, "undecided")):
+        results = {("separate+aug", "cfg", "all"): _tables(base), ("separate+aug", "light", "all"): _tables(new)}
+        v = claim_verdicts("guidance", results)["all"]
+        assert v["verdict"] == want, v
+        assert set(v["metrics"]) == set(COMPARISONS["guidance"]["claim"])
+        assert v["metrics"]["fid"]["verdict"] == ("contradicted" if new is mixed else "undecided")
+        assert pooled(results[("separate+aug", "light", "all")], 1)["top3"][2] == 3
+        gt = {"all": {"rows": [{"motions": 9, "metrics": {k: {"mean": 1.0} for k in COLUMNS}}]}}
+        md = comparison_markdown("guidance", results, gt, "light-hoi ablate x.yaml", 32)
+        assert f"**Claim (all): {want}**" in md and "R@3 " in md
