@@ -100,6 +100,7 @@ def _artifacts(report: R.Report) -> None:
 @task(name="commit", **TASK)
 def commit_task(out: str, pending: A.PendingBuild, lease: BuildLease) -> str:
     """Commit the build (its lease renewed first) and publish its report in ``reports/``."""
+    lease.renew()  # publishing moves the reports before the commit: only while the lease is ours
     return R.publish_staged(out, lambda: A.commit_pending(out, pending, lease))
 
 
@@ -197,7 +198,7 @@ def augment_flow(recipe: Recipe, say: Callable[[str], None] | None = None,
         checked = report_task(recipe, out, pending)
         _release_memory()
         if checked["status"] == "fail":
-            A.abandon_pending(out, pending)
+            A.abandon_pending(out, pending, claim)
             # the run fails with the checks as its data, not with a traceback in the log; run_augment
             # raises ChecksFailed for the caller
             return Failed(message="checks failed, build not committed",

@@ -248,8 +248,15 @@ def cmd_report(args) -> int:
     for c in report.summary["checks"]:
         if c["status"] != "pass":
             con.say(f"  {c['status']:<4} {c['name']}: {c['observed']} ({c['detail']})")
-    size = os.path.getsize(paths["index.html"]) if os.path.exists(paths["index.html"]) else 0
-    con.say(f"report {report.status}: {paths['index.html']} ({size / 1e6:.2f} MB, {report.seconds:.1f} s)")
+    from pipeline.shards.files import is_uri, resolve
+    from pipeline.sources.remote import plain
+
+    where = str(args.out or args.dataset)
+    fs, root = resolve(where)
+    index = paths["index.html"]
+    size = fs.get_file_info(index).size or 0
+    named = plain(where).rstrip("/") + index[len(root):] if is_uri(where) else index
+    con.say(f"report {report.status}: {named} ({size / 1e6:.2f} MB, {report.seconds:.1f} s)")
     return 1 if report.status == "fail" else 0
 
 

@@ -67,9 +67,9 @@ from .records import SequenceRecord, objects_from_table, objects_table, records_
 from .retarget import RetargetConfig, RetargetItem, correspondence_for, retarget
 from .retarget.config import ConfigError
 from .shards.columns import to_frames
-from .shards.dataset import Dataset, commit, committed_lock, discard_written, refuse_newer_format
-from .shards.files import (atomic_write, delete_file, delete_tree, is_file, join, list_files, read_bytes, resolve,
-                           verify_files)
+from .shards.dataset import Dataset, commit, discard_written, refuse_newer_format
+from .shards.files import (atomic_write, delete_file, delete_tree, is_file, is_local, join, list_files, read_bytes,
+                           resolve, verify_files)
 from .shards.reader import open_shard, read_shard, rows_by_id
 from .shards.writer import ParquetSettings, ShardWriter
 from .sources import remote
@@ -638,14 +638,15 @@ def unchanged(recipe: Recipe, previous: Dataset | None, stage: SourceStage, plan
               trained: list) -> bool:
     """Whether the build would write the previous dataset again, byte for byte: the same recipe,
     code and sources, every item reused and none removed, no model retrained, and every file
-    of the previous lock still there as listed (its size, and on a store its checksum)."""
+    of the previous lock still there as listed: its size and sha256 (read back on a local disk; on
+    a store, the store's checksum, or read back where it keeps none)."""
     if previous is None or plan.compute or plan.resume or plan.remove or trained:
         return False
     lock = previous.lock
     if (lock.recipe_name, lock.recipe_hash, lock.code_version, lock.stages.get("sources")) != \
             (recipe.name, recipe.content_hash(), code_version(), stage.key) or previous.warnings:
         return False
-    return not verify_files(previous.fs, previous.root, lock.files)
+    return not verify_files(previous.fs, previous.root, lock.files, full=is_local(previous.fs))
 
 
 def retarget_tasks(items: list[Item], per_task: int) -> list[list[Item]]:
@@ -718,6 +719,9 @@ def merged_rows(out: str, stage: SourceStage, plan: BuildPlan, previous: Dataset
     else:
         streams += [_rows_of(fs, root, [e], None) for e in stage.sequences]
         if len(reused):
+            if previous is None:
+                raise DatasetError(LOCK_FILE, f"the dataset at {out} whose rows this build reuses can no longer be "
+                                              "read (changed or damaged during the build); run the build again")
             streams.append(_rows_of(previous.fs, previous.root, previous.files("sequences"), is_reused))
     streams.append(_staged_rows(out, plan.resume + plan.compute))
     return heapq.merge(*streams, key=lambda row: row[0])
@@ -791,14 +795,16 @@ def commit_pending(out: str, pending: PendingBuild, lease=None) -> None:
     is renewed first) and remove what its lock does not list."""
     fs, root = resolve(out)
     commit(fs, root, pending.lock, pending.counts, pending.stats, verified=True, lease=lease)
-    _clean(out, pending.lock)
+    if lease is None or lease.still_ours():  # the staging area may be another build's by now
+        _clean(out, pending.lock)
 
 
-def abandon_pending(out: str, pending: PendingBuild) -> list[str]:
+def abandon_pending(out: str, pending: PendingBuild, lease=None) -> list[str]:
     """Drop a written build that will not be committed (its data files the committed lock does
-    not list, damaged or not). The staging area stays, so a rerun reuses the retargeted items."""
+    not list, damaged or not; nothing when that lock cannot be read, or when ``lease`` was lost).
+    The staging area stays, so a rerun reuses the retargeted items."""
     fs, root = resolve(out)
-    return discard_written(fs, root, pending.lock, committed_lock(out))
+    return discard_written(fs, root, pending.lock, out, lease)
 
 
 def _aug_id_from_key(key: str) -> str:

@@ -26,7 +26,7 @@ from .contacts import MeshQuery, contact_labels, foot_contacts, joint_object_dis
 from .objects import PreparedObject, prepare_object
 from .records import Provenance, Quality, SequenceRecord, objects_table, sequence_content_id, sequences_table
 from .rotation import matrix_to_rot6d
-from .shards.dataset import commit, committed_lock, discard_written, refuse_newer_format
+from .shards.dataset import commit, discard_written, refuse_newer_format
 from .shards.files import check_location, make_dirs, resolve
 from .shards.lease import DEFAULT_TTL, BuildLease
 from .shards.stats import STAT_FEATURES, compute, merge
@@ -445,12 +445,13 @@ def checked_write(recipe: Recipe, location: str, records: list[SequenceRecord], 
     from .report import ChecksFailed, publish_staged, recipe_gate, reject_staged, stage_report
 
     fs, root = resolve(location)
-    committed = committed_lock(location)
     lock, counts, stats = write_shards(recipe, location, records, objects, lock_inputs, rejected)
     report = stage_report(location, lock, counts, recipe.checks, recipe_gate(recipe))
     if report.status == "fail":
-        discard_written(fs, root, lock, committed)
+        discard_written(fs, root, lock, location, lease)
         raise ChecksFailed(report.failed, reject_staged(location))
+    if lease is not None:
+        lease.renew()  # publishing moves the reports before the commit: only while the lease is ours
     done: list[Info] = []
     publish_staged(location, lambda: done.append(commit(fs, root, lock, counts, stats, verified=True, lease=lease)))
     return done[0], lock, report.status

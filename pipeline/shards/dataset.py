@@ -34,7 +34,8 @@ def commit(fs: pafs.FileSystem, root: str, lock: Lock, counts: dict, stats: Stat
     """Commit a build whose data files are already written: check every file the lock lists (its
     size, and its sha256 by the store's checksum; read back as well unless ``verified``: the
     build's report read every one back), renew ``lease`` (a :class:`~pipeline.shards.lease.BuildLease`,
-    or None), then the lock, info and stats, then remove data files the lock does not list.
+    or None), then the lock, info and stats, then remove data files the lock does not list (unless
+    the lease was lost meanwhile).
     Returns the info written; DatasetError (nothing committed) when a file is not as listed."""
     problems = verify_files(fs, root, lock.files, full=not verified)
     if problems:
@@ -50,13 +51,23 @@ def commit(fs: pafs.FileSystem, root: str, lock: Lock, counts: dict, stats: Stat
     atomic_write(fs, join(root, INFO_FILE), info.to_json().encode())
     stats.lock_sha256 = lock_sha
     atomic_write(fs, join(root, STATS_FILE), stats.to_json().encode())
-    remove_unlisted(fs, root, lock)
+    if lease is None or lease.still_ours():  # a lease lost meanwhile: another build's files may be there
+        remove_unlisted(fs, root, lock)
     return info
 
 
-def discard_written(fs: pafs.FileSystem, root: str, written: Lock, committed: Lock | None) -> list[str]:
+def discard_written(fs: pafs.FileSystem, root: str, written: Lock, location: str, lease=None) -> list[str]:
     """Remove the data files of a build that will not be committed: those ``written`` lists and
-    the ``committed`` lock (if any) does not."""
+    the lock committed at ``location`` (if any) does not. When that lock is there but cannot be
+    read (the store failed, or it is not a lock this code reads), nothing is removed: which of the
+    files it needs is unknown. ``lease`` (a :class:`~pipeline.shards.lease.BuildLease`) is
+    checked first: a build that lost its lease removes nothing."""
+    if lease is not None:
+        lease.check()
+    try:
+        committed = committed_lock(location)
+    except (OSError, DatasetError):
+        return []
     keep = {f.path for f in committed.files} if committed is not None else set()
     removed = []
     for f in written.files:
@@ -161,9 +172,17 @@ def refuse_newer_format(location: str | os.PathLike) -> None:
 
 
 def committed_lock(location: str | os.PathLike) -> Lock | None:
-    """The lock committed at ``location`` whatever the state of its files (None when there is none
-    this code reads): what a build that is abandoned must leave in place."""
-    try:
-        return Dataset.open(location).lock
-    except (DatasetError, OSError):
+    """The lock committed at ``location`` whatever the state of its files; None when there is no
+    lock.json. OSError when the store fails to read it, DatasetError when it is not a lock this
+    code reads: a caller deciding what to delete must not take either for "no lock"."""
+    fs, root = resolve(location)
+    path = join(root, LOCK_FILE)
+    if not exists(fs, path):
         return None
+    text = read_bytes(fs, path)
+    try:
+        return Lock.from_json(text.decode())
+    except DatasetError:
+        raise
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise DatasetError(LOCK_FILE, f"unreadable ({type(exc).__name__}: {exc})") from None

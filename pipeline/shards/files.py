@@ -12,7 +12,8 @@ and credentials come from the AWS SDK's usual chain (``AWS_ACCESS_KEY_ID`` / ``A
 Writing a file whole (:func:`atomic_write`, :func:`put_file`): on a local disk through a temporary
 sibling renamed over the name; on S3 one ``PutObject`` through boto3 (atomic per object, with a
 SHA-256 checksum the store keeps), never a multipart stream that a failure could complete with
-part of the bytes; on other stores one write of the whole buffer. Readers never see part of a file.
+part of the bytes; on other stores a temporary object moved over the name (a server-side copy
+there: the name shows the old object or the whole new one). Readers never see part of a file.
 """
 
 from __future__ import annotations
@@ -179,16 +180,26 @@ def make_dirs(fs: pafs.FileSystem, folder: str) -> None:
 
 def delete_tree(fs: pafs.FileSystem, folder: str) -> None:
     """Remove ``folder`` and everything under it (nothing when it is absent). On S3 the objects
-    are deleted by prefix (pyarrow's own delete leaves a folder marker object behind)."""
+    are deleted by prefix (pyarrow's own delete leaves a folder marker object behind); OSError
+    naming the first object the store would not delete."""
     if is_local(fs):
         shutil.rmtree(folder, ignore_errors=True)
     elif is_s3(fs):
         bucket, key = bucket_key(folder)
         client = s3_client(fs)
-        for page in client.get_paginator("list_objects_v2").paginate(Bucket=bucket, Prefix=key.rstrip("/") + "/"):
-            keys = [{"Key": o["Key"]} for o in page.get("Contents", [])]
-            if keys:
-                client.delete_objects(Bucket=bucket, Delete={"Objects": keys, "Quiet": True})
+        try:
+            for page in client.get_paginator("list_objects_v2").paginate(Bucket=bucket, Prefix=key.rstrip("/") + "/"):
+                keys = [{"Key": o["Key"]} for o in page.get("Contents", [])]
+                if keys:
+                    errors = client.delete_objects(Bucket=bucket, Delete={"Objects": keys, "Quiet": True}).get("Errors")
+                    if errors:
+                        e = errors[0]
+                        raise OSError(f"s3://{bucket}/{e.get('Key')}: deleting refused ({e.get('Code')}: "
+                                      f"{e.get('Message', '')}; {len(errors)} objects left)")
+        except OSError:
+            raise
+        except Exception as exc:  # noqa: BLE001 -- botocore's errors: one line naming the folder
+            raise _s3_os_error(exc, "deleting", folder) from None
     elif fs.get_file_info(folder).type == pafs.FileType.Directory:
         fs.delete_dir(folder)
 
@@ -199,7 +210,10 @@ def delete_file(fs: pafs.FileSystem, path: str) -> bool:
         if not is_file(fs, path):
             return False
         bucket, key = bucket_key(path)
-        s3_client(fs).delete_object(Bucket=bucket, Key=key)
+        try:
+            s3_client(fs).delete_object(Bucket=bucket, Key=key)
+        except Exception as exc:  # noqa: BLE001
+            raise _s3_os_error(exc, "deleting", path) from None
         return True
     try:
         fs.delete_file(path)
@@ -213,7 +227,10 @@ def move_file(fs: pafs.FileSystem, src: str, dst: str) -> None:
     if is_s3(fs):
         sb, sk = bucket_key(src)
         db, dk = bucket_key(dst)
-        s3_client(fs).copy_object(Bucket=db, Key=dk, CopySource={"Bucket": sb, "Key": sk})
+        try:
+            s3_client(fs).copy_object(Bucket=db, Key=dk, CopySource={"Bucket": sb, "Key": sk})
+        except Exception as exc:  # noqa: BLE001
+            raise _s3_os_error(exc, "copying", src) from None
         delete_file(fs, src)
         return
     if is_file(fs, dst) and not is_local(fs):
@@ -266,10 +283,21 @@ def put_file(fs: pafs.FileSystem, path: str, f: BinaryIO, size: int, digest: str
         except Exception as exc:  # noqa: BLE001 -- botocore's errors: one line naming the object
             raise _s3_os_error(exc, "writing", path) from None
         return
-    data = f.read(size)
-    out = fs.open_output_stream(path)
-    out.write(data)  # the whole buffer in one write, then closed: no partial file on a failure before it
-    out.close()
+    # another store (GCS, Azure, ...): a temporary object, then a move over the name (a copy on
+    # most stores: the name shows the old object or the whole new one); a failed write leaves at
+    # most the temporary, which is deleted
+    parent, name = path.rsplit("/", 1)
+    tmp = f"{parent}/.tmp-{uuid.uuid4().hex}-{name}"
+    try:
+        with fs.open_output_stream(tmp) as out:
+            shutil.copyfileobj(f, out, 1 << 20)
+        fs.move(tmp, path)
+    except BaseException:
+        try:
+            fs.delete_file(tmp)
+        except OSError:
+            pass
+        raise
 
 
 def _s3_os_error(exc: BaseException, doing: str, path: str) -> OSError:

@@ -7,7 +7,9 @@ last beat and is then taken over by the next build.
 
 - Local disks: the claim file is created with ``O_EXCL``; a beat rewrites it; its age is the
   file's modification time. A claim of a process of this host that is gone is taken over at once.
-  Taking over renames the old claim away first (one rename of it succeeds), then creates anew.
+  Taking over renames the old claim away first (one rename of it succeeds), checks that what it
+  moved is the claim it judged stale (else another build took over first: it puts that claim back
+  and refuses), then creates anew.
 - S3: ``PutObject`` with ``If-None-Match: *`` creates it, a beat rewrites it with ``If-Match`` on its
   ETag, the release deletes it with ``If-Match``. Its age is measured by the store's clock (its
   ``Last-Modified`` against the ``Date`` of the store's answer), so the machines' clocks need not
@@ -16,7 +18,9 @@ last beat and is then taken over by the next build.
   runs without a lease (``--no-lease``), and says so.
 
 :meth:`BuildLease.renew` is called right before the commit: a build that lost its lease (a beat
-refused: another build took it over after it lapsed) never writes ``lock.json``.
+refused: another build took it over after it lapsed) never writes ``lock.json``; and
+:meth:`BuildLease.check` before every step that deletes or moves files (an abandoned build's
+shards, the staging area after a commit, the reports), so such a build changes nothing more.
 """
 
 from __future__ import annotations
@@ -29,9 +33,10 @@ import time
 import uuid
 from email.utils import parsedate_to_datetime
 
-from .files import bucket_key, is_local, is_s3, join, resolve, s3_client, s3_error_code
+from .files import _s3_os_error, bucket_key, is_local, is_s3, join, resolve, s3_client, s3_error_code
 
 LEASE_FILE = ".build.lock"
+_CONFLICT = ("PreconditionFailed", "412", "ConditionalRequestConflict", "409")
 DEFAULT_TTL = 60.0  # seconds a claim lives after its last heartbeat
 MIN_TTL = 1.0
 
@@ -103,11 +108,42 @@ class BuildLease:
                     except FileNotFoundError:
                         pass
             else:
-                bucket, key = bucket_key(self.path)
-                try:
-                    s3_client(self.fs).delete_object(Bucket=bucket, Key=key, IfMatch=self._etag)
-                except Exception:  # noqa: BLE001 -- taken over, or gone: not ours to delete
-                    pass
+                self._release_s3()
+
+    def _release_s3(self) -> None:
+        client = s3_client(self.fs)
+        bucket, key = bucket_key(self.path)
+        try:
+            client.delete_object(Bucket=bucket, Key=key, IfMatch=self._etag)
+            return
+        except Exception as exc:  # noqa: BLE001
+            if s3_error_code(exc) in _CONFLICT + ("NoSuchKey", "404"):
+                return  # taken over, or gone: not ours to delete
+        try:  # a store without conditional deletes: delete the claim if it is still ours
+            got = client.get_object(Bucket=bucket, Key=key)
+            if json.loads(got["Body"].read() or b"{}").get("owner") == self.owner:
+                client.delete_object(Bucket=bucket, Key=key)
+        except Exception:  # noqa: BLE001 -- nothing more to do: the claim lapses after its ttl
+            pass
+
+    def check(self) -> None:
+        """Raise :class:`BuildLocked` when this build has lost its lease (no beat: the heartbeat
+        keeps ``lost`` current). Called before every step that deletes or moves files, so that a
+        build that lost its lease changes nothing another build may rely on."""
+        if self.enabled and self.lost is not None:
+            raise BuildLocked(f"{self.location}: this build lost its lease ({self.lost}); it changes nothing more")
+
+    def still_ours(self) -> bool:
+        """Beat now; False when the lease is lost or the beat did not reach the store (after a
+        commit: whether the clean-up may go on; it is skipped, never raised, when not). True
+        without a lease."""
+        if not self.enabled:
+            return True
+        try:
+            self.renew()
+        except BuildLocked:
+            return False
+        return True
 
     def renew(self) -> None:
         """Beat now and raise :class:`BuildLocked` unless the lease is still this build's (called
@@ -160,11 +196,7 @@ class BuildLease:
     # ------------------------------------------------------------------ local disks
 
     def _read_local(self) -> dict:
-        try:
-            with open(self.path) as fh:
-                return json.loads(fh.read() or "{}")
-        except (OSError, json.JSONDecodeError):
-            return {}
+        return _read_json(self.path)
 
     def _acquire_local(self) -> None:
         os.makedirs(self.root, exist_ok=True)
@@ -180,11 +212,22 @@ class BuildLease:
                 dead = other.get("host") == self._claim["host"] and not _alive(other.get("pid", -1))
                 if not (dead or age > float(other.get("ttl", self.ttl))):
                     raise self._refuse(other, age) from None
+                stale = f"{self.path}.stale-{self.owner}"
                 try:  # one rename of the stale claim succeeds: its taker creates the next
-                    os.rename(self.path, f"{self.path}.stale-{self.owner}")
-                    os.unlink(f"{self.path}.stale-{self.owner}")
+                    os.rename(self.path, stale)
                 except FileNotFoundError:
-                    pass
+                    continue
+                moved = _read_json(stale)
+                if moved.get("owner") != other.get("owner"):
+                    # another build took the stale claim over between our read and our rename: what
+                    # we moved is its fresh claim; put it back (unless a third claim is there now)
+                    try:
+                        os.link(stale, self.path)
+                    except FileExistsError:
+                        pass
+                    os.unlink(stale)
+                    raise self._refuse(moved, 0.0) from None
+                os.unlink(stale)
                 continue
             with os.fdopen(fd, "w") as fh:
                 json.dump(self._claim, fh)
@@ -200,30 +243,48 @@ class BuildLease:
     # ------------------------------------------------------------------ S3
 
     def _acquire_s3(self) -> None:
+        try:
+            self._claim_s3()
+        except BuildLocked:
+            raise
+        except Exception as exc:  # noqa: BLE001 -- botocore's errors: one line naming the claim object
+            raise _s3_os_error(exc, "claiming the build lease", self.path) from None
+
+    def _claim_s3(self) -> None:
         client = s3_client(self.fs)
         bucket, key = bucket_key(self.path)
         body = json.dumps(self._claim).encode()
-        try:
-            self._etag = client.put_object(Bucket=bucket, Key=key, Body=body, IfNoneMatch="*")["ETag"]
-            return
-        except Exception as exc:  # noqa: BLE001 -- botocore's ClientError
-            if s3_error_code(exc) not in ("PreconditionFailed", "412", "ConditionalRequestConflict", "409"):
+        for _ in range(3):
+            try:
+                self._etag = client.put_object(Bucket=bucket, Key=key, Body=body, IfNoneMatch="*")["ETag"]
+                return
+            except Exception as exc:  # noqa: BLE001 -- botocore's ClientError
+                if s3_error_code(exc) not in _CONFLICT:
+                    raise
+            try:
+                got = client.get_object(Bucket=bucket, Key=key)
+            except Exception as exc:  # noqa: BLE001
+                if s3_error_code(exc) in ("NoSuchKey", "404"):
+                    continue  # released between our create and our read: create again
                 raise
-        got = client.get_object(Bucket=bucket, Key=key)
-        try:
-            other = json.loads(got["Body"].read() or b"{}")
-        except ValueError:
-            other = {}
-        now = parsedate_to_datetime(got["ResponseMetadata"]["HTTPHeaders"]["date"])
-        age = (now - got["LastModified"]).total_seconds()
-        if age <= float(other.get("ttl", self.ttl)):
-            raise self._refuse(other, age)
-        try:  # lapsed: take it over, if no other build did first
-            self._etag = client.put_object(Bucket=bucket, Key=key, Body=body, IfMatch=got["ETag"])["ETag"]
-        except Exception as exc:  # noqa: BLE001
-            if s3_error_code(exc) in ("PreconditionFailed", "412", "ConditionalRequestConflict", "409"):
-                raise self._refuse(other, None) from None
-            raise
+            try:
+                other = json.loads(got["Body"].read() or b"{}")
+            except ValueError:
+                other = {}
+            now = parsedate_to_datetime(got["ResponseMetadata"]["HTTPHeaders"]["date"])
+            age = (now - got["LastModified"]).total_seconds()
+            if age <= float(other.get("ttl", self.ttl)):
+                raise self._refuse(other, age)
+            try:  # lapsed: take it over, if no other build did first
+                self._etag = client.put_object(Bucket=bucket, Key=key, Body=body, IfMatch=got["ETag"])["ETag"]
+                return
+            except Exception as exc:  # noqa: BLE001
+                if s3_error_code(exc) in _CONFLICT:
+                    raise self._refuse(other, None) from None
+                if s3_error_code(exc) in ("NoSuchKey", "404"):
+                    continue
+                raise
+        raise BuildLocked(f"could not claim {self.location}")
 
     def _beat_s3(self) -> bool:
         bucket, key = bucket_key(self.path)
@@ -232,7 +293,7 @@ class BuildLease:
                                                        IfMatch=self._etag)["ETag"]
             return True
         except Exception as exc:  # noqa: BLE001
-            if s3_error_code(exc) in ("PreconditionFailed", "412", "NoSuchKey", "404"):
+            if s3_error_code(exc) in _CONFLICT + ("NoSuchKey", "404"):
                 return False
             raise
 
@@ -244,6 +305,14 @@ def check_lease(location) -> None:
     if not (is_local(fs) or is_s3(fs)):
         raise LeaseUnsupported(f"{location}: this store ({fs.type_name}) offers no exclusive create that "
                                "light-hoi uses for its build lease; if no other build writes there, run with --no-lease")
+
+
+def _read_json(path: str) -> dict:
+    try:
+        with open(path) as fh:
+            return json.loads(fh.read() or "{}")
+    except (OSError, json.JSONDecodeError):
+        return {}
 
 
 def _alive(pid: int) -> bool:

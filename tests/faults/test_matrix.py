@@ -169,6 +169,7 @@ class Where:
 
     def __init__(self, f: Path, s3=None, bucket: str | None = None, endpoint: str | None = None):
         self.f, self.s3, self.bucket = f, s3, bucket
+        self.held: list = []  # leases a fault holds for the case (released after it)
         self.location = str(f / "out") if s3 is None else \
             f"s3://{bucket}/out?endpoint_override={endpoint or s3.endpoint}&scheme=http"
 
@@ -181,8 +182,10 @@ class Where:
             return p.read_bytes() if p.is_file() else None
         try:
             return self._client().get_object(Bucket=self.bucket, Key=f"out/{rel}")["Body"].read()
-        except Exception:  # noqa: BLE001 -- not there (or no such bucket)
-            return None
+        except Exception as exc:  # noqa: BLE001 -- botocore's: only "not there" means None
+            if _missing(exc):
+                return None
+            raise
 
     def write(self, rel: str, data: bytes) -> None:
         if self.s3 is None:
@@ -203,8 +206,13 @@ class Where:
                 if (root / prefix).is_dir() else []
         try:
             return sorted(k for k in self.s3.keys(self.bucket, "out") if k.startswith(prefix))
-        except Exception:  # noqa: BLE001 -- no such bucket
-            return []
+        except Exception as exc:  # noqa: BLE001
+            if _missing(exc):
+                return []
+            raise
+
+    def hold(self, lease) -> None:
+        self.held.append(lease)
 
     def upload(self, folder: Path) -> None:
         """Copy the committed build in ``folder`` to the bucket (made here)."""
@@ -378,7 +386,8 @@ CASES: dict[str, Case] = {
     # concurrency: a build holds the output (this process's claim, alive) while others come
     "another build holds the output": Case(None, (
         ("augment", 2, "another build"), ("validate", 0, "OK: 4 sequences"), ("info", 0, "sequences 4"),
-        ("report", 0, "report warn"), ("view", 0, "wrote")), fault=lambda w: BuildLease(w.location).__enter__()),
+        ("report", 0, "report warn"), ("view", 0, "wrote")),
+        fault=lambda w: w.hold(BuildLease(w.location).__enter__())),
     "lock of a newer format": Case(None, (
         ("validate", 1, "format version"), ("info", 2, "format version"), ("report", 2, "format version"),
         ("view", 2, "format version"), ("augment", 2, "is newer than this code's"),
@@ -411,7 +420,7 @@ CASES: dict[str, Case] = {
         same_lock=True, store="s3"),
     "S3: another build holds the lease": Case(None, (
         ("augment", 2, "another build"), ("ingest", 2, "another build"), ("validate", 0, "OK: 4 sequences"),
-        ("view", 0, "wrote")), fault=lambda w: BuildLease(w.location).__enter__(), store="s3"),
+        ("view", 0, "wrote")), fault=lambda w: w.hold(BuildLease(w.location).__enter__()), store="s3"),
     "S3: lock of a newer format": Case(None, (
         ("validate", 1, "format version"), ("info", 2, "format version"), ("augment", 2, "is newer than this code's"),
         ("train", 2, "format version")), fault=newer_lock, store="s3"),
@@ -430,6 +439,12 @@ CASES: dict[str, Case] = {
         ("augment", 2, "store unreachable"), ("validate", 2, "store unreachable"), ("view", 2, "store unreachable")),
         store="no endpoint"),
 }
+
+
+def _missing(exc: BaseException) -> bool:
+    from pipeline.shards.files import s3_error_code
+
+    return s3_error_code(exc) in ("NoSuchKey", "NoSuchBucket", "404")
 
 
 def _sha(w: Where) -> str | None:
@@ -492,7 +507,11 @@ def test_fault_matrix(name, committed, run_dir, prefect_harness, tmp_path, reque
     w, proxy = _where(case, f, request)
     try:
         _run_case(name, case, f, w, run_dir)
+        if case.store in ("no bucket", "no endpoint"):  # nothing was written anywhere
+            assert w.files() == [] and not (f / "out").exists(), name
     finally:
+        for lease in w.held:
+            lease.release()
         if proxy is not None:
             proxy.stop()
 

@@ -75,8 +75,9 @@ def test_commands_read_and_write_s3_datasets(on_s3, s3, tmp_path):
     assert _run("validate", uri)[:2] == (0, f"OK: 12 sequences, 7 objects, {len(ds.lock.files)} files verified\n")
     assert "sequences 12" in _run("info", uri)[1]
     rc, out, _ = _run("report", uri, "--no-pictures", "--out", s3.uri("built", "report-again"))
-    assert rc == 0 and "reports" not in s3.keys("built", "report-again") and \
-        "index.html" in s3.keys("built", "report-again")
+    written = s3.keys("built", "report-again")  # the report's files right under --out, not in reports/
+    assert rc == 0 and "index.html" in written and not any(k.startswith("reports/") for k in written), sorted(written)
+    assert f": s3://built/report-again/index.html ({len(written['index.html']) / 1e6:.2f} MB" in out, out
     assert _run("view", uri, augmented, "--out", tmp_path / "v.html")[0] == 0
     assert _run("correspondence", "train", "--dataset", uri, "--category", "box", "--steps", "2", "--threads", "1",
                 "--out", tmp_path / "c.pt")[0] == 0
