@@ -53,24 +53,16 @@ def config(steps: int, extra: dict):
     return train_config("tiny", over)
 
 
-def second_difference(j: np.ndarray) -> float:
-    return float(np.abs(np.diff(j, n=2, axis=0)).mean())
-
-
-def bone_spread(j: np.ndarray) -> float:
-    from pipeline.skeleton import bone_lengths
-
-    return float(bone_lengths(j).std(0).mean())
-
-
-def evaluate(run_dir: Path, ds_path: Path, settings: dict[str, dict]) -> dict[str, dict]:
+def evaluate(run_dir: Path, ds_path: Path, settings: dict[str, dict], weights: str = "ema") -> dict[str, dict]:
     from light_model.data import WindowConfig, WindowDataset
+    from light_model.evaluate.physical import bone_length_spread as bone_spread
+    from light_model.evaluate.physical import second_difference
     from light_model.generate import load_run
     from light_model.guidance import GuidanceConfig
     from light_model.sample import Condition, Sampler, SamplerConfig
     from light_model.text import TextEncoder
 
-    run = load_run(run_dir)
+    run = load_run(run_dir, weights)
     ds = WindowDataset(ds_path, WindowConfig(length=64, start="first", kinds="source", shuffle_groups=1))
     ds.set_epoch(0)
     items = [ds[i] for i in range(len(ds))]
@@ -81,6 +73,21 @@ def evaluate(run_dir: Path, ds_path: Path, settings: dict[str, dict]) -> dict[st
     cond = Condition(text, mask, stack("bps"), stack("body_shape"), stack("mask"))
     truth = run.normaliser.denormalise(stack("x").numpy())[..., :156].reshape(n, 64, 52, 3)
     out = {}
+    # one-shot: the network's x0 from the true x0 noised to one level (all tokens), no sampling chain
+    for level in (1, 10, 100, 250, 500):
+        gen = torch.Generator().manual_seed(level)
+        x0n = stack("x")
+        lv = torch.full((n, 64, run.model.tokens_per_frame), level)
+        x_t = run.schedule.add_noise(x0n, torch.randn(x0n.shape, generator=gen), lv[..., :1].expand(n, 64, 195).clone())
+        with torch.no_grad():
+            pred = run.model(x_t, lv, cond.frame_mask, cond.text, cond.text_mask, cond.bps, cond.body_shape)
+        j = run.normaliser.denormalise(pred.numpy())[..., :156].reshape(n, 64, 52, 3)
+        e = np.linalg.norm(j - truth, axis=-1)
+        out[f"oneshot@{level}"] = {"joint_error_cm": float(e.mean() * 100), "max_cm": float(e.max() * 100),
+                                   "jitter_ratio": float(np.mean([second_difference(a) / max(second_difference(b), 1e-9)
+                                                                  for a, b in zip(j, truth)])),
+                                   "bone_mm": float(np.mean([bone_spread(a) for a in j]) * 1000),
+                                   "truth_bone_mm": 0.0, "seconds": 0.0}
     for name, s in settings.items():
         sampler = Sampler(run.model, run.schedule, SamplerConfig(steps=s["steps"], guidance=GuidanceConfig(**s["guidance"])))
         t0 = time.perf_counter()
@@ -110,6 +117,7 @@ def main() -> None:
     ap.add_argument("--config", default="{}", help="JSON overrides by section")
     ap.add_argument("--out", help="work folder (default: a temporary one)")
     ap.add_argument("--settings", default=",".join(SETTINGS))
+    ap.add_argument("--weights", default="ema", choices=("ema", "model"))
     args = ap.parse_args()
     torch.set_num_threads(int(os.environ.get("THREADS", "2")))
     work = Path(args.out or tempfile.mkdtemp(prefix="memorise-"))
@@ -125,7 +133,7 @@ def main() -> None:
               f"(x0 {r.last['x0']:.4f}, body {r.last['body']:.4f}, hand {r.last['hand']:.4f}, object {r.last['object']:.4f})")
     else:
         print(f"reusing {run_dir}")
-    res = evaluate(run_dir, ds, {k: SETTINGS[k] for k in args.settings.split(",")})
+    res = evaluate(run_dir, ds, {k: SETTINGS[k] for k in args.settings.split(",") if k}, args.weights)
     print(f"{'setting':<10} {'err cm':>7} {'max cm':>7} {'jitter x':>8} {'bone mm':>8}")
     for k, v in res.items():
         print(f"{k:<10} {v['joint_error_cm']:7.2f} {v['max_cm']:7.2f} {v['jitter_ratio']:8.2f} {v['bone_mm']:8.2f}"

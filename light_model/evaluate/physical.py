@@ -99,3 +99,20 @@ def contact_matching(reference_distances: np.ndarray, distances: np.ndarray,
     c = metrics.contact_prf(ref, res, threshold)
     h = metrics.contact_prf(ref, res, threshold, hands_only=True)
     return {"c_prec": c[0], "c_rec": c[1], "c_f1": c[2], "ch_prec": h[0], "ch_rec": h[1], "ch_f1": h[2]}
+
+
+def second_difference(joints: np.ndarray) -> float:
+    """Jitter as the mean |second difference| of the joint coordinates (metres per frame²) of
+    joints (T, J, 3); 0 for T < 3. Compared as a ratio to the ground truth's on the same rows."""
+    j = np.asarray(joints, float)
+    if j.ndim != 3 or j.shape[-1] != 3:
+        raise ValueError(f"joints: expected shape (T, J, 3), got {j.shape}")
+    return float(np.abs(np.diff(j, n=2, axis=0)).mean()) if len(j) >= 3 else 0.0
+
+
+def bone_length_spread(joints: np.ndarray) -> float:
+    """How much the bones' lengths vary over a motion: each bone's standard deviation over the
+    frames, the mean over the 51 bones (metres). joints (T, 52, 3); 0 for a captured skeleton."""
+    from pipeline.skeleton import bone_lengths
+
+    return float(bone_lengths(np.asarray(joints, float)).std(0).mean())
