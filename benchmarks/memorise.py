@@ -46,7 +46,7 @@ def config(steps: int, extra: dict):
     from light_model.train import train_config
 
     over = {"data": {"length": 64, "start": "first", "shuffle_groups": 1}, "loss": {"text_dropout": 0.1},
-            "optim": {"batch_size": 8, "lr": 3e-3, "warmup_steps": 50, "decay_steps": steps},
+            "optim": {"steps": steps, "batch_size": 8, "lr": 3e-3, "warmup_steps": 50, "decay_steps": steps},
             "run": {"log_every": 100, "val_split": "none", "ckpt_every": steps}}
     for k, v in extra.items():
         over[k] = {**over.get(k, {}), **v} if isinstance(v, dict) else v

@@ -15,6 +15,7 @@ Shapes: N windows, L window frames, 195 frame width, S text tokens.
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field, replace
 
 import torch
@@ -122,18 +123,21 @@ def cpu_step_seconds(model: DiffusionForcingTransformer, batch: int, window: int
 
 def loader_rate(dataset: str, data_config, batch: int, workers: int, windows: int) -> float:
     """Windows per second a DataLoader with ``workers`` processes yields from ``dataset`` (batches of
-    ``batch``, the first ``windows`` windows of epoch 0, the workers' start included)."""
+    ``batch``, ``windows`` windows of epoch 0's plan, cycled when it has fewer; the workers' start
+    included)."""
     ds = WindowDataset(dataset, data_config)
     ds.set_epoch(0)
-    n = min(windows, len(ds))
-    loader = torch.utils.data.DataLoader(ds, batch_size=batch, sampler=range(n), num_workers=workers)
+    order = [i % len(ds) for i in range(windows)]  # epoch 0's windows, again and again on a small dataset
     t0 = time.perf_counter()
-    got = sum(len(b["x"]) for b in loader)
+    with warnings.catch_warnings():  # torch warns when asked for more workers than cores: measured anyway
+        warnings.simplefilter("ignore", UserWarning)
+        loader = torch.utils.data.DataLoader(ds, batch_size=batch, sampler=order, num_workers=workers)
+        got = sum(len(b["x"]) for b in loader)
     return got / (time.perf_counter() - t0)
 
 
 def profile(config, dataset: str | None, cpu_batch: int = 2, workers: tuple[int, ...] = (0, 2, 4),
-            loader_windows: int = 256, text_tokens: int = 16, say=lambda m: None) -> Profile:
+            loader_windows: int = 2048, text_tokens: int = 16, say=lambda m: None) -> Profile:
     """The cost of training ``config`` (a :class:`light_model.train.TrainConfig`); the loader is
     measured on ``dataset`` when one is given. The model is built with random weights; nothing is
     written."""
