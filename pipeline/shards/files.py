@@ -199,7 +199,7 @@ def delete_tree(fs: pafs.FileSystem, folder: str) -> None:
         except OSError:
             raise
         except Exception as exc:  # noqa: BLE001 -- botocore's errors: one line naming the folder
-            raise _s3_os_error(exc, "deleting", folder) from None
+            raise s3_os_error(exc, "deleting", folder) from None
     elif fs.get_file_info(folder).type == pafs.FileType.Directory:
         fs.delete_dir(folder)
 
@@ -213,7 +213,7 @@ def delete_file(fs: pafs.FileSystem, path: str) -> bool:
         try:
             s3_client(fs).delete_object(Bucket=bucket, Key=key)
         except Exception as exc:  # noqa: BLE001
-            raise _s3_os_error(exc, "deleting", path) from None
+            raise s3_os_error(exc, "deleting", path) from None
         return True
     try:
         fs.delete_file(path)
@@ -230,7 +230,7 @@ def move_file(fs: pafs.FileSystem, src: str, dst: str) -> None:
         try:
             s3_client(fs).copy_object(Bucket=db, Key=dk, CopySource={"Bucket": sb, "Key": sk})
         except Exception as exc:  # noqa: BLE001
-            raise _s3_os_error(exc, "copying", src) from None
+            raise s3_os_error(exc, "copying", src) from None
         delete_file(fs, src)
         return
     if is_file(fs, dst) and not is_local(fs):
@@ -281,7 +281,7 @@ def put_file(fs: pafs.FileSystem, path: str, f: BinaryIO, size: int, digest: str
             s3_client(fs).put_object(Bucket=bucket, Key=key, Body=f, ContentLength=size,
                                      ChecksumAlgorithm="SHA256", ChecksumSHA256=_b64(digest))
         except Exception as exc:  # noqa: BLE001 -- botocore's errors: one line naming the object
-            raise _s3_os_error(exc, "writing", path) from None
+            raise s3_os_error(exc, "writing", path) from None
         return
     # another store (GCS, Azure, ...): a temporary object, then a move over the name (a copy on
     # most stores: the name shows the old object or the whole new one); a failed write leaves at
@@ -300,7 +300,8 @@ def put_file(fs: pafs.FileSystem, path: str, f: BinaryIO, size: int, digest: str
         raise
 
 
-def _s3_os_error(exc: BaseException, doing: str, path: str) -> OSError:
+def s3_os_error(exc: BaseException, doing: str, path: str) -> OSError:
+    """One line naming the object ``path`` and the store's answer to a botocore error."""
     code = s3_error_code(exc)
     what = f"{code}: {exc.response['Error'].get('Message', '')}".strip(": ") if code else str(exc).splitlines()[0]
     return OSError(f"s3://{path}: {doing} refused ({what})")
@@ -322,7 +323,7 @@ def verify_file(fs: pafs.FileSystem, path: str, size: int, digest: str, full: bo
         try:
             head = s3_client(fs).head_object(Bucket=bucket, Key=key, ChecksumMode="ENABLED")
         except Exception as exc:  # noqa: BLE001
-            raise _s3_os_error(exc, "reading", path) from None
+            raise s3_os_error(exc, "reading", path) from None
         stored = head.get("ChecksumSHA256")
         if stored is not None and "-" not in stored:
             return None if stored == _b64(digest) else "the store's sha256 differs"

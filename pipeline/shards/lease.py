@@ -33,7 +33,7 @@ import time
 import uuid
 from email.utils import parsedate_to_datetime
 
-from .files import _s3_os_error, bucket_key, is_local, is_s3, join, resolve, s3_client, s3_error_code
+from .files import bucket_key, is_local, is_s3, join, resolve, s3_client, s3_error_code, s3_os_error
 
 LEASE_FILE = ".build.lock"
 _CONFLICT = ("PreconditionFailed", "412", "ConditionalRequestConflict", "409")
@@ -154,15 +154,7 @@ class BuildLease:
             raise BuildLocked(f"{self.location}: this build holds no lease")
         with self._mutex:
             if self.lost is None:
-                try:  # strict: a commit needs a beat that reached the store just now
-                    ok = self._beat_local() if is_local(self.fs) else self._beat_s3()
-                except Exception as exc:  # noqa: BLE001 -- one line naming the store's answer
-                    raise BuildLocked(f"{self.location}: the lease could not be renewed before the "
-                                      f"commit ({type(exc).__name__}: {exc}); nothing was committed") from None
-                if ok:
-                    self._last_beat = time.monotonic()
-                else:
-                    self.lost = "another build took the claim over"
+                self._beat(strict=True)  # a commit needs a beat that reached the store just now
         if self.lost is not None:
             raise BuildLocked(f"{self.location}: this build lost its lease ({self.lost}); nothing was committed")
 
@@ -174,12 +166,17 @@ class BuildLease:
                     return
                 self._beat()
 
-    def _beat(self) -> None:
+    def _beat(self, strict: bool = False) -> None:
         """Refresh the claim; marks the lease lost when the store refuses (another build took it)
-        or when no beat succeeded for longer than the ttl."""
+        or when no beat succeeded for longer than the ttl. ``strict``: a beat that does not reach
+        the store raises :class:`BuildLocked` (one line naming its answer) instead of waiting for
+        the next one."""
         try:
             ok = self._beat_local() if is_local(self.fs) else self._beat_s3()
         except Exception as exc:  # noqa: BLE001 -- a store that does not answer: try again next beat
+            if strict:
+                raise BuildLocked(f"{self.location}: the lease could not be renewed before the "
+                                  f"commit ({type(exc).__name__}: {exc}); nothing was committed") from None
             if time.monotonic() - self._last_beat > self.ttl:
                 self.lost = f"no heartbeat reached the store for {self.ttl:.0f} s ({type(exc).__name__})"
             return
@@ -248,7 +245,7 @@ class BuildLease:
         except BuildLocked:
             raise
         except Exception as exc:  # noqa: BLE001 -- botocore's errors: one line naming the claim object
-            raise _s3_os_error(exc, "claiming the build lease", self.path) from None
+            raise s3_os_error(exc, "claiming the build lease", self.path) from None
 
     def _claim_s3(self) -> None:
         client = s3_client(self.fs)
