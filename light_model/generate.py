@@ -69,7 +69,7 @@ def load_run(run_dir: str | os.PathLike, weights: str = "ema", device: str | tor
     ckpt = load_checkpoint(path)
     try:
         config = config_from_dict(ckpt["config"])
-        model = DiffusionForcingTransformer(config.model)
+        model = DiffusionForcingTransformer(config.model, config.schedule)
         model.load_state_dict(ckpt[weights])
     except (KeyError, RuntimeError, TypeError) as exc:
         raise ValueError(f"checkpoint {path}: incompatible with this code ({type(exc).__name__}: {str(exc)[:200]})") from None

@@ -11,7 +11,11 @@ as two more tokens of the cross-attention memory (``conditioning = "cross_attent
 paper's description, default) or through a zero-initialised adaptive layer norm before
 self-attention, body shape for body and hand tokens, BPS for object tokens
 (``"adaptive_norm"``, the public code). ``tokens = "merged_human"`` fuses body and hand into one
-token per frame (the paper's token-separation ablation). The network predicts clean x0.
+token per frame (the paper's token-separation ablation). The network's output is clean x0: with
+``prediction = "x0"`` (the paper's) the heads give x0 itself; with ``"v"`` they give
+v = sqrt(abar) eps - sqrt(1 - abar) x0 (Salimans & Ho 2022) and the forward returns
+x0 = sqrt(abar) x_t - sqrt(1 - abar) v, a skip connection through which a nearly clean input reaches
+the output unchanged (EDM's c_skip, Karras et al. 2022, for data of unit spread).
 
 Shapes: N batch, T frames, M tokens per frame, S text tokens, D width, 195 frame width.
 """
@@ -24,6 +28,8 @@ from dataclasses import asdict, dataclass, replace
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from light_model.schedule import NoiseSchedule, ScheduleConfig
 
 FRAME = 195
 SEPARATE = ((0, 66), (66, 186), (186, 195))  # body, hand, object (light_model.data's layout)
@@ -44,6 +50,7 @@ class ModelConfig:
     levels: int = 500  # K of the noise schedule: levels run 0 (clean) .. K
     conditioning: str = "cross_attention"  # or "adaptive_norm" (the public code's)
     tokens: str = "separate"  # or "merged_human" (one human token per frame: the ablation)
+    prediction: str = "x0"  # what the heads give: "x0" (the paper's) or "v" (x0 through a skip; see above)
 
     def __post_init__(self):
         for name in ("layers", "width", "ff", "heads", "text_dim", "bps_dim", "bps_hidden", "shape_dim", "levels"):
@@ -58,6 +65,8 @@ class ModelConfig:
             raise ValueError(f"model.conditioning: must be 'cross_attention' or 'adaptive_norm', got {self.conditioning!r}")
         if self.tokens not in ("separate", "merged_human"):
             raise ValueError(f"model.tokens: must be 'separate' or 'merged_human', got {self.tokens!r}")
+        if self.prediction not in ("x0", "v"):
+            raise ValueError(f"model.prediction: must be 'x0' or 'v', got {self.prediction!r}")
 
     @property
     def slices(self) -> tuple[tuple[int, int], ...]:
@@ -150,9 +159,16 @@ class Layer(nn.Module):
 class DiffusionForcingTransformer(nn.Module):
     """G(x, levels, conditions) -> predicted clean x0 (see the module docstring)."""
 
-    def __init__(self, config: ModelConfig = ModelConfig()):
+    def __init__(self, config: ModelConfig = ModelConfig(), schedule: ScheduleConfig | None = None):
+        """``schedule``: the noise schedule the model is trained with (default: the cosine one of
+        ``config.levels`` levels); only ``prediction = "v"`` uses it."""
         super().__init__()
         self.config = c = config
+        schedule = schedule or ScheduleConfig(levels=c.levels)
+        if schedule.levels != c.levels:
+            raise ValueError(f"model.levels ({c.levels}) must equal schedule.levels ({schedule.levels})")
+        self.register_buffer("alpha_bar", torch.as_tensor(NoiseSchedule(schedule).alpha_bar, dtype=torch.float32),
+                             persistent=False)
         D = c.width
         self.inputs = nn.ModuleList(nn.Linear(b - a, D) for a, b in c.slices)
         self.heads = nn.ModuleList(nn.Linear(D, b - a) for a, b in c.slices)
@@ -198,7 +214,12 @@ class DiffusionForcingTransformer(nn.Module):
         for layer in self.layers:
             h = layer(h, cond, token_mask, pos, memory, memory_mask)
         h = self.norm(h).reshape(N, T, M, c.width)
-        return torch.cat([head(h[:, :, m]) for m, head in enumerate(self.heads)], -1)
+        out = torch.cat([head(h[:, :, m]) for m, head in enumerate(self.heads)], -1)
+        if c.prediction == "x0":
+            return out
+        widths = torch.tensor([b - a for a, b in c.slices], device=x.device)
+        ab = self.alpha_bar[torch.repeat_interleave(levels, widths, dim=-1)]  # (N, T, 195)
+        return ab.sqrt() * x - (1 - ab).sqrt() * out.float()
 
     def _check(self, x, levels, frame_mask, text, text_mask, bps, body_shape) -> tuple[int, int, int]:
         c, M = self.config, self.tokens_per_frame

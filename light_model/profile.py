@@ -142,7 +142,7 @@ def profile(config, dataset: str | None, cpu_batch: int = 2, workers: tuple[int,
     measured on ``dataset`` when one is given. The model is built with random weights; nothing is
     written."""
     torch.manual_seed(0)
-    model = DiffusionForcingTransformer(config.model)
+    model = DiffusionForcingTransformer(config.model, config.schedule)
     L = config.data.length
     say(f"counting the FLOPs of one {L}-frame window")
     fwd = forward_flops(model, L, text_tokens)

@@ -110,8 +110,11 @@ class LossConfig:
     cont: float = 0.1  # λ_cont
     reduction: str = "mean"  # of the regularisers' terms: "mean" over them, or "sum" (the paper's formulas)
     text_dropout: float = 0.1
+    weight_cap: float = 0.0  # model.prediction "v": the x0-space weight 1 + SNR capped here (0: no cap)
 
     def __post_init__(self):
+        if not self.weight_cap >= 0:
+            raise ValueError(f"loss.weight_cap: must be >= 0 (0: no cap), got {self.weight_cap!r}")
         if self.weighting not in ("paper", "public"):
             raise ValueError(f"loss.weighting: must be 'paper' or 'public', got {self.weighting!r}")
         if self.reduction not in ("mean", "sum"):
@@ -252,10 +255,12 @@ def rot6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
     return torch.stack([c0, c1, torch.cross(c0, c1, dim=-1)], -1)
 
 
-def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, cols: slice) -> torch.Tensor:
-    """Mean of (pred - target)^2 over the real frames (mask (N, L)) and the columns ``cols`` of
-    (N, L, 195) frames."""
-    err = (pred[..., cols] - target[..., cols]).pow(2).sum(-1)  # (N, L)
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, cols: slice,
+               weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean of weight * (pred - target)^2 over the real frames (mask (N, L)) and the columns
+    ``cols`` of (N, L, 195) frames; ``weight`` (N, L, 195), default 1."""
+    sq = (pred[..., cols] - target[..., cols]).pow(2)
+    err = (sq if weight is None else sq * weight[..., cols]).sum(-1)  # (N, L)
     width = len(range(FRAME)[cols])
     return (err * mask).sum() / (mask.sum() * width).clamp_min(1)
 
@@ -288,15 +293,18 @@ def contact_error(joints: torch.Tensor, contacts: torch.Tensor, obj_R: torch.Ten
     return out, count
 
 
-def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normaliser, config: LossConfig
-           ) -> dict[str, torch.Tensor]:
+def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normaliser, config: LossConfig,
+           weight: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """The training loss and its parts. pred, x0 (N, L, 195) normalised frames (prediction and
     truth); batch: ``mask`` (N, L), ``contacts`` (N, L, 52), ``foot_contacts`` (N, L, 4),
-    ``object_points`` (N, P, 3). Returns ``loss`` and the parts: body, hand, object, x0 (masked
-    MSEs, normalised units), fs, v, cont (metres², reduced as ``config.reduction`` says)."""
+    ``object_points`` (N, P, 3); ``weight`` (N, L, 195) of each feature's squared x0 error in the
+    denoising terms (``denoising_weight``; default 1). Returns ``loss`` and the parts: body, hand,
+    object (weighted masked MSEs, normalised units), x0 (the unweighted masked MSE over all
+    features), fs, v, cont (metres², reduced as ``config.reduction`` says)."""
     mask = batch["mask"].to(pred.dtype)
-    parts = {"body": masked_mse(pred, x0, mask, BODY), "hand": masked_mse(pred, x0, mask, HAND),
-             "object": masked_mse(pred, x0, mask, OBJECT), "x0": masked_mse(pred, x0, mask, slice(0, FRAME))}
+    parts = {"body": masked_mse(pred, x0, mask, BODY, weight), "hand": masked_mse(pred, x0, mask, HAND, weight),
+             "object": masked_mse(pred, x0, mask, OBJECT, weight), "x0": masked_mse(pred, x0, mask, slice(0, FRAME))}
+    denoise = parts["x0"] if weight is None else masked_mse(pred, x0, mask, slice(0, FRAME), weight)
     p, g = normaliser.denormalise(pred.float()), normaliser.denormalise(x0.float())
     N, L = p.shape[:2]
     pj, gj = p[..., :156].reshape(N, L, 52, 3), g[..., :156].reshape(N, L, 52, 3)
@@ -316,7 +324,7 @@ def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normal
     cont = contact_error(pj, contacts, rot6d_to_matrix(g[..., 186:192]), g[..., 192:195], batch["object_points"].float())
     parts.update(fs=reduce(fs), v=reduce(*v), cont=reduce(cont))
     if c.weighting == "paper":
-        loss = parts["x0"] + c.fs * parts["fs"] + c.v * parts["v"] + c.cont * parts["cont"]
+        loss = denoise + c.fs * parts["fs"] + c.v * parts["v"] + c.cont * parts["cont"]
     else:
         loss = (parts["body"] + parts["hand"] + 0.6 * parts["object"] + 0.3 * parts["cont"] + 0.8 * parts["fs"] / 2) / 1.6
     return {"loss": loss, **parts}
@@ -337,6 +345,17 @@ def step_generator(seed: int, step: int, rank: int) -> torch.Generator:
     """The random stream of one training step of one rank."""
     state = np.random.SeedSequence([seed, step, rank]).generate_state(1, np.uint64)[0]
     return torch.Generator().manual_seed(int(state) & ((1 << 63) - 1))
+
+
+def denoising_weight(prediction: str, schedule: NoiseSchedule, levels: torch.Tensor, like: torch.Tensor,
+                     cap: float = 0.0) -> torch.Tensor | None:
+    """The weight of each feature's squared x0 error (levels (N, L, 195) -> (N, L, 195)) that makes
+    the denoising loss the MSE of what the heads predict: None (1) for x0; 1 / (1 - abar) = 1 + SNR
+    for v, since x0_pred - x0 = -sqrt(1 - abar) (v_pred - v), capped at ``cap`` when it is > 0."""
+    if prediction == "x0":
+        return None
+    w = 1.0 / (1.0 - schedule.alpha_bar_at(levels, like)).clamp_min(1e-12)
+    return w.clamp_max(cap) if cap > 0 else w
 
 
 def feature_levels(levels: torch.Tensor, slices: tuple[tuple[int, int], ...]) -> torch.Tensor:
@@ -446,8 +465,8 @@ class Trainer:
         self.schedule = NoiseSchedule(config.schedule)
         self.normaliser = self.train_data.normaliser
         torch.manual_seed(config.seed)
-        self.model = DiffusionForcingTransformer(config.model).to(d.device)
-        self.ema = DiffusionForcingTransformer(config.model).to(d.device).eval()
+        self.model = DiffusionForcingTransformer(config.model, config.schedule).to(d.device)
+        self.ema = DiffusionForcingTransformer(config.model, config.schedule).to(d.device).eval()
         self.ema.load_state_dict(self.model.state_dict())
         for p in self.ema.parameters():
             p.requires_grad_(False)
@@ -550,7 +569,9 @@ class Trainer:
         self.net.train()
         with torch.autocast(self.dist.device.type, dtype=torch.bfloat16, enabled=self.autocast):
             pred = self.net(x_t, levels, b["mask"], text, text_mask, b["bps"], b["body_shape"])
-        parts = losses(pred.float(), b["x"], b, self.normaliser, c.loss)
+        weight = denoising_weight(m.config.prediction, self.schedule, feature_levels(levels, m.config.slices), b["x"],
+                                  c.loss.weight_cap)
+        parts = losses(pred.float(), b["x"], b, self.normaliser, c.loss, weight)
         self.optimiser.zero_grad(set_to_none=True)
         parts["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(m.parameters(), c.optim.grad_clip)

@@ -149,3 +149,27 @@ def test_bad_config_is_named():
         ModelConfig(conditioning="film")
     with pytest.raises(ValueError, match="preset"):
         preset("huge")
+
+
+def test_v_prediction_is_x0_through_a_skip():
+    """prediction = "v": the forward returns sqrt(abar) x - sqrt(1 - abar) v of the heads' v, per
+    token at its own level; a token at level 0 comes back exactly as given, whatever the heads say."""
+    from light_model.schedule import NoiseSchedule
+
+    c = preset("tiny", text_dim=16, bps_dim=32, prediction="v")
+    m, inp = _model(c), _inputs()
+    x0_model = DiffusionForcingTransformer(preset("tiny", text_dim=16, bps_dim=32)).eval()
+    x0_model.load_state_dict(m.state_dict())  # the same weights: its output is the heads' raw v
+    v = x0_model(**inp)
+    ab = torch.as_tensor(NoiseSchedule().alpha_bar, dtype=torch.float32)
+    lv = inp["levels"]
+    per_feature = torch.cat([lv[:, i:i + 1].expand(2, w) for i, w in enumerate((66, 120, 9))], 1)[:, None]
+    a = ab[per_feature]
+    torch.testing.assert_close(m(**inp), a.sqrt() * inp["x"] - (1 - a).sqrt() * v)
+    inp["levels"] = torch.zeros_like(lv)
+    torch.testing.assert_close(m(**inp), inp["x"], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="model.prediction"):
+        preset("tiny", prediction="eps")
+    with pytest.raises(ValueError, match="schedule.levels"):
+        from light_model.schedule import ScheduleConfig
+        DiffusionForcingTransformer(preset("tiny", levels=100), ScheduleConfig(levels=500))

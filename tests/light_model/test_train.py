@@ -22,7 +22,7 @@ from conftest import ROOT, write_recipe
 from light_model.data import FRAME, Normaliser
 from light_model.schedule import NoiseSchedule, ScheduleConfig
 from light_model.train import (CHECKPOINT, FOOT_JOINTS, LossConfig, OptimConfig, config_from_dict, contact_error,
-                               feature_levels, load_checkpoint, losses, lr_factor, noisy_input, rot6d_to_matrix,
+                               denoising_weight, feature_levels, load_checkpoint, losses, lr_factor, noisy_input, rot6d_to_matrix,
                                train, train_config, velocity_error)
 from pipeline.rotation import matrix_to_rot6d, rotation_about_y
 
@@ -119,6 +119,34 @@ def test_losses_count_real_frames_only_and_weight_as_the_paper():
     zero = losses(x0, x0, batch, IDENTITY, c)
     assert float(zero["x0"]) == 0 and float(zero["fs"]) == 0 and float(zero["v"]) == 0 and float(zero["cont"]) > 0
     torch.testing.assert_close(zero["loss"], c.cont * zero["cont"])
+
+
+def test_the_v_loss_is_the_mse_of_v():
+    """With prediction = "v" the denoising term, computed on x0, is the plain MSE between the v the
+    heads predicted and the true v = sqrt(abar) eps - sqrt(1 - abar) x0 (written out here)."""
+    g = torch.Generator().manual_seed(2)
+    N, L = 2, 6
+    sched = NoiseSchedule(ScheduleConfig(levels=50))
+    x0 = torch.randn(N, L, FRAME, generator=g)
+    eps = torch.randn(N, L, FRAME, generator=g)
+    lv = torch.randint(1, 51, (N, 1, 3), generator=g).expand(N, L, 3)
+    lf = feature_levels(lv, ((0, 66), (66, 186), (186, 195)))
+    a = torch.as_tensor(sched.alpha_bar, dtype=torch.float32)[lf]
+    x_t = a.sqrt() * x0 + (1 - a).sqrt() * eps
+    v_pred = a.sqrt() * eps - (1 - a).sqrt() * x0 + 0.1 * torch.randn(N, L, FRAME, generator=g)
+    x0_pred = a.sqrt() * x_t - (1 - a).sqrt() * v_pred
+    batch = {"mask": torch.ones(N, L, dtype=torch.bool), "contacts": torch.zeros(N, L, 52, dtype=torch.bool),
+             "foot_contacts": torch.zeros(N, L, 4, dtype=torch.bool), "object_points": torch.zeros(N, 4, 3)}
+    c = LossConfig(fs=0, v=0, cont=0)
+    weight = denoising_weight("v", sched, lf, x0)
+    out = losses(x0_pred, x0, batch, IDENTITY, c, weight)
+    v_true = a.sqrt() * eps - (1 - a).sqrt() * x0
+    torch.testing.assert_close(out["loss"], ((v_pred - v_true) ** 2).mean(), rtol=1e-3, atol=1e-6)
+    torch.testing.assert_close(out["x0"], ((x0_pred - x0) ** 2).mean())  # logged unweighted
+    assert denoising_weight("x0", sched, lf, x0) is None
+    capped = denoising_weight("v", sched, lf, x0, cap=5.0)
+    torch.testing.assert_close(capped, weight.clamp_max(5.0))
+    assert float(weight.max()) > 5.0  # the cap bites on these levels
 
 
 def test_noise_levels_are_per_modality_constant_in_time_and_maximal_on_padding():
