@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from schemas.recipe import QualitySpec
+
 from .skeleton import FOOT_JOINTS, HAND_JOINTS, LEFT_HAND, RIGHT_HAND, bone_lengths
 
 GROUND_CONTACT_HEIGHT = 0.05  # FACTS §2: foot height for ground contact
@@ -16,6 +18,10 @@ SKATING_SPEED = 0.025  # FACTS §2 (GMD): metres per frame
 FLOATING_HEIGHT = 0.02  # an object whose lowest point is higher is off the ground
 HOLD_DISTANCE = 0.05  # a hand joint this close to the object holds it (evaluation threshold)
 REST_ANGLE = 10.0  # degrees: an object at rest may stand this far from one of its stable poses
+# degrees: the least tilt a stable pose must bear before its centre of mass leaves the support
+TIPPING_ANGLE = QualitySpec().min_tipping_angle
+REST_POSE_RULES = QualitySpec.REST_POSES  # quality.rest_pose: any stable pose, or the source's (or one alike)
+ROLL_TURN = 30.0  # degrees: a stable pose with an alike one nearer than this is a facet of a curved side: it rolls
 SETTLE_FRAMES = 6  # frames (0.2 s at 30 fps) after a release or before a grasp that are not rest yet
 
 
@@ -149,6 +155,32 @@ class StablePoses:
     com_height: np.ndarray  # (S,) height of the centre of mass above the ground, metres
     support_area: np.ndarray  # (S,) area of the support polygon, m^2
     size: float  # bounding-box diagonal, metres
+    # (S,) degrees the object can tilt about the nearest edge of its support polygon before its
+    # centre of mass passes over it: atan(distance of the centre of mass's foot to that edge / height)
+    tipping: np.ndarray = None  # type: ignore[assignment]
+    # (S,) degrees to the nearest other pose alike (:meth:`equivalent`), 180 when there is none:
+    # 90 for a cube, 360 / n for an n-sided cylinder on its side (its facets: it rolls on)
+    roll: np.ndarray = None  # type: ignore[assignment]
+
+    def __post_init__(self):
+        if self.tipping is None:
+            object.__setattr__(self, "tipping", np.full(len(self.up), 90.0))
+        if self.roll is None:
+            S = len(self.up)
+            roll = np.full(S, 180.0)
+            if S > 1:
+                i, j = np.triu_indices(S, 1)
+                alike = self.equivalent(i, j)
+                angle = np.degrees(np.arccos(np.clip(np.einsum("nk,nk->n", self.up[i], self.up[j]), -1.0, 1.0)))
+                for a, b, d in zip(i[alike], j[alike], angle[alike]):
+                    roll[a], roll[b] = min(roll[a], d), min(roll[b], d)
+            object.__setattr__(self, "roll", roll)
+
+    def standing(self, min_tipping: float = TIPPING_ANGLE, min_roll: float = ROLL_TURN) -> np.ndarray:
+        """(S,) bool: the poses an object can be left in: it bears ``min_tipping`` degrees of tilt
+        and does not roll (no pose alike lies within ``min_roll`` degrees: a flat side, not one
+        facet of a curved one)."""
+        return (self.tipping >= min_tipping) & (self.roll >= min_roll)
 
     def nearest(self, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """For object-frame up directions (N, 3): the nearest pose's index (N,) and its angle (N,), degrees."""
@@ -214,7 +246,7 @@ def stable_poses(solid_vertices: np.ndarray, solid_faces: np.ndarray) -> StableP
                          np.einsum("hk,hk->h", np.cross(b - a, proj - a), n)], 1) / area2[:, None]
     # (simplices come in either orientation: the sign cancels)
     over = (np.abs(area2) > 1e-18) & (bary >= -1e-9).all(1)  # the foot inside (or on an edge of) the triangle
-    ups, heights, areas = [], [], []
+    ups, heights, areas, tipping = [], [], [], []
     for h in np.flatnonzero(over):
         up = -n[h]
         if any(float(u @ up) > 1.0 - 1e-6 for u in ups):  # another triangle of a face already found
@@ -225,36 +257,28 @@ def stable_poses(solid_vertices: np.ndarray, solid_faces: np.ndarray) -> StableP
         foot = v[reach > reach.max() - 1e-3 * size]
         e1 = np.cross(n[h], [1.0, 0.0, 0.0] if abs(n[h][0]) < 0.9 else [0.0, 1.0, 0.0])
         e1 /= np.linalg.norm(e1)
-        flat = np.stack([foot @ e1, foot @ np.cross(n[h], e1)], 1)
+        e2 = np.cross(n[h], e1)
+        flat = np.stack([foot @ e1, foot @ e2], 1)
         try:
-            areas.append(float(ConvexHull(flat).volume))  # a 2-D hull's volume is its area
-        except Exception:  # noqa: BLE001 -- fewer than 3 or collinear support points
+            support = ConvexHull(flat)
+            areas.append(float(support.volume))  # a 2-D hull's volume is its area
+            # the centre of mass's foot: its distance to the nearest support edge (inside: >= 0)
+            inside = -(support.equations[:, :2] @ np.array([proj[h] @ e1, proj[h] @ e2]) + support.equations[:, 2])
+            tipping.append(float(np.degrees(np.arctan2(max(float(inside.min()), 0.0), max(depth[h], 1e-12)))))
+        except Exception:  # noqa: BLE001 -- fewer than 3 or collinear support points: no area, no margin
             areas.append(0.0)
-    poses = StablePoses(np.asarray(ups, dtype=np.float64).reshape(-1, 3), np.asarray(heights), np.asarray(areas), size)
+            tipping.append(0.0)
+    poses = StablePoses(np.asarray(ups, dtype=np.float64).reshape(-1, 3), np.asarray(heights), np.asarray(areas), size,
+                        np.asarray(tipping))
     if len(_STABLE_CACHE) > 256:
         _STABLE_CACHE.clear()
     _STABLE_CACHE[key] = poses
     return poses
 
 
-def implausible_rest(solid_vertices: np.ndarray, solid_faces: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray,
-                     hand_distances: np.ndarray, expected_up: np.ndarray | None = None,
-                     max_angle: float = REST_ANGLE, settle: int = SETTLE_FRAMES) -> float | None:
-    """Fraction of the frames where the object rests on the ground unheld (lowest point below
-    ``FLOATING_HEIGHT``, no hand joint within ``HOLD_DISTANCE`` in this frame or the ``settle``
-    frames before and after it: an object being set down or picked up is not at rest yet) in
-    which its pose is not
-    plausible: it stands more than ``max_angle`` degrees from every stable pose
-    (:func:`stable_poses`: its centre of mass off its support), or, where ``expected_up`` gives
-    the object-frame up direction it should have (the source's, carried by the correspondence),
-    it rests in another stable pose than that one, and not one alike (a turn by a symmetry:
-    the same centre-of-mass height and support area). Convention-free: it looks at the world's
-    vertical and at the shape only, not at which mesh axis a library calls up. None when the
-    object never rests unheld.
-
-    solid_vertices (V, 3), solid_faces (F, 3): the watertight surface, mesh frame; obj_R (T, 3, 3),
-    obj_t (T, 3); hand_distances (T, H) signed hand-joint distances to the object; expected_up
-    (T, 3) or None, rows of NaN where no pose is expected."""
+def _resting_unheld(solid_vertices: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, hand_distances: np.ndarray,
+                    settle: int) -> np.ndarray:
+    """Indices of the frames where the object rests on the ground unheld (see :func:`implausible_rest`)."""
     R, t = np.asarray(obj_R, dtype=np.float64), np.asarray(obj_t, dtype=np.float64)
     v = np.asarray(solid_vertices, dtype=np.float64)
     low = (R[:, 1, :] @ v.T).min(1) + t[:, 1]
@@ -263,21 +287,76 @@ def implausible_rest(solid_vertices: np.ndarray, solid_faces: np.ndarray, obj_R:
         from scipy.ndimage import binary_dilation
 
         held = binary_dilation(held, iterations=settle)
-    rest = np.flatnonzero((low < FLOATING_HEIGHT) & ~held)
+    return np.flatnonzero((low < FLOATING_HEIGHT) & ~held)
+
+
+def implausible_rest(solid_vertices: np.ndarray, solid_faces: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray,
+                     hand_distances: np.ndarray, expected_up: np.ndarray | None = None,
+                     max_angle: float = REST_ANGLE, settle: int = SETTLE_FRAMES,
+                     min_tipping: float = TIPPING_ANGLE) -> float | None:
+    """Fraction of the frames where the object rests on the ground unheld (lowest point below
+    ``FLOATING_HEIGHT``, no hand joint within ``HOLD_DISTANCE`` in this frame or the ``settle``
+    frames before and after it: an object being set down or picked up is not at rest yet) in
+    which its pose is not physically plausible: it stands more than ``max_angle`` degrees from
+    every stable pose it can be left in (:func:`stable_poses`: its centre of mass over its support
+    with at least ``min_tipping`` degrees of tilt to spare, on a side it does not roll off:
+    :meth:`StablePoses.standing`) -- leaning on an edge or two legs, a cylinder on its side.
+    With ``expected_up``, the object-frame up direction it should have (the source's, carried by
+    the correspondence: ``quality.rest_pose: as_source``), a stable pose other than that one and
+    not one alike (a turn by a symmetry: the same centre-of-mass height and support area) counts
+    too (:func:`rest_pose_changed` measures that alone). Convention-free: it looks at the
+    world's vertical and at the shape only, not at which mesh axis a library calls up. None when
+    the object never rests unheld.
+
+    solid_vertices (V, 3), solid_faces (F, 3): the watertight surface, mesh frame; obj_R (T, 3, 3),
+    obj_t (T, 3); hand_distances (T, H) signed hand-joint distances to the object; expected_up
+    (T, 3) or None, rows of NaN where no pose is expected."""
+    rest = _resting_unheld(solid_vertices, obj_R, obj_t, hand_distances, settle)
     if not len(rest):
         return None
-    poses = stable_poses(v, solid_faces)
-    if not len(poses.up):
+    poses = stable_poses(solid_vertices, solid_faces)
+    standing = np.flatnonzero(poses.standing(min_tipping)) if len(poses.up) else np.zeros(0, int)
+    if not len(standing):
         return 1.0
-    idx, angle = poses.nearest(R[rest, 1, :])  # world +y in the object's frame: row 1 of each R
+    R = np.asarray(obj_R, dtype=np.float64)
+    up = R[rest, 1, :]  # world +y in the object's frame: row 1 of each R
+    idx, _ = poses.nearest(up)
+    u = up / np.maximum(np.linalg.norm(up, axis=-1, keepdims=True), 1e-12)
+    angle = np.degrees(np.arccos(np.clip(u @ poses.up[standing].T, -1.0, 1.0))).min(1)
     bad = angle > max_angle
     if expected_up is not None:
-        e = np.asarray(expected_up, dtype=np.float64)[rest]
-        known = np.isfinite(e).all(1)
-        if known.any():
-            want, _ = poses.nearest(e[known])
-            bad[known] |= ~poses.equivalent(idx[known], want)
+        bad |= _changed(poses, idx, np.asarray(expected_up, dtype=np.float64)[rest])
     return float(bad.mean())
+
+
+def _changed(poses: StablePoses, idx: np.ndarray, expected: np.ndarray) -> np.ndarray:
+    """(N,) bool: pose ``idx`` (N,) is neither the pose nearest ``expected`` (N, 3) nor one alike;
+    False where ``expected`` is NaN."""
+    out = np.zeros(len(idx), dtype=bool)
+    known = np.isfinite(expected).all(1)
+    if known.any():
+        want, _ = poses.nearest(expected[known])
+        out[known] = ~poses.equivalent(idx[known], want)
+    return out
+
+
+def rest_pose_changed(solid_vertices: np.ndarray, solid_faces: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray,
+                      hand_distances: np.ndarray, expected_up: np.ndarray, settle: int = SETTLE_FRAMES
+                      ) -> float | None:
+    """Of the frames where the object rests unheld (as :func:`implausible_rest` finds them) and a
+    pose is expected (``expected_up`` (T, 3), NaN rows where none is), the fraction in which it
+    rests nearest another stable pose than the expected one, and not one alike: a tall box the
+    source set down on its broad face, standing on its end. None when no such frame exists."""
+    rest = _resting_unheld(solid_vertices, obj_R, obj_t, hand_distances, settle)
+    e = np.asarray(expected_up, dtype=np.float64)[rest]
+    rest, e = rest[np.isfinite(e).all(1)], e[np.isfinite(e).all(1)]
+    if not len(rest):
+        return None
+    poses = stable_poses(solid_vertices, solid_faces)
+    if not len(poses.up):
+        return None
+    idx, _ = poses.nearest(np.asarray(obj_R, dtype=np.float64)[rest, 1, :])
+    return float(_changed(poses, idx, e).mean())
 
 
 def floating(lowest_point: np.ndarray, hand_distances: np.ndarray) -> float:
@@ -421,16 +500,21 @@ def contact_ratio(distances: np.ndarray, threshold: float = HOLD_DISTANCE) -> fl
 
 
 def motion_quality(distances: np.ndarray, joints: np.ndarray, vertices: np.ndarray, obj_R: np.ndarray,
-                   obj_t: np.ndarray, fps: float, obj=None, expected_up: np.ndarray | None = None
-                   ) -> dict[str, float | None]:
+                   obj_t: np.ndarray, fps: float, obj=None, expected_up: np.ndarray | None = None,
+                   rest_pose: str = "stable", min_tipping: float = TIPPING_ANGLE) -> dict[str, float | None]:
     """The quality metrics of one motion with its object: penetration (joints, the paper's vertex
     sum, and with ``obj`` the resolution-independent body measure), floating, bone-length error,
-    jitter, foot skating, and with ``obj`` the resting-pose check.
+    jitter, foot skating, and with ``obj`` the resting-pose checks.
 
     distances: (T, 52) signed joint-object distances; joints (T, 52, 3); vertices (V, 3) in the
     object's mesh frame, posed by obj_R (T, 3, 3), obj_t (T, 3); obj: its
     :class:`~pipeline.objects.PreparedObject` (surface samples and solid), or None; expected_up
-    (T, 3): the resting pose it should have (:func:`implausible_rest`), or None."""
+    (T, 3): the resting pose the source's carries over to it, or None. ``implausible_rest``
+    judges physical plausibility alone with ``rest_pose = "stable"`` and also asks for the
+    expected pose with ``"as_source"`` (:func:`implausible_rest`, ``min_tipping`` degrees);
+    ``rest_pose_changed`` (:func:`rest_pose_changed`) is measured either way when a pose is expected."""
+    if rest_pose not in REST_POSE_RULES:
+        raise ValueError(f"rest_pose: expected one of {REST_POSE_RULES}, got {rest_pose!r}")
     out: dict[str, float | None] = {
         "penetration": penetration_joints(distances),
         "penetration_body": penetration_body(vertices, obj_R, obj_t, joints),
@@ -438,14 +522,19 @@ def motion_quality(distances: np.ndarray, joints: np.ndarray, vertices: np.ndarr
         "bone_length_error": bone_length_error(joints),
         "jitter": jitter(joints, fps),
         "foot_skating": foot_skating(joints),
-        "body_penetration": None, "body_penetration_max": None, "implausible_rest": None,
+        "body_penetration": None, "body_penetration_max": None, "implausible_rest": None, "rest_pose_changed": None,
     }
     if obj is not None:
         sv, sf = obj.solid
         area = float(np.linalg.norm(np.cross(sv[sf[:, 1]] - sv[sf[:, 0]], sv[sf[:, 2]] - sv[sf[:, 0]]), axis=1).sum() / 2)
         out["body_penetration"], out["body_penetration_max"] = body_penetration(
             surface_samples(obj.surface_points), area, obj_R, obj_t, joints)
-        out["implausible_rest"] = implausible_rest(sv, sf, obj_R, obj_t, hand_distances(distances), expected_up)
+        hands = hand_distances(distances)
+        out["implausible_rest"] = implausible_rest(sv, sf, obj_R, obj_t, hands,
+                                                   expected_up if rest_pose == "as_source" else None,
+                                                   min_tipping=min_tipping)
+        if expected_up is not None:
+            out["rest_pose_changed"] = rest_pose_changed(sv, sf, obj_R, obj_t, hands, expected_up)
     return out
 
 

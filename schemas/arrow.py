@@ -15,7 +15,7 @@ import hashlib
 
 import pyarrow as pa
 
-FORMAT_VERSION = 4
+FORMAT_VERSION = 5
 
 NUM_JOINTS = 52
 JOINT_DIMS = NUM_JOINTS * 3  # 156
@@ -58,9 +58,13 @@ QUALITY_METRICS = (
     # the deepest point (m), both from a fixed number of area-weighted surface samples
     "body_penetration",
     "body_penetration_max",
-    # of the frames where the object rests on the ground unheld, the fraction in no stable pose or
-    # (augmented rows) in another resting pose than the source's (v4; null: it never rests unheld)
+    # of the frames where the object rests on the ground unheld, the fraction in no stable pose
+    # (and, with quality.rest_pose: as_source, in another resting pose than the source's) (v4;
+    # null: it never rests unheld)
     "implausible_rest",
+    # augmented rows: of those frames, the fraction in another stable pose than the one the
+    # source's carries over to, and not one alike (v5; null: never at rest, or no source pose)
+    "rest_pose_changed",
 )
 
 PROVENANCE_TYPE = pa.struct(
@@ -163,6 +167,7 @@ ADDED_FIELDS: dict[int, tuple[tuple[str, ...], ...]] = {
     4: (("sequences", "quality", "body_penetration"), ("sequences", "quality", "body_penetration_max"),
         ("sequences", "quality", "implausible_rest"),
         ("objects", "solid_vertices"), ("objects", "solid_faces")),
+    5: (("sequences", "quality", "rest_pose_changed"),),
 }
 
 

@@ -278,6 +278,12 @@ class QualitySpec:
     # fraction of the frames where the object rests unheld on the ground with its centre of mass
     # off its support (pipeline.metrics.implausible_rest): convention-free, any library's axes
     max_implausible_rest: float = 0.1
+    # which resting poses are plausible: "stable" -- any pose the target can be left in (centre of
+    # mass over its support with min_tipping_angle degrees of tilt to spare, not on a side it
+    # rolls off); "as_source" -- also the pose the source's maps to through the correspondence, or
+    # one alike. The pose change is measured either way (quality column rest_pose_changed).
+    rest_pose: str = "stable"
+    min_tipping_angle: float = 5.0
     # degrees between the source's and the augmented object's mesh +y axes, as lines: meaningful only
     # when every library stores its meshes y up; 90 (the default) turns it off
     max_tilt: float = 90.0
@@ -287,16 +293,20 @@ class QualitySpec:
               "max_floating": (0.0, 1.0), "min_ch_f1": (0.0, 1.0), "max_contact_distance_error": (0.0, 1.0),
               "max_bone_length_error": (0.0, 0.1), "max_foot_skating": (0.0, 1.0),
               "max_body_penetration_increase": (0.0, 100.0), "body_penetration_slack": (0.0, 1.0),
-              "max_implausible_rest": (0.0, 1.0),
+              "max_implausible_rest": (0.0, 1.0), "min_tipping_angle": (0.0, 45.0),
               "max_tilt": (0.0, 90.0)}
+    REST_POSES = ("stable", "as_source")
 
     @staticmethod
     def from_dict(where: str, raw: dict) -> "QualitySpec":
         names = {f.name for f in dataclasses.fields(QualitySpec)}
         _check_keys(where, raw, names)
         d = QualitySpec()
+        rest_pose = raw.get("rest_pose", d.rest_pose)
+        if rest_pose not in QualitySpec.REST_POSES:
+            raise RecipeError(f"{where}.rest_pose", f"must be one of {', '.join(QualitySpec.REST_POSES)}, got {rest_pose!r}")
         return QualitySpec(**{name: _float(f"{where}.{name}", raw.get(name, getattr(d, name)), lo, hi)
-                              for name, (lo, hi) in QualitySpec.RANGES.items()})
+                              for name, (lo, hi) in QualitySpec.RANGES.items()}, rest_pose=rest_pose)
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,7 @@ WORST = (("penetration", "max"), ("penetration_body", "max"), ("floating", "max"
 SHIFTS = tuple(k for _, k in COLUMNS) + ("contact_distance_error",)  # metrics compared with the last build
 HISTOGRAMS = ("penetration", "penetration_body", "floating", "ch_prec", "ch_rec", "ch_f1",
               "contact_distance_error", "foot_skating", "jitter", "bone_length_error", "body_penetration",
-              "implausible_rest")
+              "implausible_rest", "rest_pose_changed")
 
 
 # what the report keeps of each row: no per-frame column (those are read again only for pictures)
@@ -218,7 +218,8 @@ def _acceptance(rows: list[dict]) -> list[dict]:
         out.append({"source_category": s, "target_category": t, "items": len(g), "accepted": len(acc),
                     "rejected": len(g) - len(acc), "ch_f1": mean_present([r.get("ch_f1") for r in acc]),
                     "contact_distance_error": mean_present([r.get("contact_distance_error") for r in acc]),
-                    "implausible_rest": mean_present([r.get("implausible_rest") for r in acc])})
+                    "implausible_rest": mean_present([r.get("implausible_rest") for r in acc]),
+                    "rest_pose_changed": mean_present([r.get("rest_pose_changed") for r in acc])})
     return out
 
 
@@ -422,10 +423,11 @@ def markdown_summary(s: dict) -> str:
     pairs = ""
     if s["acceptance"]:
         pairs = ("\n## By category pair (accepted rows' means)\n\n| source | target | items | accepted | CH_F1 | "
-                 "contact dist err (mm) | unstable rest |\n|---|---|---|---|---|---|---|\n"
+                 "contact dist err (mm) | unstable rest | rest pose changed |\n|---|---|---|---|---|---|---|---|\n"
                  + "".join(f"| {a['source_category']} | {a['target_category']} | {a['items']} | {a['accepted']} | "
                            f"{_num(a['ch_f1'])} | {_num(None if a['contact_distance_error'] is None else a['contact_distance_error'] * 1e3)} | "
-                           f"{_num(a['implausible_rest'])} |\n" for a in s["acceptance"]))
+                           f"{_num(a['implausible_rest'])} | {_num(a.get('rest_pose_changed'))} |\n"
+                           for a in s["acceptance"]))
     return head + "## Checks\n\n" + checks_markdown(s["checks"]) + "\n\n## Augmentation quality\n\n" + \
         markdown_table(s["quality"]) + "\n" + pairs
 

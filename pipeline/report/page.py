@@ -144,12 +144,16 @@ def _distributions(s: dict, values: dict) -> str:
 def _acceptance(s: dict) -> str:
     fmt = lambda v, scale=1.0, d=4: "—" if v is None else f"{v * scale:.{d}f}"  # noqa: E731
     acc = _table(["source category", "target category", "items", "accepted", "rejected", "CH_F1",
-                  "contact err (mm)", "unstable rest"],
+                  "contact err (mm)", "unstable rest", "rest pose changed"],
                  [[escape(a["source_category"]), escape(a["target_category"]), _n(a["items"]), _n(a["accepted"]),
                    _n(a["rejected"]), fmt(a.get("ch_f1")), fmt(a.get("contact_distance_error"), 1e3, 2),
-                   fmt(a.get("implausible_rest"), 1.0, 3)] for a in s["acceptance"]], left=2)
-    acc += ("<p class=note>CH_F1, contact error and unstable rest (the fraction of the frames the object rests "
-            "unheld on the ground with its centre of mass off its support): means over the pair's accepted rows.</p>")
+                   fmt(a.get("implausible_rest"), 1.0, 3), fmt(a.get("rest_pose_changed"), 1.0, 3)]
+                  for a in s["acceptance"]], left=2)
+    acc += ("<p class=note>CH_F1, contact error, unstable rest (the fraction of the frames the object rests "
+            "unheld on the ground in no pose it can be left in: centre of mass off its support, too little tilt "
+            "to spare, or on a side it rolls off; with <code>quality.rest_pose: as_source</code> also in another "
+            "pose than the source's) and rest pose changed (the fraction of those frames in another stable pose "
+            "than the one the source's maps to, and not one alike): means over the pair's accepted rows.</p>")
     reasons = _table(["reason", "rows"], [[escape(k), _n(v)] for k, v in s["rejections"].items()]) \
         if s["rejections"] else "<p>No rejected rows.</p>"
     items = s["rejected_items"]

@@ -14,7 +14,7 @@ import pyarrow.compute as pc
 COLUMNS = (("Pene", "penetration"), ("Pene_body", "penetration_body"), ("Floating", "floating"),
            ("CH_prec", "ch_prec"), ("CH_rec", "ch_rec"), ("CH_F1", "ch_f1"))
 EXTRA = ("contact_distance_error", "bone_length_error", "jitter", "foot_skating", "body_penetration",
-         "body_penetration_max", "implausible_rest")
+         "body_penetration_max", "implausible_rest", "rest_pose_changed")
 KINDS = ("source", "augmented", "accepted")  # "accepted": augmented rows that passed the gate
 
 

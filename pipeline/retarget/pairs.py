@@ -163,15 +163,18 @@ def build_problem(item: RetargetItem, contacts: SourceContacts, src_query: MeshQ
 
 def motion_metrics(joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, obj: PreparedObject,
                    query: MeshQuery, fps: float, reference: SourceContacts | None = None,
-                   expected_up: np.ndarray | None = None) -> tuple[dict, np.ndarray]:
+                   expected_up: np.ndarray | None = None, quality: QualitySpec | None = None
+                   ) -> tuple[dict, np.ndarray]:
     """Quality metrics of a motion with its object, and the (T, 52) joint distances they came from.
 
     ``reference`` (the source's contacts) adds the contact metrics of an augmented motion against
     its source: CH_prec / CH_rec / CH_F1 and the contact-distance error; ``expected_up`` (T, 3),
-    the resting pose the object should have (:func:`expected_rest_up`)."""
+    the resting pose the source's carries over to (:func:`expected_rest_up`), judged as
+    ``quality.rest_pose`` says (default: :class:`QualitySpec`'s)."""
+    q = quality or QualitySpec()
     dist = joint_object_distances(query, joints, obj_R, obj_t).astype(np.float64)
     out: dict[str, float | None] = {**metrics.motion_quality(dist, joints, obj.vertices, obj_R, obj_t, fps, obj,
-                                                             expected_up),
+                                                             expected_up, q.rest_pose, q.min_tipping_angle),
                                     "ch_prec": None, "ch_rec": None, "ch_f1": None, "contact_distance_error": None}
     if reference is not None:
         p, r, f = metrics.hand_contact_prf(reference.distances, dist)
@@ -290,7 +293,7 @@ def retarget(items: list[RetargetItem], config: RetargetConfig = RetargetConfig(
 def _finish(item, sol: PairSolution, contacts, src_metrics, config, quality, recipe_hash, tq) -> RetargetResult:
     J = sol.joints
     m, dist = motion_metrics(J, sol.obj_R, sol.obj_t, item.target_object, tq, item.source.fps, contacts,
-                             expected_rest_up(item))
+                             expected_rest_up(item), quality)
     reasons = [sol.diverged] if sol.diverged else []
     if quality.max_tilt < 90.0:  # the y-up-only check, when a recipe asks for it; not a stored column
         m["tilt"] = metrics.tilt_degrees(item.source.obj_R, sol.obj_R)
@@ -307,7 +310,7 @@ def _rejected_early(item, contacts, src_metrics, config, quality, recipe_hash, t
     R0, t0 = centred_placement(src.obj_R, src.obj_t, item.source_object, item.target_object,
                                item.correspondence.rotation)
     J = np.asarray(src.joints, dtype=np.float64)
-    m, dist = motion_metrics(J, R0, t0, item.target_object, tq, src.fps, contacts, expected_rest_up(item))
+    m, dist = motion_metrics(J, R0, t0, item.target_object, tq, src.fps, contacts, expected_rest_up(item), quality)
     q = Quality(m, accepted=False, reject_reason=why)
     return RetargetResult(_record(item, config, J, R0, t0, dist, q, recipe_hash), None, src_metrics,
                           contacts.count, reasons=[why])

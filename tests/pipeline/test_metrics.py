@@ -167,7 +167,7 @@ def test_motion_quality_is_its_metrics():
         "bone_length_error": metrics.bone_length_error(s.joints),
         "jitter": metrics.jitter(s.joints, s.fps),
         "foot_skating": metrics.foot_skating(s.joints),
-        "body_penetration": None, "body_penetration_max": None, "implausible_rest": None,
+        "body_penetration": None, "body_penetration_max": None, "implausible_rest": None, "rest_pose_changed": None,
     }
     # with the object: the body collision and resting-pose measures too
     q = metrics.motion_quality(d, s.joints, obj.vertices, s.obj_R, s.obj_t, s.fps, obj)

@@ -1,6 +1,8 @@
 """The resting-pose check (:func:`pipeline.metrics.implausible_rest`, :func:`pipeline.metrics.stable_poses`)
-and its gate: an object resting unheld on the ground must stand in one of its stable poses (and,
-where the source says which, in that one or one alike), whatever axis its library calls up."""
+and its gate: an object resting unheld on the ground must stand in a pose it can be left in (centre
+of mass over its support with a tipping margin to spare, not on a side it rolls off), and with
+``quality.rest_pose: as_source`` in the source's pose or one alike, whatever axis its library calls
+up; the pose change is measured either way (:func:`pipeline.metrics.rest_pose_changed`)."""
 
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from pipeline import metrics
-from pipeline.metrics import implausible_rest, stable_poses
+from pipeline.metrics import implausible_rest, rest_pose_changed, stable_poses
 from pipeline.retarget.gate import gate_reasons
 from pipeline.synthetic.shapes import generate_instance
 from schemas.recipe import QualitySpec
@@ -246,6 +248,107 @@ def test_motion_quality_reports_the_resting_check(chair):
     joints = np.repeat(joints, T, 0)
     dist = np.full((T, 52), 2.0)
     q = metrics.motion_quality(dist, joints, obj.vertices, R, t, 30.0, obj, np.tile(UP, (T, 1)))
-    assert q["implausible_rest"] == 1.0 and q["body_penetration"] == 0.0
-    assert metrics.motion_quality(dist, joints, obj.vertices, R, t, 30.0, obj)["implausible_rest"] == 0.0
+    # the default rule, "stable": a chair on its side stands; the pose change is reported beside
+    assert q["implausible_rest"] == 0.0 and q["rest_pose_changed"] == 1.0 and q["body_penetration"] == 0.0
+    q = metrics.motion_quality(dist, joints, obj.vertices, R, t, 30.0, obj, np.tile(UP, (T, 1)), "as_source")
+    assert q["implausible_rest"] == 1.0 and q["rest_pose_changed"] == 1.0
+    q = metrics.motion_quality(dist, joints, obj.vertices, R, t, 30.0, obj)
+    assert q["implausible_rest"] == 0.0 and q["rest_pose_changed"] is None  # no pose expected: none changed
     assert metrics.motion_quality(dist, joints, obj.vertices, R, t, 30.0)["implausible_rest"] is None
+    with pytest.raises(ValueError, match="rest_pose"):
+        metrics.motion_quality(dist, joints, obj.vertices, R, t, 30.0, obj, None, "upright")
+
+
+def test_tipping_margins_and_turns_of_a_box():
+    """Known answers: a box of extents (a, b, c) on a face normal to axis k bears atan(the smaller
+    half-extent of the face / the half-extent along k) of tilt; its one alike pose, upside down,
+    is 180 degrees away (a cube's, 90)."""
+    ext = np.array([0.4, 0.3, 0.2])
+    box = trimesh.creation.box(extents=ext)
+    poses = stable_poses(box.vertices, box.faces)
+    k = np.abs(poses.up).argmax(1)
+    want = [np.degrees(np.arctan(np.delete(ext, i).min() / 2 / (ext[i] / 2))) for i in k]
+    np.testing.assert_allclose(poses.tipping, want, atol=1e-9)
+    np.testing.assert_allclose(poses.roll, 180.0, atol=1e-6)
+    assert poses.standing().all()
+    cube = trimesh.creation.box(extents=(0.3, 0.3, 0.3))
+    cposes = stable_poses(cube.vertices, cube.faces)
+    np.testing.assert_allclose(cposes.tipping, 45.0, atol=1e-9)
+    np.testing.assert_allclose(cposes.roll, 90.0, atol=1e-6)
+    assert cposes.standing().all()
+
+
+def test_a_tall_box_on_its_end_is_plausible_unless_the_source_pose_is_asked_for():
+    """A tall, thin box (0.3 wide, 0.08 deep, 0.5 tall) the source set down on its broad face
+    stands on its small end: a stable pose (9.1 degrees of tilt to spare), accepted by the default
+    rule; rejected by ``as_source``; the change reported either way."""
+    box = trimesh.creation.box(extents=(0.3, 0.08, 0.5))
+    v, f = np.asarray(box.vertices), np.asarray(box.faces)
+    broad = np.tile(UP, (T, 1))  # the source's pose through the correspondence: the 0.08 axis up
+    end = resting(v, [0.0, 0.0, 1.0])
+    assert implausible_rest(v, f, *end, FAR) == 0.0
+    assert implausible_rest(v, f, *end, FAR, expected_up=broad) == 1.0
+    assert rest_pose_changed(v, f, *end, FAR, broad) == 1.0
+    flat = resting(v, UP)
+    assert implausible_rest(v, f, *flat, FAR) == 0.0 and rest_pose_changed(v, f, *flat, FAR, broad) == 0.0
+    assert implausible_rest(v, f, *flat, FAR, expected_up=broad) == 0.0
+    # a thinner one (0.03 deep: 3.4 degrees to spare) is below the default margin of 5 degrees
+    thin = trimesh.creation.box(extents=(0.3, 0.03, 0.5))
+    tv, tf = np.asarray(thin.vertices), np.asarray(thin.faces)
+    assert implausible_rest(tv, tf, *resting(tv, [0.0, 0.0, 1.0]), FAR) == 1.0
+    assert implausible_rest(tv, tf, *resting(tv, [0.0, 0.0, 1.0]), FAR, min_tipping=3.0) == 0.0
+    assert rest_pose_changed(v, f, *resting(v, UP, lift=0.1), FAR, broad) is None  # never at rest
+
+
+def test_a_box_on_a_long_edge_is_implausible_either_way():
+    box = trimesh.creation.box(extents=(0.4, 0.3, 0.2))
+    v, f = np.asarray(box.vertices), np.asarray(box.faces)
+    up = np.array([0.0, 0.3, 0.2]) / np.linalg.norm([0.0, 0.3, 0.2])  # the long (x) edge down, balanced on it
+    edge = resting(v, up)
+    assert implausible_rest(v, f, *edge, FAR) == 1.0
+    assert implausible_rest(v, f, *edge, FAR, expected_up=np.tile(UP, (T, 1))) == 1.0
+
+
+def test_a_cylinder_on_its_side_rolls_an_octagonal_prism_does_not():
+    """A 24-sided cylinder lying on its side has 7.5 degrees of tilt to spare on one facet, but the
+    next facet, a pose alike, is only 15 degrees away: a curved side, it rolls on (rejected).
+    Standing on its base it is plausible; so is an 8-sided prism on its side (45 degrees between
+    facets)."""
+    cyl = trimesh.creation.cylinder(radius=0.1, height=0.3, sections=24)  # axis z
+    v, f = np.asarray(cyl.vertices), np.asarray(cyl.faces)
+    poses = stable_poses(v, f)
+    side = np.abs(poses.up[:, 2]) < 1e-6
+    np.testing.assert_allclose(poses.tipping[side], 7.5, atol=1e-6)
+    np.testing.assert_allclose(poses.roll[side], 15.0, atol=1e-6)
+    facet = poses.up[side][0]
+    assert implausible_rest(v, f, *resting(v, facet), FAR) == 1.0
+    assert implausible_rest(v, f, *resting(v, [0.0, 0.0, 1.0]), FAR) == 0.0
+    prism = trimesh.creation.cylinder(radius=0.1, height=0.3, sections=8)
+    pv, pf = np.asarray(prism.vertices), np.asarray(prism.faces)
+    pposes = stable_poses(pv, pf)
+    pside = pposes.up[np.abs(pposes.up[:, 2]) < 1e-6][0]
+    assert implausible_rest(pv, pf, *resting(pv, pside), FAR) == 0.0
+
+
+def test_a_chair_on_its_back_is_plausible_by_default(chair):
+    """Decided: a chair left on its back is physically plausible HOI data (chairs are knocked over
+    and tipped back); the default rule keeps it, the report shows the pose change, and
+    ``quality.rest_pose: as_source`` rejects it."""
+    v, f = chair
+    back = resting(v, [0.0, 0.0, 1.0])
+    upright = np.tile(UP, (T, 1))
+    assert implausible_rest(v, f, *back, FAR) == 0.0
+    assert rest_pose_changed(v, f, *back, FAR, upright) == 1.0
+    assert implausible_rest(v, f, *back, FAR, expected_up=upright) == 1.0
+
+
+def test_the_rest_pose_rule_is_a_recipe_option():
+    assert QualitySpec().rest_pose == "stable" and QualitySpec().min_tipping_angle == 5.0
+    spec = QualitySpec.from_dict("quality", {"rest_pose": "as_source", "min_tipping_angle": 8})
+    assert spec.rest_pose == "as_source" and spec.min_tipping_angle == 8.0
+    from schemas.errors import RecipeError
+
+    with pytest.raises(RecipeError, match="quality.rest_pose"):
+        QualitySpec.from_dict("quality", {"rest_pose": "upright"})
+    with pytest.raises(RecipeError, match="quality.min_tipping_angle"):
+        QualitySpec.from_dict("quality", {"min_tipping_angle": 60})
