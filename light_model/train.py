@@ -737,7 +737,7 @@ class Trainer:
                 "dataset": {"location": self.dataset_location, "lock_sha256": self.train_data.lock_sha256},
                 "normaliser": {"mean": self.normaliser.mean.tolist(), "std": self.normaliser.std.tolist()},
                 "text": {"encoder": self.config.text.encoder, "dim": self.text.dim},
-                "code_version": code_version(), "torch": torch.__version__}
+                "code_version": code_version(), "torch": str(torch.__version__)}
         tmp = self.run_dir / (CHECKPOINT + ".tmp")
         torch.save(ckpt, tmp)
         os.replace(tmp, self.run_dir / CHECKPOINT)
@@ -750,11 +750,11 @@ class Trainer:
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict:
-    """A checkpoint written by :meth:`Trainer.save` (ValueError when it is not one)."""
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # a truncated or foreign file
-        raise ValueError(f"checkpoint {path}: unreadable ({type(exc).__name__}: {exc})") from None
+    """A checkpoint written by :meth:`Trainer.save` (ValueError when it is not one, and without
+    running anything when its pickle would: :func:`pipeline.checkpoints.load_checkpoint_data`)."""
+    from pipeline.checkpoints import load_checkpoint_data
+
+    ckpt = load_checkpoint_data(path, f"checkpoint {path}", f"a light_model checkpoint of format {CHECKPOINT_FORMAT}")
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"checkpoint {path}: not a light_model checkpoint of format {CHECKPOINT_FORMAT}")
     return ckpt

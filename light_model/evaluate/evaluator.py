@@ -299,7 +299,7 @@ def train_evaluator(dataset: str | os.PathLike, out: str | os.PathLike, config: 
     result = EvaluatorTrainResult(out, config.steps, time.perf_counter() - t0, float(np.mean(losses[-100:])), len(train),
                                   len(captions), rp_train, rp_test)
     ckpt = {"format": FORMAT, "config": asdict(config), "layout": LAYOUT, "text_dim": enc.dim,
-            "feature_mean": mean, "feature_std": std, "state": model.state_dict(), **meta,
+            "feature_mean": mean.tolist(), "feature_std": std.tolist(), "state": model.state_dict(), **meta,
             "training": {"steps": config.steps, "seconds": result.seconds, "final_loss": result.final_loss,
                          "motions": len(train), "r_precision_train": rp_train, "r_precision_test": rp_test}}
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -317,10 +317,9 @@ def load_evaluator(path: str | os.PathLike) -> Evaluator:
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"--evaluator: no evaluator checkpoint at {p}")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=False)
-    except Exception as exc:  # not a torch file at all
-        raise ValueError(f"--evaluator {p}: not an evaluator checkpoint ({type(exc).__name__})") from None
+    from pipeline.checkpoints import load_checkpoint_data
+
+    ckpt = load_checkpoint_data(p, f"--evaluator {p}", "an evaluator checkpoint")  # weights only: a pickle that would run code is refused
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise ValueError(f"--evaluator {p}: not an evaluator checkpoint of format {FORMAT}")
     if ckpt.get("layout") != LAYOUT:

@@ -89,10 +89,10 @@ class Checkpoint:
     def from_bytes(data: bytes, where: str) -> "Checkpoint":
         """The checkpoint in ``data`` (read with ``weights_only``: tensors and plain values only);
         ValueError naming ``where`` for anything else."""
-        import io
+        from ..checkpoints import load_checkpoint_data
 
+        raw = load_checkpoint_data(data, f"checkpoint {where}", "a correspondence checkpoint")
         try:
-            raw = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
             cfg = dict(raw["config"])
             cfg["model"] = CanonicaliserConfig(**cfg["model"])
             config = TrainConfig(**cfg)
