@@ -21,7 +21,7 @@ REST_ANGLE = 10.0  # degrees: an object at rest may stand this far from one of i
 # degrees: the least tilt a stable pose must bear before its centre of mass leaves the support
 TIPPING_ANGLE = QualitySpec().min_tipping_angle
 REST_POSE_RULES = QualitySpec.REST_POSES  # quality.rest_pose: any stable pose, or the source's (or one alike)
-ROLL_TURN = 30.0  # degrees: a stable pose with an alike one nearer than this is a facet of a curved side: it rolls
+ROLL_ANGLE = 30.0  # degrees: a stable pose with an alike one nearer than this is a facet of a curved side: it rolls
 SETTLE_FRAMES = 6  # frames (0.2 s at 30 fps) after a release or before a grasp that are not rest yet
 
 
@@ -176,7 +176,7 @@ class StablePoses:
                     roll[a], roll[b] = min(roll[a], d), min(roll[b], d)
             object.__setattr__(self, "roll", roll)
 
-    def standing(self, min_tipping: float = TIPPING_ANGLE, min_roll: float = ROLL_TURN) -> np.ndarray:
+    def standing(self, min_tipping: float = TIPPING_ANGLE, min_roll: float = ROLL_ANGLE) -> np.ndarray:
         """(S,) bool: the poses an object can be left in: it bears ``min_tipping`` degrees of tilt
         and does not roll (no pose alike lies within ``min_roll`` degrees: a flat side, not one
         facet of a curved one)."""
