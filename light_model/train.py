@@ -141,11 +141,12 @@ class RunConfig:
     val_levels: tuple[int, ...] = (50, 250, 450)  # every modality at each of these levels
     val_split: str = "auto"  # "auto": val if it has rows, else test; or a split name; "none"
     ckpt_every: int = 250
+    keep: int = 3  # checkpoints kept: checkpoint.pt (the newest) and checkpoint-<step>.pt before it
     workers: int = 0  # DataLoader worker processes
     device: str = "auto"  # "auto" (the rank's GPU when there is one), "cpu", "cuda"
 
     def __post_init__(self):
-        for name in ("log_every", "val_every", "val_windows", "ckpt_every"):
+        for name in ("log_every", "val_every", "val_windows", "ckpt_every", "keep"):
             _positive_int(f"run.{name}", getattr(self, name))
         if not isinstance(self.workers, int) or self.workers < 0:
             raise ValueError(f"run.workers: must be an integer >= 0, got {self.workers!r}")
@@ -474,6 +475,7 @@ class Trainer:
         self.optimiser = torch.optim.AdamW(self.model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
         self.lr_schedule = torch.optim.lr_scheduler.LambdaLR(self.optimiser, lambda s: lr_factor(s, o))
         self.step = 0
+        self._saved_step: int | None = None  # the step checkpoint.pt holds, when this process wrote or read it
         if checkpoint is not None:
             self._load(checkpoint)
         self.net = self.model
@@ -504,10 +506,7 @@ class Trainer:
         """Continue the run in ``run_dir``; ``config`` (when given) must decide the weights as the
         checkpoint's does (only ``optim.steps`` and the run section may differ); ``run``: overrides
         of the run section (workers, intervals)."""
-        path = Path(run_dir) / CHECKPOINT
-        if not path.is_file():
-            raise ValueError(f"--resume: no {CHECKPOINT} in {run_dir}")
-        ckpt = load_checkpoint(path)
+        ckpt = newest_checkpoint(run_dir, say)
         saved = config_from_dict(ckpt["config"])
         if config is not None:
             cmp = replace(config, model=replace(config.model, text_dim=saved.model.text_dim))
@@ -546,6 +545,7 @@ class Trainer:
         self.lr_schedule.load_state_dict(ckpt["lr_schedule"])
         self.batches.load_state_dict(ckpt["samplers"][self.dist.rank])
         self.step = int(ckpt["step"])
+        self._saved_step = None  # checkpoint.pt may be a newer copy that did not load
 
     # --------------------------------------------------------------------------- one step
 
@@ -740,13 +740,53 @@ class Trainer:
                 "code_version": code_version(), "torch": str(torch.__version__)}
         tmp = self.run_dir / (CHECKPOINT + ".tmp")
         torch.save(ckpt, tmp)
-        os.replace(tmp, self.run_dir / CHECKPOINT)
+        newest = self.run_dir / CHECKPOINT
+        before = self._saved_step
+        if newest.is_file() and self.config.run.keep > 1:  # the one before stays, named by its step
+            if before is None:
+                try:
+                    before = int(load_checkpoint(newest)["step"])
+                except ValueError:  # a damaged newest copy: nothing to keep of it
+                    before = None
+            if before is not None and before != self.step:
+                os.replace(newest, self.run_dir / f"checkpoint-{before:08d}.pt")
+        os.replace(tmp, newest)
+        self._saved_step = self.step
+        for old in kept_checkpoints(self.run_dir)[self.config.run.keep:]:
+            old.unlink(missing_ok=True)
 
     def close(self) -> None:
         if self._board is not None:
             self._board.close()
             self._board = None
         self.dist.close()
+
+
+def kept_checkpoints(run_dir: str | os.PathLike) -> list[Path]:
+    """The checkpoints of a run, newest first: ``checkpoint.pt``, then ``checkpoint-<step>.pt``
+    by step, descending (``run.keep`` of them are kept)."""
+    d = Path(run_dir)
+    older = sorted(d.glob("checkpoint-*.pt"), key=lambda p: p.stem.split("-", 1)[1], reverse=True)
+    return ([d / CHECKPOINT] if (d / CHECKPOINT).is_file() else []) + [p for p in older if p.stem[11:].isdigit()]
+
+
+def newest_checkpoint(run_dir: str | os.PathLike, say: Callable[[str], None] = print) -> dict:
+    """The newest of a run's kept checkpoints that loads (a damaged newest copy is named and
+    passed over). ValueError when there is none, or none loads."""
+    paths = kept_checkpoints(run_dir)
+    if not paths:
+        raise ValueError(f"--resume: no {CHECKPOINT} in {run_dir}")
+    problems = []
+    for p in paths:
+        try:
+            ckpt = load_checkpoint(p)
+        except ValueError as exc:
+            problems.append(str(exc))
+            continue
+        for problem in problems:
+            say(f"--resume: passed over {problem}")
+        return ckpt
+    raise ValueError(f"--resume: no checkpoint of {run_dir} loads ({problems[0]})")
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict:

@@ -280,6 +280,37 @@ def test_resume_continues_exactly(tiny_dataset, tmp_path):
     assert _train_logs(tmp_path / "whole") == _train_logs(tmp_path / "half")
 
 
+def test_the_last_checkpoints_are_kept_and_resume_takes_the_newest_that_loads(tiny_dataset, tmp_path):
+    """run.keep 3 with a checkpoint every 2 steps: checkpoint.pt (step 10) and the copies of steps
+    8 and 6. A damaged newest copy (a bad late save) is passed over, named: the run resumes from
+    step 8 and ends with the uninterrupted run's weights."""
+    from light_model.train import kept_checkpoints
+
+    quiet = lambda m: None  # noqa: E731
+    cfg = train_config("tiny", _short(run={"ckpt_every": 2, "keep": 3}))
+    train(tiny_dataset, tmp_path / "whole", cfg, steps=10, say=quiet)
+    kept = kept_checkpoints(tmp_path / "whole")
+    assert [p.name for p in kept] == [CHECKPOINT, "checkpoint-00000008.pt", "checkpoint-00000006.pt"]
+    assert [load_checkpoint(p)["step"] for p in kept] == [10, 8, 6]
+    shutil.copytree(tmp_path / "whole", tmp_path / "damaged")
+    newest = tmp_path / "damaged" / CHECKPOINT
+    newest.write_bytes(newest.read_bytes()[:1000])  # cut short
+    said = []
+    train(tiny_dataset, tmp_path / "damaged", None, resume=True, steps=10, say=said.append)
+    assert any("passed over" in m and CHECKPOINT in m for m in said)
+    assert load_checkpoint(newest)["step"] == 10
+    _same_weights(tmp_path / "whole", tmp_path / "damaged")
+    # keep 1: only checkpoint.pt
+    train(tiny_dataset, tmp_path / "one", train_config("tiny", _short(run={"ckpt_every": 2, "keep": 1})), steps=6,
+          say=quiet)
+    assert [p.name for p in kept_checkpoints(tmp_path / "one")] == [CHECKPOINT]
+    for name in ("checkpoint-00000008.pt", "checkpoint-00000006.pt"):
+        (tmp_path / "damaged" / name).write_bytes(b"junk")
+    newest.write_bytes(b"junk")
+    with pytest.raises(ValueError, match="no checkpoint .* loads"):
+        train(tiny_dataset, tmp_path / "damaged", None, resume=True, steps=12, say=quiet)
+
+
 @pytest.mark.slow
 def test_a_run_killed_mid_epoch_resumes_exactly(tiny_dataset, tmp_path):
     cfg = tmp_path / "cfg.yaml"
