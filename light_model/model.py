@@ -217,8 +217,7 @@ class DiffusionForcingTransformer(nn.Module):
         out = torch.cat([head(h[:, :, m]) for m, head in enumerate(self.heads)], -1)
         if c.prediction == "x0":
             return out
-        widths = torch.tensor([b - a for a, b in c.slices], device=x.device)
-        ab = self.alpha_bar[torch.repeat_interleave(levels, widths, dim=-1)]  # (N, T, 195)
+        ab = self.alpha_bar[feature_levels(levels, c.slices)]  # (N, T, 195)
         return ab.sqrt() * x - (1 - ab).sqrt() * out.float()
 
     def _check(self, x, levels, frame_mask, text, text_mask, bps, body_shape) -> tuple[int, int, int]:
@@ -249,6 +248,13 @@ def token_positions(N: int, T: int, M: int, positions: torch.Tensor | None = Non
     position (``positions`` (N, T), default 0 .. T - 1)."""
     pos = torch.arange(T, device=device)[None].expand(N, T) if positions is None else positions
     return pos[:, :, None].expand(N, T, M).reshape(N, T * M)
+
+
+def feature_levels(levels: torch.Tensor, slices: tuple[tuple[int, int], ...]) -> torch.Tensor:
+    """Per-token values (N, L, M) -> the value of every frame feature (N, L, 195): a token's noise
+    level (or flag) repeated over its columns ``slices``."""
+    widths = torch.tensor([b - a for a, b in slices], device=levels.device)
+    return torch.repeat_interleave(levels, widths, dim=-1)
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -31,6 +31,7 @@ import torch
 
 from light_model.data import FRAME, MODALITIES
 from light_model.guidance import MODALITY_NAMES, GuidanceConfig, check_delta, combine, guided_steps, pass1_depth
+from light_model.model import feature_levels
 from light_model.schedule import NoiseSchedule
 
 
@@ -156,7 +157,7 @@ class Sampler:
     def _reset_known(self, x: torch.Tensor, cond: Condition) -> torch.Tensor:
         if cond.known is None:
             return x
-        cols = _expand_tokens(cond.known, self.slices)  # (N, T, 195)
+        cols = feature_levels(cond.known, self.slices)  # (N, T, 195)
         return torch.where(cols, cond.known_x, x)
 
     def _evaluate(self, groups: list[tuple[torch.Tensor, torch.Tensor, bool]], cond: Condition,
@@ -259,12 +260,6 @@ class Sampler:
             if i + 1 in keep:
                 states[i + 1] = x
         return x
-
-
-def _expand_tokens(tokens: torch.Tensor, slices: tuple[tuple[int, int], ...]) -> torch.Tensor:
-    """(N, T, M) per-token values -> (N, T, 195) per column."""
-    widths = torch.tensor([b - a for a, b in slices], device=tokens.device)
-    return torch.repeat_interleave(tokens, widths, dim=-1)
 
 
 def _noise(seeds: list[int], stream: int, shape: tuple[int, ...]) -> torch.Tensor:

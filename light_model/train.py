@@ -54,7 +54,7 @@ import torch
 
 from light_model.data import (BODY, FRAME, HAND, MODALITIES, OBJECT, Normaliser, ResumableBatchSampler,
                               ResumableSampler, WindowConfig, WindowDataset)
-from light_model.model import PRESETS, DiffusionForcingTransformer, ModelConfig, count_parameters
+from light_model.model import PRESETS, DiffusionForcingTransformer, ModelConfig, count_parameters, feature_levels
 from light_model.schedule import NoiseSchedule, ScheduleConfig
 from light_model.text import PACKAGED, TextEncoder
 
@@ -348,21 +348,16 @@ def step_generator(seed: int, step: int, rank: int) -> torch.Generator:
     return torch.Generator().manual_seed(int(state) & ((1 << 63) - 1))
 
 
-def denoising_weight(prediction: str, schedule: NoiseSchedule, levels: torch.Tensor, like: torch.Tensor,
-                     cap: float = 0.0) -> torch.Tensor | None:
-    """The weight of each feature's squared x0 error (levels (N, L, 195) -> (N, L, 195)) that makes
-    the denoising loss the MSE of what the heads predict: None (1) for x0; 1 / (1 - abar) = 1 + SNR
-    for v, since x0_pred - x0 = -sqrt(1 - abar) (v_pred - v), capped at ``cap`` when it is > 0."""
+def denoising_weight(prediction: str, schedule: NoiseSchedule, levels: torch.Tensor,
+                     slices: tuple[tuple[int, int], ...], like: torch.Tensor, cap: float = 0.0) -> torch.Tensor | None:
+    """The weight of each feature's squared x0 error (token levels (N, L, M) of the tokens
+    ``slices`` -> (N, L, 195)) that makes the denoising loss the MSE of what the heads predict:
+    None (1) for x0; 1 / (1 - abar) = 1 + SNR for v, since x0_pred - x0 = -sqrt(1 - abar)
+    (v_pred - v), capped at ``cap`` when it is > 0."""
     if prediction == "x0":
         return None
-    w = 1.0 / (1.0 - schedule.alpha_bar_at(levels, like)).clamp_min(1e-12)
+    w = 1.0 / (1.0 - schedule.alpha_bar_at(feature_levels(levels, slices), like)).clamp_min(1e-12)
     return w.clamp_max(cap) if cap > 0 else w
-
-
-def feature_levels(levels: torch.Tensor, slices: tuple[tuple[int, int], ...]) -> torch.Tensor:
-    """Token levels (N, L, M) -> the level of every frame feature (N, L, 195)."""
-    widths = torch.tensor([b - a for a, b in slices], device=levels.device)
-    return torch.repeat_interleave(levels, widths, dim=-1)
 
 
 def noisy_input(x0: torch.Tensor, mask: torch.Tensor, schedule: NoiseSchedule, tokens: int,
@@ -475,7 +470,7 @@ class Trainer:
         self.optimiser = torch.optim.AdamW(self.model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
         self.lr_schedule = torch.optim.lr_scheduler.LambdaLR(self.optimiser, lambda s: lr_factor(s, o))
         self.step = 0
-        self._saved_step: int | None = None  # the step checkpoint.pt holds, when this process wrote or read it
+        self._saved_step: int | None = None  # the step of a good checkpoint.pt (None: none, or a damaged one)
         if checkpoint is not None:
             self._load(checkpoint)
         self.net = self.model
@@ -506,7 +501,7 @@ class Trainer:
         """Continue the run in ``run_dir``; ``config`` (when given) must decide the weights as the
         checkpoint's does (only ``optim.steps`` and the run section may differ); ``run``: overrides
         of the run section (workers, intervals)."""
-        ckpt = newest_checkpoint(run_dir, say)
+        path, ckpt = newest_checkpoint(run_dir, say)
         saved = config_from_dict(ckpt["config"])
         if config is not None:
             cmp = replace(config, model=replace(config.model, text_dim=saved.model.text_dim))
@@ -520,6 +515,7 @@ class Trainer:
         if len(ckpt["samplers"]) != world:
             raise ValueError(f"--resume: the run was trained with {len(ckpt['samplers'])} processes, this launch has {world}")
         t = Trainer(dataset, run_dir, saved, ckpt, say, progress)
+        t._saved_step = t.step if path.name == CHECKPOINT else None  # a damaged newest copy is not kept
         if t.dist.rank == 0:
             _truncate_log(Path(run_dir) / "metrics.jsonl", t.step)
         return t
@@ -545,7 +541,6 @@ class Trainer:
         self.lr_schedule.load_state_dict(ckpt["lr_schedule"])
         self.batches.load_state_dict(ckpt["samplers"][self.dist.rank])
         self.step = int(ckpt["step"])
-        self._saved_step = None  # checkpoint.pt may be a newer copy that did not load
 
     # --------------------------------------------------------------------------- one step
 
@@ -569,8 +564,7 @@ class Trainer:
         self.net.train()
         with torch.autocast(self.dist.device.type, dtype=torch.bfloat16, enabled=self.autocast):
             pred = self.net(x_t, levels, b["mask"], text, text_mask, b["bps"], b["body_shape"])
-        weight = denoising_weight(m.config.prediction, self.schedule, feature_levels(levels, m.config.slices), b["x"],
-                                  c.loss.weight_cap)
+        weight = denoising_weight(m.config.prediction, self.schedule, levels, m.config.slices, b["x"], c.loss.weight_cap)
         parts = losses(pred.float(), b["x"], b, self.normaliser, c.loss, weight)
         self.optimiser.zero_grad(set_to_none=True)
         parts["loss"].backward()
@@ -740,16 +734,9 @@ class Trainer:
                 "code_version": code_version(), "torch": str(torch.__version__)}
         tmp = self.run_dir / (CHECKPOINT + ".tmp")
         torch.save(ckpt, tmp)
-        newest = self.run_dir / CHECKPOINT
-        before = self._saved_step
-        if newest.is_file() and self.config.run.keep > 1:  # the one before stays, named by its step
-            if before is None:
-                try:
-                    before = int(load_checkpoint(newest)["step"])
-                except ValueError:  # a damaged newest copy: nothing to keep of it
-                    before = None
-            if before is not None and before != self.step:
-                os.replace(newest, self.run_dir / f"checkpoint-{before:08d}.pt")
+        newest, before = self.run_dir / CHECKPOINT, self._saved_step
+        if before is not None and before != self.step and self.config.run.keep > 1 and newest.is_file():
+            os.replace(newest, self.run_dir / f"checkpoint-{before:08d}.pt")  # the one before stays, named by its step
         os.replace(tmp, newest)
         self._saved_step = self.step
         for old in kept_checkpoints(self.run_dir)[self.config.run.keep:]:
@@ -770,9 +757,9 @@ def kept_checkpoints(run_dir: str | os.PathLike) -> list[Path]:
     return ([d / CHECKPOINT] if (d / CHECKPOINT).is_file() else []) + [p for p in older if p.stem[11:].isdigit()]
 
 
-def newest_checkpoint(run_dir: str | os.PathLike, say: Callable[[str], None] = print) -> dict:
-    """The newest of a run's kept checkpoints that loads (a damaged newest copy is named and
-    passed over). ValueError when there is none, or none loads."""
+def newest_checkpoint(run_dir: str | os.PathLike, say: Callable[[str], None] = print) -> tuple[Path, dict]:
+    """The newest of a run's kept checkpoints that loads, and its path (a damaged newer copy is
+    named and passed over). ValueError when there is none, or none loads."""
     paths = kept_checkpoints(run_dir)
     if not paths:
         raise ValueError(f"--resume: no {CHECKPOINT} in {run_dir}")
@@ -785,7 +772,7 @@ def newest_checkpoint(run_dir: str | os.PathLike, say: Callable[[str], None] = p
             continue
         for problem in problems:
             say(f"--resume: passed over {problem}")
-        return ckpt
+        return p, ckpt
     raise ValueError(f"--resume: no checkpoint of {run_dir} loads ({problems[0]})")
 
 

@@ -5,6 +5,7 @@ Sign convention: signed distances are negative inside the object. All lengths in
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -157,24 +158,21 @@ class StablePoses:
     size: float  # bounding-box diagonal, metres
     # (S,) degrees the object can tilt about the nearest edge of its support polygon before its
     # centre of mass passes over it: atan(distance of the centre of mass's foot to that edge / height)
-    tipping: np.ndarray = None  # type: ignore[assignment]
-    # (S,) degrees to the nearest other pose alike (:meth:`equivalent`), 180 when there is none:
-    # 90 for a cube, 360 / n for an n-sided cylinder on its side (its facets: it rolls on)
-    roll: np.ndarray = None  # type: ignore[assignment]
+    tipping: np.ndarray
 
-    def __post_init__(self):
-        if self.tipping is None:
-            object.__setattr__(self, "tipping", np.full(len(self.up), 90.0))
-        if self.roll is None:
-            S = len(self.up)
-            roll = np.full(S, 180.0)
-            if S > 1:
-                i, j = np.triu_indices(S, 1)
-                alike = self.equivalent(i, j)
-                angle = np.degrees(np.arccos(np.clip(np.einsum("nk,nk->n", self.up[i], self.up[j]), -1.0, 1.0)))
-                for a, b, d in zip(i[alike], j[alike], angle[alike]):
-                    roll[a], roll[b] = min(roll[a], d), min(roll[b], d)
-            object.__setattr__(self, "roll", roll)
+    @functools.cached_property
+    def roll(self) -> np.ndarray:
+        """(S,) degrees to the nearest other pose alike (:meth:`equivalent`), 180 when there is
+        none: 90 for a cube, 360 / n for an n-sided cylinder on its side (its facets: it rolls on)."""
+        S = len(self.up)
+        roll = np.full(S, 180.0)
+        if S > 1:
+            i, j = np.triu_indices(S, 1)
+            alike = self.equivalent(i, j)
+            angle = np.degrees(np.arccos(np.clip(np.einsum("nk,nk->n", self.up[i], self.up[j]), -1.0, 1.0)))
+            for a, b, d in zip(i[alike], j[alike], angle[alike]):
+                roll[a], roll[b] = min(roll[a], d), min(roll[b], d)
+        return roll
 
     def standing(self, min_tipping: float = TIPPING_ANGLE, min_roll: float = ROLL_ANGLE) -> np.ndarray:
         """(S,) bool: the poses an object can be left in: it bears ``min_tipping`` degrees of tilt
@@ -276,9 +274,13 @@ def stable_poses(solid_vertices: np.ndarray, solid_faces: np.ndarray) -> StableP
     return poses
 
 
-def _resting_unheld(solid_vertices: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, hand_distances: np.ndarray,
-                    settle: int) -> np.ndarray:
-    """Indices of the frames where the object rests on the ground unheld (see :func:`implausible_rest`)."""
+def rest_checks(solid_vertices: np.ndarray, solid_faces: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray,
+                hand_distances: np.ndarray, expected_up: np.ndarray | None = None, as_source: bool = False,
+                max_angle: float = REST_ANGLE, settle: int = SETTLE_FRAMES, min_tipping: float = TIPPING_ANGLE
+                ) -> tuple[float | None, float | None]:
+    """Both resting measures in one pass: (:func:`implausible_rest`, :func:`rest_pose_changed`).
+    ``as_source``: the first also counts the frames the second does (``quality.rest_pose:
+    as_source``). Shapes as :func:`implausible_rest`'s."""
     R, t = np.asarray(obj_R, dtype=np.float64), np.asarray(obj_t, dtype=np.float64)
     v = np.asarray(solid_vertices, dtype=np.float64)
     low = (R[:, 1, :] @ v.T).min(1) + t[:, 1]
@@ -287,7 +289,28 @@ def _resting_unheld(solid_vertices: np.ndarray, obj_R: np.ndarray, obj_t: np.nda
         from scipy.ndimage import binary_dilation
 
         held = binary_dilation(held, iterations=settle)
-    return np.flatnonzero((low < FLOATING_HEIGHT) & ~held)
+    rest = np.flatnonzero((low < FLOATING_HEIGHT) & ~held)
+    if not len(rest):
+        return None, None
+    poses = stable_poses(v, solid_faces)
+    up = R[rest, 1, :]  # world +y in the object's frame: row 1 of each R
+    changed, known = np.zeros(len(rest), dtype=bool), np.zeros(len(rest), dtype=bool)
+    if expected_up is not None and len(poses.up):
+        e = np.asarray(expected_up, dtype=np.float64)[rest]
+        known = np.isfinite(e).all(1)
+        if known.any():
+            idx, _ = poses.nearest(up[known])
+            want, _ = poses.nearest(e[known])
+            changed[known] = ~poses.equivalent(idx, want)
+    pose_changed = float(changed[known].mean()) if known.any() else None
+    standing = np.flatnonzero(poses.standing(min_tipping)) if len(poses.up) else np.zeros(0, int)
+    if not len(standing):
+        return 1.0, pose_changed
+    u = up / np.maximum(np.linalg.norm(up, axis=-1, keepdims=True), 1e-12)
+    bad = np.degrees(np.arccos(np.clip(u @ poses.up[standing].T, -1.0, 1.0))).min(1) > max_angle
+    if as_source:
+        bad |= changed
+    return float(bad.mean()), pose_changed
 
 
 def implausible_rest(solid_vertices: np.ndarray, solid_faces: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray,
@@ -311,33 +334,8 @@ def implausible_rest(solid_vertices: np.ndarray, solid_faces: np.ndarray, obj_R:
     solid_vertices (V, 3), solid_faces (F, 3): the watertight surface, mesh frame; obj_R (T, 3, 3),
     obj_t (T, 3); hand_distances (T, H) signed hand-joint distances to the object; expected_up
     (T, 3) or None, rows of NaN where no pose is expected."""
-    rest = _resting_unheld(solid_vertices, obj_R, obj_t, hand_distances, settle)
-    if not len(rest):
-        return None
-    poses = stable_poses(solid_vertices, solid_faces)
-    standing = np.flatnonzero(poses.standing(min_tipping)) if len(poses.up) else np.zeros(0, int)
-    if not len(standing):
-        return 1.0
-    R = np.asarray(obj_R, dtype=np.float64)
-    up = R[rest, 1, :]  # world +y in the object's frame: row 1 of each R
-    idx, _ = poses.nearest(up)
-    u = up / np.maximum(np.linalg.norm(up, axis=-1, keepdims=True), 1e-12)
-    angle = np.degrees(np.arccos(np.clip(u @ poses.up[standing].T, -1.0, 1.0))).min(1)
-    bad = angle > max_angle
-    if expected_up is not None:
-        bad |= _changed(poses, idx, np.asarray(expected_up, dtype=np.float64)[rest])
-    return float(bad.mean())
-
-
-def _changed(poses: StablePoses, idx: np.ndarray, expected: np.ndarray) -> np.ndarray:
-    """(N,) bool: pose ``idx`` (N,) is neither the pose nearest ``expected`` (N, 3) nor one alike;
-    False where ``expected`` is NaN."""
-    out = np.zeros(len(idx), dtype=bool)
-    known = np.isfinite(expected).all(1)
-    if known.any():
-        want, _ = poses.nearest(expected[known])
-        out[known] = ~poses.equivalent(idx[known], want)
-    return out
+    return rest_checks(solid_vertices, solid_faces, obj_R, obj_t, hand_distances, expected_up,
+                       expected_up is not None, max_angle, settle, min_tipping)[0]
 
 
 def rest_pose_changed(solid_vertices: np.ndarray, solid_faces: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray,
@@ -347,16 +345,7 @@ def rest_pose_changed(solid_vertices: np.ndarray, solid_faces: np.ndarray, obj_R
     pose is expected (``expected_up`` (T, 3), NaN rows where none is), the fraction in which it
     rests nearest another stable pose than the expected one, and not one alike: a tall box the
     source set down on its broad face, standing on its end. None when no such frame exists."""
-    rest = _resting_unheld(solid_vertices, obj_R, obj_t, hand_distances, settle)
-    e = np.asarray(expected_up, dtype=np.float64)[rest]
-    rest, e = rest[np.isfinite(e).all(1)], e[np.isfinite(e).all(1)]
-    if not len(rest):
-        return None
-    poses = stable_poses(solid_vertices, solid_faces)
-    if not len(poses.up):
-        return None
-    idx, _ = poses.nearest(np.asarray(obj_R, dtype=np.float64)[rest, 1, :])
-    return float(_changed(poses, idx, e).mean())
+    return rest_checks(solid_vertices, solid_faces, obj_R, obj_t, hand_distances, expected_up, settle=settle)[1]
 
 
 def floating(lowest_point: np.ndarray, hand_distances: np.ndarray) -> float:
@@ -529,12 +518,9 @@ def motion_quality(distances: np.ndarray, joints: np.ndarray, vertices: np.ndarr
         area = float(np.linalg.norm(np.cross(sv[sf[:, 1]] - sv[sf[:, 0]], sv[sf[:, 2]] - sv[sf[:, 0]]), axis=1).sum() / 2)
         out["body_penetration"], out["body_penetration_max"] = body_penetration(
             surface_samples(obj.surface_points), area, obj_R, obj_t, joints)
-        hands = hand_distances(distances)
-        out["implausible_rest"] = implausible_rest(sv, sf, obj_R, obj_t, hands,
-                                                   expected_up if rest_pose == "as_source" else None,
-                                                   min_tipping=min_tipping)
-        if expected_up is not None:
-            out["rest_pose_changed"] = rest_pose_changed(sv, sf, obj_R, obj_t, hands, expected_up)
+        out["implausible_rest"], out["rest_pose_changed"] = rest_checks(
+            sv, sf, obj_R, obj_t, hand_distances(distances), expected_up, rest_pose == "as_source",
+            min_tipping=min_tipping)
     return out
 
 

@@ -138,13 +138,14 @@ def test_the_v_loss_is_the_mse_of_v():
     batch = {"mask": torch.ones(N, L, dtype=torch.bool), "contacts": torch.zeros(N, L, 52, dtype=torch.bool),
              "foot_contacts": torch.zeros(N, L, 4, dtype=torch.bool), "object_points": torch.zeros(N, 4, 3)}
     c = LossConfig(fs=0, v=0, cont=0)
-    weight = denoising_weight("v", sched, lf, x0)
+    slices = ((0, 66), (66, 186), (186, 195))
+    weight = denoising_weight("v", sched, lv, slices, x0)
     out = losses(x0_pred, x0, batch, IDENTITY, c, weight)
     v_true = a.sqrt() * eps - (1 - a).sqrt() * x0
     torch.testing.assert_close(out["loss"], ((v_pred - v_true) ** 2).mean(), rtol=1e-3, atol=1e-6)
     torch.testing.assert_close(out["x0"], ((x0_pred - x0) ** 2).mean())  # logged unweighted
-    assert denoising_weight("x0", sched, lf, x0) is None
-    capped = denoising_weight("v", sched, lf, x0, cap=5.0)
+    assert denoising_weight("x0", sched, lv, slices, x0) is None
+    capped = denoising_weight("v", sched, lv, slices, x0, cap=5.0)
     torch.testing.assert_close(capped, weight.clamp_max(5.0))
     assert float(weight.max()) > 5.0  # the cap bites on these levels
 
