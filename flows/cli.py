@@ -573,6 +573,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the dataset build's task runner")
     s.add_argument("--workers", type=int, default=None, help="the build's local workers (default: all cores)")
     s.set_defaults(func=cmd_ablate)
+    from flows import export
+
+    export.register(sub, common)
     return p
 
 

@@ -52,6 +52,21 @@ def _load(path: str, stamp: tuple[int, int], num_betas: int):
                             use_pca=False, flat_hand_mean=True, batch_size=1).eval()
 
 
+def smplh_model(model_dir: str | Path, gender: str = "neutral", num_betas: int = 10):
+    """The smplx SMPL-H model of ``gender`` in ``model_dir`` (cached while its file is unchanged) and
+    its file. SmplhUnavailable when smplx is missing or the file cannot be loaded."""
+    try:
+        import smplx  # noqa: F401
+    except ImportError:
+        raise SmplhUnavailable("SMPL-H needs the 'smplx' package (pip install 'light-hoi[smplh]')") from None
+    path = smplh_model_file(model_dir, gender)
+    st = path.stat()
+    try:
+        return _load(str(path), (st.st_mtime_ns, st.st_size), num_betas), path
+    except Exception as exc:
+        raise SmplhUnavailable(f"cannot load SMPL-H from {path}: {exc}") from None
+
+
 def smplh_joints(model_dir: str | Path, poses: np.ndarray, betas: np.ndarray, trans: np.ndarray,
                  gender: str = "neutral") -> np.ndarray:
     """Joint positions (T, 52, 3) of SMPL-H (our joint order) from poses (T, 156) axis-angle
@@ -74,12 +89,7 @@ def smplh_joints(model_dir: str | Path, poses: np.ndarray, betas: np.ndarray, tr
     if trans.shape != (T, 3):
         raise ValueError(f"trans: expected shape ({T}, 3), got {trans.shape}")
     b = np.asarray(betas, dtype=np.float32).ravel()
-    path = smplh_model_file(model_dir, gender)
-    st = path.stat()
-    try:
-        model = _load(str(path), (st.st_mtime_ns, st.st_size), max(len(b), 1))
-    except Exception as exc:
-        raise SmplhUnavailable(f"cannot load SMPL-H from {path}: {exc}") from None
+    model, path = smplh_model(model_dir, gender, max(len(b), 1))
     nb = int(model.num_betas)
     if len(b) > nb:
         if np.abs(b[nb:]).max() > 1e-6:
