@@ -264,7 +264,7 @@ def cmd_view(args) -> int:
     from pipeline.viewer import from_dataset, write_animation
 
     con = Console.of(args)
-    seq = from_dataset(args.dataset, args.sequence_id)
+    seq = from_dataset(args.dataset, args.sequence_id, args.smplh_dir)
     size = tuple(int(x) for x in args.size.lower().split("x"))
     if len(size) != 2 or min(size) < 16:
         raise ValueError(f"--size: expected WIDTHxHEIGHT of at least 16x16, got {args.size!r}")
@@ -356,7 +356,8 @@ def cmd_sample(args) -> int:
         from light_model.generate import generate_for_dataset
 
         r = generate_for_dataset(run, args.test_set, args.out, sampler, split=args.split, num=args.num,
-                                 max_frames=args.frames, seed=args.seed, batch=args.batch, limit=args.limit, say=say)
+                                 max_frames=args.frames, seed=args.seed, batch=args.batch, limit=args.limit,
+                                 fit_body=args.fit_body, say=say)
         say(f"wrote {r.samples} samples for the {args.split} rows of {args.test_set} to {r.location} in "
             f"{r.seconds:.1f} s (guidance {g.mode})")
         return 0
@@ -372,7 +373,8 @@ def cmd_sample(args) -> int:
         raise ValueError("--object: give an object id or a mesh file (or --from-sequence)")
     obj, origin = resolve_object(args.object or source.object_id, dataset, args.category)
     r = generate(run, prompts, obj, origin, args.num, args.out, sampler, frames=args.frames, seed=args.seed,
-                 batch=args.batch, unconditional=args.unconditional, given=args.given, source=source, say=say)
+                 batch=args.batch, unconditional=args.unconditional, given=args.given, source=source,
+                 fit_body=args.fit_body, say=say)
     say(f"wrote {r.samples} samples to {r.location} in {r.seconds:.1f} s "
         f"({r.evaluations} network evaluations per sample over the batches; guidance {g.mode})")
     return 0
@@ -490,6 +492,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="file to write: .html, .gif or .mp4")
     s.add_argument("--fps", type=float, default=None, help="animation frame rate (default: 15 for GIF, the sequence's for MP4)")
     s.add_argument("--size", default="400x300", help="animation size WIDTHxHEIGHT (default 400x300)")
+    s.add_argument("--smplh-dir", help="SMPL-H model files: draw the body's surface (the row's SMPL-H parameters, "
+                   "or fitted to its joints) instead of the bones")
     s.set_defaults(func=cmd_view)
     s = sub.add_parser("retarget", help="retarget one source sequence onto a target object", parents=[common])
     s.add_argument("--dataset", required=True)
@@ -541,6 +545,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "caption, object and length (the evaluation protocol; --num repeats)")
     s.add_argument("--split", default="test", help="with --test-set: the rows sampled for (default test)")
     s.add_argument("--limit", type=int, help="with --test-set: the first N rows only")
+    s.add_argument("--fit-body", metavar="SMPLH_DIR",
+                   help="fit SMPL-H (the model files in this folder) to each sample's joints; the rows carry the body")
     s.set_defaults(func=cmd_sample)
     ev = sub.add_parser("evaluator", help="the text-motion evaluator the distribution metrics use")
     esub = ev.add_subparsers(dest="evaluator_command", required=True)

@@ -177,14 +177,16 @@ class GenerateResult:
 def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_origin: str, num: int,
              out: str | os.PathLike, sampler: SamplerConfig = SamplerConfig(), *, frames: int | None = None,
              seed: int = 0, batch: int = 64, fps: float = 30.0, unconditional: bool = False,
-             given: str | None = None, source: SequenceRecord | None = None,
+             given: str | None = None, source: SequenceRecord | None = None, fit_body: str | None = None,
              say: Callable[[str], None] = print) -> GenerateResult:
     """``num`` samples per prompt (or ``num`` unconditional ones) of ``frames`` frames (default: the
     run's window length) with ``obj``, written as a committed dataset at ``out``. Sample i (over
     prompts, then repeats) has seed ``seed + i``. ``given`` ("object", "human", "first:K",
     "last:K") holds that part of the ``source`` sequence clean (controllable generation,
-    inpainting); the samples then have the source's length when it is shorter. Everything is
-    checked before anything is written; ``out`` must not hold anything yet."""
+    inpainting); the samples then have the source's length when it is shorter. ``fit_body``: a
+    folder of SMPL-H model files; each sample then carries SMPL-H parameters fitted to its joints
+    (:func:`fit_bodies`). Everything is checked before anything is written; ``out`` must not hold
+    anything yet."""
     import time
 
     from pipeline.ingest import write_tables
@@ -213,6 +215,7 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
     out = str(out)
     fs, root = resolve(out)
     _check_out(out)
+    _check_body_dir(fit_body)
     sampler_obj = Sampler(run.model, run.schedule, sampler)  # checks the guidance against the schedule
     enc = _text_encoder(run)
     for i, p in enumerate(prompts):
@@ -249,10 +252,42 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
         for (p, j), xi in zip(part, x):
             records.append(frames_to_record(xi, obj, query, p, fps, {**settings, "seed": seed + j}, recipe_hash))
         say(f"sampled {min(s + batch, len(jobs))}/{len(jobs)}")
+    records = fit_bodies(records, fit_body, say)
     lock, counts, stats = write_tables(out, "samples", recipe_hash, ShardSpec(), records, [obj],
                                        [InputEntry("object", obj.object_id, obj.object_id, object_origin)], [])
     info = commit(fs, root, lock, counts, stats)
     return GenerateResult(out, len(records), time.perf_counter() - t0, evaluations, info)
+
+
+def _check_body_dir(model_dir: str | None) -> None:
+    if model_dir is not None:
+        from pipeline.export.smplh import check_model_dir
+
+        check_model_dir(model_dir, "--fit-body")
+
+
+def fit_bodies(records: list[SequenceRecord], model_dir: str | None,
+               say: Callable[[str], None] = print) -> list[SequenceRecord]:
+    """The records with SMPL-H parameters fitted to their joints (body_poses (T, 156), body_trans
+    (T, 3), betas, gender; pipeline.export.smplh), the fit's joint error (mm) added to each one's
+    ``provenance.generation`` as ``body_fit``; unchanged when ``model_dir`` is None. The raw joints
+    and their quality metrics stay what the model sampled."""
+    if model_dir is None:
+        return records
+    from dataclasses import replace
+
+    from pipeline.export.smplh import with_body
+
+    out = []
+    for i, r in enumerate(records):
+        body, fit = with_body(r, model_dir)
+        if fit is not None:
+            gen = {**json.loads(r.provenance.generation or "{}"),
+                   "body_fit": {"mean_mm": round(fit.mean_error * 1e3, 3), "max_mm": round(fit.max_error * 1e3, 3)}}
+            body = replace(body, provenance=replace(r.provenance, generation=json.dumps(gen, sort_keys=True)))
+        out.append(body)
+        say(f"fitted SMPL-H {i + 1}/{len(records)}")
+    return out
 
 
 def _check_frames(run: LoadedRun, frames: int) -> None:
@@ -291,7 +326,7 @@ def _text_encoder(run: LoadedRun) -> TextEncoder:
 
 def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, sampler: SamplerConfig = SamplerConfig(),
                          *, split: str = "test", num: int = 1, max_frames: int | None = None, seed: int = 0,
-                         batch: int = 64, limit: int | None = None,
+                         batch: int = 64, limit: int | None = None, fit_body: str | None = None,
                          say: Callable[[str], None] = print) -> GenerateResult:
     """Text-to-HOI samples for the ``split`` source rows of ``dataset`` (the evaluation protocol):
     for each row, ``num`` samples (repeats) with its object, its length (cut at ``max_frames``,
@@ -315,6 +350,7 @@ def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, s
     out = str(out)
     fs, root = resolve(out)
     _check_out(out)
+    _check_body_dir(fit_body)
     ds = Dataset.open(dataset)
     rows = []
     for b in ds.iter_batches("sequences", batch_size=64):
@@ -361,6 +397,7 @@ def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, s
                 records.append(frames_to_record(xi, obj, queries[obj.object_id], p, r.fps, gen, recipe_hash))
             done += n
             say(f"sampled {done}/{len(jobs)}")
+    records = fit_bodies(records, fit_body, say)
     used = sorted({r.object_id for r in rows})
     lock, counts, stats = write_tables(out, "samples", recipe_hash, ShardSpec(), records, [objects[o] for o in used],
                                        [InputEntry("object", o, o, f"{dataset}#{o}") for o in used], [])

@@ -264,7 +264,7 @@ def source_record(raw: RawSequence, obj: PreparedObject, recipe_hash: str | None
         foot_contacts=foot_contacts(raw.joints, raw.fps),
         provenance=Provenance("source", source_object_id=obj.object_id, recipe_hash=recipe_hash,
                               code_version=code_version()),
-        quality=quality, betas=raw.betas, gender=raw.gender,
+        quality=quality, betas=raw.betas, gender=raw.gender, body_poses=raw.body_poses, body_trans=raw.body_trans,
     )
 
 

@@ -56,6 +56,8 @@ class SequenceRecord:
     quality: Quality
     betas: np.ndarray | None = None
     gender: str | None = None
+    body_poses: np.ndarray | None = None  # (T, 156) SMPL-H axis-angle poses, with body_trans (T, 3)
+    body_trans: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:
@@ -85,6 +87,8 @@ def sequences_table(records: list[SequenceRecord]) -> pa.Table:
         "num_frames": pa.array([r.num_frames for r in records], pa.int32()),
         "betas": list_array([r.betas for r in records]),
         "gender": pa.array([r.gender for r in records], pa.string()),
+        "body_poses": frames_array([r.body_poses for r in records], 156),
+        "body_trans": frames_array([r.body_trans for r in records], 3),
         "joints": frames_array([r.joints.reshape(len(r.joints), -1) for r in records], 156),
         "hand_rot": frames_array([r.hand_rot for r in records], 30),
         "obj_rot6d": frames_array([matrix_to_rot6d(r.obj_R) for r in records], 6),
@@ -187,6 +191,7 @@ def records_from_table(table: pa.Table) -> list[SequenceRecord]:
     contacts, feet = to_frames(c["contacts"], 52), to_frames(c["foot_contacts"], 4)
     prov, qual = c["provenance"].to_pylist(), c["quality"].to_pylist()
     betas = to_lists(c["betas"])
+    poses, body_t = to_frames(c["body_poses"], 156), to_frames(c["body_trans"], 3)
     out = []
     for i in range(table.num_rows):
         q = dict(qual[i])
@@ -201,5 +206,7 @@ def records_from_table(table: pa.Table) -> list[SequenceRecord]:
             foot_contacts=np.asarray(feet[i], bool), provenance=Provenance(**prov[i]),
             quality=Quality(q, accepted, reason),
             betas=None if betas[i] is None else np.array(betas[i], np.float32), gender=c["gender"][i].as_py(),
+            body_poses=None if poses[i] is None else np.asarray(poses[i], np.float32),
+            body_trans=None if body_t[i] is None else np.asarray(body_t[i], np.float32),
         ))
     return out

@@ -21,6 +21,7 @@ BACKGROUND = (250, 250, 248)
 GROUND = (232, 232, 226)
 GRID = (205, 205, 198)
 OBJECT = (214, 140, 64)
+BODY = (150, 165, 196)
 LEFT, RIGHT, CENTRE = (52, 102, 190), (196, 58, 58), (70, 70, 78)
 CONTACT = (30, 170, 70)
 LIGHT = np.array([0.35, 0.85, 0.4]) / np.linalg.norm([0.35, 0.85, 0.4])
@@ -105,12 +106,15 @@ def fit_camera(points: np.ndarray, width: int = 320, height: int = 240, azimuth:
 @dataclass
 class Scene:
     """One frame: joints (52, 3) world (None: no person), contacts (52,) bool or None, object
-    vertices (V, 3) in world coordinates with faces (F, 3)."""
+    vertices (V, 3) in world coordinates with faces (F, 3), and the body's surface (vertices
+    (V', 3) world, faces (F', 3)) when there is one: it is drawn instead of the bones."""
 
     joints: np.ndarray | None
     vertices: np.ndarray | None = None
     faces: np.ndarray | None = None
     contacts: np.ndarray | None = None
+    body_vertices: np.ndarray | None = None
+    body_faces: np.ndarray | None = None
 
 
 def scene_points(scenes: list[Scene], max_vertices: int = 500) -> np.ndarray:
@@ -119,9 +123,10 @@ def scene_points(scenes: list[Scene], max_vertices: int = 500) -> np.ndarray:
     for s in scenes:
         if s.joints is not None:
             parts.append(np.asarray(s.joints, float).reshape(-1, 3))
-        if s.vertices is not None and len(s.vertices):
-            v = np.asarray(s.vertices, float)
-            parts.append(v[:: max(1, len(v) // max_vertices)])
+        for verts in (s.vertices, s.body_vertices):
+            if verts is not None and len(verts):
+                v = np.asarray(verts, float)
+                parts.append(v[:: max(1, len(v) // max_vertices)])
     pts = np.concatenate(parts)
     ground = pts.copy()
     ground[:, 1] = 0.0
@@ -161,21 +166,12 @@ def render(scene: Scene, camera: Camera, supersample: int = 2, ground_extent=Non
 
     prims: list[tuple[float, int, object]] = []  # (depth, kind, payload)
     if scene.vertices is not None and scene.faces is not None and len(scene.faces):
-        v = np.asarray(scene.vertices, float)
-        f = np.asarray(scene.faces, np.int64)
-        tri = v[f]  # (F, 3, 3)
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        centroid = tri.mean(1)
-        front = np.einsum("fk,fk->f", n, centroid - np.asarray(cam.eye)) < 0
-        px, depth = cam.project(tri[front])
-        shade = 0.38 + 0.62 * np.clip(n[front] @ LIGHT, 0, 1)
-        colours = (np.asarray(OBJECT)[None] * shade[:, None]).astype(int)
-        # plain Python values in one conversion each (Pillow takes flat [x0, y0, x1, ...] lists)
-        for d, poly, c in zip(depth.mean(1).tolist(), px.reshape(-1, 6).tolist(), colours.tolist()):
-            prims.append((d, 0, (poly, tuple(c))))
+        prims.extend(_mesh_prims(cam, scene.vertices, scene.faces, OBJECT))
+    body = scene.body_vertices is not None and scene.body_faces is not None and len(scene.body_faces)
+    if body:
+        prims.extend(_mesh_prims(cam, scene.body_vertices, scene.body_faces, BODY))
     if scene.joints is not None:
-        prims.extend(_skeleton_prims(cam, np.asarray(scene.joints, float), scene.contacts))
+        prims.extend(_skeleton_prims(cam, np.asarray(scene.joints, float), scene.contacts, bones=not body))
     prims.sort(key=lambda p: -p[0])
     for _, kind, payload in prims:
         if kind == 0:
@@ -190,15 +186,35 @@ def render(scene: Scene, camera: Camera, supersample: int = 2, ground_extent=Non
     return img
 
 
-def _skeleton_prims(cam: Camera, joints: np.ndarray, contacts: np.ndarray | None) -> list:
+def _mesh_prims(cam: Camera, vertices: np.ndarray, faces: np.ndarray, colour) -> list:
+    """Flat-shaded front faces of a mesh (world vertices (V, 3), faces (F, 3)) as polygons."""
+    v = np.asarray(vertices, float)
+    f = np.asarray(faces, np.int64)
+    tri = v[f]  # (F, 3, 3)
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    centroid = tri.mean(1)
+    front = np.einsum("fk,fk->f", n, centroid - np.asarray(cam.eye)) < 0
+    px, depth = cam.project(tri[front])
+    shade = 0.38 + 0.62 * np.clip(n[front] @ LIGHT, 0, 1)
+    colours = (np.asarray(colour)[None] * shade[:, None]).astype(int)
+    # plain Python values in one conversion each (Pillow takes flat [x0, y0, x1, ...] lists)
+    return [(d, 0, (poly, tuple(c))) for d, poly, c in zip(depth.mean(1).tolist(), px.reshape(-1, 6).tolist(),
+                                                           colours.tolist())]
+
+
+def _skeleton_prims(cam: Camera, joints: np.ndarray, contacts: np.ndarray | None, bones: bool = True) -> list:
+    """Bones and the head (unless ``bones`` is False: a body surface is drawn instead), and the
+    joints in contact as green dots."""
     prims: list = []
     jpx, jdepth = cam.project(joints)
     body_w, finger_w = max(2, round(cam.height / 80)), max(1, round(cam.height / 220))
-    for (child, parent), (colour, finger) in zip(BONES, _BONE_STYLE):
-        d = 0.5 * (jdepth[child] + jdepth[parent]) - 1e-3  # bones just in front of a touching face
-        prims.append((float(d), 1, ([tuple(jpx[parent]), tuple(jpx[child])], colour, finger_w if finger else body_w)))
-    head = JOINT_NAMES.index("head")
-    prims.append((float(jdepth[head]), 2, (tuple(jpx[head]), body_w * 2.2, CENTRE)))
+    if bones:
+        for (child, parent), (colour, finger) in zip(BONES, _BONE_STYLE):
+            d = 0.5 * (jdepth[child] + jdepth[parent]) - 1e-3  # bones just in front of a touching face
+            prims.append((float(d), 1, ([tuple(jpx[parent]), tuple(jpx[child])], colour, finger_w if finger else body_w)))
+        head = JOINT_NAMES.index("head")
+        prims.append((float(jdepth[head]), 2, (tuple(jpx[head]), body_w * 2.2, CENTRE)))
     if contacts is not None:
         for j in np.flatnonzero(np.asarray(contacts, bool)):
             prims.append((float(jdepth[j]) - 2e-3, 2, (tuple(jpx[j]), body_w * 0.9, CONTACT)))

@@ -49,6 +49,8 @@ def _check_sequences(path: str, table: pa.Table, object_ids: set[str] | None, ou
     nf = table.column("num_frames").to_numpy()
     ids = table.column("sequence_id").to_pylist()
     cols = {name: to_frames(table.column(name), w) for name, w in PER_FRAME.items()}
+    body = {name: (to_frames(table.column(name), w) if name in table.column_names else [None] * len(nf))
+            for name, w in (("body_poses", 156), ("body_trans", 3))}
     kinds = (pc.struct_field(table.column("provenance"), "kind").to_pylist() if "provenance" in table.column_names
              else [None] * len(ids))
     for i, sid in enumerate(ids):
@@ -59,6 +61,11 @@ def _check_sequences(path: str, table: pa.Table, object_ids: set[str] | None, ou
         for name in ("joints", "hand_rot", "obj_rot6d", "obj_trans"):
             if not np.isfinite(cols[name][i]).all():
                 out.append(f"{where}: {name} contains NaN or inf")
+        for name, rows in body.items():
+            if rows[i] is not None and (len(rows[i]) != nf[i] or not np.isfinite(rows[i]).all()):
+                out.append(f"{where}: {name} has {len(rows[i])} frames (num_frames {nf[i]}) or values not finite")
+        if (body["body_poses"][i] is None) != (body["body_trans"][i] is None):
+            out.append(f"{where}: body_poses and body_trans must both be given or both be null")
         j = cols["joints"][i].reshape(-1, 52, 3)
         # a skeleton must keep its bones; a generated one is a model's output, whose bone-length
         # error is a quality metric (quality.bone_length_error, in the report), not a broken file

@@ -19,8 +19,23 @@ from pathlib import Path
 
 import numpy as np
 
-from .render import (BACKGROUND, CENTRE, CONTACT, GRID, GROUND, LEFT, LIGHT, OBJECT, RIGHT, Scene, fit_camera,
-                     render, scene_points, world_vertices)
+from .render import (
+    BACKGROUND,
+    BODY,
+    CENTRE,
+    CONTACT,
+    GRID,
+    GROUND,
+    LEFT,
+    LIGHT,
+    OBJECT,
+    RIGHT,
+    Scene,
+    fit_camera,
+    render,
+    scene_points,
+    world_vertices,
+)
 from .skeleton import BONES, JOINT_NAMES
 
 FORMATS = (".html", ".gif", ".mp4")
@@ -30,7 +45,8 @@ FORMATS = (".html", ".gif", ".mp4")
 class ViewerSequence:
     """One sequence to show: joints (T, 52, 3), obj_R (T, 3, 3), obj_t (T, 3), contacts (T, 52)
     bool or None, the object mesh vertices (V, 3) in its own frame with faces (F, 3) (None: no
-    object), fps, and a title and caption lines for the page."""
+    object), fps, a title and caption lines for the page, and the body's surface when there is
+    one (vertices (T, V', 3) world, faces (F', 3)): it is drawn instead of the bones."""
 
     joints: np.ndarray
     obj_R: np.ndarray | None
@@ -41,6 +57,8 @@ class ViewerSequence:
     fps: float = 30.0
     title: str = "sequence"
     caption: tuple[str, ...] = ()
+    body_vertices: np.ndarray | None = None
+    body_faces: np.ndarray | None = None
 
     def __post_init__(self):
         self.joints = np.asarray(self.joints, np.float32)
@@ -60,6 +78,11 @@ class ViewerSequence:
             raise ValueError(f"contacts: expected shape ({T}, 52), got {np.shape(self.contacts)}")
         if not self.fps > 0:
             raise ValueError(f"fps: must be positive, got {self.fps}")
+        if self.body_vertices is not None:
+            if np.ndim(self.body_vertices) != 3 or np.shape(self.body_vertices)[0] != T or np.shape(self.body_vertices)[2] != 3:
+                raise ValueError(f"body_vertices: expected shape ({T}, V, 3), got {np.shape(self.body_vertices)}")
+            if self.body_faces is None or np.ndim(self.body_faces) != 2 or np.shape(self.body_faces)[1] != 3:
+                raise ValueError(f"body_faces: expected shape (F, 3), got {np.shape(self.body_faces)}")
 
     @property
     def num_frames(self) -> int:
@@ -67,12 +90,15 @@ class ViewerSequence:
 
     def scene(self, t: int) -> Scene:
         verts = None if self.vertices is None else world_vertices(self.vertices, self.obj_R[t], self.obj_t[t])
-        return Scene(self.joints[t], verts, self.faces, None if self.contacts is None else self.contacts[t])
+        body = None if self.body_vertices is None else self.body_vertices[t]
+        return Scene(self.joints[t], verts, self.faces, None if self.contacts is None else self.contacts[t],
+                     body, self.body_faces)
 
 
-def from_dataset(location: str, sequence_id: str) -> ViewerSequence:
+def from_dataset(location: str, sequence_id: str, smplh_dir: str | Path | None = None) -> ViewerSequence:
     """The row ``sequence_id`` of the dataset at ``location`` and its object's mesh; KeyError
-    naming close ids when there is no such row."""
+    naming close ids when there is no such row. With ``smplh_dir`` (SMPL-H model files), the body's
+    surface too: from the row's SMPL-H parameters, or fitted to its joints when it has none."""
     import pyarrow as pa
     import pyarrow.compute as pc
 
@@ -103,8 +129,19 @@ def from_dataset(location: str, sequence_id: str) -> ViewerSequence:
                f"{rec.fps:g} fps · split {rec.split}",
                f"source {rec.source_sequence_id}" + (f" · {'accepted' if q.accepted else 'rejected: ' + str(q.reject_reason)}"),
                *(f"“{t}”" for t in rec.texts[:3]), *([metrics] if metrics else []))
+    body_v = body_f = None
+    if smplh_dir is not None:
+        from .export.smplh import available_gender, with_body
+        from .sources.smplh import smplh_mesh
+
+        body, fit = with_body(rec, smplh_dir)
+        betas = body.betas if body.betas is not None else np.zeros(10, np.float32)
+        body_v, body_f = smplh_mesh(smplh_dir, body.body_poses, betas, body.body_trans,
+                                    available_gender(smplh_dir, body.gender))
+        caption += ((f"body: SMPL-H fitted to the joints, {fit.mean_error * 1e3:.1f} mm mean joint error" if fit else
+                     "body: the row's SMPL-H parameters"),)
     return ViewerSequence(rec.joints, rec.obj_R, rec.obj_t, verts, faces, rec.contacts, rec.fps, rec.sequence_id,
-                          caption)
+                          caption, body_v, body_f)
 
 
 def _motion_points(seq: ViewerSequence, frames: int = 24) -> np.ndarray:
@@ -133,6 +170,7 @@ def html_page(seq: ViewerSequence, width: int = 720, height: int = 540) -> str:
         "verts": _b64(np.asarray(seq.vertices).reshape(-1), np.float32) if has_obj else None,
         "faces": _b64(np.asarray(seq.faces).reshape(-1), np.int32) if has_obj else None,
         "contacts": _b64(np.asarray(seq.contacts).reshape(-1), np.uint8) if seq.contacts is not None else None,
+        **_body_data(seq),
         "bones": BONES.tolist(),
         "boneColour": [_rgb(LEFT if JOINT_NAMES[c].startswith("left") else RIGHT if JOINT_NAMES[c].startswith("right")
                             else CENTRE) for c, _ in BONES],
@@ -145,6 +183,19 @@ def html_page(seq: ViewerSequence, width: int = 720, height: int = 540) -> str:
     return (_PAGE.replace("__TITLE__", escape(seq.title)).replace("__CAPTION__", caption)
             .replace("__W__", str(width)).replace("__H__", str(height)).replace("__MAX__", str(T - 1))
             .replace("__DATA__", json.dumps(data).replace("</", "<\\/")).replace("__SCRIPT__", _SCRIPT))
+
+
+def _body_data(seq: ViewerSequence) -> dict:
+    """The body's surface for the page: vertices as 16-bit steps of their bounding box (0.05 mm
+    for a 3 m box; half the bytes of float32), faces int32; nothing when there is no body."""
+    if seq.body_vertices is None:
+        return {"body": None}
+    v = np.asarray(seq.body_vertices, np.float64)
+    lo, hi = v.min((0, 1)), v.max((0, 1))
+    q = np.round((v - lo) / np.maximum(hi - lo, 1e-9) * 65535).astype(np.uint16)
+    return {"body": {"nv": int(v.shape[1]), "lo": lo.tolist(), "step": (np.maximum(hi - lo, 1e-9) / 65535).tolist(),
+                     "verts": _b64(q.reshape(-1), np.uint16), "faces": _b64(np.asarray(seq.body_faces).reshape(-1), np.int32),
+                     "colour": list(BODY)}}
 
 
 def _rgb(c) -> str:
@@ -243,6 +294,8 @@ _SCRIPT = r"""
   const R = D.rot ? new Float32Array(bytes(D.rot)) : null, Tr = D.trans ? new Float32Array(bytes(D.trans)) : null;
   const V = D.verts ? new Float32Array(bytes(D.verts)) : null, F = D.faces ? new Int32Array(bytes(D.faces)) : null;
   const C = D.contacts ? new Uint8Array(bytes(D.contacts)) : null;
+  const BQ = D.body ? new Uint16Array(bytes(D.body.verts)) : null, BF = D.body ? new Int32Array(bytes(D.body.faces)) : null;
+  const bworld = new Float32Array(D.body ? D.body.nv * 3 : 0);
   const canvas = document.getElementById("view"), ctx = canvas.getContext("2d");
   const slider = document.getElementById("frame"), label = document.getElementById("label");
   const playBtn = document.getElementById("play"), speed = document.getElementById("speed");
@@ -266,6 +319,20 @@ _SCRIPT = r"""
     const cz = px * B.f[0] + py * B.f[1] + pz * B.f[2], d = Math.max(cz, 1e-3);
     return [0.5 * D.width + B.focal * cx / d, 0.5 * D.height - B.focal * cy / d, cz];
   }
+  function faces(B, world, F, oc, prims) {
+    for (let k = 0; k < F.length; k += 3) {
+      const a = 3 * F[k], b = 3 * F[k + 1], c = 3 * F[k + 2];
+      const ux = world[b] - world[a], uy = world[b + 1] - world[a + 1], uz = world[b + 2] - world[a + 2];
+      const vx = world[c] - world[a], vy = world[c + 1] - world[a + 1], vz = world[c + 2] - world[a + 2];
+      let nx_ = uy * vz - uz * vy, ny_ = uz * vx - ux * vz, nz_ = ux * vy - uy * vx;
+      const nl = Math.hypot(nx_, ny_, nz_) || 1e-12; nx_ /= nl; ny_ /= nl; nz_ /= nl;
+      const gx = (world[a] + world[b] + world[c]) / 3 - B.eye[0], gy = (world[a + 1] + world[b + 1] + world[c + 1]) / 3 - B.eye[1], gz = (world[a + 2] + world[b + 2] + world[c + 2]) / 3 - B.eye[2];
+      if (nx_ * gx + ny_ * gy + nz_ * gz >= 0) continue;
+      const pa = proj(B, world[a], world[a + 1], world[a + 2]), pb = proj(B, world[b], world[b + 1], world[b + 2]), pc = proj(B, world[c], world[c + 1], world[c + 2]);
+      const s = 0.38 + 0.62 * Math.max(0, Math.min(1, nx_ * D.light[0] + ny_ * D.light[1] + nz_ * D.light[2]));
+      prims.push([(pa[2] + pb[2] + pc[2]) / 3, 0, pa, pb, pc, "rgb(" + Math.floor(oc[0] * s) + "," + Math.floor(oc[1] * s) + "," + Math.floor(oc[2] * s) + ")"]);
+    }
+  }
   function draw() {
     const B = basis(), t = frame, col = D.colours;
     ctx.fillStyle = col.background; ctx.fillRect(0, 0, D.width, D.height);
@@ -287,25 +354,20 @@ _SCRIPT = r"""
         world[3 * i + 1] = m[3] * x + m[4] * y + m[5] * z + tt[1];
         world[3 * i + 2] = m[6] * x + m[7] * y + m[8] * z + tt[2];
       }
-      for (let k = 0; k < F.length; k += 3) {
-        const a = 3 * F[k], b = 3 * F[k + 1], c = 3 * F[k + 2];
-        const ux = world[b] - world[a], uy = world[b + 1] - world[a + 1], uz = world[b + 2] - world[a + 2];
-        const vx = world[c] - world[a], vy = world[c + 1] - world[a + 1], vz = world[c + 2] - world[a + 2];
-        let nx_ = uy * vz - uz * vy, ny_ = uz * vx - ux * vz, nz_ = ux * vy - uy * vx;
-        const nl = Math.hypot(nx_, ny_, nz_) || 1e-12; nx_ /= nl; ny_ /= nl; nz_ /= nl;
-        const gx = (world[a] + world[b] + world[c]) / 3 - B.eye[0], gy = (world[a + 1] + world[b + 1] + world[c + 1]) / 3 - B.eye[1], gz = (world[a + 2] + world[b + 2] + world[c + 2]) / 3 - B.eye[2];
-        if (nx_ * gx + ny_ * gy + nz_ * gz >= 0) continue;
-        const pa = proj(B, world[a], world[a + 1], world[a + 2]), pb = proj(B, world[b], world[b + 1], world[b + 2]), pc = proj(B, world[c], world[c + 1], world[c + 2]);
-        const s = 0.38 + 0.62 * Math.max(0, Math.min(1, nx_ * D.light[0] + ny_ * D.light[1] + nz_ * D.light[2]));
-        const oc = col.object;
-        prims.push([(pa[2] + pb[2] + pc[2]) / 3, 0, pa, pb, pc, "rgb(" + Math.floor(oc[0] * s) + "," + Math.floor(oc[1] * s) + "," + Math.floor(oc[2] * s) + ")"]);
-      }
+      faces(B, world, F, col.object, prims);
+    }
+    if (BQ) {
+      const nb = D.body.nv, o = t * nb * 3, lo = D.body.lo, st = D.body.step;
+      for (let i = 0; i < 3 * nb; i++) bworld[i] = lo[i % 3] + st[i % 3] * BQ[o + i];
+      faces(B, bworld, BF, D.body.colour, prims);
     }
     const jp = [];
     for (let j = 0; j < 52; j++) { const o = (t * 52 + j) * 3; jp.push(proj(B, J[o], J[o + 1], J[o + 2])); }
     const bw = Math.max(2, Math.round(D.height / 80)), fw = Math.max(1, Math.round(D.height / 220));
-    D.bones.forEach((bn, i) => prims.push([0.5 * (jp[bn[0]][2] + jp[bn[1]][2]) - 1e-3, 1, jp[bn[1]], jp[bn[0]], D.finger[i] ? fw : bw, D.boneColour[i]]));
-    prims.push([jp[D.head][2], 2, jp[D.head], bw * 2.2, col.centre]);
+    if (!BQ) {  // a body's surface is drawn instead of the bones
+      D.bones.forEach((bn, i) => prims.push([0.5 * (jp[bn[0]][2] + jp[bn[1]][2]) - 1e-3, 1, jp[bn[1]], jp[bn[0]], D.finger[i] ? fw : bw, D.boneColour[i]]));
+      prims.push([jp[D.head][2], 2, jp[D.head], bw * 2.2, col.centre]);
+    }
     if (C) for (let j = 0; j < 52; j++) if (C[t * 52 + j]) prims.push([jp[j][2] - 2e-3, 2, jp[j], bw * 0.9, col.contact]);
     prims.sort((p, q2) => q2[0] - p[0]);
     ctx.lineCap = "round";

@@ -15,11 +15,12 @@ import hashlib
 
 import pyarrow as pa
 
-FORMAT_VERSION = 5
+FORMAT_VERSION = 6
 
 NUM_JOINTS = 52
 JOINT_DIMS = NUM_JOINTS * 3  # 156
 HAND_ROT_DIMS = 30
+BODY_POSE_DIMS = NUM_JOINTS * 3  # SMPL-H axis-angle poses, 156
 ROT6D_DIMS = 6
 TRANS_DIMS = 3
 FOOT_CONTACT_JOINTS = 4  # left ankle, left foot, right ankle, right foot (FACTS §1)
@@ -107,6 +108,12 @@ SEQUENCE_SCHEMA = pa.schema(
         pa.field("num_frames", pa.int32(), nullable=False),
         pa.field("betas", _list(pa.float32())),
         pa.field("gender", pa.string()),
+        # SMPL-H parameters of the body (v6) when the row has them (read from SMPL-H data without
+        # conversion, or fitted to the joints): axis-angle poses (T, 156: global orientation, 21 body,
+        # 15 + 15 hand joints, absolute) and translations (T, 3), with ``betas`` and ``gender``;
+        # null for a row of joints only
+        pa.field("body_poses", _frames(BODY_POSE_DIMS)),
+        pa.field("body_trans", _frames(TRANS_DIMS)),
         pa.field("joints", _frames(JOINT_DIMS), nullable=False),
         pa.field("hand_rot", _frames(HAND_ROT_DIMS), nullable=False),
         pa.field("obj_rot6d", _frames(ROT6D_DIMS), nullable=False),
@@ -168,6 +175,7 @@ ADDED_FIELDS: dict[int, tuple[tuple[str, ...], ...]] = {
         ("sequences", "quality", "implausible_rest"),
         ("objects", "solid_vertices"), ("objects", "solid_faces")),
     5: (("sequences", "quality", "rest_pose_changed"),),
+    6: (("sequences", "body_poses"), ("sequences", "body_trans")),
 }
 
 

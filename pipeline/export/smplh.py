@@ -35,7 +35,7 @@ SHAPE_ROUNDS = 50  # at most; they stop when the betas settle
 CHUNK = 64
 SMOOTH = 1e-6  # weight of the squared change of the joint rotations (Frobenius) between neighbouring frames
 PRIOR = 1e-8  # weight of the squared pose (keeps the twist of under-determined joints small)
-SHAPE_PRIOR = 1e-8  # weight of the squared betas (they are well determined by the bone lengths)
+SHAPE_RIDGE = 1e-6  # m^2 per joint per unit beta^2: a beta of 3 must buy 3 mm of joint error (betas are N(0, 1))
 
 
 @dataclass
@@ -64,15 +64,27 @@ def available_gender(model_dir: str | Path, gender: str | None) -> str:
     raise AssertionError("unreachable")
 
 
-def check_model_dir(model_dir: str | Path | None) -> None:
-    """ExportError unless ``model_dir`` holds an SMPL-H model smplx can load."""
+def check_model_dir(model_dir: str | Path | None, option: str = "--smplh-dir") -> None:
+    """ExportError (naming ``option``) unless ``model_dir`` holds an SMPL-H model smplx can load."""
     if model_dir is None:
-        raise ExportError("--smplh-dir: the smplh format fits SMPL-H to the joints and needs a folder of "
+        raise ExportError(f"{option}: the smplh format fits SMPL-H to the joints and needs a folder of "
                           "SMPL-H model files (licensed: never shipped)")
     try:
         smplh_model(model_dir, available_gender(model_dir, None))
     except SmplhUnavailable as exc:
-        raise ExportError(f"--smplh-dir: {exc}") from None
+        raise ExportError(f"{option}: {exc}") from None
+
+
+def with_body(rec, model_dir: str | Path):
+    """``rec`` (a SequenceRecord) with SMPL-H parameters fitted to its joints (body_poses,
+    body_trans, betas, gender) and the fit; a row that has parameters keeps them."""
+    from dataclasses import replace
+
+    if rec.body_poses is not None:
+        return rec, None
+    fit = fit_smplh(model_dir, rec.joints, rec.gender)
+    return replace(rec, body_poses=fit.poses.astype(np.float32), body_trans=fit.trans.astype(np.float32),
+                   betas=fit.betas.astype(np.float32), gender=fit.gender), fit
 
 
 def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -134,7 +146,9 @@ def analytic_poses(rest: np.ndarray, joints: np.ndarray) -> np.ndarray:
 def shape_from_rotations(template: np.ndarray, dirs: np.ndarray, G: np.ndarray, joints: np.ndarray) -> np.ndarray:
     """The betas (B,) that best place ``joints`` (N, 52, 3) given the global joint rotations G
     (N, 52, 3, 3), each frame's translation free: linear least squares, since with the rotations
-    fixed the joints are linear in the rest joints ``template + dirs @ betas`` ((52, 3), (52, 3, B))."""
+    fixed the joints are linear in the rest joints ``template + dirs @ betas`` ((52, 3), (52, 3, B)),
+    with a ridge (:data:`SHAPE_RIDGE`) that keeps the betas of a skeleton the model's shapes
+    cannot reach from growing without bound (they are unit-variance coefficients)."""
     N, B = len(joints), dirs.shape[-1]
     A = np.zeros((N, NUM_JOINTS, 3))
     M = np.zeros((N, NUM_JOINTS, 3, B))
@@ -234,7 +248,7 @@ def fit_smplh(model_dir: str | Path, joints: np.ndarray, gender: str | None = No
             if len(chain) > 1:  # on rotation matrices: axis-angle jumps where the angle passes pi
                 R = axis_angle_to_matrix_torch(chain.reshape(len(chain), NUM_JOINTS, 3))
                 smooth = ((R[1:] - R[:-1]) ** 2).sum((-1, -2, -3)).mean()
-            return err + SMOOTH * smooth + PRIOR * (poses[:, 3:] ** 2).sum(-1).mean() + SHAPE_PRIOR * (betas ** 2).sum()
+            return err + SMOOTH * smooth + PRIOR * (poses[:, 3:] ** 2).sum(-1).mean() 
 
         _lbfgs([poses, trans], loss, iterations)
         return poses.detach(), trans.detach()
@@ -267,8 +281,9 @@ def fit_smplh(model_dir: str | Path, joints: np.ndarray, gender: str | None = No
 class SmplhWriter:
     """``sequences/<sequence id>.npz`` per row, AMASS-style: poses (T, 156), trans (T, 3), betas
     (B,), gender, mocap_framerate; and beside them the row's object motion (obj_rot (T, 3, 3),
-    obj_trans (T, 3)), object_id, object_category and texts. The fit's residual per sequence
-    (mean and max joint error, mm) goes to the manifest."""
+    obj_trans (T, 3)), object_id, object_category and texts. A row with SMPL-H parameters keeps
+    them; the others are fitted. The joint error of each (mean and max, mm, and whether it was
+    fitted) goes to the manifest."""
 
     name, version = "smplh", 1
 
@@ -277,14 +292,20 @@ class SmplhWriter:
         self.residuals: dict[str, dict] = {}
 
     def add(self, rec, tally) -> None:
-        fit = fit_smplh(self.model_dir, rec.joints, rec.gender)
+        body, fit = with_body(rec, self.model_dir)
+        gender = body.gender or "neutral"
+        if fit is None:  # the row's own parameters: measured, not refitted
+            betas = body.betas if body.betas is not None else np.zeros(10, np.float32)
+            err = np.linalg.norm(smplh_joints(self.model_dir, body.body_poses, betas, body.body_trans,
+                                              available_gender(self.model_dir, gender)) - rec.joints, axis=-1)
+            fit = BodyFit(body.body_poses, body.body_trans, betas, gender, float(err.mean()), float(err.max()))
         self.output.write(f"sequences/{rec.sequence_id}.npz", npz_bytes({
             "poses": fit.poses, "trans": fit.trans, "betas": fit.betas, "gender": np.array(fit.gender),
             "mocap_framerate": np.float64(rec.fps), "obj_rot": rec.obj_R, "obj_trans": rec.obj_t,
             "object_id": np.array(rec.object_id), "object_category": np.array(rec.object_category),
             "texts": np.array(list(rec.texts), dtype=str)}))
         self.residuals[rec.sequence_id] = {"mean_mm": round(fit.mean_error * 1e3, 3),
-                                           "max_mm": round(fit.max_error * 1e3, 3)}
+                                           "max_mm": round(fit.max_error * 1e3, 3), "fitted": body is not rec}
 
     def finish(self) -> dict:
         means = [r["mean_mm"] for r in self.residuals.values()]

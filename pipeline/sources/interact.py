@@ -81,6 +81,10 @@ def read_interact_sequence(seq_dir: str | Path, smplh_dir: str | Path | None = N
             f"{seq_dir.name}: no precomputed joints (joints.npy, or 'joints' in human.npz) and no SMPL-H "
             "model folder; give the source a smplh_dir or precompute the joints")
     name = str(np.asarray(obj["name"]).item())
+    T = len(joints)
+    body = {}
+    if np.shape(human.get("poses")) == (T, 156) and np.shape(human.get("trans")) == (T, 3):
+        body = {"body_poses": np.asarray(human["poses"], np.float32), "body_trans": np.asarray(human["trans"], np.float32)}
     texts = ()
     if (seq_dir / "text.txt").is_file():
         texts = tuple(line.strip() for line in (seq_dir / "text.txt").read_text().splitlines() if line.strip())
@@ -90,7 +94,7 @@ def read_interact_sequence(seq_dir: str | Path, smplh_dir: str | Path | None = N
         obj_t=np.asarray(obj["trans"], dtype=np.float64), fps=FPS, texts=texts,
         betas=np.asarray(human["betas"], dtype=np.float64).ravel() if "betas" in human else None,
         gender=str(np.asarray(human["gender"]).item()) if "gender" in human else None,
-        mesh=MeshRef(str(object_mesh(root, name)), category_of(name)),
+        mesh=MeshRef(str(object_mesh(root, name)), category_of(name)), **body,
     )
     try:
         return canonicalise(seq, up_axis)

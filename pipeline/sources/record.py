@@ -48,6 +48,10 @@ class RawSequence:
     object_name: str | None = None
     mesh: MeshRef | None = None
     extra: dict = field(default_factory=dict)
+    # SMPL-H parameters the joints came from, when the reader has them: poses (T, 156) axis-angle,
+    # trans (T, 3). Kept only where no conversion touches the motion (y up and 30 fps already).
+    body_poses: np.ndarray | None = None
+    body_trans: np.ndarray | None = None
 
 
 def validate_raw(seq: RawSequence) -> None:
@@ -165,6 +169,10 @@ def canonicalise(seq: RawSequence, up_axis: str) -> RawSequence:
     validate_raw(seq)
     if up_axis == "auto":
         up_axis = detect_up_axis(seq.joints)
+    if seq.body_poses is not None and (up_axis == "z" or abs(seq.fps - CANONICAL_FPS) > 1e-9):
+        # turning or resampling SMPL-H parameters needs the model (the root turns about its rest
+        # joint); the row keeps its joints only, and an smplh export fits them again
+        seq = replace(seq, body_poses=None, body_trans=None)
     if up_axis == "z":
         seq = z_up_to_y_up(seq)
     out = resample(seq)

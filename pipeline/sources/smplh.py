@@ -63,7 +63,7 @@ def smplh_model(model_dir: str | Path, gender: str = "neutral", num_betas: int =
     st = path.stat()
     try:
         return _load(str(path), (st.st_mtime_ns, st.st_size), num_betas), path
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 -- smplx raises whatever a bad file makes it raise
         raise SmplhUnavailable(f"cannot load SMPL-H from {path}: {exc}") from None
 
 
@@ -75,17 +75,30 @@ def smplh_joints(model_dir: str | Path, poses: np.ndarray, betas: np.ndarray, tr
     Betas beyond the model's shape space must be zero (smplx reads at most 10 unless the file holds
     300); fewer are padded with zeros. ValueError names the bad argument; SmplhUnavailable says
     why the model cannot be used."""
+    out, _ = _forward(model_dir, poses, betas, trans, gender)
+    return out.joints[:, :52].numpy().astype(np.float64)
+
+
+def smplh_mesh(model_dir: str | Path, poses: np.ndarray, betas: np.ndarray, trans: np.ndarray,
+               gender: str = "neutral") -> tuple[np.ndarray, np.ndarray]:
+    """The SMPL-H body's surface for the same arguments as :func:`smplh_joints`: vertices
+    (T, V, 3) float32, metres, and the model's faces (F, 3)."""
+    out, model = _forward(model_dir, poses, betas, trans, gender)
+    return out.vertices.numpy().astype(np.float32), np.asarray(model.faces, np.int64)
+
+
+def _forward(model_dir, poses, betas, trans, gender):
     try:
         import smplx  # noqa: F401
         import torch
     except ImportError:
         raise SmplhUnavailable("computing joints from SMPL-H needs the 'smplx' package "
                                "(pip install 'light-hoi[smplh]')") from None
-    poses = np.asarray(poses, dtype=np.float32)
+    poses = np.array(poses, dtype=np.float32)  # a copy: torch wants writable arrays
     if poses.ndim != 2 or poses.shape[1] != 156:
         raise ValueError(f"poses: expected shape (T, 156), got {poses.shape}")
     T = poses.shape[0]
-    trans = np.asarray(trans, dtype=np.float32)
+    trans = np.array(trans, dtype=np.float32)
     if trans.shape != (T, 3):
         raise ValueError(f"trans: expected shape ({T}, 3), got {trans.shape}")
     b = np.asarray(betas, dtype=np.float32).ravel()
@@ -106,4 +119,4 @@ def smplh_joints(model_dir: str | Path, poses: np.ndarray, betas: np.ndarray, tr
             right_hand_pose=torch.from_numpy(poses[:, 111:156]),
             transl=torch.from_numpy(trans),
         )
-    return out.joints[:, :52].numpy().astype(np.float64)
+    return out, model

@@ -163,3 +163,43 @@ def test_viewer_plays_and_its_slider_changes_the_frame(browser, augmented_datase
     assert page.evaluate("window.hoiViewer.frame()") == held and page.inner_text("#play") == "Play"
     assert not errors, errors
     page.close()
+
+
+def _share(img: np.ndarray, colour, spread: float = 0.04) -> float:
+    """Fraction of pixels that are ``colour`` shaded (scaled by one factor in [0.35, 1.02] for all
+    three channels, within ``spread``): the flat shading of a face of that colour."""
+    r = img / np.asarray(colour, float)
+    return float(((r.max(-1) - r.min(-1) < spread) & (r.mean(-1) > 0.35) & (r.mean(-1) < 1.02)).mean())
+
+
+def test_viewer_draws_the_body_surface_when_given_smplh_models(browser, tiny_dataset, tmp_path):
+    """With --smplh-dir (a made-up model: a blob of skin per joint), the page draws the body's
+    surface in the body colour and no bones; the skeleton page of the same row draws bones."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "pipeline"))
+    from made_up_smplh import write_smplh_model
+
+    from pipeline.render import BODY, LEFT
+
+    pytest.importorskip("smplx")
+    write_smplh_model(tmp_path / "models", "neutral")
+    sid = Dataset.open(str(tiny_dataset)).read("sequences", columns=["sequence_id"]).column(0)[0].as_py()
+    shots = {}
+    for name, extra in (("skeleton", []), ("body", ["--smplh-dir", str(tmp_path / "models")])):
+        out = tmp_path / f"{name}.html"
+        assert main(["view", str(tiny_dataset), sid, "--out", str(out), *extra]) == 0
+        page, errors = _open(browser, out)
+        page.wait_for_selector("body[data-ready='1']")
+        shots[name] = _pixels(page.locator("#view").screenshot())
+        _keep(f"viewer-{name}.png", page.locator("#view").screenshot())
+        _not_blank(shots[name], min_fraction=0.01)
+        if name == "body":
+            assert "body: SMPL-H fitted to the joints" in page.inner_text("body")
+            page.locator("#frame").focus()
+            page.keyboard.press("End")
+            assert _changed(shots[name], _pixels(page.locator("#view").screenshot())) > 0.001
+        assert not errors, errors
+        page.close()
+    assert _share(shots["body"], BODY) > 0.002 and _share(shots["skeleton"], BODY) < 0.0005
+    assert _share(shots["skeleton"], LEFT) > 0.002 and _share(shots["body"], LEFT) < 0.0005

@@ -167,3 +167,35 @@ def test_a_run_whose_dataset_is_gone_still_samples(tiny_dataset, tmp_path, capsy
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert code == 2 and len(lines) == 1 and str(data) in lines[0], err
     assert not (tmp_path / "no").exists()
+
+
+def test_samples_carry_a_fitted_body(run, box_id, tmp_path, capsys):
+    """--fit-body: each sample gets SMPL-H parameters fitted to its raw joints (a made-up model
+    here), the fit's error in its generation record; the joints stay the model's."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "pipeline"))
+    from made_up_smplh import write_smplh_model
+
+    from pipeline.sources.smplh import smplh_joints
+
+    pytest.importorskip("smplx")
+    models = tmp_path / "models"
+    write_smplh_model(models, "neutral")
+    args = ["--ckpt", str(run), "--text", "a person lifts a box", "--object", box_id, "--num", "2",
+            "--steps", STEPS, "--frames", "20", "--seed", "3"]
+    code, _, err = _sample(capsys, *args, "--out", str(tmp_path / "plain"))
+    assert code == 0, err
+    code, _, err = _sample(capsys, *args, "--fit-body", str(models), "--out", str(tmp_path / "bodies"))
+    assert code == 0, err
+    plain = {r.joints.tobytes(): r for r in records_from_table(Dataset.open(tmp_path / "plain").read("sequences"))}
+    for r in records_from_table(Dataset.open(tmp_path / "bodies").read("sequences")):
+        assert r.joints.tobytes() in plain and plain[r.joints.tobytes()].body_poses is None
+        assert r.body_poses.shape == (20, 156) and r.body_trans.shape == (20, 3) and r.gender == "neutral"
+        fit = json.loads(r.provenance.generation)["body_fit"]
+        err = np.linalg.norm(smplh_joints(models, r.body_poses, r.betas, r.body_trans) - r.joints, axis=-1)
+        assert fit["mean_mm"] == pytest.approx(err.mean() * 1e3, abs=0.01)
+    assert validate(str(tmp_path / "bodies")).ok
+    code, _, err = _sample(capsys, *args, "--fit-body", str(tmp_path / "nothing"), "--out", str(tmp_path / "none"))
+    assert code == 2 and "--fit-body:" in err and not (tmp_path / "none").exists()

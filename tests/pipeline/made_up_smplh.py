@@ -44,6 +44,16 @@ def _rest_joints() -> np.ndarray:
 REST = _rest_joints()
 
 
+def _faces(owner: np.ndarray) -> np.ndarray:
+    """Triangles within each joint's cloud of vertices (a small blob per joint when drawn)."""
+    out = []
+    for j in range(52):
+        mine = np.flatnonzero(owner == j)
+        n = len(mine) - 2
+        out.append(np.stack([mine[:n], mine[1:n + 1], mine[2:n + 2]], 1))
+    return np.concatenate(out).astype(np.int64)
+
+
 def made_up_model(seed: int = 0) -> dict:
     """The arrays of an SMPL-H model file, invented: every vertex belongs rigidly to one joint (a
     cloud of ~130 vertices centred on it), the joint regressor averages each cloud."""
@@ -62,12 +72,13 @@ def made_up_model(seed: int = 0) -> dict:
     parents[0] = 4294967295  # as in the released files; smplx sets the root's parent to -1
     return {
         "v_template": v_template,
-        "shapedirs": rng.normal(scale=0.01, size=(V, 3, NUM_BETAS)),
+        # each joint's cloud moves with its joint (as a body's surface does with its skeleton)
+        "shapedirs": rng.normal(scale=0.01, size=(52, 3, NUM_BETAS))[owner] + rng.normal(scale=0.001, size=(V, 3, NUM_BETAS)),
         "posedirs": np.zeros((V, 3, 51 * 9), dtype=np.float32),
         "J_regressor": J_regressor,
         "weights": weights,
         "kintree_table": np.stack([parents, np.arange(52)]),
-        "f": np.stack([np.arange(0, V - 2), np.arange(1, V - 1), np.arange(2, V)], 1)[::3].astype(np.int64),
+        "f": _faces(owner),
         # the PCA-hand variant's arrays (smplx reads them whatever use_pca is); a non-flat hand mean
         # so that reading poses relative to it would show
         "hands_componentsl": np.eye(45), "hands_componentsr": np.eye(45),

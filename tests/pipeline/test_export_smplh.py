@@ -99,7 +99,8 @@ def test_an_exported_file_read_back_through_the_smplh_path(model_dir, tmp_path):
         err = np.linalg.norm(back - r.joints, axis=-1)
         assert 0.001 < err.mean() < 0.01  # the 1% stays, the body is found
         residual = m["fit_residuals"][r.sequence_id]
-        assert residual == {"mean_mm": pytest.approx(err.mean() * 1e3, abs=1e-3), "max_mm": pytest.approx(err.max() * 1e3, abs=1e-3)}
+        assert residual == {"mean_mm": pytest.approx(err.mean() * 1e3, abs=1e-3),
+                            "max_mm": pytest.approx(err.max() * 1e3, abs=1e-3), "fitted": True}
         np.testing.assert_allclose(f["obj_trans"], r.obj_t)
 
 
@@ -110,3 +111,23 @@ def test_the_smplh_format_needs_a_model(tiny_dataset, tmp_path):
     with pytest.raises(ExportError, match="--smplh-dir: no SMPL-H model"):
         export_dataset(str(tiny_dataset), "smplh", tmp_path / "b", smplh_dir=tmp_path / "empty")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"]
+
+
+def test_animations_draw_the_body_instead_of_the_bones(model_dir, tiny_dataset, tmp_path):
+    from PIL import Image
+
+    from flows.cli import main
+    from pipeline.render import BODY, LEFT
+    from pipeline.shards.dataset import Dataset
+
+    sid = Dataset.open(str(tiny_dataset)).read("sequences", columns=["sequence_id"]).column(0)[0].as_py()
+
+    def share(img, colour):  # pixels of ``colour`` under flat shading
+        r = np.asarray(img.convert("RGB"), float) / np.asarray(colour, float)
+        return float(((r.max(-1) - r.min(-1) < 0.04) & (r.mean(-1) > 0.35) & (r.mean(-1) < 1.02)).mean())
+
+    for name, extra in (("skeleton", []), ("body", ["--smplh-dir", str(model_dir)])):
+        assert main(["view", str(tiny_dataset), sid, "--out", str(tmp_path / f"{name}.gif"), *extra]) == 0
+    skeleton, body = Image.open(tmp_path / "skeleton.gif"), Image.open(tmp_path / "body.gif")
+    assert share(body, BODY) > 0.002 and share(skeleton, BODY) < 0.0005
+    assert share(skeleton, LEFT) > 0.002 and share(body, LEFT) < 0.0005

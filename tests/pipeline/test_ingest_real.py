@@ -220,3 +220,33 @@ def test_omomo_pickle_end_to_end(tmp_path):
     for text in want:
         assert np.allclose(auto_rows[text]["joints"], rows[text]["joints"])
         assert np.allclose(auto_rows[text]["obj_R"], rows[text]["obj_R"])
+
+
+def test_smplh_parameters_of_a_source_are_kept_and_exported_without_a_refit(tmp_path):
+    """A y-up, 30 fps InterAct sequence with SMPL-H parameters keeps them (body_poses, body_trans);
+    one with joints only, and the z-up copy (turned on ingest), carry none. The smplh export writes
+    the kept parameters as they are (measured, not refitted) and fits the others."""
+    from pipeline.export import export_dataset
+    from pipeline.records import records_from_table
+
+    models = tmp_path / "models"
+    arrays = write_smplh_model(models, "male")
+    write_interact(tmp_path / "y" / "InterAct", "y", model=arrays)
+    write_interact(tmp_path / "z" / "InterAct", "z", model=arrays)
+    rows = {}
+    for up in ("y", "z"):
+        src = {"kind": "interact", "path": f"{up}/InterAct", "smplh_dir": "models", "up_axis": up}
+        report = ingest(recipe(tmp_path, src).with_output(tmp_path / f"ds_{up}"))
+        rows[up] = {r.texts[0]: r for r in records_from_table(Dataset.open(report.location).read("sequences"))}
+    poses, trans = smplh_pose(T)
+    kept = rows["y"]["someone turns with a box"]
+    np.testing.assert_allclose(kept.body_poses, poses, atol=1e-6)
+    np.testing.assert_allclose(kept.body_trans, trans, atol=1e-6)
+    assert rows["y"]["a person carries a box"].body_poses is None
+    assert all(r.body_poses is None and r.body_trans is None for r in rows["z"].values())
+    m = export_dataset(str(tmp_path / "ds_y"), "smplh", tmp_path / "out", smplh_dir=models)
+    by_id = m["fit_residuals"]
+    assert by_id[kept.sequence_id]["fitted"] is False and by_id[kept.sequence_id]["max_mm"] < 0.05
+    assert by_id[rows["y"]["a person carries a box"].sequence_id]["fitted"] is True
+    f = np.load(tmp_path / "out" / "sequences" / f"{kept.sequence_id}.npz")
+    np.testing.assert_allclose(f["poses"], poses, atol=1e-6)
