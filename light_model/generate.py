@@ -280,12 +280,13 @@ def fit_bodies(records: list[SequenceRecord], model_dir: str | None,
 
     out = []
     for i, r in enumerate(records):
-        body, fit = with_body(r, model_dir)
-        if fit is not None:
-            gen = {**json.loads(r.provenance.generation or "{}"),
-                   "body_fit": {"mean_mm": round(fit.mean_error * 1e3, 3), "max_mm": round(fit.max_error * 1e3, 3)}}
-            body = replace(body, provenance=replace(r.provenance, generation=json.dumps(gen, sort_keys=True)))
-        out.append(body)
+        gen = json.loads(r.provenance.generation or "{}")
+        try:
+            body, fit = with_body(r, model_dir)
+            gen["body_fit"] = {"mean_mm": round(fit.mean_error * 1e3, 3), "max_mm": round(fit.max_error * 1e3, 3)}
+        except ValueError as exc:  # joints not finite: the row stays joints only, and says why
+            body, gen["body_fit"] = r, f"not fitted: {exc}"
+        out.append(replace(body, provenance=replace(r.provenance, generation=json.dumps(gen, sort_keys=True))))
         say(f"fitted SMPL-H {i + 1}/{len(records)}")
     return out
 

@@ -191,7 +191,9 @@ def records_from_table(table: pa.Table) -> list[SequenceRecord]:
     contacts, feet = to_frames(c["contacts"], 52), to_frames(c["foot_contacts"], 4)
     prov, qual = c["provenance"].to_pylist(), c["quality"].to_pylist()
     betas = to_lists(c["betas"])
-    poses, body_t = to_frames(c["body_poses"], 156), to_frames(c["body_trans"], 3)
+    none = [None] * table.num_rows  # a file of format < 6, read as stored: no body columns
+    poses = to_frames(c["body_poses"], 156) if "body_poses" in c else none
+    body_t = to_frames(c["body_trans"], 3) if "body_trans" in c else none
     out = []
     for i in range(table.num_rows):
         q = dict(qual[i])

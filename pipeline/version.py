@@ -1,6 +1,6 @@
 """The code version recorded in datasets and hashed into work-item keys: the package version and a
 digest of the source of the packages whose code shapes the data (schemas, pipeline), leaving out
-the modules that only look at data (reports, pictures, the viewer, validation, export to other layouts): changing how a
+the modules that only look at data (reports, pictures, the viewer, validation, export to other layouts but the SMPL-H fit, which generated rows carry): changing how a
 build is reported must not recompute its items."""
 
 from __future__ import annotations
@@ -12,7 +12,8 @@ from pathlib import Path
 
 _PACKAGES = ("schemas", "pipeline")
 # read-only modules: they shape no row, model or shard (paths relative to the repository root)
-_LOOK_ONLY = ("pipeline/report/", "pipeline/export/", "pipeline/render.py", "pipeline/viewer.py", "pipeline/validate.py",
+_LOOK_ONLY = ("pipeline/report/", "pipeline/export/__init__.py", "pipeline/export/common.py",
+              "pipeline/export/humanml3d.py", "pipeline/export/light.py", "pipeline/export/npz.py", "pipeline/render.py", "pipeline/viewer.py", "pipeline/validate.py",
               "pipeline/shards/lease.py", "schemas/checks.py")
 
 

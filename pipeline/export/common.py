@@ -1,10 +1,11 @@
 """What every exporter shares: the rows to export (streamed, filtered by kind and split), the
 output folder that appears whole or not at all, whole-file writes, and the manifest.
 
-An export writes into a staging folder beside its output (``.<name>.partial-<pid>``) and renames
-it to the output when every file and ``manifest.json`` are written: a killed export leaves no
-output folder and no half file in one (its staging folder is removed by the next export to the
-same output once its process is gone). The output must not exist or be an empty folder.
+An export writes into a staging folder beside its output (``.<name>.partial-<host>-<pid>``) and
+renames it to the output when every file and ``manifest.json`` are written: a killed export leaves
+no output folder and no half file in one. Its staging folder is removed by the next export to the
+same output on the same machine once its process is gone (one of another machine is left alone).
+The output must not exist or be an empty folder.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import io
 import json
 import os
 import shutil
+import socket
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,7 +24,7 @@ import pyarrow as pa
 import pyarrow.fs as pafs
 
 from ..records import SequenceRecord, objects_from_table, records_from_table
-from ..shards.dataset import Dataset, refuse_newer_format
+from ..shards.dataset import Dataset
 from ..shards.files import atomic_write, is_uri
 
 KINDS = ("source", "augmented", "generated")
@@ -30,6 +32,7 @@ SPLIT_CHOICES = ("train", "val", "test", "all")
 DEFAULT_KINDS = ("source", "augmented")
 MANIFEST = "manifest.json"
 _LOCAL = pafs.LocalFileSystem()
+_HOST = "".join(c if c.isalnum() else "_" for c in socket.gethostname()) or "host"
 
 
 class ExportError(ValueError):
@@ -79,8 +82,8 @@ class Tally:
 
 
 def open_dataset(location: str) -> Dataset:
-    """The committed dataset at ``location``; a newer format than this code reads is refused."""
-    refuse_newer_format(location)
+    """The committed dataset at ``location``; a newer format than this code reads is refused
+    (by its lock, in one line)."""
     return Dataset.open(location)
 
 
@@ -107,7 +110,7 @@ def iter_selected(ds: Dataset, selection: Selection, tally: Tally, batch_size: i
         if not keep:
             continue
         for rec in records_from_table(table.take(keep)):
-            if not (np.isfinite(rec.joints).all() and np.isfinite(rec.obj_t).all() and np.isfinite(rec.obj_R).all()):
+            if not all(np.isfinite(a).all() for a in (rec.joints, rec.obj_t, rec.obj_R, rec.hand_rot)):
                 tally.skip("motion not finite")
                 continue
             yield rec
@@ -154,13 +157,15 @@ class Output:
             raise ExportError(f"--out: {self.out} exists and is not an empty folder (left untouched)")
         self.out.parent.mkdir(parents=True, exist_ok=True)
         _remove_dead_staging(self.out)
-        self.staging = self.out.parent / f".{self.out.name}.partial-{os.getpid()}"
+        self.staging = self.out.parent / f".{self.out.name}.partial-{_HOST}-{os.getpid()}"
         shutil.rmtree(self.staging, ignore_errors=True)
         self.staging.mkdir()
         self.files = 0
         self.bytes = 0
 
     def write(self, rel: str, data: bytes) -> None:
+        if not self.staging.is_dir():
+            raise OSError(f"{self.staging}: the export's staging folder is gone (removed by someone else)")
         path = self.staging / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write(_LOCAL, str(path), data)
@@ -170,6 +175,9 @@ class Output:
     def commit(self, manifest: dict) -> dict:
         manifest = dict(manifest, files=self.files + 1, bytes=self.bytes)
         self.write(MANIFEST, (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())
+        on_disk = sum(1 for p in self.staging.rglob("*") if p.is_file())
+        if on_disk != self.files:
+            raise OSError(f"{self.staging}: {on_disk} files where {self.files} were written; not committed")
         if self.out.exists():
             self.out.rmdir()  # empty, checked when the export began
         os.rename(self.staging, self.out)
@@ -180,23 +188,16 @@ class Output:
 
 
 def _remove_dead_staging(out: Path) -> None:
-    for p in out.parent.glob(f".{out.name}.partial-*"):
-        try:
-            pid = int(p.name.rsplit("-", 1)[1])
-        except ValueError:
-            continue
-        if not _alive(pid):
+    """Remove the staging folders of exports to ``out`` that ran on this machine and died."""
+    import glob
+
+    from ..shards.lease import pid_alive
+
+    prefix = f".{out.name}.partial-{_HOST}-"
+    for p in out.parent.glob(glob.escape(prefix) + "*"):
+        pid = p.name[len(prefix):]
+        if p.is_dir() and pid.isdigit() and not pid_alive(int(pid)):
             shutil.rmtree(p, ignore_errors=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def base_manifest(ds: Dataset, location: str, fmt: str, format_version: int, selection: Selection) -> dict:

@@ -35,15 +35,16 @@ from itertools import pairwise
 import numpy as np
 
 from ..rotation import matrix_to_rot6d, rotation_about_y
+from ..skeleton import FOOT_JOINTS
 from .common import RunningStats, npy_bytes, obj_bytes
 
 FPS = 20.0
-NUM_JOINTS = 22
+BODY_JOINTS = 22
 FEATURES = 263
+LOADER_FRAMES = (40, 200)  # HumanML3D's loaders keep motions of 40 to 199 frames (2 to 10 s at 20 fps)
 FOOT_VELOCITY_SQUARED = 0.002  # m^2 per frame at 20 fps (HumanML3D's foot-contact threshold)
 FACING_SMOOTHING = 20.0  # frames (Gaussian sigma)
 L_HIP, R_HIP, L_SHOULDER, R_SHOULDER = 1, 2, 16, 17
-FEET = (7, 10, 8, 11)
 CHAINS = ((0, 2, 5, 8, 11), (0, 1, 4, 7, 10), (0, 3, 6, 9, 12, 15), (9, 14, 17, 19, 21), (9, 13, 16, 18, 20))
 # Direction of each joint's bone from its parent in the T2M rest pose (facing +z, left = +x).
 REST_DIRECTIONS = np.array([
@@ -61,7 +62,7 @@ GROUPS = (ROOT_YAW, ROOT_XZ, ROOT_Y, RIC, ROT, VEL, FOOT)
 
 def _check_joints(joints: np.ndarray) -> np.ndarray:
     joints = np.asarray(joints, np.float64)
-    if joints.ndim != 3 or joints.shape[1:] != (NUM_JOINTS, 3) or joints.shape[0] < 2:
+    if joints.ndim != 3 or joints.shape[1:] != (BODY_JOINTS, 3) or joints.shape[0] < 2:
         raise ValueError(f"joints: expected shape (T, 22, 3) with T >= 2, got {joints.shape}")
     return joints
 
@@ -120,9 +121,9 @@ def features(joints: np.ndarray) -> np.ndarray:
     ground = p[:, :1] * np.array([1.0, 0.0, 1.0])
     ric = np.einsum("tij,tkj->tki", to_heading, p - ground)[:, 1:].reshape(T, -1)
     vel = np.einsum("tij,tkj->tki", to_heading[:-1], p[1:] - p[:-1]).reshape(T - 1, -1)
-    step = np.sum((p[1:, list(FEET)] - p[:-1, list(FEET)]) ** 2, axis=-1)
+    step = np.sum((p[1:, FOOT_JOINTS] - p[:-1, FOOT_JOINTS]) ** 2, axis=-1)
     foot = (step < FOOT_VELOCITY_SQUARED).astype(np.float64)
-    rot = np.zeros((T, NUM_JOINTS, 3, 3))
+    rot = np.zeros((T, BODY_JOINTS, 3, 3))
     for chain in CHAINS:
         prev = to_heading
         for a, b in pairwise(chain):
@@ -211,18 +212,23 @@ class HumanML3DWriter:
         self.ids: dict[str, list[str]] = {}
         self.stats = {k: RunningStats(FEATURES) for k in ("train", "all")}
         self.meshes_written: set[str] = set()
+        self.outside = 0
         self.index: dict[str, dict] = {}
 
     def add(self, rec, tally) -> None:
         from ..sources.record import RawSequence, resample
 
+        lines = [ln for ln in (caption_line(t, self.tagger) for t in rec.texts) if ln.split("#")[1]]
+        if not lines:  # HumanML3D's loaders drop a motion without a caption of words
+            tally.skip("no caption with words")
+            return
         raw = resample(RawSequence(origin=rec.sequence_id, dataset=rec.dataset, joints=rec.joints,
                                    obj_R=rec.obj_R, obj_t=rec.obj_t, fps=rec.fps), FPS)
         if raw.joints.shape[0] < 3:
             tally.skip("shorter than 3 frames at 20 fps")
             return
-        R, offset = canonical_transform(raw.joints[:, :NUM_JOINTS])
-        joints = (raw.joints[:, :NUM_JOINTS] - offset) @ R.T
+        R, offset = canonical_transform(raw.joints[:, :BODY_JOINTS])
+        joints = (raw.joints[:, :BODY_JOINTS] - offset) @ R.T
         feats = features(joints)
         n = feats.shape[0]
         obj_R = R @ raw.obj_R[:n]
@@ -233,7 +239,6 @@ class HumanML3DWriter:
         out.write(f"new_joint_vecs/{sid}.npy", npy_bytes(feats.astype(np.float32)))
         out.write(f"object_motion/{sid}_object.npy",
                   npy_bytes(np.concatenate([matrix_to_rot6d(obj_R), obj_t], axis=1).astype(np.float32)))
-        lines = [caption_line(t, self.tagger) for t in rec.texts] or ["#"]
         out.write(f"texts/{sid}.txt", ("\n".join(lines) + "\n").encode())
         if rec.object_id not in self.meshes_written:
             o = self.objects[rec.object_id]
@@ -243,6 +248,8 @@ class HumanML3DWriter:
                            "object_mesh": f"object_meshes/{rec.object_id}.obj", "split": rec.split,
                            "kind": rec.provenance.kind, "frames": n}
         self.ids.setdefault(rec.split, []).append(sid)
+        if not LOADER_FRAMES[0] <= n < LOADER_FRAMES[1]:
+            self.outside += 1
         for key in ("train", "all") if rec.split == "train" else ("all",):
             self.stats[key].add(feats)
 
@@ -251,10 +258,16 @@ class HumanML3DWriter:
         s = self.stats[key]
         extra = {"fps": FPS, "pos_tagger": "spaCy en_core_web_sm" if self.tagger else
                  "none (spaCy's en_core_web_sm is not installed): every word is tagged OTHER",
-                 "mean_std_rows": key}
+                 "mean_std_rows": key,
+                 "rows_outside_loader_lengths": self.outside}
         if s.count:
             self.output.write("Mean.npy", npy_bytes(s.mean.astype(np.float32)))
-            self.output.write("Std.npy", npy_bytes(std_by_group(s.std()).astype(np.float32)))
+            std = std_by_group(s.std())
+            flat = std <= 1e-8
+            if flat.any():  # a group that never varies (feet always on the ground): 1, as trainers divide by it
+                extra["notes"] = [f"{int(flat.sum())} features never vary over the {key} rows: Std.npy holds 1 there"]
+                std = np.where(flat, 1.0, std)
+            self.output.write("Std.npy", npy_bytes(std.astype(np.float32)))
         every = []
         for split, ids in sorted(self.ids.items()):
             self.output.write(f"{split}.txt", ("\n".join(ids) + "\n").encode())

@@ -6,8 +6,10 @@ the InterAct folder it is run beside; FACTS §8 and the README's table)::
     <out>/stats/<NAME>_mean.npy, <NAME>_std.npy                (195,) float64
     <out>/stats/test_seq.txt, test_seq_orig.txt, test_obj.txt, test_obj_orig.txt
 
-``<out>`` is the folder LIGHT calls ``./InterAct``; train with ``--dataset NAME``. ``NAME`` is the
-dataset's recipe name with everything but letters and digits removed (LIGHT splits names at "_").
+``<out>`` is laid out as the folder LIGHT calls ``./InterAct``; train with ``--dataset NAME``.
+``NAME`` is the dataset's recipe name with everything but letters and digits removed (LIGHT splits
+names at "_"), in lower case; "interact", which LIGHT's loader expands to its own subsets, becomes
+"interactx".
 
 The 195-number frame: 52 joints (xyz, joint-major) [0:156], the 30 hand rotation scalars [156:186],
 the object's rotation as the first two *rows* of R [186:192] (LIGHT's rotation_6d convention; our
@@ -23,13 +25,15 @@ import re
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..objects import sample_sdf_grid, signed_distance
+from ..objects import signed_distance
 from ..rotation import matrix_to_rot6d
 from .common import RunningStats, npy_bytes, npz_bytes, obj_bytes
 
 MAX_FRAMES = 300
 MIN_FRAMES = 8
 OBJ_POINTS = 340  # LIGHT's evaluation reshapes obj_points to 340 points
+SDF_RESOLUTION = 64  # samples a side of the evaluation's SDF cube (LIGHT's own objects have 256)
+RESERVED = {"interact": "interactx"}  # LIGHT's loader expands --dataset interact to its own subsets
 FRAME = 195
 GENDERS = ("male", "female", "neutral")  # beta[10:13], LIGHT's gender order
 FOOT_ORDER = [2, 3, 0, 1]  # our (7, 10, 8, 11) -> LIGHT's (8, 11, 7, 10)
@@ -59,15 +63,16 @@ def beta13(betas: np.ndarray | None, gender: str | None) -> np.ndarray:
     return out
 
 
-def cube_sdf(grid: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> dict:
-    """Our SDF grid (G, G, G over [lo, hi], metres, negative inside) as LIGHT's evaluation reads it: a
-    cube of side max(hi - lo) about the box centre, indexed [x, y, z], values in units of half the side."""
+def cube_sdf(vertices: np.ndarray, faces: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+             resolution: int = SDF_RESOLUTION) -> dict:
+    """The signed distance of a watertight mesh (vertices (V, 3), faces (F, 3); metres, negative
+    inside) as LIGHT's evaluation reads it: a cube of ``resolution``^3 samples, side max(hi - lo)
+    about the centre of the box [lo, hi], indexed [x, y, z], values in units of half the side."""
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
-    g = grid.shape[0]
     centre, side = (lo + hi) / 2, float((hi - lo).max())
-    axis = np.linspace(-side / 2, side / 2, g)
+    axis = np.linspace(-side / 2, side / 2, resolution)
     q = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1) + centre
-    sdf = sample_sdf_grid(grid, lo, hi, q) * 2 / side
+    sdf = signed_distance(vertices, faces, q) * 2 / side
     return {"sdf": sdf.astype(np.float32), "centroid": centre.astype(np.float32),
             "extents": np.full(3, side, np.float32)}
 
@@ -87,7 +92,8 @@ class LightWriter:
 
     def __init__(self, output, objects: dict, ds):
         self.output, self.objects = output, objects
-        self.dataset = plain_name(ds.lock.recipe_name).lower() or "export"
+        name = plain_name(ds.lock.recipe_name).lower() or "export"
+        self.dataset = RESERVED.get(name, name)
         self.object_names: dict[str, str] = {}
         self.stats = {"train": RunningStats(FRAME), "all": RunningStats(FRAME)}
         self.tests: list[str] = []
@@ -98,13 +104,13 @@ class LightWriter:
             return self.object_names[object_id]
         o = self.objects[object_id]
         name = plain_name(o.name) or "object"
-        if name in self.object_names.values():
+        if name.lower() in {n.lower() for n in self.object_names.values()}:  # one folder on a case-blind disk
             name += plain_name(object_id)[-8:]
         self.object_names[object_id] = name
         base = f"{self.dataset}/objects/{name}/{name}"
         self.output.write(f"{base}.obj", obj_bytes(o.vertices, o.faces))
         self.output.write(f"{base}_can.npy", npy_bytes(np.eye(3, dtype=np.float32)))
-        self.output.write(f"{base}_sdf.npz", npz_bytes(cube_sdf(o.sdf_grid, o.sdf_min, o.sdf_max)))
+        self.output.write(f"{base}_sdf.npz", npz_bytes(cube_sdf(*o.solid, o.sdf_min, o.sdf_max)))
         return name
 
     def add(self, rec, tally) -> None:

@@ -16,7 +16,7 @@ frame of the one before. Runs on the CPU or a GPU (``device``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +35,7 @@ SHAPE_ROUNDS = 50  # at most; they stop when the betas settle
 CHUNK = 64
 SMOOTH = 1e-6  # weight of the squared change of the joint rotations (Frobenius) between neighbouring frames
 PRIOR = 1e-8  # weight of the squared pose (keeps the twist of under-determined joints small)
-SHAPE_RIDGE = 1e-6  # m^2 per joint per unit beta^2: a beta of 3 must buy 3 mm of joint error (betas are N(0, 1))
+SHAPE_RIDGE = 1e-7  # m^2 per joint per unit beta^2: a beta of 3 must buy 1 mm of joint error (betas are N(0, 1))
 
 
 @dataclass
@@ -77,12 +77,11 @@ def check_model_dir(model_dir: str | Path | None, option: str = "--smplh-dir") -
 
 def with_body(rec, model_dir: str | Path):
     """``rec`` (a SequenceRecord) with SMPL-H parameters fitted to its joints (body_poses,
-    body_trans, betas, gender) and the fit; a row that has parameters keeps them."""
-    from dataclasses import replace
-
+    body_trans, betas, gender) and the fit; a row that has parameters keeps them. The row's own
+    betas, when it has some, are the body's shape (only the poses are fitted)."""
     if rec.body_poses is not None:
         return rec, None
-    fit = fit_smplh(model_dir, rec.joints, rec.gender)
+    fit = fit_smplh(model_dir, rec.joints, rec.gender, betas=rec.betas)
     return replace(rec, body_poses=fit.poses.astype(np.float32), body_trans=fit.trans.astype(np.float32),
                    betas=fit.betas.astype(np.float32), gender=fit.gender), fit
 
@@ -157,9 +156,10 @@ def shape_from_rotations(template: np.ndarray, dirs: np.ndarray, G: np.ndarray, 
         p = PARENTS[j]
         A[:, j] = A[:, p] + G[:, p] @ (template[j] - template[p])
         M[:, j] = M[:, p] + np.einsum("nik,kb->nib", G[:, p], dirs[j] - dirs[p])
-    centre = lambda x: x - x.mean(1, keepdims=True)
+    centre = lambda x: x - x.mean(1, keepdims=True)  # (the translation drops out)
     lhs, rhs = centre(M).reshape(-1, B), (centre(joints) - centre(A)).reshape(-1)
-    return np.linalg.lstsq(lhs, rhs, rcond=None)[0]
+    ridge = np.sqrt(SHAPE_RIDGE * N * NUM_JOINTS) * np.eye(B)
+    return np.linalg.lstsq(np.concatenate([lhs, ridge]), np.concatenate([rhs, np.zeros(B)]), rcond=None)[0]
 
 
 class _Skeleton:
@@ -211,9 +211,11 @@ def _lbfgs(params, loss_fn, iterations: int):
 
 
 def fit_smplh(model_dir: str | Path, joints: np.ndarray, gender: str | None = None, *, device: str | None = None,
-              chunk: int = CHUNK, iterations: int = 60) -> BodyFit:
+              chunk: int = CHUNK, iterations: int = 60, betas: np.ndarray | None = None) -> BodyFit:
     """SMPL-H parameters whose joints match ``joints`` (T, 52, 3), our order, metres (module
     docstring). ``gender``: the row's (None: the first model file found of neutral, male, female).
+    ``betas`` (B,): the body's known shape (padded or cut to the model's; only the poses are then
+    fitted), or None to fit it.
     ``device``: a torch device (default: CUDA when available). SmplhUnavailable without a model."""
     import torch
 
@@ -230,7 +232,6 @@ def fit_smplh(model_dir: str | Path, joints: np.ndarray, gender: str | None = No
     sk = _Skeleton(model, device)
     target = torch.from_numpy(joints).to(device)
     T = len(target)
-    betas = torch.zeros(sk.num_betas, dtype=torch.float64, device=device)
 
     def start(frames, betas):
         rest = sk.rest(betas).cpu().numpy()
@@ -256,12 +257,17 @@ def fit_smplh(model_dir: str | Path, joints: np.ndarray, gender: str | None = No
     # the shape: closed-form rotations and least-squares betas in turn, on frames spread over the sequence
     sample = np.unique(np.linspace(0, T - 1, min(T, SHAPE_FRAMES)).round().astype(int))
     template, dirs = sk.template.cpu().numpy(), sk.dirs.cpu().numpy()
-    b = np.zeros(sk.num_betas)
-    for _ in range(SHAPE_ROUNDS):
-        _, G = analytic_rotations(template + dirs @ b, joints[sample])
-        b, before = shape_from_rotations(template, dirs, G, joints[sample]), b
-        if np.abs(b - before).max() < 1e-6:
-            break
+    if betas is not None:
+        b = np.zeros(sk.num_betas)
+        given = np.asarray(betas, np.float64).ravel()[: sk.num_betas]
+        b[: len(given)] = given
+    else:
+        b = np.zeros(sk.num_betas)
+        for _ in range(SHAPE_ROUNDS):
+            _, G = analytic_rotations(template + dirs @ b, joints[sample])
+            b, before = shape_from_rotations(template, dirs, G, joints[sample]), b
+            if np.abs(b - before).max() < 1e-6:
+                break
     betas = torch.from_numpy(b).to(device)
     # the poses, a chunk of frames at a time, each chunk tied to the last frame of the one before
     poses = torch.zeros(T, 156, dtype=torch.float64, device=device)
@@ -292,20 +298,30 @@ class SmplhWriter:
         self.residuals: dict[str, dict] = {}
 
     def add(self, rec, tally) -> None:
-        body, fit = with_body(rec, self.model_dir)
-        gender = body.gender or "neutral"
-        if fit is None:  # the row's own parameters: measured, not refitted
-            betas = body.betas if body.betas is not None else np.zeros(10, np.float32)
-            err = np.linalg.norm(smplh_joints(self.model_dir, body.body_poses, betas, body.body_trans,
-                                              available_gender(self.model_dir, gender)) - rec.joints, axis=-1)
-            fit = BodyFit(body.body_poses, body.body_trans, betas, gender, float(err.mean()), float(err.max()))
+        fit = None
+        if rec.body_poses is not None:  # the row's own parameters: measured, not refitted
+            betas = rec.betas if rec.betas is not None else np.zeros(10, np.float32)
+            gender = available_gender(self.model_dir, rec.gender)
+            try:
+                err = np.linalg.norm(smplh_joints(self.model_dir, rec.body_poses, betas, rec.body_trans, gender)
+                                     - rec.joints, axis=-1)
+                fit = BodyFit(rec.body_poses, rec.body_trans, betas, gender, float(err.mean()), float(err.max()))
+            except ValueError:  # more betas than this model takes: fitted to the joints instead
+                rec = replace(rec, body_poses=None, body_trans=None, betas=None)
+        fitted = fit is None
+        if fitted:
+            try:
+                _, fit = with_body(rec, self.model_dir)
+            except ValueError as exc:
+                tally.skip(f"no SMPL-H fit ({exc})")
+                return
         self.output.write(f"sequences/{rec.sequence_id}.npz", npz_bytes({
             "poses": fit.poses, "trans": fit.trans, "betas": fit.betas, "gender": np.array(fit.gender),
             "mocap_framerate": np.float64(rec.fps), "obj_rot": rec.obj_R, "obj_trans": rec.obj_t,
             "object_id": np.array(rec.object_id), "object_category": np.array(rec.object_category),
             "texts": np.array(list(rec.texts), dtype=str)}))
         self.residuals[rec.sequence_id] = {"mean_mm": round(fit.mean_error * 1e3, 3),
-                                           "max_mm": round(fit.max_error * 1e3, 3), "fitted": body is not rec}
+                                           "max_mm": round(fit.max_error * 1e3, 3), "fitted": fitted}
 
     def finish(self) -> dict:
         means = [r["mean_mm"] for r in self.residuals.values()]

@@ -206,7 +206,7 @@ class BuildLease:
                     age = time.time() - os.stat(self.path).st_mtime
                 except FileNotFoundError:
                     continue  # released meanwhile
-                dead = other.get("host") == self._claim["host"] and not _alive(other.get("pid", -1))
+                dead = other.get("host") == self._claim["host"] and not pid_alive(other.get("pid", -1))
                 if not (dead or age > float(other.get("ttl", self.ttl))):
                     raise self._refuse(other, age) from None
                 stale = f"{self.path}.stale-{self.owner}"
@@ -312,7 +312,8 @@ def _read_json(path: str) -> dict:
         return {}
 
 
-def _alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` of this machine runs (a process of another user's counts)."""
     if pid <= 0:
         return False
     try:

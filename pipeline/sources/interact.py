@@ -50,6 +50,21 @@ def object_mesh(root: Path, name: str) -> Path:
     return meshes[0]
 
 
+SAME_BODY = 0.005  # m: precomputed joints within this of the parameters' joints are theirs
+
+
+def _same_body(smplh_dir, human: dict, joints: np.ndarray) -> bool:
+    """Whether ``joints`` (T, 52, 3) are the SMPL-H body of ``human``'s parameters (every joint
+    within :data:`SAME_BODY`); False when the model cannot compute them."""
+    if "betas" not in human:
+        return False
+    try:
+        mine = smplh_joints(smplh_dir, human["poses"], human["betas"], human["trans"], str(human.get("gender", "neutral")))
+    except (ValueError, SmplhUnavailable):
+        return False
+    return bool(np.abs(mine - np.asarray(joints, np.float64)).max() < SAME_BODY)
+
+
 def read_interact_sequence(seq_dir: str | Path, smplh_dir: str | Path | None = None,
                            dataset: str = "interact", *, up_axis: str = "y") -> RawSequence:
     """One sequence folder as a y-up, 30 fps :class:`RawSequence`: joints (T, 52, 3), obj_R (T, 3, 3)
@@ -66,6 +81,7 @@ def read_interact_sequence(seq_dir: str | Path, smplh_dir: str | Path | None = N
     for key, d, f in (("angles", obj, "object.npz"), ("trans", obj, "object.npz"), ("name", obj, "object.npz")):
         if key not in d:
             raise ValueError(f"{seq_dir.name}: {f} has no {key!r}")
+    from_params = False
     if (seq_dir / "joints.npy").is_file():
         joints = np.load(seq_dir / "joints.npy")
     elif "joints" in human:
@@ -76,6 +92,7 @@ def read_interact_sequence(seq_dir: str | Path, smplh_dir: str | Path | None = N
                 raise ValueError(f"{seq_dir.name}: human.npz has no {key!r}")
         joints = smplh_joints(smplh_dir, human["poses"], human["betas"], human["trans"],
                               str(human.get("gender", "neutral")))
+        from_params = True
     else:
         raise SmplhUnavailable(
             f"{seq_dir.name}: no precomputed joints (joints.npy, or 'joints' in human.npz) and no SMPL-H "
@@ -84,7 +101,12 @@ def read_interact_sequence(seq_dir: str | Path, smplh_dir: str | Path | None = N
     T = len(joints)
     body = {}
     if np.shape(human.get("poses")) == (T, 156) and np.shape(human.get("trans")) == (T, 3):
-        body = {"body_poses": np.asarray(human["poses"], np.float32), "body_trans": np.asarray(human["trans"], np.float32)}
+        # kept only when the joints are these parameters' (computed from them, or checked against
+        # them with the model): a body that is not the joints' would be drawn and exported wrongly
+        same = from_params or (smplh_dir is not None and _same_body(smplh_dir, human, joints))
+        if same:
+            body = {"body_poses": np.asarray(human["poses"], np.float32),
+                    "body_trans": np.asarray(human["trans"], np.float32)}
     texts = ()
     if (seq_dir / "text.txt").is_file():
         texts = tuple(line.strip() for line in (seq_dir / "text.txt").read_text().splitlines() if line.strip())

@@ -23,6 +23,7 @@ class SmplhUnavailable(ValueError):
 
 
 GENDERS = ("neutral", "male", "female")
+FORWARD_CHUNK = 256  # frames per smplx forward pass
 
 
 def smplh_model_file(model_dir: str | Path, gender: str = "neutral") -> Path:
@@ -75,16 +76,16 @@ def smplh_joints(model_dir: str | Path, poses: np.ndarray, betas: np.ndarray, tr
     Betas beyond the model's shape space must be zero (smplx reads at most 10 unless the file holds
     300); fewer are padded with zeros. ValueError names the bad argument; SmplhUnavailable says
     why the model cannot be used."""
-    out, _ = _forward(model_dir, poses, betas, trans, gender)
-    return out.joints[:, :52].numpy().astype(np.float64)
+    joints, _, _ = _forward(model_dir, poses, betas, trans, gender)
+    return joints
 
 
 def smplh_mesh(model_dir: str | Path, poses: np.ndarray, betas: np.ndarray, trans: np.ndarray,
                gender: str = "neutral") -> tuple[np.ndarray, np.ndarray]:
     """The SMPL-H body's surface for the same arguments as :func:`smplh_joints`: vertices
     (T, V, 3) float32, metres, and the model's faces (F, 3)."""
-    out, model = _forward(model_dir, poses, betas, trans, gender)
-    return out.vertices.numpy().astype(np.float32), np.asarray(model.faces, np.int64)
+    _, vertices, model = _forward(model_dir, poses, betas, trans, gender)
+    return vertices, np.asarray(model.faces, np.int64)
 
 
 def _forward(model_dir, poses, betas, trans, gender):
@@ -110,13 +111,18 @@ def _forward(model_dir, poses, betas, trans, gender):
                              f"takes {nb}; the ones beyond are not zero")
         b = b[:nb]
     b = np.pad(b, (0, nb - len(b)))
+    joints, vertices = [], []
     with torch.no_grad():
-        out = model(
-            betas=torch.from_numpy(np.tile(b, (T, 1))),
-            global_orient=torch.from_numpy(poses[:, :3]),
-            body_pose=torch.from_numpy(poses[:, 3:66]),
-            left_hand_pose=torch.from_numpy(poses[:, 66:111]),
-            right_hand_pose=torch.from_numpy(poses[:, 111:156]),
-            transl=torch.from_numpy(trans),
-        )
-    return out, model
+        for a in range(0, T, FORWARD_CHUNK):  # skinning holds ~2.5 MB a frame: bounded by chunks
+            p, t = poses[a:a + FORWARD_CHUNK], trans[a:a + FORWARD_CHUNK]
+            out = model(
+                betas=torch.from_numpy(np.tile(b, (len(p), 1))),
+                global_orient=torch.from_numpy(p[:, :3]),
+                body_pose=torch.from_numpy(p[:, 3:66]),
+                left_hand_pose=torch.from_numpy(p[:, 66:111]),
+                right_hand_pose=torch.from_numpy(p[:, 111:156]),
+                transl=torch.from_numpy(t),
+            )
+            joints.append(out.joints[:, :52].numpy().astype(np.float64))
+            vertices.append(out.vertices.numpy().astype(np.float32))
+    return np.concatenate(joints), np.concatenate(vertices), model

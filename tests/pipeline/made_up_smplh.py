@@ -73,7 +73,7 @@ def made_up_model(seed: int = 0) -> dict:
     return {
         "v_template": v_template,
         # each joint's cloud moves with its joint (as a body's surface does with its skeleton)
-        "shapedirs": rng.normal(scale=0.01, size=(52, 3, NUM_BETAS))[owner] + rng.normal(scale=0.001, size=(V, 3, NUM_BETAS)),
+        "shapedirs": rng.normal(scale=0.002, size=(52, 3, NUM_BETAS))[owner] + rng.normal(scale=0.001, size=(V, 3, NUM_BETAS)),
         "posedirs": np.zeros((V, 3, 51 * 9), dtype=np.float32),
         "J_regressor": J_regressor,
         "weights": weights,

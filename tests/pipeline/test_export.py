@@ -215,11 +215,15 @@ def test_a_killed_exports_staging_folder_is_cleared_by_the_next(tiny_dataset, tm
     import sys
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True, check=True)
-    stale = tmp_path / f".out.partial-{int(dead.stdout)}"
+    from pipeline.export.common import _HOST
+
+    stale = tmp_path / f".out.partial-{_HOST}-{int(dead.stdout)}"
+    elsewhere = tmp_path / f".out.partial-otherhost-{int(dead.stdout)}"  # another machine's: not ours to judge
+    elsewhere.mkdir()
     (stale / "sequences").mkdir(parents=True)
     (stale / "sequences" / "half.npz").write_bytes(b"PK")
     export_dataset(str(tiny_dataset), "npz", tmp_path / "out")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [elsewhere.name, "out"]
     assert (tmp_path / "out" / "manifest.json").is_file()
 
 
@@ -239,7 +243,8 @@ def test_export_command(tiny_dataset, tmp_path, capsys):
 @pytest.fixture(scope="module")
 def mixed_dataset(tiny_dataset, tmp_path_factory):
     """The tiny dataset's rows as written by other stages: one augmented row the quality gate
-    rejected, one generated row whose joints are not finite, the rest sources."""
+    rejected, one generated row whose joints are not finite, one source row whose captions hold
+    no words, the rest sources."""
     from dataclasses import replace
 
     from pipeline.ingest import write_tables
@@ -258,6 +263,7 @@ def mixed_dataset(tiny_dataset, tmp_path_factory):
     rows[0] = replace(rows[0], provenance=replace(rows[0].provenance, kind="augmented"),
                       quality=Quality(dict(rows[0].quality.metrics), False, "body collision 0.03 > 0.02"))
     rows[1] = replace(rows[1], joints=bad, provenance=replace(rows[1].provenance, kind="generated"))
+    rows[2] = replace(rows[2], texts=["#", "..."])  # no caption of words
     location = str(tmp_path_factory.mktemp("mixed") / "ds")
     lock, counts, stats = write_tables(location, "mixed", "0" * 16, ShardSpec(), rows, objects, [], [])
     commit(*resolve(location), lock, counts, stats)
@@ -266,7 +272,8 @@ def mixed_dataset(tiny_dataset, tmp_path_factory):
 
 def test_rejected_and_non_finite_rows_are_passed_over_and_counted(mixed_dataset, tmp_path):
     m = export_dataset(mixed_dataset, "humanml3d", tmp_path / "a", Selection(("source", "augmented", "generated")))
-    assert m["rows"] == {"exported": 10, "skipped": {"motion not finite": 1, "rejected by the quality gate": 1}}
-    assert len(list((tmp_path / "a" / "new_joint_vecs").glob("*.npy"))) == 10
+    assert m["rows"] == {"exported": 9, "skipped": {"motion not finite": 1, "no caption with words": 1,
+                                                    "rejected by the quality gate": 1}}
+    assert len(list((tmp_path / "a" / "new_joint_vecs").glob("*.npy"))) == 9
     m = export_dataset(mixed_dataset, "npz", tmp_path / "b")
     assert m["rows"] == {"exported": 10, "skipped": {"kind generated": 1, "rejected by the quality gate": 1}}

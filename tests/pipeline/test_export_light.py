@@ -157,3 +157,18 @@ def test_splits_and_statistics_of_a_build_with_test_rows(tiny_dataset, tmp_path)
               for r in rows}
     train = np.concatenate([m for sid, m in motion.items() if sid not in tests]).astype(np.float64)
     np.testing.assert_allclose(np.load(out / "stats" / "tiny_mean.npy"), train.mean(0), atol=1e-9)
+
+
+def test_names_light_would_misread(exported):
+    """LIGHT's loader expands --dataset interact to its own subsets, and two objects whose names
+    differ in case alone would share a folder on a case-blind disk."""
+    from dataclasses import replace
+
+    *_, rows, objects = exported
+    ds = type("D", (), {"lock": type("L", (), {"recipe_name": "Inter_Act"})()})()
+    a, b = list(objects.values())[:2]
+    two = {a.object_id: replace(a, name="Box_1"), b.object_id: replace(b, name="box-1")}
+    w = LightWriter(Collect(), two, ds)
+    assert w.dataset == "interactx"
+    names = {w._object(a.object_id), w._object(b.object_id)}
+    assert len({n.lower() for n in names}) == 2 and "Box1" in names

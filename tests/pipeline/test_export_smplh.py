@@ -63,7 +63,7 @@ def test_fitting_needs_joints_of_the_right_shape(model_dir):
 
 
 def test_an_exported_file_read_back_through_the_smplh_path(model_dir, tmp_path):
-    """Rows whose joints are an SMPL-H body's made 1% larger (ingested from the npz interchange
+    """Rows whose joints are an SMPL-H body's made 0.5% larger (ingested from the npz interchange
     format): exported as smplh, read back through smplx, the same joints within 1 cm; the
     manifest's residuals are the ones measured here."""
     import json
@@ -82,7 +82,7 @@ def test_an_exported_file_read_back_through_the_smplh_path(model_dir, tmp_path):
     for k in range(2):
         poses, trans, betas = moving_body(60, seed=k)
         joints = smplh_joints(model_dir, poses, betas, trans + [0, 0.1, 0])
-        joints = joints[:, :1] + 1.01 * (joints - joints[:, :1])  # 1% taller than the model's shapes reach
+        joints = joints[:, :1] + 1.005 * (joints - joints[:, :1])  # 0.5% larger than the model's shapes reach
         joints[..., 1] -= joints[..., 1].min()  # standing on the ground
         np.savez(tmp_path / "seqs" / f"s{k}.npz", joints=joints, obj_rot=rotation_about_y(np.zeros(60)),
                  obj_trans=np.tile([0.8, 0.0, 0.8], (60, 1)), fps=30, up_axis="y",
@@ -97,7 +97,8 @@ def test_an_exported_file_read_back_through_the_smplh_path(model_dir, tmp_path):
         assert f["poses"].shape == (60, 156) and f["trans"].shape == (60, 3) and float(f["mocap_framerate"]) == 30
         back = smplh_joints(model_dir, f["poses"], f["betas"], f["trans"], str(f["gender"]))
         err = np.linalg.norm(back - r.joints, axis=-1)
-        assert 0.001 < err.mean() < 0.01  # the 1% stays, the body is found
+        assert 0.0005 < err.mean() < 0.01  # some of the 0.5% stays, the body is found
+        assert np.abs(f["betas"]).max() < 4  # the shapes the model cannot reach do not run away
         residual = m["fit_residuals"][r.sequence_id]
         assert residual == {"mean_mm": pytest.approx(err.mean() * 1e3, abs=1e-3),
                             "max_mm": pytest.approx(err.max() * 1e3, abs=1e-3), "fitted": True}
@@ -131,3 +132,24 @@ def test_animations_draw_the_body_instead_of_the_bones(model_dir, tiny_dataset, 
     skeleton, body = Image.open(tmp_path / "skeleton.gif"), Image.open(tmp_path / "body.gif")
     assert share(body, BODY) > 0.002 and share(skeleton, BODY) < 0.0005
     assert share(skeleton, LEFT) > 0.002 and share(body, LEFT) < 0.0005
+
+
+def test_a_shape_direction_that_barely_moves_a_joint_does_not_run_away():
+    """Least-squares betas with a ridge: a coefficient whose direction moves joints by a micron
+    cannot soak up a millimetre of noise with a huge value."""
+    from pipeline.export.smplh import shape_from_rotations
+    from pipeline.skeleton import PARENTS
+
+    rng = np.random.default_rng(0)
+    template = np.zeros((52, 3))
+    for j in range(1, 52):
+        template[j] = template[PARENTS[j]] + rng.normal(scale=0.1, size=3)
+    dirs = rng.normal(scale=0.01, size=(52, 3, 3))
+    dirs[..., 2] *= 1e-4  # a direction of a micron a joint
+    true = np.array([1.0, -0.5, 0.0])
+    G = np.tile(np.eye(3), (8, 52, 1, 1))
+    rest = template + dirs @ true
+    joints = np.broadcast_to(rest, (8, 52, 3)) + rng.normal(scale=0.001, size=(8, 52, 3))
+    b = shape_from_rotations(template, dirs, G, joints)
+    np.testing.assert_allclose(b[:2], true[:2], atol=0.1)
+    assert abs(b[2]) < 1.0

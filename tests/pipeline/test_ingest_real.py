@@ -223,16 +223,27 @@ def test_omomo_pickle_end_to_end(tmp_path):
 
 
 def test_smplh_parameters_of_a_source_are_kept_and_exported_without_a_refit(tmp_path):
-    """A y-up, 30 fps InterAct sequence with SMPL-H parameters keeps them (body_poses, body_trans);
-    one with joints only, and the z-up copy (turned on ingest), carry none. The smplh export writes
+    """A y-up, 30 fps InterAct sequence with SMPL-H parameters keeps them (body_poses, body_trans),
+    and so does one whose precomputed joints are those parameters' body; one whose joints are
+    another motion's, and the z-up copy (turned on ingest), carry none. The smplh export writes
     the kept parameters as they are (measured, not refitted) and fits the others."""
     from pipeline.export import export_dataset
     from pipeline.records import records_from_table
 
     models = tmp_path / "models"
     arrays = write_smplh_model(models, "male")
-    write_interact(tmp_path / "y" / "InterAct", "y", model=arrays)
+    want = write_interact(tmp_path / "y" / "InterAct", "y", model=arrays)
     write_interact(tmp_path / "z" / "InterAct", "z", model=arrays)
+    # precomputed joints beside parameters: kept when they are the parameters' body (checked with
+    # the model), not when they are another motion's
+    base = tmp_path / "y" / "InterAct" / "sequences_canonical"
+    human = dict(np.load(base / "sub1_box_002" / "human.npz"))
+    np.savez(base / "sub1_box_001" / "human.npz", **human)  # beside joints.npy of the other motion
+    import shutil
+
+    shutil.copytree(base / "sub1_box_002", base / "sub1_box_003")
+    np.save(base / "sub1_box_003" / "joints.npy", want["someone turns with a box"][0])
+    (base / "sub1_box_003" / "text.txt").write_text("someone turns with a box, joints given\n")
     rows = {}
     for up in ("y", "z"):
         src = {"kind": "interact", "path": f"{up}/InterAct", "smplh_dir": "models", "up_axis": up}
@@ -242,7 +253,8 @@ def test_smplh_parameters_of_a_source_are_kept_and_exported_without_a_refit(tmp_
     kept = rows["y"]["someone turns with a box"]
     np.testing.assert_allclose(kept.body_poses, poses, atol=1e-6)
     np.testing.assert_allclose(kept.body_trans, trans, atol=1e-6)
-    assert rows["y"]["a person carries a box"].body_poses is None
+    assert rows["y"]["a person carries a box"].body_poses is None  # its joints are not these parameters'
+    np.testing.assert_allclose(rows["y"]["someone turns with a box, joints given"].body_poses, poses, atol=1e-6)
     assert all(r.body_poses is None and r.body_trans is None for r in rows["z"].values())
     m = export_dataset(str(tmp_path / "ds_y"), "smplh", tmp_path / "out", smplh_dir=models)
     by_id = m["fit_residuals"]

@@ -13,6 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from pipeline.augment import previous_build
+from pipeline.records import records_from_table
 from pipeline.shards.dataset import Dataset
 from pipeline.validate import validate
 from schemas.arrow import FORMAT_VERSION, TABLES, schema_for, schema_hash
@@ -76,6 +77,16 @@ def test_an_older_dataset_validates_reads_and_is_recomputed(tiny_dataset, tmp_pa
         ds.read("objects", columns=["object_id", "bpss"])
     batch = next(ds.iter_batches("sequences", ["sequence_id", "quality"]))
     assert batch.schema.field("quality").type == TABLES["sequences"].field("quality").type
+    assert all(r.body_poses is None for r in records_from_table(seq))
+    # readers that take a shard as stored (the report's row lookups) build rows without the newer columns
+    from pipeline.shards.reader import open_shard
+
+    stored = open_shard(ds.fs, ds.root, ds.files("sequences")[0]).read()
+    assert "body_poses" not in stored.column_names
+    assert all(r.body_poses is None and r.body_trans is None for r in records_from_table(stored))
+    from flows.cli import main
+
+    assert main(["report", str(old), "--no-pictures", "--out", str(tmp_path / "report")]) in (0, 1)
     # what version 3 wrote is checked against version 3's schemas: a changed file is still caught
     lock = Lock.from_json((old / "lock.json").read_text())
     bad = tmp_path / "bad"
