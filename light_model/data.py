@@ -29,12 +29,12 @@ import torch
 from pipeline.shards.columns import to_fixed, to_frames, to_lists
 from pipeline.shards.dataset import Dataset
 from pipeline.shards.reader import open_shard, read_shard
+from pipeline.skeleton import GENDERS  # the one-hot order of the body-shape vector
 from schemas.errors import DatasetError
 
 FRAME = 195
 BODY, HAND, OBJECT = slice(0, 66), slice(66, 186), slice(186, 195)
 MODALITIES = {"body": BODY, "hand": HAND, "object": OBJECT}
-GENDERS = ("neutral", "male", "female")  # the one-hot order of the body-shape vector
 BETAS = 10  # betas kept in the body-shape vector (FACTS §5: 10 betas + gender one-hot = 13)
 STD_FLOOR = 1e-3  # features whose spread is below this are scaled by it (constant features)
 _INDEX_COLUMNS = ["sequence_id", "num_frames", "split", "object_category", "object_id", "provenance", "quality"]

@@ -52,15 +52,32 @@ from typing import Callable
 import numpy as np
 import torch
 
-from light_model.data import (BODY, FRAME, HAND, MODALITIES, OBJECT, Normaliser, ResumableBatchSampler,
-                              ResumableSampler, WindowConfig, WindowDataset)
-from light_model.model import PRESETS, DiffusionForcingTransformer, ModelConfig, count_parameters, feature_levels
+from light_model.data import (
+    BODY,
+    FRAME,
+    HAND,
+    MODALITIES,
+    OBJECT,
+    Normaliser,
+    ResumableBatchSampler,
+    ResumableSampler,
+    WindowConfig,
+    WindowDataset,
+)
+from light_model.model import (
+    PRESETS,
+    DiffusionForcingTransformer,
+    ModelConfig,
+    count_parameters,
+    feature_levels,
+)
 from light_model.schedule import NoiseSchedule, ScheduleConfig
 from light_model.text import PACKAGED, TextEncoder
+from pipeline.rotation import rot6d_to_matrix_torch
+from pipeline.skeleton import FOOT_JOINTS
 
 CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_FORMAT = 1
-FOOT_JOINTS = (7, 10, 8, 11)  # the order of the foot_contacts labels
 
 
 # ---------------------------------------------------------------------------------------- config
@@ -246,16 +263,6 @@ def config_differences(a: dict, b: dict, prefix: str = "") -> list[str]:
 # ---------------------------------------------------------------------------------------- losses
 
 
-def rot6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
-    """(..., 6) -> (..., 3, 3): Gram-Schmidt on the two stored columns (pipeline.rotation's
-    convention, world = R p + t)."""
-    a, b = d6[..., :3], d6[..., 3:]
-    c0 = a / a.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-    b = b - (c0 * b).sum(-1, keepdim=True) * c0
-    c1 = b / b.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-    return torch.stack([c0, c1, torch.cross(c0, c1, dim=-1)], -1)
-
-
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, cols: slice,
                weight: torch.Tensor | None = None) -> torch.Tensor:
     """Mean of weight * (pred - target)^2 over the real frames (mask (N, L)) and the columns
@@ -310,7 +317,7 @@ def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normal
     N, L = p.shape[:2]
     pj, gj = p[..., :156].reshape(N, L, 52, 3), g[..., :156].reshape(N, L, 52, 3)
     pair = mask[:, 1:] * mask[:, :-1]  # (N, L - 1)
-    feet = list(FOOT_JOINTS)
+    feet = FOOT_JOINTS.tolist()
     c = config
 
     def reduce(*terms: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
@@ -322,7 +329,7 @@ def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normal
     v = (velocity_error(pj, gj, pair[..., None].expand(N, L - 1, 52)),
          velocity_error(p[..., 192:195], g[..., 192:195], pair), velocity_error(p[..., 186:192], g[..., 186:192], pair))
     contacts = batch["contacts"] & batch["mask"][..., None]
-    cont = contact_error(pj, contacts, rot6d_to_matrix(g[..., 186:192]), g[..., 192:195], batch["object_points"].float())
+    cont = contact_error(pj, contacts, rot6d_to_matrix_torch(g[..., 186:192]), g[..., 192:195], batch["object_points"].float())
     parts.update(fs=reduce(fs), v=reduce(*v), cont=reduce(cont))
     if c.weighting == "paper":
         loss = denoise + c.fs * parts["fs"] + c.v * parts["v"] + c.cont * parts["cont"]

@@ -26,7 +26,8 @@ _ALL = _BODY + _hand("left", 20, 22) + _hand("right", 21, 37)
 JOINT_NAMES: tuple[str, ...] = tuple(n for n, _ in _ALL)
 PARENTS: np.ndarray = np.array([p for _, p in _ALL], dtype=np.int64)
 NUM_JOINTS = 52
-NUM_BODY_JOINTS = 22
+# genders of body models, in the order of the body-shape one-hot (light_model) and of SMPL-H files
+GENDERS = ("neutral", "male", "female")
 JOINT_INDEX = {n: i for i, n in enumerate(JOINT_NAMES)}
 
 LEFT_HAND = np.arange(22, 37)

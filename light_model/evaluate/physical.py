@@ -19,7 +19,7 @@ import numpy as np
 from pipeline import metrics
 from pipeline.contacts import MeshQuery, joint_object_distances
 
-EVAL_CONTACT = 0.05  # FACTS §2: contact threshold for evaluation
+EVAL_CONTACT = metrics.HOLD_DISTANCE  # FACTS §2: contact threshold for evaluation (0.05 m)
 PUBLIC_PENETRATION_DROP = 4  # the public code leaves out the last 4 frames
 
 

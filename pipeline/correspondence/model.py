@@ -9,7 +9,7 @@ C(x) = g(F(x) x) @ F(x), with F the PCA frame and g the network, so C(x R^T) = C
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -99,5 +99,3 @@ def subsample_index(n: int, k: int) -> np.ndarray:
     return np.arange(n) if n <= k else np.linspace(0, n - 1, k).round().astype(int)
 
 
-def config_dict(config: CanonicaliserConfig) -> dict:
-    return asdict(config)

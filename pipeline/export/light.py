@@ -35,7 +35,7 @@ OBJ_POINTS = 340  # LIGHT's evaluation reshapes obj_points to 340 points
 SDF_RESOLUTION = 64  # samples a side of the evaluation's SDF cube (LIGHT's own objects have 256)
 RESERVED = {"interact": "interactx"}  # LIGHT's loader expands --dataset interact to its own subsets
 FRAME = 195
-GENDERS = ("male", "female", "neutral")  # beta[10:13], LIGHT's gender order
+LIGHT_GENDERS = ("male", "female", "neutral")  # beta[10:13], LIGHT's gender order
 FOOT_ORDER = [2, 3, 0, 1]  # our (7, 10, 8, 11) -> LIGHT's (8, 11, 7, 10)
 
 
@@ -59,7 +59,7 @@ def beta13(betas: np.ndarray | None, gender: str | None) -> np.ndarray:
     if betas is not None:
         b = np.asarray(betas, np.float32)[:10]
         out[:len(b)] = b
-    out[10 + GENDERS.index(gender if gender in GENDERS else "neutral")] = 1.0
+    out[10 + LIGHT_GENDERS.index(gender if gender in LIGHT_GENDERS else "neutral")] = 1.0
     return out
 
 

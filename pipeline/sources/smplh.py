@@ -17,12 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..skeleton import GENDERS
+
 
 class SmplhUnavailable(ValueError):
     """Neither precomputed joints nor a usable SMPL-H model folder."""
 
 
-GENDERS = ("neutral", "male", "female")
 FORWARD_CHUNK = 256  # frames per smplx forward pass
 
 

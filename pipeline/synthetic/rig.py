@@ -20,7 +20,6 @@ from ..skeleton import NUM_JOINTS, PROPORTIONS, hand_rotation_scalars  # noqa: F
 SKIN = 0.010  # metres from a finger/palm joint centre to the surface it touches
 LEFT, RIGHT = 0, 1
 SIDE_SIGN = np.array([+1.0, -1.0])  # +x is the body's left when facing +z
-_FINGER_ORDER = ("index", "middle", "pinky", "ring")  # skeleton order of the four fingers
 
 
 @dataclass(frozen=True)

@@ -21,9 +21,10 @@ import yaml
 from conftest import ROOT, write_recipe
 from light_model.data import FRAME, Normaliser
 from light_model.schedule import NoiseSchedule, ScheduleConfig
-from light_model.train import (CHECKPOINT, FOOT_JOINTS, LossConfig, OptimConfig, config_from_dict, contact_error,
-                               denoising_weight, feature_levels, load_checkpoint, losses, lr_factor, noisy_input, rot6d_to_matrix,
+from light_model.train import (CHECKPOINT, LossConfig, OptimConfig, config_from_dict, contact_error,
+                               denoising_weight, feature_levels, load_checkpoint, losses, lr_factor, noisy_input,
                                train, train_config, velocity_error)
+from pipeline.skeleton import FOOT_JOINTS
 from pipeline.rotation import matrix_to_rot6d, rotation_about_y
 
 IDENTITY = Normaliser(np.zeros(FRAME, np.float32), np.ones(FRAME, np.float32))
@@ -76,11 +77,6 @@ def test_contact_error_measures_to_the_posed_object():
     total, count = contact_error(joints, contacts, R.expand(1, 3, 3, 3), t.expand(1, 3, 3), points)
     torch.testing.assert_close(total, torch.tensor([0.1 ** 2 + 0.2 ** 2]))
     assert count.tolist() == [2.0]
-
-
-def test_rot6d_to_matrix_agrees_with_the_pipeline():
-    R = rotation_about_y(np.linspace(0, 3, 5))
-    torch.testing.assert_close(rot6d_to_matrix(torch.from_numpy(matrix_to_rot6d(R))), torch.from_numpy(R))
 
 
 def test_losses_count_real_frames_only_and_weight_as_the_paper():
