@@ -74,6 +74,8 @@ def export_dataset(location: str, fmt: str, out: str | Path, selection: Selectio
             tally.exported += tally.passed_over == skipped
             if progress:
                 progress(tally.exported + tally.passed_over, total)
+        if progress:  # rows passed over after the last one exported
+            progress(tally.exported + tally.passed_over, total)
         manifest = base_manifest(ds, location, writer.name, writer.version, selection)
         manifest.update(writer.finish())
         manifest["rows"] = tally.as_dict()
