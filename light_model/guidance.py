@@ -20,9 +20,11 @@ public scripts do: step m is guided when begin ≤ m ≤ stop, m mod every = 0 a
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 
 import torch
+
+from light_model.config import with_overrides
 
 MODALITY_NAMES = ("body", "hand", "object")
 MODES = ("light", "cfg", "none")
@@ -78,7 +80,7 @@ PRESETS = {
 def preset(name: str, **overrides) -> GuidanceConfig:
     if name not in PRESETS:
         raise ValueError(f"guidance preset: must be one of {sorted(PRESETS)}, got {name!r}")
-    return replace(PRESETS[name], **overrides)
+    return with_overrides(PRESETS[name], overrides, "guidance")
 
 
 def check_delta(config: GuidanceConfig, levels: int) -> None:

@@ -23,12 +23,13 @@ Shapes: N batch, T frames, M tokens per frame, S text tokens, D width, 195 frame
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from light_model.config import with_overrides
 from light_model.schedule import NoiseSchedule, ScheduleConfig
 
 FRAME = 195
@@ -86,7 +87,7 @@ PRESETS = {
 def preset(name: str, **overrides) -> ModelConfig:
     if name not in PRESETS:
         raise ValueError(f"preset: must be one of {sorted(PRESETS)}, got {name!r}")
-    return replace(PRESETS[name], **overrides)
+    return with_overrides(PRESETS[name], overrides, "model")
 
 
 def sinusoid(values: torch.Tensor, dim: int, base: float = 10000.0) -> torch.Tensor:

@@ -45,13 +45,14 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 
+from light_model.config import with_overrides
 from light_model.data import (
     BODY,
     FRAME,
@@ -228,15 +229,9 @@ def train_config(preset: str = "tiny", overrides: dict | None = None) -> TrainCo
             raise ValueError(f"config: unknown section {key!r} (sections: seed, {', '.join(_SECTIONS)})")
         if not isinstance(value, dict):
             raise ValueError(f"config.{key}: expected a mapping of fields")
-        known = {f.name for f in fields(_SECTIONS[key])} - ({"rank", "world_size"} if key == "data" else set())
-        unknown = sorted(set(value) - known)
-        if unknown:
-            raise ValueError(f"config.{key}: unknown field(s) {unknown} (fields: {sorted(known)})")
         value = {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}
-        try:
-            top[key] = replace(getattr(cfg, key), **value)
-        except TypeError as exc:
-            raise ValueError(f"config.{key}: {exc}") from None
+        top[key] = with_overrides(getattr(cfg, key), value, f"config.{key}",
+                                  exclude=("rank", "world_size") if key == "data" else ())
     if "seed" in top and (not isinstance(top["seed"], int) or isinstance(top["seed"], bool)):
         raise ValueError(f"seed: must be an integer, got {top['seed']!r}")
     return replace(cfg, **top)
@@ -798,10 +793,7 @@ def _with(config: TrainConfig, steps: int | None, run: dict | None) -> TrainConf
     if steps is not None:
         config = replace(config, optim=replace(config.optim, steps=steps))
     if run:
-        unknown = sorted(set(run) - {f.name for f in fields(RunConfig)})
-        if unknown:
-            raise ValueError(f"config.run: unknown field(s) {unknown}")
-        config = replace(config, run=replace(config.run, **run))
+        config = replace(config, run=with_overrides(config.run, run, "config.run"))
     return config
 
 

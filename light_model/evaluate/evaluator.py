@@ -20,7 +20,7 @@ import hashlib
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from light_model.config import with_overrides
 from light_model.evaluate.features import FEATURES, LAYOUT
 from light_model.evaluate.motions import EvalMotion, open_dataset, read_motions
 
@@ -87,12 +88,7 @@ def evaluator_config(preset: str = "tiny", overrides: dict | None = None) -> Eva
     """A preset with ``overrides`` (field: value). ValueError naming an unknown preset or field."""
     if preset not in EVALUATOR_PRESETS:
         raise ValueError(f"evaluator preset: must be one of {sorted(EVALUATOR_PRESETS)}, got {preset!r}")
-    overrides = dict(overrides or {})
-    known = {f.name for f in fields(EvaluatorConfig)}
-    bad = sorted(set(overrides) - known)
-    if bad:
-        raise ValueError(f"evaluator config: unknown field(s) {bad}; known: {sorted(known)}")
-    return replace(EVALUATOR_PRESETS[preset], **overrides)
+    return with_overrides(EVALUATOR_PRESETS[preset], overrides, "evaluator config")
 
 
 class _SequenceEncoder(nn.Module):
