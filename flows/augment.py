@@ -301,6 +301,10 @@ def run_augment(recipe: Recipe, runner: str = "processes", workers: int | None =
     A.previous_build(str(recipe.output))  # a dataset of a newer format is refused before Prefect starts
     if lease:
         check_lease(str(recipe.output))  # a store without an exclusive create is refused before Prefect starts
+        # an output another build holds is refused in one line before Prefect starts (inside the
+        # flow, Prefect would log the refusal's traceback first); the flow then claims it for good
+        with BuildLease(str(recipe.output), lease_ttl):
+            pass
     with prefect_api():
         if runner == "dask" and address:  # a cluster's size is not known here
             parts = PARTS_PER_WORKER * (workers or 8)
