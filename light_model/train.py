@@ -428,6 +428,9 @@ class _Distributed:
 
     def close(self) -> None:
         if self.owned:
+            # every rank reaches the end before any tears its connections down: a rank whose peer
+            # closed first can abort in gloo's teardown ("terminate called without an active exception")
+            torch.distributed.barrier()
             torch.distributed.destroy_process_group()
 
 
