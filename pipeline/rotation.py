@@ -122,6 +122,26 @@ Z_UP_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
 
 # --------------------------------------------------------------------------- torch (differentiable)
+def smallest_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotations (..., 3, 3) taking the directions a (..., 3) onto b (..., 3) (half a
+    turn about an axis normal to a where they are opposite)."""
+    a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
+    v = np.cross(a, b)
+    c = np.sum(a * b, -1)
+    K = np.zeros(a.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    K = K - np.swapaxes(K, -1, -2)
+    R = np.eye(3) + K + (K @ K) / np.maximum(1 + c, 1e-9)[..., None, None]
+    # opposite vectors: half a turn about any axis perpendicular to a
+    flip = c < -1 + 1e-6
+    if flip.any():
+        perp = np.cross(a[flip], np.eye(3)[np.argmin(np.abs(a[flip]), -1)])
+        perp /= np.linalg.norm(perp, axis=-1, keepdims=True)
+        R[flip] = 2 * perp[..., :, None] * perp[..., None, :] - np.eye(3)
+    return R
+
+
 # The same conventions on torch tensors, for the optimisers (correspondence, retargeting). torch is
 # imported only when they are called.
 

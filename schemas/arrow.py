@@ -28,6 +28,9 @@ BPS_POINTS = 1024
 BPS_DIMS = 2 * BPS_POINTS * 3 + 1  # 6145, FACTS §3
 SURFACE_PARAM_DIMS = 4  # part index, then the point's coordinates in the part's frame in [-1, 1]^3
 
+SEQUENCE_KINDS = ("source", "augmented", "generated")  # provenance.kind
+SPLITS = ("train", "val", "test")
+
 
 
 def _list(value: pa.DataType, size: int = -1) -> pa.DataType:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from ..shards.dataset import Dataset
 from .common import (
     DEFAULT_KINDS,
     KINDS,
@@ -20,7 +21,6 @@ from .common import (
     Tally,
     base_manifest,
     iter_selected,
-    open_dataset,
     read_objects,
     total_rows,
 )
@@ -62,7 +62,7 @@ def export_dataset(location: str, fmt: str, out: str | Path, selection: Selectio
 
         check_model_dir(smplh_dir)
     t0 = time.perf_counter()
-    ds = open_dataset(location)
+    ds = Dataset.open(location)  # a newer format than this code reads is refused by its lock
     output = Output(out)
     try:
         objects = read_objects(ds)

@@ -23,12 +23,14 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.fs as pafs
 
+from schemas.arrow import SEQUENCE_KINDS, SPLITS
+
 from ..records import SequenceRecord, objects_from_table, records_from_table
 from ..shards.dataset import Dataset
 from ..shards.files import atomic_write, is_uri
 
-KINDS = ("source", "augmented", "generated")
-SPLIT_CHOICES = ("train", "val", "test", "all")
+KINDS = SEQUENCE_KINDS
+SPLIT_CHOICES = (*SPLITS, "all")
 DEFAULT_KINDS = ("source", "augmented")
 MANIFEST = "manifest.json"
 _LOCAL = pafs.LocalFileSystem()
@@ -81,12 +83,6 @@ class Tally:
         return {"exported": self.exported, "skipped": dict(sorted(self.skipped.items()))}
 
 
-def open_dataset(location: str) -> Dataset:
-    """The committed dataset at ``location``; a newer format than this code reads is refused
-    (by its lock, in one line)."""
-    return Dataset.open(location)
-
-
 def total_rows(ds: Dataset) -> int:
     return sum(e.rows or 0 for e in ds.files("sequences"))
 
@@ -116,9 +112,9 @@ def iter_selected(ds: Dataset, selection: Selection, tally: Tally, batch_size: i
             yield rec
 
 
-def read_objects(ds: Dataset, columns: list[str] | None = None):
-    """Every object of the dataset as a PreparedObject, by id (all columns unless ``columns``)."""
-    return {o.object_id: o for o in objects_from_table(ds.read("objects", columns))}
+def read_objects(ds: Dataset) -> dict:
+    """Every object of the dataset as a PreparedObject, by id."""
+    return {o.object_id: o for o in objects_from_table(ds.read("objects"))}
 
 
 def npy_bytes(a: np.ndarray) -> bytes:

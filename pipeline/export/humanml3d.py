@@ -34,7 +34,7 @@ from itertools import pairwise
 
 import numpy as np
 
-from ..rotation import matrix_to_rot6d, rotation_about_y
+from ..rotation import matrix_to_rot6d, rotation_about_y, smallest_rotation
 from ..skeleton import FOOT_JOINTS
 from .common import RunningStats, npy_bytes, obj_bytes
 
@@ -87,26 +87,6 @@ def canonical_transform(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return rotation_about_y(-headings(joints)[0]), offset
 
 
-def _smallest_rotation(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """(..., 3) unit vectors -> (..., 3, 3): the smallest rotation taking u to v (half a turn about
-    an axis normal to u when they are opposite)."""
-    k = np.cross(u, v)
-    c = np.sum(u * v, axis=-1)
-    K = np.zeros(k.shape + (3,))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = k[..., 2], -k[..., 1], k[..., 0]
-    eye = np.broadcast_to(np.eye(3), K.shape)
-    opposite = c < -1 + 1e-9
-    R = eye + K + (K @ K) / np.maximum(1 + c, 1e-9)[..., None, None]
-    if opposite.any():
-        a = np.cross(u[opposite], np.array([1.0, 0.0, 0.0]))
-        small = np.linalg.norm(a, axis=-1) < 1e-6
-        a[small] = np.cross(u[opposite][small], np.array([0.0, 1.0, 0.0]))
-        a /= np.linalg.norm(a, axis=-1, keepdims=True)
-        R[opposite] = 2 * a[:, :, None] * a[:, None, :] - np.eye(3)
-    return R
-
-
 def features(joints: np.ndarray) -> np.ndarray:
     """The 263 features of a motion already in the canonical frame (:func:`canonical_transform`):
     joints (T, 22, 3) at 20 fps -> (T - 1, 263) float64."""
@@ -129,7 +109,7 @@ def features(joints: np.ndarray) -> np.ndarray:
         for a, b in pairwise(chain):
             bone = p[:, b] - p[:, a]
             bone /= np.maximum(np.linalg.norm(bone, axis=-1, keepdims=True), 1e-12)
-            G = _smallest_rotation(np.broadcast_to(REST_DIRECTIONS[b], bone.shape), bone)
+            G = smallest_rotation(np.broadcast_to(REST_DIRECTIONS[b], bone.shape), bone)
             rot[:, b] = np.swapaxes(prev, -1, -2) @ G
             prev = G
     rot6 = matrix_to_rot6d(rot[:, 1:]).reshape(T, -1)

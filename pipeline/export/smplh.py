@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..rotation import smallest_rotation
 from ..skeleton import NUM_JOINTS, PARENTS
 from ..sources.smplh import (
     SmplhUnavailable,
@@ -96,20 +97,6 @@ def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.swapaxes(Vt, 1, 2) @ D @ np.swapaxes(U, 1, 2)
 
 
-def _smallest(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Rotations (N, 3, 3) taking directions a (N, 3) onto b (N, 3) by the smallest angle."""
-    from ..rotation import rotation_about_axis
-
-    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
-    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
-    axis = np.cross(a, b)
-    s = np.linalg.norm(axis, axis=-1)
-    angle = np.arctan2(s, np.sum(a * b, axis=-1))
-    fallback = np.cross(a, np.where(np.abs(a[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
-    axis = np.where(s[:, None] > 1e-9, axis, fallback)
-    return rotation_about_axis(axis / np.linalg.norm(axis, axis=-1, keepdims=True), angle)
-
-
 def analytic_rotations(rest: np.ndarray, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Closed-form inverse kinematics: rest joints (52, 3), target joints (N, 52, 3) -> local and
     global joint rotations, each (N, 52, 3, 3). Down the tree, each joint's global rotation turns
@@ -128,7 +115,7 @@ def analytic_rotations(rest: np.ndarray, joints: np.ndarray) -> tuple[np.ndarray
         if len(kids) > 1:
             G[:, j] = _kabsch(np.broadcast_to(r, d.shape), d)
         elif kids:
-            G[:, j] = _smallest(np.einsum("nij,j->ni", parent, r[0]), d[:, 0]) @ parent
+            G[:, j] = smallest_rotation(np.einsum("nij,j->ni", parent, r[0]), d[:, 0]) @ parent
         else:
             G[:, j] = parent
         local[:, j] = np.swapaxes(parent, 1, 2) @ G[:, j]

@@ -13,6 +13,7 @@ from scipy.spatial import cKDTree
 from ..contacts import CONTACT_THRESHOLD, MeshQuery, to_object_frame
 from ..correspondence.dense import CorrespondenceResult
 from ..objects import PreparedObject
+from ..rotation import smallest_rotation
 
 
 @dataclass(frozen=True)
@@ -126,25 +127,6 @@ def degenerate_reason(contacts: SourceContacts, mapped: MappedContacts, source: 
     return None
 
 
-def align_rotations(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest rotations (C, 3, 3) taking unit vectors a (C, 3) onto b (C, 3)."""
-    a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
-    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
-    v = np.cross(a, b)
-    c = np.sum(a * b, -1)
-    K = np.zeros(a.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    K = K - np.swapaxes(K, -1, -2)
-    R = np.eye(3) + K + (K @ K) / np.maximum(1 + c, 1e-9)[..., None, None]
-    # opposite vectors: half a turn about any axis perpendicular to a
-    flip = c < -1 + 1e-6
-    if flip.any():
-        perp = np.cross(a[flip], np.eye(3)[np.argmin(np.abs(a[flip]), -1)])
-        perp /= np.linalg.norm(perp, axis=-1, keepdims=True)
-        R[flip] = 2 * perp[..., :, None] * perp[..., None, :] - np.eye(3)
-    return R
-
-
 def contact_offsets(joints_local: np.ndarray, contacts: SourceContacts, mapped: MappedContacts,
                     Q: np.ndarray) -> np.ndarray:
     """Where each contact joint sits relative to its mapped target point, target mesh frame (C, 3).
@@ -154,4 +136,4 @@ def contact_offsets(joints_local: np.ndarray, contacts: SourceContacts, mapped: 
     turned source normal onto the target normal: a joint that hovered 1 cm above a face hovers
     1 cm above the corresponding face, one beside an edge stays beside it."""
     off = (np.asarray(joints_local, float) - contacts.points) @ Q.T
-    return np.einsum("cij,cj->ci", align_rotations(contacts.normals @ Q.T, mapped.normals), off)
+    return np.einsum("cij,cj->ci", smallest_rotation(contacts.normals @ Q.T, mapped.normals), off)
