@@ -417,3 +417,19 @@ def test_no_credentials_at_all_is_one_line_exit_2(s3):
                            text=True, timeout=120)
         assert p.returncode == 2 and p.stderr.startswith("error: ") and len(p.stderr.strip().splitlines()) == 1, p.stderr
         assert "no credentials for the store" in p.stderr, p.stderr
+
+
+def test_export_reads_a_dataset_on_s3(on_s3, augmented_dataset, tmp_path):
+    """An export from a dataset on a store writes the same files as from its local twin (the
+    output is a local folder: a store URI there is refused in one line)."""
+    from pipeline.export import ExportError, export_dataset
+
+    _, uri = on_s3
+    local = export_dataset(str(augmented_dataset / "out"), "npz", tmp_path / "local")
+    remote = export_dataset(uri, "npz", tmp_path / "remote")
+    assert remote["rows"] == local["rows"] and remote["rows"]["exported"] > 0
+    files = sorted(p.relative_to(tmp_path / "local") for p in (tmp_path / "local").rglob("*.npz"))
+    assert files == sorted(p.relative_to(tmp_path / "remote") for p in (tmp_path / "remote").rglob("*.npz"))
+    assert all((tmp_path / "local" / f).read_bytes() == (tmp_path / "remote" / f).read_bytes() for f in files)
+    with pytest.raises(ExportError, match="--out: a local folder"):
+        export_dataset(uri, "npz", uri + "-export")
