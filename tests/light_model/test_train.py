@@ -309,6 +309,10 @@ def test_the_last_checkpoints_are_kept_and_resume_takes_the_newest_that_loads(ti
 
 
 @pytest.mark.slow
+def _inside_an_epoch(ckpt: dict) -> bool:
+    return ckpt["step"] >= 6 and ckpt["samplers"][0]["position"] > 0
+
+
 def test_a_run_killed_mid_epoch_resumes_exactly(tiny_dataset, tmp_path):
     cfg = tmp_path / "cfg.yaml"
     cfg.write_text(yaml.safe_dump(_short(run={"ckpt_every": 3, "log_every": 3, "val_every": 1000})))
@@ -325,10 +329,12 @@ def test_a_run_killed_mid_epoch_resumes_exactly(tiny_dataset, tmp_path):
     try:  # neither process outlives a failed assertion
         deadline = time.time() + 300
         while time.time() < deadline and child.poll() is None:
-            if (run / CHECKPOINT).exists():
-                c = load_checkpoint(run / CHECKPOINT)
-                if c["step"] >= 6 and c["samplers"][0]["position"] > 0:  # a checkpoint inside an epoch
+            if (run / CHECKPOINT).exists() and _inside_an_epoch(load_checkpoint(run / CHECKPOINT)):
+                # frozen before it is looked at again: it may have written the next (an epoch's end) meanwhile
+                child.send_signal(signal.SIGSTOP)
+                if _inside_an_epoch(load_checkpoint(run / CHECKPOINT)):
                     break
+                child.send_signal(signal.SIGCONT)
             time.sleep(0.02)
         assert child.poll() is None, "the run ended before it could be killed"
         child.send_signal(signal.SIGKILL)
