@@ -24,7 +24,7 @@ class ConfigError(ValueError):
 @dataclass(frozen=True)
 class Weights:
     """Weights of the loss terms (FACTS §4 and the issue): contact distance, contact normals,
-    collision, staying near the initial motion, smoothness, ground non-penetration, support."""
+    collision, staying near the initial motion, smoothness, ground non-penetration, support, stable resting."""
 
     con: float = 100.0
     near: float = 100.0  # hand joints near the object keep their source distance
@@ -34,6 +34,7 @@ class Weights:
     acc: float = 20.0
     ground: float = 200.0
     support: float = 100.0
+    stable: float = 100.0  # a target set down keeps the stable pose its placement chose
     human: float = 1.0  # pull of the human's adjustments towards the source motion
     reach: float = 1e4  # legs must not over-stretch when the pelvis moves (the feet would slide)
 

@@ -24,7 +24,10 @@ over the pair's frames:
 - ``acc``: the changes to the motion (target pose minus initial, joints minus source) have small
   acceleration and velocity;
 - ``ground``: no object point and no joint below the ground; ``support``: where the source object
-  rests on the ground the target rests on it too; ``reach``: the legs are not over-stretched.
+  rests on the ground the target rests on it too; ``stable``: where the source is set down on a
+  stable pose, the target keeps the stable pose its placement chose
+  (:func:`.placement.settle_on_stable_poses`): its up direction's squared distance to that pose's;
+  ``reach``: the legs are not over-stretched.
 
 Pairs are padded to a whole number of ``FRAME_BUCKET`` frames (:func:`padded_frames`), alone or in
 a batch, and a batch's pairs share that length: every pair's computation is then the same, bit
@@ -50,7 +53,7 @@ from ..torch_threads import torch_threads
 from .config import RetargetConfig
 from .kinematics import Adjuster
 
-TERMS = ("con", "near", "normal", "colli", "init", "human", "acc", "ground", "support", "reach")
+TERMS = ("con", "near", "normal", "colli", "init", "human", "acc", "ground", "support", "stable", "reach")
 VELOCITY_FACTOR = 0.1  # weight of velocity against acceleration inside ``acc``
 WARMUP = 10  # iterations of linear learning-rate warm-up
 FRAME_BUCKET = 16  # pairs are padded to a multiple of this many frames
@@ -89,6 +92,7 @@ class PairProblem:
     hull: np.ndarray  # (H, 3) target convex-hull vertices, mesh frame
     rest: np.ndarray  # (T,) bool: the source object rests on the ground
     rest_height: np.ndarray  # (T,) the source object's lowest height
+    rest_up: np.ndarray  # (T, 3) object-frame up direction the target keeps where it is set down, NaN elsewhere
     poles: np.ndarray  # (T, 2, 3) knee directions (kinematics.leg_poles)
 
     @property
@@ -163,6 +167,9 @@ class _Batch:
         self.allow = stack("capsule_allowance")
         self.rest = stack("rest", fill_last=False, cast=torch.bool) & self.mask.bool()
         self.rest_h = stack("rest_height")
+        rest_up = np.stack([pad(p.rest_up, fill_last=False) for p in problems])  # padding: zeros, masked
+        self.stable = torch.as_tensor(np.isfinite(rest_up).all(-1), dtype=dtype) * self.mask  # (N, T)
+        self.rest_up = torch.as_tensor(np.nan_to_num(rest_up), dtype=dtype)  # (N, T, 3)
         self.radii = t(np.stack([p.radii for p in problems]))  # (N, K)
         self.grid = t(np.stack([p.sdf_grid for p in problems]))
         self.lo = t(np.stack([p.sdf_lo for p in problems]))
@@ -297,6 +304,7 @@ class _Objective:
         below = torch.relu(-low) ** 2 + (torch.relu(-J[..., 1]) ** 2).sum(-1)
         out["ground"] = (below * m).sum(1) / b.frames
         out["support"] = (((low - b.rest_h) ** 2) * b.rest).sum(1) / b.frames
+        out["stable"] = (((R[:, :, 1, :] - b.rest_up) ** 2).sum(-1) * b.stable).sum(1) / b.frames
         out["reach"] = ((stretch ** 2).sum(-1) * m).sum(1) / b.frames
         return out
 

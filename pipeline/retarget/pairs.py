@@ -118,8 +118,11 @@ def _joint_radii(radii: np.ndarray) -> np.ndarray:
 
 
 def build_problem(item: RetargetItem, contacts: SourceContacts, src_query: MeshQuery, tgt_query: MeshQuery,
-                  config: RetargetConfig) -> tuple[PairProblem | None, str | None]:
-    """The optimisation problem of one item, or (None, reason) when its correspondence is degenerate."""
+                  config: RetargetConfig, min_tipping: float = metrics.TIPPING_ANGLE
+                  ) -> tuple[PairProblem | None, str | None]:
+    """The optimisation problem of one item, or (None, reason) when its correspondence is degenerate.
+    ``min_tipping`` (degrees): which stable poses count as ones to set an object down in
+    (``quality.min_tipping_angle``)."""
     src, so, to = item.source, item.source_object, item.target_object
     S = np.asarray(src.joints, dtype=np.float64)
     R_s, t_s = np.asarray(src.obj_R, float), np.asarray(src.obj_t, float)
@@ -127,7 +130,8 @@ def build_problem(item: RetargetItem, contacts: SourceContacts, src_query: MeshQ
     why = degenerate_reason(contacts, mapped, so, to, config.min_mapped_spread, config.min_confidence)
     if why is not None:
         return None, why
-    R0, t0 = initial_placement(R_s, t_s, so, to, item.correspondence.rotation, contacts, mapped)
+    R0, t0, rest_up = initial_placement(R_s, t_s, so, to, item.correspondence.rotation, contacts, mapped,
+                                        min_tipping=min_tipping)
     radii = capsule_radii(S)
     cmask = contacts.mask()
     mids = (S[:, CAPSULE_JOINTS[:, 0]] + S[:, CAPSULE_JOINTS[:, 1]]) / 2
@@ -156,7 +160,7 @@ def build_problem(item: RetargetItem, contacts: SourceContacts, src_query: MeshQ
         capsule_allowance=allowance, radii=radii,
         sdf_grid=to.sdf_grid, sdf_lo=to.sdf_min, sdf_hi=to.sdf_max,
         object_points=farthest_points(to.surface_points, config.object_points),
-        hull=hull_points(to.vertices), rest=rest, rest_height=np.where(rest, rest_h, 0.0),
+        hull=hull_points(to.vertices), rest=rest, rest_height=np.where(rest, rest_h, 0.0), rest_up=rest_up,
         poles=leg_poles(S),
     ), None
 
@@ -275,7 +279,7 @@ def retarget(items: list[RetargetItem], config: RetargetConfig = RetargetConfig(
         if src_metrics.get("penetration") is None or src_metrics.get("body_penetration") is None:
             src_metrics, _ = motion_metrics(np.asarray(src.joints, float), src.obj_R, src.obj_t,
                                             item.source_object, sq, src.fps)
-        problem, why = build_problem(item, contacts, sq, tq, config)
+        problem, why = build_problem(item, contacts, sq, tq, config, quality.min_tipping_angle)
         if problem is None:
             res = _rejected_early(item, contacts, src_metrics, config, quality, recipe_hash, tq, why)
             res.seconds = time.perf_counter() - t0
@@ -307,8 +311,8 @@ def _rejected_early(item, contacts, src_metrics, config, quality, recipe_hash, t
     """An item that is not optimised (degenerate correspondence): kept, with the target placed in
     the source pose by the ground rule, measured, and rejected with the reason."""
     src = item.source
-    R0, t0 = centred_placement(src.obj_R, src.obj_t, item.source_object, item.target_object,
-                               item.correspondence.rotation)
+    R0, t0, _ = centred_placement(src.obj_R, src.obj_t, item.source_object, item.target_object,
+                                  item.correspondence.rotation, quality.min_tipping_angle)
     J = np.asarray(src.joints, dtype=np.float64)
     m, dist = motion_metrics(J, R0, t0, item.target_object, tq, src.fps, contacts, expected_rest_up(item), quality)
     q = Quality(m, accepted=False, reject_reason=why)

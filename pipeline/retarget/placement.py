@@ -9,9 +9,12 @@ composed with an offset expressed in the source object's frame,
 where Q is the rigid rotation the correspondence found (source frame -> target frame) and delta(t)
 makes the mapped contact points land where the source contacts were (the centres of the two
 bounding boxes coincide when a frame has no contact; frames without contact hold the nearest
-contact frame's offset, so an object at rest stays at rest). Then the ground rule: in every frame
-where the source object rests on the ground, the target rests on it too, and no frame leaves the
-target below the ground.
+contact frame's offset, so an object at rest stays at rest). Then the stable-pose rule
+(:func:`settle_on_stable_poses`): where the source is set down on one of its stable poses, the
+target is turned onto the nearest of its own (Q alone carries a chair's upright pose onto a stool
+tilted by 8 to 80 degrees: the two shapes' best rigid fit is not their upright poses' match). Then
+the ground rule: in every frame where the source object rests on the ground, the target rests on
+it too, and no frame leaves the target below the ground.
 
 Shapes: T frames, C contacts, H hull points.
 """
@@ -21,8 +24,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
+from .. import metrics
 from ..metrics import FLOATING_HEIGHT
 from ..objects import PreparedObject
+from ..rotation import axis_angle_to_matrix, matrix_to_axis_angle, smallest_rotation
 from .contacts import MappedContacts, SourceContacts
 
 
@@ -61,13 +66,16 @@ def _fill_nearest(values: np.ndarray, have: np.ndarray) -> np.ndarray:
 
 def initial_placement(obj_R: np.ndarray, obj_t: np.ndarray, source: PreparedObject, target: PreparedObject,
                       Q: np.ndarray, contacts: SourceContacts, mapped: MappedContacts,
-                      smooth_frames: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
-    """Initial target pose (R (T, 3, 3), t (T, 3)) from the source pose R, t and the contacts."""
+                      smooth_frames: float = 3.0, min_tipping: float = metrics.TIPPING_ANGLE
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Initial target pose (R (T, 3, 3), t (T, 3)) from the source pose R, t and the contacts, and
+    the up direction (T, 3) the target must keep where it is set down (NaN rows elsewhere:
+    :func:`settle_on_stable_poses`)."""
     R_s, t_s = np.asarray(obj_R, float), np.asarray(obj_t, float)
     T = len(R_s)
     Q = np.asarray(Q, dtype=np.float64)
     if not contacts.count:
-        return centred_placement(R_s, t_s, source, target, Q)
+        return centred_placement(R_s, t_s, source, target, Q, min_tipping)
     # per contact: where the target point must sit, in the source frame, minus where it would
     off = contacts.points - mapped.points @ Q  # (C, 3) = p_src - Q^T p_tgt
     sums = np.zeros((T, 3))
@@ -80,20 +88,92 @@ def initial_placement(obj_R: np.ndarray, obj_t: np.ndarray, source: PreparedObje
         delta = gaussian_filter1d(delta, smooth_frames, axis=0, mode="nearest")
     R0 = R_s @ Q.T
     t0 = t_s + np.einsum("tij,tj->ti", R_s, delta)
-    return R0, seat_on_ground(R0, t0, source, target, R_s, t_s)
+    # the pivot of the stable-pose turn: where the mapped contacts are (the frame's, else the
+    # nearest contact frame's, smoothed like delta), so a grasp or a seat stays near its joints
+    psum = np.zeros((T, 3))
+    np.add.at(psum, contacts.frames, mapped.points)
+    pivot_local = _fill_nearest(psum / np.maximum(counts, 1)[:, None], have)
+    if smooth_frames > 0 and T > 1:
+        pivot_local = gaussian_filter1d(pivot_local, smooth_frames, axis=0, mode="nearest")
+    pivot = np.einsum("tij,tj->ti", R0, pivot_local) + t0
+    R0, t0, up = settle_on_stable_poses(R0, t0, pivot, R_s, t_s, source, target, min_tipping)
+    return R0, seat_on_ground(R0, t0, source, target, R_s, t_s), up
 
 
 def centred_placement(obj_R: np.ndarray, obj_t: np.ndarray, source: PreparedObject, target: PreparedObject,
-                      Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The target in the source pose turned by Q, its bounding-box centre on the source's, seated
-    by the ground rule: the placement without contacts. Returns R (T, 3, 3), t (T, 3)."""
+                      Q: np.ndarray, min_tipping: float = metrics.TIPPING_ANGLE
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The target in the source pose turned by Q, its bounding-box centre on the source's, set on
+    its stable poses (turned about that centre) and seated by the ground rule: the placement
+    without contacts. Returns R (T, 3, 3), t (T, 3) and the kept up directions (T, 3) as
+    :func:`initial_placement`."""
     R_s, t_s = np.asarray(obj_R, float), np.asarray(obj_t, float)
     Q = np.asarray(Q, dtype=np.float64)
     centre_s = (source.vertices.min(0) + source.vertices.max(0)) / 2.0
     centre_t = (target.vertices.min(0) + target.vertices.max(0)) / 2.0
     R0 = R_s @ Q.T
     t0 = t_s + np.einsum("tij,j->ti", R_s, centre_s - Q.T @ centre_t)
-    return R0, seat_on_ground(R0, t0, source, target, R_s, t_s)
+    pivot = np.einsum("tij,j->ti", R0, centre_t) + t0
+    R0, t0, up = settle_on_stable_poses(R0, t0, pivot, R_s, t_s, source, target, min_tipping)
+    return R0, seat_on_ground(R0, t0, source, target, R_s, t_s), up
+
+
+def stable_rest_frames(source: PreparedObject, obj_R: np.ndarray, obj_t: np.ndarray,
+                       min_tipping: float = metrics.TIPPING_ANGLE) -> np.ndarray:
+    """(T,) bool: the frames where the source object rests on the ground (:func:`resting_frames`)
+    within ``metrics.REST_ANGLE`` degrees of a stable pose it can be left in
+    (:meth:`~pipeline.metrics.StablePoses.standing`): set down, not tipped on an edge by a hand."""
+    rest, _ = resting_frames(source, obj_R, obj_t)
+    poses = metrics.stable_poses(*source.solid)
+    standing = poses.up[poses.standing(min_tipping)] if len(poses.up) else np.zeros((0, 3))
+    if not rest.any() or not len(standing):
+        return np.zeros(len(rest), dtype=bool)
+    up = np.asarray(obj_R, dtype=np.float64)[:, 1, :]
+    near = np.degrees(np.arccos(np.clip(up @ standing.T, -1.0, 1.0))).min(1) <= metrics.REST_ANGLE
+    return rest & near
+
+
+def settle_on_stable_poses(R0: np.ndarray, t0: np.ndarray, pivot: np.ndarray, src_R: np.ndarray,
+                           src_t: np.ndarray, source: PreparedObject, target: PreparedObject,
+                           min_tipping: float = metrics.TIPPING_ANGLE
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Turn the target's trajectory R0 (T, 3, 3), t0 (T, 3) so that wherever the source is set
+    down on a stable pose (:func:`stable_rest_frames`) the target stands on one of its own: per
+    run of such frames, the standing pose nearest the run's mean up direction, reached by the
+    smallest world rotation (its heading kept), about ``pivot`` (T, 3, world). Frames between two
+    runs take a turn interpolated between theirs (axis-angle, in time), frames before the first
+    or after the last the nearest run's. Returns the turned R (T, 3, 3), t (T, 3) and, per frame,
+    the object-frame up direction (T, 3) the target must keep: the chosen pose's in those runs,
+    NaN elsewhere. Nothing changes where the source never rests so, or the target has no pose it
+    can be left in."""
+    R0, t0 = np.asarray(R0, dtype=np.float64), np.asarray(t0, dtype=np.float64)
+    T = len(R0)
+    up = np.full((T, 3), np.nan)
+    stable = stable_rest_frames(source, src_R, src_t, min_tipping)
+    poses = metrics.stable_poses(*target.solid)
+    standing = poses.up[poses.standing(min_tipping)] if len(poses.up) else np.zeros((0, 3))
+    if not stable.any() or not len(standing):
+        return R0, t0, up
+    # runs of stable frames: [start, end)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], stable.astype(np.int8), [0]])))
+    runs = list(zip(edges[::2], edges[1::2]))
+    turn = np.zeros((T, 3))  # axis-angle of each frame's world turn
+    for a, b in runs:
+        mean_up = R0[a:b, 1, :].mean(0)
+        pose = standing[int(np.argmax(standing @ mean_up))]
+        up[a:b] = pose
+        # the pose's up direction, now in the world (R0 @ pose), onto the world's up
+        turn[a:b] = matrix_to_axis_angle(smallest_rotation(np.einsum("tij,j->ti", R0[a:b], pose),
+                                                           np.array([0.0, 1.0, 0.0])))
+    frames = np.arange(T)
+    for (a0, b0), (a1, b1) in zip(runs[:-1], runs[1:]):  # between two runs
+        w = ((frames[b0:a1] - (b0 - 1)) / (a1 - (b0 - 1)))[:, None]
+        turn[b0:a1] = (1.0 - w) * turn[b0 - 1] + w * turn[a1]
+    turn[: runs[0][0]] = turn[runs[0][0]]
+    turn[runs[-1][1]:] = turn[runs[-1][1] - 1]
+    C = axis_angle_to_matrix(turn)  # (T, 3, 3)
+    p = np.asarray(pivot, dtype=np.float64)
+    return C @ R0, p + np.einsum("tij,tj->ti", C, t0 - p), up
 
 
 def seat_on_ground(R0: np.ndarray, t0: np.ndarray, source: PreparedObject, target: PreparedObject,
