@@ -29,12 +29,13 @@ class Weights:
     con: float = 100.0
     near: float = 100.0  # hand joints near the object keep their source distance
     normal: float = 1.0
-    colli: float = 200.0
+    colli: float = 1000.0
     init: float = 1.0
     acc: float = 20.0
-    ground: float = 200.0
-    support: float = 100.0
+    ground: float = 1e4
+    support: float = 1e4
     stable: float = 100.0  # a target set down keeps the stable pose its placement chose
+    still: float = 1e4  # an object at rest that nothing touches does not move
     human: float = 1.0  # pull of the human's adjustments towards the source motion
     reach: float = 1e4  # legs must not over-stretch when the pelvis moves (the feet would slide)
 

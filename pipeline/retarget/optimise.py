@@ -27,6 +27,10 @@ over the pair's frames:
   rests on the ground the target rests on it too; ``stable``: where the source is set down on a
   stable pose, the target keeps the stable pose its placement chose
   (:func:`.placement.settle_on_stable_poses`): its up direction's squared distance to that pose's;
+  ``still``: where the source rests on the ground untouched (no joint in contact, no hand joint
+  within ``metrics.HOLD_DISTANCE``) in two frames running, the target does not move between them
+  (its translation's and its rotation's change, the rotation's times the object's radius): an object
+  nobody touches stays where it is, whatever the hands reaching for it ask of ``near``;
   ``reach``: the legs are not over-stretched.
 
 Pairs are padded to a whole number of ``FRAME_BUCKET`` frames (:func:`padded_frames`), alone or in
@@ -53,7 +57,7 @@ from ..torch_threads import torch_threads
 from .config import RetargetConfig
 from .kinematics import Adjuster
 
-TERMS = ("con", "near", "normal", "colli", "init", "human", "acc", "ground", "support", "stable", "reach")
+TERMS = ("con", "near", "normal", "colli", "init", "human", "acc", "ground", "support", "stable", "still", "reach")
 VELOCITY_FACTOR = 0.1  # weight of velocity against acceleration inside ``acc``
 WARMUP = 10  # iterations of linear learning-rate warm-up
 FRAME_BUCKET = 16  # pairs are padded to a multiple of this many frames
@@ -93,6 +97,7 @@ class PairProblem:
     rest: np.ndarray  # (T,) bool: the source object rests on the ground
     rest_height: np.ndarray  # (T,) the source object's lowest height
     rest_up: np.ndarray  # (T, 3) object-frame up direction the target keeps where it is set down, NaN elsewhere
+    untouched: np.ndarray  # (T,) bool: the source rests on the ground and nothing touches or holds it
     poles: np.ndarray  # (T, 2, 3) knee directions (kinematics.leg_poles)
 
     @property
@@ -170,6 +175,8 @@ class _Batch:
         rest_up = np.stack([pad(p.rest_up, fill_last=False) for p in problems])  # padding: zeros, masked
         self.stable = torch.as_tensor(np.isfinite(rest_up).all(-1), dtype=dtype) * self.mask  # (N, T)
         self.rest_up = torch.as_tensor(np.nan_to_num(rest_up), dtype=dtype)  # (N, T, 3)
+        still = stack("untouched", fill_last=False, cast=torch.bool) & self.mask.bool()
+        self.still = (still[:, 1:] & still[:, :-1]).to(dtype)  # (N, T - 1): both frames untouched
         self.radii = t(np.stack([p.radii for p in problems]))  # (N, K)
         self.grid = t(np.stack([p.sdf_grid for p in problems]))
         self.lo = t(np.stack([p.sdf_lo for p in problems]))
@@ -305,6 +312,9 @@ class _Objective:
         out["ground"] = (below * m).sum(1) / b.frames
         out["support"] = (((low - b.rest_h) ** 2) * b.rest).sum(1) / b.frames
         out["stable"] = (((R[:, :, 1, :] - b.rest_up) ** 2).sum(-1) * b.stable).sum(1) / b.frames
+        moved = ((tr[:, 1:] - tr[:, :-1]) ** 2).sum(-1) \
+            + ((R[:, 1:] - R[:, :-1]) ** 2).sum((-1, -2)) * b.obj_radius[:, None] ** 2
+        out["still"] = (moved * b.still).sum(1) / b.frames
         out["reach"] = ((stretch ** 2).sum(-1) * m).sum(1) / b.frames
         return out
 

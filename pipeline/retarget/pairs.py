@@ -31,7 +31,7 @@ from .contacts import SourceContacts, contact_offsets, degenerate_reason, map_po
 from .gate import gate_reasons
 from .kinematics import leg_poles
 from .optimise import PairProblem, PairSolution, padded_frames, solve
-from .placement import centred_placement, hull_points, initial_placement, resting_frames
+from .placement import centred_placement, hull_points, initial_placement, resting_frames, upright_pose
 
 
 @dataclass
@@ -148,6 +148,7 @@ def build_problem(item: RetargetItem, contacts: SourceContacts, src_query: MeshQ
     src_pts = farthest_points(so.surface_points, config.object_points)
     allowance = capsule_depths(np.einsum("tij,pj->tpi", R_s, src_pts) + t_s[:, None], S, radii)
     rest, rest_h = resting_frames(so, R_s, t_s)
+    untouched = rest & ~cmask.any(1) & ~(contacts.distances[:, hand] < metrics.HOLD_DISTANCE).any(1)
     return PairProblem(
         source_joints=S, init_R=R0, init_t=t0,
         contact_frames=contacts.frames, contact_joints=contacts.joints,
@@ -161,6 +162,7 @@ def build_problem(item: RetargetItem, contacts: SourceContacts, src_query: MeshQ
         sdf_grid=to.sdf_grid, sdf_lo=to.sdf_min, sdf_hi=to.sdf_max,
         object_points=farthest_points(to.surface_points, config.object_points),
         hull=hull_points(to.vertices), rest=rest, rest_height=np.where(rest, rest_h, 0.0), rest_up=rest_up,
+        untouched=untouched,
         poles=leg_poles(S),
     ), None
 
@@ -187,13 +189,22 @@ def motion_metrics(joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, obj
     return out, dist
 
 
-def expected_rest_up(item: RetargetItem) -> np.ndarray:
+def expected_rest_up(item: RetargetItem, min_tipping: float = metrics.TIPPING_ANGLE) -> np.ndarray:
     """(T, 3): in the frames where the source object rests on the ground, the up direction the
-    target should have in its own frame -- the source's, carried by the correspondence's rotation
-    Q (source frame -> target frame), the pose the placement starts from; NaN elsewhere."""
+    target should have in its own frame -- the pose the placement sets it down in
+    (:func:`.placement.rest_pose_choice`): the source's up carried by the correspondence's
+    rotation Q (source frame -> target frame), or, across categories, upright where the source
+    stands upright and the target can; NaN elsewhere."""
     src = item.source
     rest, _ = resting_frames(item.source_object, src.obj_R, src.obj_t)
-    up = np.asarray(src.obj_R, dtype=np.float64)[:, 1, :] @ np.asarray(item.correspondence.rotation, float).T
+    src_up = np.asarray(src.obj_R, dtype=np.float64)[:, 1, :]
+    up = src_up @ np.asarray(item.correspondence.rotation, float).T
+    poses = metrics.stable_poses(*item.target_object.solid)
+    standing = poses.up[poses.standing(min_tipping)] if len(poses.up) else np.zeros((0, 3))
+    k = upright_pose(standing) if item.source_object.category != item.target_object.category else None
+    if k is not None:
+        upright = np.degrees(np.arccos(np.clip(src_up[:, 1], -1.0, 1.0))) <= metrics.REST_ANGLE
+        up[upright] = standing[k]
     up[~rest] = np.nan
     return up
 
@@ -297,7 +308,7 @@ def retarget(items: list[RetargetItem], config: RetargetConfig = RetargetConfig(
 def _finish(item, sol: PairSolution, contacts, src_metrics, config, quality, recipe_hash, tq) -> RetargetResult:
     J = sol.joints
     m, dist = motion_metrics(J, sol.obj_R, sol.obj_t, item.target_object, tq, item.source.fps, contacts,
-                             expected_rest_up(item), quality)
+                             expected_rest_up(item, quality.min_tipping_angle), quality)
     reasons = [sol.diverged] if sol.diverged else []
     if quality.max_tilt < 90.0:  # the y-up-only check, when a recipe asks for it; not a stored column
         m["tilt"] = metrics.tilt_degrees(item.source.obj_R, sol.obj_R)
@@ -314,7 +325,8 @@ def _rejected_early(item, contacts, src_metrics, config, quality, recipe_hash, t
     R0, t0, _ = centred_placement(src.obj_R, src.obj_t, item.source_object, item.target_object,
                                   item.correspondence.rotation, quality.min_tipping_angle)
     J = np.asarray(src.joints, dtype=np.float64)
-    m, dist = motion_metrics(J, R0, t0, item.target_object, tq, src.fps, contacts, expected_rest_up(item), quality)
+    m, dist = motion_metrics(J, R0, t0, item.target_object, tq, src.fps, contacts,
+                             expected_rest_up(item, quality.min_tipping_angle), quality)
     q = Quality(m, accepted=False, reject_reason=why)
     return RetargetResult(_record(item, config, J, R0, t0, dist, q, recipe_hash), None, src_metrics,
                           contacts.count, reasons=[why])

@@ -88,15 +88,9 @@ def initial_placement(obj_R: np.ndarray, obj_t: np.ndarray, source: PreparedObje
         delta = gaussian_filter1d(delta, smooth_frames, axis=0, mode="nearest")
     R0 = R_s @ Q.T
     t0 = t_s + np.einsum("tij,tj->ti", R_s, delta)
-    # the pivot of the stable-pose turn: where the mapped contacts are (the frame's, else the
-    # nearest contact frame's, smoothed like delta), so a grasp or a seat stays near its joints
-    psum = np.zeros((T, 3))
-    np.add.at(psum, contacts.frames, mapped.points)
-    pivot_local = _fill_nearest(psum / np.maximum(counts, 1)[:, None], have)
-    if smooth_frames > 0 and T > 1:
-        pivot_local = gaussian_filter1d(pivot_local, smooth_frames, axis=0, mode="nearest")
-    pivot = np.einsum("tij,tj->ti", R0, pivot_local) + t0
-    R0, t0, up = settle_on_stable_poses(R0, t0, pivot, R_s, t_s, source, target, min_tipping)
+    # the stable-pose turn is about the mapped contacts' mean, one point of the target (a pivot
+    # that moved over the target from frame to frame would move an object at rest)
+    R0, t0, up = settle_on_stable_poses(R0, t0, mapped.points.mean(0), R_s, t_s, source, target, min_tipping)
     return R0, seat_on_ground(R0, t0, source, target, R_s, t_s), up
 
 
@@ -113,8 +107,7 @@ def centred_placement(obj_R: np.ndarray, obj_t: np.ndarray, source: PreparedObje
     centre_t = (target.vertices.min(0) + target.vertices.max(0)) / 2.0
     R0 = R_s @ Q.T
     t0 = t_s + np.einsum("tij,j->ti", R_s, centre_s - Q.T @ centre_t)
-    pivot = np.einsum("tij,j->ti", R0, centre_t) + t0
-    R0, t0, up = settle_on_stable_poses(R0, t0, pivot, R_s, t_s, source, target, min_tipping)
+    R0, t0, up = settle_on_stable_poses(R0, t0, centre_t, R_s, t_s, source, target, min_tipping)
     return R0, seat_on_ground(R0, t0, source, target, R_s, t_s), up
 
 
@@ -133,14 +126,44 @@ def stable_rest_frames(source: PreparedObject, obj_R: np.ndarray, obj_t: np.ndar
     return rest & near
 
 
+UP = np.array([0.0, 1.0, 0.0])
+
+
+def upright_pose(standing: np.ndarray) -> int | None:
+    """Index of the standing pose (ups (S, 3), mesh frame) within ``metrics.REST_ANGLE`` of the
+    mesh's +y, the library's up (ingest turns every mesh y-up as its library says), or None."""
+    if not len(standing):
+        return None
+    k = int(np.argmax(standing @ UP))
+    return k if np.degrees(np.arccos(np.clip(standing[k] @ UP, -1.0, 1.0))) <= metrics.REST_ANGLE else None
+
+
+def rest_pose_choice(source_up: np.ndarray, carried_up: np.ndarray, standing: np.ndarray,
+                     across_categories: bool) -> int:
+    """Which of the target's standing poses (ups (S, 3), its mesh frame) it is set down in where
+    the source rests with ``source_up`` (3,) up (the source's mesh frame): the pose nearest
+    ``carried_up`` (3,), the source's up carried by the correspondence's rotation Q -- except
+    ``across_categories`` where the source stands upright and the target can (both within
+    ``metrics.REST_ANGLE`` of their library's up): then upright. A chair set down on its legs
+    becomes a stool set down on its legs whatever the two shapes' rigid fit says (across categories
+    it tilts by up to 80 degrees and would turn the stool over), while within a category Q knows
+    which face of a box matches which (a box's library up says nothing of the sort)."""
+    k = upright_pose(standing) if across_categories else None
+    if k is not None and np.degrees(np.arccos(np.clip(source_up @ UP / max(np.linalg.norm(source_up), 1e-12),
+                                                      -1.0, 1.0))) <= metrics.REST_ANGLE:
+        return k
+    return int(np.argmax(standing @ carried_up))
+
+
 def settle_on_stable_poses(R0: np.ndarray, t0: np.ndarray, pivot: np.ndarray, src_R: np.ndarray,
                            src_t: np.ndarray, source: PreparedObject, target: PreparedObject,
                            min_tipping: float = metrics.TIPPING_ANGLE
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Turn the target's trajectory R0 (T, 3, 3), t0 (T, 3) so that wherever the source is set
     down on a stable pose (:func:`stable_rest_frames`) the target stands on one of its own: per
-    run of such frames, the standing pose nearest the run's mean up direction, reached by the
-    smallest world rotation (its heading kept), about ``pivot`` (T, 3, world). Frames between two
+    run of such frames, the standing pose :func:`rest_pose_choice` picks, reached by the
+    smallest world rotation (its heading kept), about ``pivot`` (3,), a point of the target (its
+    mesh frame: a trajectory at rest stays at rest). Frames between two
     runs take a turn interpolated between theirs (axis-angle, in time), frames before the first
     or after the last the nearest run's. Returns the turned R (T, 3, 3), t (T, 3) and, per frame,
     the object-frame up direction (T, 3) the target must keep: the chosen pose's in those runs,
@@ -158,9 +181,10 @@ def settle_on_stable_poses(R0: np.ndarray, t0: np.ndarray, pivot: np.ndarray, sr
     edges = np.flatnonzero(np.diff(np.concatenate([[0], stable.astype(np.int8), [0]])))
     runs = list(zip(edges[::2], edges[1::2]))
     turn = np.zeros((T, 3))  # axis-angle of each frame's world turn
+    src_up = np.asarray(src_R, dtype=np.float64)[:, 1, :]
     for a, b in runs:
-        mean_up = R0[a:b, 1, :].mean(0)
-        pose = standing[int(np.argmax(standing @ mean_up))]
+        pose = standing[rest_pose_choice(src_up[a:b].mean(0), R0[a:b, 1, :].mean(0), standing,
+                                         source.category != target.category)]
         up[a:b] = pose
         # the pose's up direction, now in the world (R0 @ pose), onto the world's up
         turn[a:b] = matrix_to_axis_angle(smallest_rotation(np.einsum("tij,j->ti", R0[a:b], pose),
@@ -172,7 +196,7 @@ def settle_on_stable_poses(R0: np.ndarray, t0: np.ndarray, pivot: np.ndarray, sr
     turn[: runs[0][0]] = turn[runs[0][0]]
     turn[runs[-1][1]:] = turn[runs[-1][1] - 1]
     C = axis_angle_to_matrix(turn)  # (T, 3, 3)
-    p = np.asarray(pivot, dtype=np.float64)
+    p = np.einsum("tij,j->ti", R0, np.asarray(pivot, dtype=np.float64)) + t0  # the pivot in the world
     return C @ R0, p + np.einsum("tij,tj->ti", C, t0 - p), up
 
 
