@@ -27,11 +27,11 @@ class Weights:
     collision, staying near the initial motion, smoothness, ground non-penetration, support, stable resting."""
 
     con: float = 100.0
-    near: float = 100.0  # hand joints near the object keep their source distance
+    near: float = 500.0  # hand joints near the object keep their source distance (no contact the source lacks)
     normal: float = 1.0
     colli: float = 1000.0
     init: float = 1.0
-    acc: float = 20.0
+    acc: float = 100.0
     ground: float = 1e4
     support: float = 1e4
     stable: float = 100.0  # a target set down keeps the stable pose its placement chose

@@ -153,3 +153,39 @@ def test_the_still_term_equals_its_reference_and_pins_an_untouched_object(data):
     res = retarget([RetargetItem(rec, src, tgt, corr)], FAST)[0]
     idx = np.flatnonzero(pair)
     assert np.abs(res.record.obj_t[idx + 1] - res.record.obj_t[idx]).max() < 1e-3
+
+
+def test_across_categories_an_upright_source_is_set_down_upright(data):
+    """Which stable pose a target is set down in: within a category the one the correspondence's
+    rotation carries the source's to; across categories, upright where the source stands upright
+    (the rigid fit of a chair to a stool can be 80 degrees off and would turn the stool over)."""
+    from pipeline.retarget.pairs import expected_rest_up
+    from pipeline.retarget.placement import UP, rest_pose_choice, upright_pose
+
+    records, objects = data
+    stool = next(o for o in objects.values() if o.category == "stool")
+    poses = metrics.stable_poses(*stool.solid)
+    standing = poses.up[poses.standing()]
+    k_up = upright_pose(standing)
+    assert k_up is not None and standing[k_up] @ UP > np.cos(np.radians(metrics.REST_ANGLE))
+    k_down = int(np.argmax(standing @ -UP))
+    assert k_down != k_up  # a stool also stands on its seat
+    carried = rotation_about_axis(np.array([1.0, 0.0, 0.0]), np.radians(150.0)) @ UP  # Q turned it nearly over
+    assert rest_pose_choice(UP, carried, standing, across_categories=False) == k_down
+    assert rest_pose_choice(UP, carried, standing, across_categories=True) == k_up
+    lying = rotation_about_axis(np.array([0.0, 0.0, 1.0]), np.radians(90.0)) @ UP  # a source on its side
+    assert rest_pose_choice(lying, carried, standing, across_categories=True) == k_down
+    # the gate's expected pose is the placement's
+    rec = next(r for r in records if r.object_category == "chair"
+               and stable_rest_frames(objects[r.object_id], r.obj_R, r.obj_t).any())
+    chair = objects[rec.object_id]
+    n = len(chair.surface_points)
+    Q = rotation_about_axis(np.array([1.0, 0.0, 0.0]), np.radians(150.0))
+    corr = CorrespondenceResult(np.arange(n) % len(stool.surface_points), chair.surface_points, chair.surface_normals,
+                                np.ones(n), Q)
+    want = expected_rest_up(RetargetItem(rec, chair, stool, corr))
+    stable = stable_rest_frames(chair, rec.obj_R, rec.obj_t)
+    np.testing.assert_allclose(want[stable], np.broadcast_to(standing[k_up], want[stable].shape))
+    R, _, up = settle_on_stable_poses(rec.obj_R @ Q.T, rec.obj_t, np.zeros(3), rec.obj_R, rec.obj_t, chair, stool)
+    np.testing.assert_allclose(up[stable], want[stable])
+    assert (R[stable, 1, :] @ standing[k_up] > 1 - 1e-9).all()
