@@ -21,6 +21,8 @@ Shapes: T frames, C contacts, H hull points.
 
 from __future__ import annotations
 
+from itertools import pairwise
+
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
@@ -187,10 +189,9 @@ def settle_on_stable_poses(R0: np.ndarray, t0: np.ndarray, pivot: np.ndarray, sr
                                          source.category != target.category)]
         up[a:b] = pose
         # the pose's up direction, now in the world (R0 @ pose), onto the world's up
-        turn[a:b] = matrix_to_axis_angle(smallest_rotation(np.einsum("tij,j->ti", R0[a:b], pose),
-                                                           np.array([0.0, 1.0, 0.0])))
+        turn[a:b] = matrix_to_axis_angle(smallest_rotation(np.einsum("tij,j->ti", R0[a:b], pose), UP))
     frames = np.arange(T)
-    for (a0, b0), (a1, b1) in zip(runs[:-1], runs[1:]):  # between two runs
+    for (_, b0), (a1, _) in pairwise(runs):  # between two runs
         w = ((frames[b0:a1] - (b0 - 1)) / (a1 - (b0 - 1)))[:, None]
         turn[b0:a1] = (1.0 - w) * turn[b0 - 1] + w * turn[a1]
     turn[: runs[0][0]] = turn[runs[0][0]]

@@ -13,7 +13,11 @@ from pipeline.correspondence.dense import CorrespondenceResult
 from pipeline.retarget import RetargetConfig, RetargetItem, correspondence_for, retarget
 from pipeline.retarget.dataset import load_dataset
 from pipeline.retarget.placement import settle_on_stable_poses, stable_rest_frames
-from pipeline.rotation import matrix_to_axis_angle, rotation_about_axis, rotation_about_y
+from pipeline.rotation import (
+    matrix_to_axis_angle,
+    rotation_about_axis,
+    rotation_about_y,
+)
 
 FAST = RetargetConfig(iterations=60)
 
