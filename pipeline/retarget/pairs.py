@@ -18,7 +18,13 @@ from schemas.recipe import QualitySpec
 
 from .. import metrics
 from ..body import CAPSULE_JOINTS, capsule_radii, segment_distance
-from ..contacts import MeshQuery, contact_labels, foot_contacts, joint_object_distances, to_object_frame
+from ..contacts import (
+    MeshQuery,
+    contact_labels,
+    foot_contacts,
+    joint_object_distances,
+    to_object_frame,
+)
 from ..correspondence.clouds import cloud_of
 from ..correspondence.dense import CorrespondenceResult, correspond
 from ..correspondence.model import Canonicaliser
@@ -27,11 +33,24 @@ from ..records import Provenance, Quality, SequenceRecord
 from ..skeleton import HAND_JOINTS, NUM_JOINTS, hand_rotation_scalars
 from ..version import code_version
 from .config import RetargetConfig
-from .contacts import SourceContacts, contact_offsets, degenerate_reason, map_points, source_contacts
+from .contacts import (
+    SourceContacts,
+    contact_offsets,
+    degenerate_reason,
+    map_points,
+    source_contacts,
+)
 from .gate import gate_reasons
 from .kinematics import leg_poles
 from .optimise import PairProblem, PairSolution, padded_frames, solve
-from .placement import centred_placement, hull_points, initial_placement, resting_frames, upright_pose
+from .placement import (
+    centred_placement,
+    hull_points,
+    initial_placement,
+    resting_frames,
+    standing_ups,
+    upright_pose,
+)
 
 
 @dataclass
@@ -199,8 +218,7 @@ def expected_rest_up(item: RetargetItem, min_tipping: float = metrics.TIPPING_AN
     rest, _ = resting_frames(item.source_object, src.obj_R, src.obj_t)
     src_up = np.asarray(src.obj_R, dtype=np.float64)[:, 1, :]
     up = src_up @ np.asarray(item.correspondence.rotation, float).T
-    poses = metrics.stable_poses(*item.target_object.solid)
-    standing = poses.up[poses.standing(min_tipping)] if len(poses.up) else np.zeros((0, 3))
+    standing = standing_ups(item.target_object, min_tipping)
     k = upright_pose(standing) if item.source_object.category != item.target_object.category else None
     if k is not None:
         upright = np.degrees(np.arccos(np.clip(src_up[:, 1], -1.0, 1.0))) <= metrics.REST_ANGLE

@@ -11,10 +11,10 @@ makes the mapped contact points land where the source contacts were (the centres
 bounding boxes coincide when a frame has no contact; frames without contact hold the nearest
 contact frame's offset, so an object at rest stays at rest). Then the stable-pose rule
 (:func:`settle_on_stable_poses`): where the source is set down on one of its stable poses, the
-target is turned onto the nearest of its own (Q alone carries a chair's upright pose onto a stool
-tilted by 8 to 80 degrees: the two shapes' best rigid fit is not their upright poses' match). Then
-the ground rule: in every frame where the source object rests on the ground, the target rests on
-it too, and no frame leaves the target below the ground.
+target is turned onto one of its own (:func:`rest_pose_choice`; Q alone carries a chair's upright
+pose onto a stool tilted by 8 to 80 degrees: two shapes' best rigid fit is not their upright poses'
+match). Then the ground rule: in every frame where the source object rests on the ground, the
+target rests on it too, and no frame leaves the target below the ground.
 
 Shapes: T frames, C contacts, H hull points.
 """
@@ -113,14 +113,20 @@ def centred_placement(obj_R: np.ndarray, obj_t: np.ndarray, source: PreparedObje
     return R0, seat_on_ground(R0, t0, source, target, R_s, t_s), up
 
 
+def standing_ups(obj: PreparedObject, min_tipping: float = metrics.TIPPING_ANGLE) -> np.ndarray:
+    """The up directions (S, 3, mesh frame) of the stable poses ``obj`` can be left in
+    (:meth:`~pipeline.metrics.StablePoses.standing`); (0, 3) when it has none."""
+    poses = metrics.stable_poses(*obj.solid)
+    return poses.up[poses.standing(min_tipping)] if len(poses.up) else np.zeros((0, 3))
+
+
 def stable_rest_frames(source: PreparedObject, obj_R: np.ndarray, obj_t: np.ndarray,
                        min_tipping: float = metrics.TIPPING_ANGLE) -> np.ndarray:
     """(T,) bool: the frames where the source object rests on the ground (:func:`resting_frames`)
     within ``metrics.REST_ANGLE`` degrees of a stable pose it can be left in
     (:meth:`~pipeline.metrics.StablePoses.standing`): set down, not tipped on an edge by a hand."""
     rest, _ = resting_frames(source, obj_R, obj_t)
-    poses = metrics.stable_poses(*source.solid)
-    standing = poses.up[poses.standing(min_tipping)] if len(poses.up) else np.zeros((0, 3))
+    standing = standing_ups(source, min_tipping)
     if not rest.any() or not len(standing):
         return np.zeros(len(rest), dtype=bool)
     up = np.asarray(obj_R, dtype=np.float64)[:, 1, :]
@@ -165,9 +171,9 @@ def settle_on_stable_poses(R0: np.ndarray, t0: np.ndarray, pivot: np.ndarray, sr
     down on a stable pose (:func:`stable_rest_frames`) the target stands on one of its own: per
     run of such frames, the standing pose :func:`rest_pose_choice` picks, reached by the
     smallest world rotation (its heading kept), about ``pivot`` (3,), a point of the target (its
-    mesh frame: a trajectory at rest stays at rest). Frames between two
-    runs take a turn interpolated between theirs (axis-angle, in time), frames before the first
-    or after the last the nearest run's. Returns the turned R (T, 3, 3), t (T, 3) and, per frame,
+    mesh frame: a trajectory at rest stays at rest). Frames between two runs take a turn
+    interpolated between theirs (axis-angle, in time), frames before the first or after the last
+    the nearest run's. Returns the turned R (T, 3, 3), t (T, 3) and, per frame,
     the object-frame up direction (T, 3) the target must keep: the chosen pose's in those runs,
     NaN elsewhere. Nothing changes where the source never rests so, or the target has no pose it
     can be left in."""
@@ -175,8 +181,7 @@ def settle_on_stable_poses(R0: np.ndarray, t0: np.ndarray, pivot: np.ndarray, sr
     T = len(R0)
     up = np.full((T, 3), np.nan)
     stable = stable_rest_frames(source, src_R, src_t, min_tipping)
-    poses = metrics.stable_poses(*target.solid)
-    standing = poses.up[poses.standing(min_tipping)] if len(poses.up) else np.zeros((0, 3))
+    standing = standing_ups(target, min_tipping)
     if not stable.any() or not len(standing):
         return R0, t0, up
     # runs of stable frames: [start, end)
