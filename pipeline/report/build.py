@@ -29,7 +29,8 @@ from ..shards.files import atomic_write, delete_file, delete_tree, join, make_di
 from ..skeleton import HAND_JOINTS
 from ..validate import ValidationResult, validate_files
 from . import checks as C
-from .quality import COLUMNS, markdown_table, mean_present, quality_rows, rejection_reasons, rows_of
+from .quality import (COLUMNS, markdown_table, mean_present, quality_rows, reason_key, rejection_reasons,
+                      rows_of)
 
 REPORTS = "reports"
 PREVIOUS = "previous"  # reports/previous/: the lock and summary of the build before this one
@@ -194,13 +195,88 @@ def summarise(facts: BuildFacts, spec: ChecksSpec, rows: list[dict] | None = Non
         "committed": facts.committed, "status": C.worst(r.status for r in results),
         "checks": [r.to_dict() for r in results], "counts": facts.counts, "quality": table,
         "rejections": rejection_reasons(rows),
-        "rejected_items": [{"sequence_id": r["sequence_id"], "source_sequence_id": r["source_sequence_id"],
-                            "category": r["category"], "reason": r["reject_reason"]}
-                           for r in rows if not r["accepted"]],
+        "rejected_items": rejected_items(rows),
         "rejected_inputs": [{"origin": r.origin, "reason": r.reason} for r in facts.lock.rejected_inputs],
         "acceptance": _acceptance(rows), "worst": worst_items(rows), "changes": changes(facts, rows, table),
         "integrity": integrity, "quality_gate": facts.quality_gate,
     }
+
+
+def rejected_items(rows: list[dict]) -> list[dict]:
+    """The rejected rows, grouped for the report: by the key of their first reason
+    (:func:`~pipeline.report.quality.reason_key`), then by (source category -> target category),
+    the largest groups first; each with its whole reason (every measure against its threshold)."""
+    src_cat = {r["sequence_id"]: r["category"] for r in rows if r["kind"] == "source"}
+    out = []
+    for r in rows:
+        if r["accepted"]:
+            continue
+        reason = r["reject_reason"] or ""
+        out.append({"sequence_id": r["sequence_id"], "source_sequence_id": r["source_sequence_id"],
+                    "source_category": src_cat.get(r["source_sequence_id"]), "category": r["category"],
+                    "reason": r["reject_reason"], "group": reason_key(reason.split("; ")[0]) if reason else "unknown"})
+    size: dict[tuple, int] = {}
+    for it in out:
+        size[(it["group"],)] = size.get((it["group"],), 0) + 1
+        size[(it["group"], it["source_category"], it["category"])] = \
+            size.get((it["group"], it["source_category"], it["category"]), 0) + 1
+    out.sort(key=lambda it: (-size[(it["group"],)], it["group"], -size[(it["group"], it["source_category"], it["category"])],
+                             str(it["source_category"]), it["category"], it["sequence_id"]))
+    return out
+
+
+def failing_frame(group: str, joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, vertices: np.ndarray,
+                  faces: np.ndarray, contacts: np.ndarray, source_contacts: np.ndarray | None = None) -> int:
+    """The frame that shows why a row was rejected, for the key ``group`` of its first reason:
+    body collision and penetration -- the frame of the deepest overlap of the object's vertices with
+    the body capsules (without the hands for body collision); floating -- the first frame the object
+    is off the ground with no hand in contact; implausible rest -- the first frame it rests on the
+    ground with no hand in contact off every stable pose (else the first such frame at all); CH_F1
+    and contact distance -- the frame whose hand contacts differ most from the source's; anything
+    else -- the first frame with hand contact (0 when none).
+
+    joints (T, 52, 3); obj_R (T, 3, 3), obj_t (T, 3); vertices (V, 3), faces (F, 3) the mesh;
+    contacts (T, 52) bool, the row's; source_contacts (T', 52) bool or None."""
+    from ..body import BODY_CAPSULES
+    from ..metrics import FLOATING_HEIGHT, REST_ANGLE, capsule_depths, stable_poses
+
+    J = np.asarray(joints, dtype=np.float64)
+    R, t = np.asarray(obj_R, dtype=np.float64), np.asarray(obj_t, dtype=np.float64)
+    v = np.asarray(vertices, dtype=np.float64)
+    c = np.asarray(contacts, dtype=bool)
+    T = len(J)
+    held = c[:, HAND_JOINTS].any(1) | c[:, [20, 21]].any(1)
+
+    def first(mask: np.ndarray) -> int | None:
+        return int(np.flatnonzero(mask)[0]) if mask.any() else None
+
+    if group in ("body_penetration increase", "penetration", "penetration increase"):
+        depth = capsule_depths(v, R, t, J, BODY_CAPSULES if group.startswith("body") else None)
+        if depth.size and depth.max() > 0:
+            return int(depth.sum(1).argmax())
+    low = (R[:, 1, :] @ v.T).min(1) + t[:, 1]
+    if group == "floating":
+        f = first((low > FLOATING_HEIGHT) & ~held)
+        if f is not None:
+            return f
+    if group == "implausible_rest":
+        resting = (low < FLOATING_HEIGHT) & ~held
+        poses = stable_poses(v, faces)
+        if len(poses.up) and resting.any():
+            off = np.degrees(np.arccos(np.clip(R[:, 1, :] @ poses.up.T, -1.0, 1.0))).min(1) > REST_ANGLE
+            f = first(resting & off)
+            if f is not None:
+                return f
+        f = first(resting)
+        if f is not None:
+            return f
+    if group in ("ch_f1", "contact_distance_error") and source_contacts is not None:
+        s = np.asarray(source_contacts, dtype=bool)[:T]
+        n = min(len(s), T)
+        diff = (s[:n, HAND_JOINTS] != c[:n, HAND_JOINTS]).sum(1)
+        if n and diff.max() > 0:
+            return int(diff.argmax())
+    return first(held) or 0
 
 
 def _acceptance(rows: list[dict]) -> list[dict]:
@@ -224,6 +300,8 @@ def _acceptance(rows: list[dict]) -> list[dict]:
 
 
 # --------------------------------------------------------------------------- pictures
+
+REJECTED_PICTURES = 120  # rejected rows drawn in the report (the rest are listed without a picture)
 
 
 class Pictures:
@@ -265,12 +343,14 @@ class Pictures:
         return [Scene(rec.joints[t], None if v is None else world_vertices(v, rec.obj_R[t], rec.obj_t[t]), f,
                       rec.contacts[t]) for t in frames]
 
-    def comparison(self, sequence_id: str, keyframes: int = 4) -> bytes:
-        """Source (top) and augmented (bottom) keyframes as PNG bytes; each keyframe's column
-        has one fixed camera framing both rows, so the two are seen from the same place."""
+    def comparison(self, sequence_id: str, keyframes: int = 4, frames: list[int] | None = None) -> bytes:
+        """Source (top) and augmented (bottom) keyframes as PNG bytes (``frames``, or ``keyframes``
+        of :func:`keyframe_indices`); each keyframe's column has one fixed camera framing both
+        rows, so the two are seen from the same place."""
         aug = self.record(sequence_id)
         src = self.record(aug.source_sequence_id) if aug.source_sequence_id in self.ids else None
-        frames = keyframe_indices(src.contacts if src is not None else aug.contacts, keyframes)
+        if frames is None:
+            frames = keyframe_indices(src.contacts if src is not None else aug.contacts, keyframes)
         rows = [self._scenes(r, [min(t, r.num_frames - 1) for t in frames]) for r in (src, aug) if r is not None]
         columns = []
         for k in range(len(frames)):
@@ -279,6 +359,14 @@ class Pictures:
             extent = (pts.min(0) - 0.4, pts.max(0) + 0.4)
             columns.append([render(row[k], cam, ground_extent=extent) for row in rows])
         return png_bytes(grid_image([list(r) for r in zip(*columns)]))
+
+    def failing(self, item: dict) -> int:
+        """The frame :func:`failing_frame` picks for a rejected item of :func:`rejected_items`."""
+        rec = self.record(item["sequence_id"])
+        src = self.record(rec.source_sequence_id) if rec.source_sequence_id in self.ids else None
+        v, f = self.meshes[rec.object_id]
+        return failing_frame(item["group"], rec.joints, rec.obj_R, rec.obj_t, v, f, rec.contacts,
+                             None if src is None else src.contacts)
 
     def thumbnail(self, object_id: str, size: tuple[int, int] = (120, 100)) -> bytes:
         v, f = self.meshes[object_id]
@@ -335,20 +423,27 @@ def make_report(facts: BuildFacts, spec: ChecksSpec, pictures: bool = True, gall
         worst = {it["sequence_id"] for items in s["worst"].values() for it in items}
         src_of = dict(zip(facts.sequences.column("sequence_id").to_pylist(),
                           facts.sequences.column("source_sequence_id").to_pylist()))
-        pics.load(worst | {src_of[w] for w in worst if src_of[w] in pics.ids})
+        shown = s["rejected_items"][:REJECTED_PICTURES]
+        wanted = worst | {it["sequence_id"] for it in shown}
+        pics.load(wanted | {src_of[w] for w in wanted if src_of[w] in pics.ids})
         per_cat: dict[str, int] = {}
         gallery = []
         for oid, _, cat in sorted(pics.obj_rows, key=lambda r: (r[2], r[1], r[0])):
             if per_cat.get(cat, 0) < gallery_per_category:
                 per_cat[cat] = per_cat.get(cat, 0) + 1
                 gallery.append(oid)
-        total = len(worst) + len(gallery)
+        total = len(worst) + len(shown) + len(gallery)
         for items in s["worst"].values():
             for it in items:
                 if it["sequence_id"] not in images:
                     images[it["sequence_id"]] = pics.comparison(it["sequence_id"])
                     if progress:
                         progress(len(images), total)
+        for it in shown:  # why each rejected row was rejected, at the frame that shows it
+            it["frame"] = pics.failing(it)
+            images[f"{it['sequence_id']}@{it['frame']}"] = pics.comparison(it["sequence_id"], frames=[it["frame"]])
+            if progress:
+                progress(len(images), total)
         for oid in gallery:
             thumbs[oid] = pics.thumbnail(oid)
             if progress:

@@ -141,7 +141,38 @@ def _distributions(s: dict, values: dict) -> str:
     return '<div class="grid">' + "".join(f'<div class="card">{c}</div>' for c in charts) + "</div>"
 
 
-def _acceptance(s: dict) -> str:
+def _rejected(items: list[dict], pictures: dict[str, str]) -> str:
+    """Every rejected row, grouped by its first reason and then by category pair: the measures
+    against their thresholds and, where drawn, the source (top) and the row (bottom) at the frame
+    that shows the failure."""
+    if not items:
+        return ""
+    parts = [f"<h3>Rejected rows ({len(items)})</h3><p class=note>Grouped by the first reason, then by category "
+             "pair. Each picture: the source (top) and the rejected row (bottom) at one frame -- the deepest body "
+             "overlap, the first frame floating or resting off a stable pose, the frame whose hand contacts differ "
+             "most from the source's, else the first hand contact; green dots are joints in contact.</p>"]
+    groups: dict[str, dict[str, list[dict]]] = {}
+    for it in items:
+        pair = f'{it.get("source_category") or "?"} → {it["category"]}'
+        groups.setdefault(it.get("group", "unknown"), {}).setdefault(pair, []).append(it)
+    for group, pairs in groups.items():
+        n = sum(len(v) for v in pairs.values())
+        parts.append(f"<details open><summary><b>{escape(group)}</b> · {_n(n)} rows</summary>")
+        for pair, rows in pairs.items():
+            cards = []
+            for it in rows:
+                frame = it.get("frame")
+                pic = pictures.get(f'{it["sequence_id"]}@{frame}', "") if frame is not None else ""
+                at = f" · frame {frame}" if frame is not None else ""
+                cards.append(f'<div class="card">{pic}<div class="cap"><b>{escape(it["reason"] or "")}</b>{at}<br>'
+                             f'<span class=mono>{escape(it["sequence_id"])}</span> from '
+                             f'<span class=mono>{escape(it["source_sequence_id"] or "")}</span></div></div>')
+            parts.append(f"<h4>{escape(pair)} · {_n(len(rows))}</h4><div class=\"grid\">{''.join(cards)}</div>")
+        parts.append("</details>")
+    return "".join(parts)
+
+
+def _acceptance(s: dict, pictures: dict[str, str]) -> str:
     fmt = lambda v, scale=1.0, d=4: "—" if v is None else f"{v * scale:.{d}f}"  # noqa: E731
     acc = _table(["source category", "target category", "items", "accepted", "rejected", "CH_F1",
                   "contact err (mm)", "unstable rest", "rest pose changed"],
@@ -156,14 +187,7 @@ def _acceptance(s: dict) -> str:
             "than the one the source's maps to, and not one alike): means over the pair's accepted rows.</p>")
     reasons = _table(["reason", "rows"], [[escape(k), _n(v)] for k, v in s["rejections"].items()]) \
         if s["rejections"] else "<p>No rejected rows.</p>"
-    items = s["rejected_items"]
-    listing = ""
-    if items:
-        listing = (f"<details><summary>{len(items)} rejected rows</summary>"
-                   + _table(["sequence", "source", "category", "reason"],
-                            [[f'<span class=mono>{escape(r["sequence_id"])}</span>',
-                              f'<span class=mono>{escape(r["source_sequence_id"])}</span>', escape(r["category"]),
-                              escape(r["reason"] or "")] for r in items], left=4) + "</details>")
+    listing = _rejected(s["rejected_items"], pictures)
     inputs = ""
     if s["rejected_inputs"]:
         inputs = "<h3>Rejected inputs</h3>" + _table(["input", "reason"], [[escape(r["origin"]), escape(r["reason"])]
@@ -251,7 +275,7 @@ def page(s: dict, metric_values: dict, images: dict[str, bytes], thumbs: dict[st
     """The whole HTML document of summary ``s`` (see :func:`pipeline.report.build.summarise`)."""
     picture_css, pictures = _shared_pictures(images)
     body = {"checks": _checks(s), "overview": _overview(s), "quality": _quality(s),
-            "distributions": _distributions(s, metric_values), "acceptance": _acceptance(s),
+            "distributions": _distributions(s, metric_values), "acceptance": _acceptance(s, pictures),
             "worst": _worst(s, pictures), "gallery": _gallery(objects, thumbs), "changes": _changes(s),
             "integrity": _integrity(s)}
     nav = "".join(f'<a href="#{k}">{t}</a>' for k, t in SECTIONS)

@@ -57,9 +57,16 @@ def test_build_writes_a_self_contained_report(augmented_dataset):
     # the paper's table: source, augmented and accepted rows, per category and overall
     rows = {(r["category"], r["data"]) for r in s["quality"]}
     assert {("all", "source"), ("all", "augmented"), ("box", "augmented")} <= rows
-    # one picture per distinct worst item and one thumbnail per object
+    # one picture per distinct worst item, one per rejected row (at the frame that shows why) and one
+    # thumbnail per object
     worst = {it["sequence_id"] for items in s["worst"].values() for it in items}
-    assert html.count("data:image/png;base64,") == len(worst) + s["counts"]["objects"]
+    rejected = s["rejected_items"]
+    assert len(rejected) == s["counts"]["by_kind"]["augmented"] - sum(
+        1 for r in ds.read("sequences").to_pylist() if r["provenance"]["kind"] == "augmented" and r["quality"]["accepted"])
+    assert all(isinstance(it["frame"], int) for it in rejected)
+    assert html.count("data:image/png;base64,") == len(worst) + len(rejected) + s["counts"]["objects"]
+    for it in rejected:
+        assert f'{it["sequence_id"]}@{it["frame"]}' in html and it["group"] in html
     assert s["changes"] is None  # a first build
 
 

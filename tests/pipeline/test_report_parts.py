@@ -242,3 +242,77 @@ def test_acceptance_by_category_pair_gives_the_accepted_rows_means():
     assert cs["implausible_rest"] == pytest.approx(0.1)  # the row never at rest is left out, the rejected one too
     none = got[("stool", "chair")]
     assert none["accepted"] == 0 and none["ch_f1"] is None and none["implausible_rest"] is None
+
+
+def test_the_failing_frame_is_the_one_that_shows_the_failure(tiny_dataset):
+    """Known answers for each kind of reason: the deepest body overlap, the first floating frame,
+    the first frame resting off a stable pose, the frame whose hand contacts differ most from the
+    source's, else the first hand contact."""
+    import trimesh
+
+    from pipeline.report.build import failing_frame
+    from pipeline.rotation import rotation_about_axis
+    from pipeline.skeleton import HAND_JOINTS
+
+    from pipeline.retarget.dataset import load_dataset
+
+    T = 12
+    first = load_dataset(tiny_dataset)[0][0].joints[0]  # one pose of a synthetic person, held still
+    J = np.repeat((first - first[0] * [1.0, 0.0, 1.0])[None], T, 0)
+    box = trimesh.creation.box((0.3, 0.3, 0.3)).subdivide().subdivide().subdivide()  # vertices over its faces
+    v, f = np.asarray(box.vertices), np.asarray(box.faces)
+    R = np.repeat(np.eye(3)[None], T, 0)
+    t = np.tile([2.0, 0.15, 0.0], (T, 1))  # on the ground, 2 m away
+    no = np.zeros((T, 52), bool)
+    pelvis = J[0, 0]
+    t_body = t.copy()
+    t_body[7] = pelvis + [0.1, 0.0, 0.0]  # through the pelvis at frame 7, less deep at frame 8
+    t_body[8] = pelvis + [0.25, 0.0, 0.0]
+    for group in ("body_penetration increase", "penetration"):
+        assert failing_frame(group, J, R, t_body, v, f, no) == 7
+    t_up = t.copy()
+    t_up[5:] += [0.0, 0.3, 0.0]  # lifted at frame 5, nobody holding it
+    assert failing_frame("floating", J, R, t_up, v, f, no) == 5
+    tilt = R.copy()
+    tilt[3:] = rotation_about_axis(np.array([0.0, 0.0, 1.0]), np.radians(30.0))  # leaning on an edge
+    t_tilt = t.copy()
+    t_tilt[3:, 1] = -(tilt[3, 1, :] @ v.T).min()
+    assert failing_frame("implausible_rest", J, tilt, t_tilt, v, f, no) == 3
+    mine, theirs = no.copy(), no.copy()
+    theirs[2:6, HAND_JOINTS[:5]] = True
+    mine[2:6, HAND_JOINTS[:5]] = True
+    mine[4, HAND_JOINTS[:5]] = False  # frame 4 lost five hand contacts, frame 9 gained two
+    mine[9, HAND_JOINTS[:2]] = True
+    assert failing_frame("ch_f1", J, R, t, v, f, mine, theirs) == 4
+    assert failing_frame("contact_distance_error", J, R, t, v, f, mine, theirs) == 4
+    assert failing_frame("degenerate correspondence", J, R, t, v, f, mine, theirs) == 2  # the first hand contact
+    assert failing_frame("bone_length_error", J, R, t, v, f, no) == 0
+
+
+def test_rejected_rows_are_grouped_by_reason_then_pair_and_shown_with_their_frame():
+    from pipeline.report.build import rejected_items
+    from pipeline.report.page import _rejected
+
+    src = [{"sequence_id": f"s{c}", "kind": "source", "category": c, "accepted": True} for c in ("chair", "stool")]
+    aug = [("a1", "schair", "stool", "body_penetration increase 0.001 > 0.0006"),
+           ("a2", "sstool", "chair", "degenerate correspondence: mean confidence 0.047 < 0.05"),
+           ("a3", "schair", "stool", "floating 0.07 > 0.05; body_penetration increase 0.002 > 0.001"),
+           ("a4", "sstool", "chair", "body_penetration increase 0.0005 > 0.0004"),
+           ("a5", "schair", "stool", "body_penetration increase 0.003 > 0.001"),
+           ("a6", "schair", "chair", None)]
+    rows = src + [{"sequence_id": i, "source_sequence_id": s, "kind": "augmented", "category": c,
+                   "accepted": r is None, "reject_reason": r} for i, s, c, r in aug]
+    items = rejected_items(rows)
+    assert [(it["group"], it["source_category"], it["category"], it["sequence_id"]) for it in items] == [
+        ("body_penetration increase", "chair", "stool", "a1"), ("body_penetration increase", "chair", "stool", "a5"),
+        ("body_penetration increase", "stool", "chair", "a4"),
+        ("degenerate correspondence", "stool", "chair", "a2"), ("floating", "chair", "stool", "a3")]
+    items[0]["frame"] = 114
+    html = _rejected(items, {"a1@114": '<div class="pic p0"></div>'})
+    assert "Rejected rows (5)" in html
+    assert html.index("body_penetration increase</b> · 3 rows") < html.index("degenerate correspondence</b> · 1 rows")
+    assert html.index("chair → stool · 2") < html.index("stool → chair · 1")
+    assert '<div class="pic p0"></div><div class="cap"><b>body_penetration increase 0.001 &gt; 0.0006</b> · frame 114' \
+        in html
+    assert "floating 0.07 &gt; 0.05; body_penetration increase 0.002 &gt; 0.001" in html  # every measure
+    assert _rejected([], {}) == ""
