@@ -26,13 +26,12 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
-import numpy as np
 import torch
 
 from light_model.data import FRAME, MODALITIES
 from light_model.guidance import MODALITY_NAMES, GuidanceConfig, check_delta, combine, guided_steps, pass1_depth
 from light_model.model import feature_levels
-from light_model.schedule import NoiseSchedule
+from light_model.schedule import NoiseSchedule, seeded_generator
 
 
 
@@ -266,6 +265,5 @@ def _noise(seeds: list[int], stream: int, shape: tuple[int, ...]) -> torch.Tenso
     """(N, *shape) standard normal noise, sample n's from (seeds[n], stream)."""
     out = []
     for s in seeds:
-        state = int(np.random.SeedSequence([s, stream]).generate_state(1, np.uint64)[0]) & ((1 << 63) - 1)
-        out.append(torch.randn(shape, generator=torch.Generator().manual_seed(state)))
+        out.append(torch.randn(shape, generator=seeded_generator(s, stream)))
     return torch.stack(out)

@@ -139,3 +139,11 @@ class NoiseSchedule:
         if not isinstance(steps, int) or isinstance(steps, bool) or not 1 <= steps <= K:
             raise ValueError(f"steps: must be an integer in [1, {K}], got {steps!r}")
         return [int(round(K * (steps - i) / steps)) for i in range(steps + 1)]
+
+
+def seeded_generator(*keys: int) -> torch.Generator:
+    """A CPU torch generator whose stream is fixed by the integers ``keys`` (a run's seed and a
+    step and rank, a sample's seed and a stream): numpy's ``SeedSequence`` of them, so streams of
+    nearby keys are independent. The one place a seed becomes a generator in the model code."""
+    state = int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1, np.uint64)[0])
+    return torch.Generator().manual_seed(state & ((1 << 63) - 1))

@@ -72,7 +72,7 @@ from light_model.model import (
     count_parameters,
     feature_levels,
 )
-from light_model.schedule import NoiseSchedule, ScheduleConfig
+from light_model.schedule import NoiseSchedule, ScheduleConfig, seeded_generator
 from light_model.text import PACKAGED, TextEncoder
 from pipeline.rotation import rot6d_to_matrix_torch
 from pipeline.skeleton import FOOT_JOINTS
@@ -344,12 +344,6 @@ def lr_factor(step: int, o: OptimConfig) -> float:
     return (o.min_lr + (o.lr - o.min_lr) * 0.5 * (1 + math.cos(math.pi * progress))) / o.lr
 
 
-def step_generator(seed: int, step: int, rank: int) -> torch.Generator:
-    """The random stream of one training step of one rank."""
-    state = np.random.SeedSequence([seed, step, rank]).generate_state(1, np.uint64)[0]
-    return torch.Generator().manual_seed(int(state) & ((1 << 63) - 1))
-
-
 def denoising_weight(prediction: str, schedule: NoiseSchedule, levels: torch.Tensor,
                      slices: tuple[tuple[int, int], ...], like: torch.Tensor, cap: float = 0.0) -> torch.Tensor | None:
     """The weight of each feature's squared x0 error (token levels (N, L, M) of the tokens
@@ -559,7 +553,7 @@ class Trainer:
 
     def train_step(self, batch: dict) -> dict[str, float]:
         c, m = self.config, self.model
-        gen = step_generator(c.seed, self.step, self.dist.rank)
+        gen = seeded_generator(c.seed, self.step, self.dist.rank)  # one training step of one rank
         torch.manual_seed(int(torch.randint(0, 2**62, (1,), generator=gen)))  # dropout
         b = self._inputs(batch)
         x_t, levels = noisy_input(b["x"], b["mask"], self.schedule, m.tokens_per_frame, m.config.slices, gen)

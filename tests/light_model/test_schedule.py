@@ -109,3 +109,20 @@ def test_step_levels():
 def test_bad_input_is_named(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_seeded_generator_keeps_the_streams_runs_were_made_with():
+    """The trainer's per-step stream and the sampler's per-sample noise come from one helper; its
+    streams are the ones both made before it existed (a resumed older run draws the same noise)."""
+    import numpy as np
+    import torch
+
+    from light_model.schedule import seeded_generator
+
+    def before(*keys):  # the inline formula the trainer and the sampler each had
+        state = int(np.random.SeedSequence(list(keys)).generate_state(1, np.uint64)[0]) & ((1 << 63) - 1)
+        return torch.Generator().manual_seed(state)
+
+    for keys in [(0, 0, 0), (1234, 77, 1), (5, 3), (2**40, 9)]:
+        assert torch.equal(torch.randn(8, generator=seeded_generator(*keys)), torch.randn(8, generator=before(*keys)))
+    assert not torch.equal(torch.randn(8, generator=seeded_generator(0, 1)), torch.randn(8, generator=seeded_generator(1, 0)))
