@@ -364,6 +364,8 @@ class Pictures:
         """The frame :func:`failing_frame` picks for a rejected item of :func:`rejected_items`."""
         rec = self.record(item["sequence_id"])
         src = self.record(rec.source_sequence_id) if rec.source_sequence_id in self.ids else None
+        if rec.object_id not in self.meshes:  # an object the library lacks: the first hand contact
+            return keyframe_indices(rec.contacts, 1)[0]
         v, f = self.meshes[rec.object_id]
         return failing_frame(item["group"], rec.joints, rec.obj_R, rec.obj_t, v, f, rec.contacts,
                              None if src is None else src.contacts)
