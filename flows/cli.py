@@ -133,7 +133,7 @@ def cmd_corr_eval(args) -> int:
 def cmd_retarget(args) -> int:
     import time
 
-    from pipeline.retarget import RetargetConfig, RetargetItem, correspondence_for, retarget
+    from pipeline.retarget import RetargetConfig, pair_item, retarget
     from pipeline.retarget.dataset import category_model, find, load_dataset, write_result
     from schemas.recipe import QualitySpec
 
@@ -152,8 +152,7 @@ def cmd_retarget(args) -> int:
                     f"(pass --model / --target-model to reuse one)")
     m_src = category_model(objects, src.category, args.model)
     m_tgt = m_src if tgt.category == src.category else category_model(objects, tgt.category, args.target_model)
-    corr = correspondence_for(m_src.model, m_tgt.model, src, tgt)
-    item = RetargetItem(rec, src, tgt, corr, m_src.model_id)
+    item = pair_item(rec, src, tgt, m_src.model, m_tgt.model, m_src.model_id)
     t1 = time.perf_counter()
     result = retarget([item], config, quality)[0]
     t2 = time.perf_counter()

@@ -64,7 +64,7 @@ from .correspondence.train import Checkpoint, TrainConfig, model_key, train_cano
 from .ingest import Mapper, RowTally, iter_source_records, load_libraries, named_by_uri, object_inputs, run_jobs
 from .objects import PreparedObject
 from .records import SequenceRecord, objects_from_table, objects_table, records_from_table, sequences_table
-from .retarget import RetargetConfig, RetargetItem, correspondence_for, retarget
+from .retarget import RetargetConfig, pair_item, retarget
 from .retarget.config import ConfigError
 from .shards.columns import to_frames
 from .shards.dataset import Dataset, commit, discard_written, refuse_newer_format
@@ -572,8 +572,8 @@ def _run_items(out: str, stage: SourceStage, items: list[Item], settings: Settin
     for it in todo:
         rec, tgt = by_id[it.source_id], objects[it.target_id]
         src = objects[rec.object_id]
-        corr = correspondence_for(load_model(out, it.source_model), load_model(out, it.target_model), src, tgt)
-        work.append(RetargetItem(rec, src, tgt, corr, it.source_model, key=it.key))
+        work.append(pair_item(rec, src, tgt, load_model(out, it.source_model), load_model(out, it.target_model),
+                              it.source_model, key=it.key))
 
     def keep(i: int, res) -> None:  # each result staged as soon as its batch is done
         buf = io.BytesIO()

@@ -81,22 +81,48 @@ def trimmed_chamfer(a: np.ndarray, b: np.ndarray, keep: float) -> float:
     return float(np.mean(da[_closest(da, keep)] ** 2) + np.mean(db[_closest(db, keep)] ** 2))
 
 
+def yaw_kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rotation about +y and translation (R, t) with b ~ a @ R.T + t. a, b (P, 3).
+    The angle is the closed form of the 2-D Procrustes problem in the x-z plane."""
+    ca, cb = a.mean(0), b.mean(0)
+    x, y = a - ca, b - cb
+    # R_y(th) x . y = cos(th) (x_x y_x + x_z y_z) + sin(th) (x_z y_x - x_x y_z), largest at atan2
+    th = np.arctan2(np.sum(x[:, 2] * y[:, 0] - x[:, 0] * y[:, 2]), np.sum(x[:, 0] * y[:, 0] + x[:, 2] * y[:, 2]))
+    c, s_ = np.cos(th), np.sin(th)
+    R = np.array([[c, 0.0, s_], [0.0, 1.0, 0.0], [-s_, 0.0, c]])
+    return R, cb - ca @ R.T
+
+
+UPRIGHT_STARTS = 8  # headings (every 45 degrees) an upright fit starts from
+
+
 def partial_refine(src: np.ndarray, tgt: np.ndarray, keep: float = 0.8, iterations: int = 15,
-                   distinct_deg: float = 5.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                   distinct_deg: float = 5.0, upright: bool = False
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Fit for two shapes of different categories, whose canonical frames need not meet: rigid ICP
     from every one of the 24 cube rotations, a trimmed affine fit (``keep``) after each distinct
     result, and the one whose trimmed chamfer is lowest. Returns (R, t, A, ta): tgt ~ (src @ R.T +
-    t) @ A.T + ta. src (P, 3), tgt (Q, 3) in the canonical frames.
+    t) @ A.T + ta. src (P, 3), tgt (Q, 3) in the canonical frames. ``upright``: src and tgt are in
+    frames whose +y is up for both (their libraries' up), and the rigid part only turns about it
+    (from :data:`UPRIGHT_STARTS` headings, :func:`yaw_kabsch`): a chair's seat then meets a
+    stool's seat, not its side -- the best rigid fit of two categories' shapes can lie 80 degrees
+    off upright, and its contacts land on the wrong part.
 
     Choosing after the affine fit compares the candidates once their proportions are matched;
     the trimmed measures let a part with no counterpart (a chair's back) count against none."""
     tree = cKDTree(tgt)
     rigid: list[tuple[np.ndarray, np.ndarray]] = []
-    for Q in cube_rotations():
+    if upright:
+        yaw = 2 * np.pi * np.arange(UPRIGHT_STARTS) / UPRIGHT_STARTS
+        starts, fit = [np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+                       for a in yaw], yaw_kabsch
+    else:
+        starts, fit = list(cube_rotations()), kabsch
+    for Q in starts:
         R, t = Q, np.zeros(3)
         for _ in range(iterations):
             _, idx = tree.query(src @ R.T + t)
-            R, t = kabsch(src, tgt[idx])
+            R, t = fit(src, tgt[idx])
         if all(np.degrees(rotation_angle(R.T @ R2)) > distinct_deg for R2, _ in rigid):
             rigid.append((R, t))
     best, best_score = None, np.inf
@@ -115,7 +141,7 @@ _SAME = object()
 def correspond(model: Canonicaliser | None, src_points: np.ndarray, src_normals: np.ndarray,
                tgt_points: np.ndarray, tgt_normals: np.ndarray, refine: bool = True,
                target_model: Canonicaliser | None = _SAME,  # type: ignore[assignment]
-               partial: bool = False) -> CorrespondenceResult:
+               partial: bool = False, upright: bool = False) -> CorrespondenceResult:
     """Corresponding target samples for every source sample.
 
     src_points/normals (P, 3), tgt_points/normals (Q, 3): normalised clouds (AABB centred, diagonal
@@ -126,22 +152,27 @@ def correspond(model: Canonicaliser | None, src_points: np.ndarray, src_normals:
     canonicalises the target when it belongs to another category than the source. ``partial``
     (for objects of two categories: frames that need not meet, parts one object lacks) searches
     every cube rotation with trimmed fits (:func:`partial_refine`) instead of taking the best
-    rotation by plain chamfer before refining.
+    rotation by plain chamfer before refining. ``upright`` (with ``partial``): the two clouds'
+    +y is up for both (meshes are stored y-up, as their libraries say), so the fit is searched in
+    those frames, turning only about +y (:func:`partial_refine`), and the models are not used.
     """
     sp, sn = _check_cloud("src_points", src_points), np.asarray(src_normals, float)
     tp, tn = _check_cloud("tgt_points", tgt_points), np.asarray(tgt_normals, float)
     if sn.shape != sp.shape or tn.shape != tp.shape:
         raise ValueError("normals: must have the same shape as their points")
-    Cs = canonical_rotation(model, sp, sn) if model is not None else pca_frame(sp)
-    tmodel = model if target_model is _SAME else target_model
-    Ct = canonical_rotation(tmodel, tp, tn) if tmodel is not None else pca_frame(tp)
+    if partial and upright:
+        Cs = Ct = np.eye(3)
+    else:
+        Cs = canonical_rotation(model, sp, sn) if model is not None else pca_frame(sp)
+        tmodel = model if target_model is _SAME else target_model
+        Ct = canonical_rotation(tmodel, tp, tn) if tmodel is not None else pca_frame(tp)
     ys = (sp - sp.mean(0)) @ Cs.T
     yt = (tp - tp.mean(0)) @ Ct.T
     R = np.eye(3)
     if refine:
         sub_s, sub_t = subsample_index(len(ys), 1024), subsample_index(len(yt), 1024)
         if partial:
-            R, t, A, ta = partial_refine(ys[sub_s], yt[sub_t])
+            R, t, A, ta = partial_refine(ys[sub_s], yt[sub_t], upright=upright)
             ys = ys @ R.T + t
         else:
             R, t = rigid_refine(ys[sub_s], yt[sub_t])

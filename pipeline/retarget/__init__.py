@@ -3,7 +3,7 @@
 from .config import ConfigError, RetargetConfig, Weights
 from .gate import gate_reasons
 from .optimise import TERMS, PairProblem, PairSolution, solve
-from .pairs import RetargetItem, RetargetResult, correspondence_for, motion_metrics, retarget
+from .pairs import RetargetItem, RetargetResult, correspondence_for, motion_metrics, pair_item, retarget
 
 __all__ = ["ConfigError", "RetargetConfig", "Weights", "gate_reasons", "TERMS", "PairProblem", "PairSolution",
-           "solve", "RetargetItem", "RetargetResult", "correspondence_for", "motion_metrics", "retarget"]
+           "solve", "RetargetItem", "RetargetResult", "correspondence_for", "motion_metrics", "pair_item", "retarget"]

@@ -6,6 +6,7 @@ Shapes: T frames, 52 joints, K capsules, P points.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import time
@@ -63,6 +64,8 @@ class RetargetItem:
     correspondence: CorrespondenceResult  # source samples -> target samples
     correspondence_model_id: str | None = None
     key: str | None = None  # the work item's content key (flows); derived when None
+    # objects of two categories: the correspondence to try when this one is degenerate (None: free_fit)
+    fallback: Callable[[], CorrespondenceResult] | None = None
 
 
 @dataclass
@@ -81,15 +84,40 @@ class RetargetResult:
         return self.record.quality.accepted
 
 
+def free_fit(source: PreparedObject, target: PreparedObject) -> CorrespondenceResult:
+    """The correspondence of two objects of different categories without the upright constraint:
+    the trimmed partial fit from every cube rotation of their PCA frames. :func:`retarget` falls
+    back on it where the upright fit leaves the source's contacts without a counterpart (a chair
+    carried by its back, put on a stool that has none)."""
+    s, t = cloud_of(source), cloud_of(target)
+    return correspond(None, s.points, s.normals, t.points, t.normals, target_model=None, partial=True)
+
+
 def correspondence_for(model_source: Canonicaliser | None, model_target: Canonicaliser | None,
-                       source: PreparedObject, target: PreparedObject) -> CorrespondenceResult:
+                       source: PreparedObject, target: PreparedObject, upright: bool = True) -> CorrespondenceResult:
     """Dense correspondence of the source's samples onto the target's. Each object is
     canonicalised by its own category's model (None: the sign-fixed PCA frame); the refinement then
     settles the remaining discrete ambiguity. Objects of two categories are fitted as partial
-    shapes (every cube rotation, trimmed fits), so the two canonical frames need not agree."""
+    shapes (trimmed fits); ``upright``, in their mesh frames turned about +y only, the library's up
+    (their canonical frames need not meet, and a free rigid fit of a stool to a chair can put the
+    stool's seat on the chair's back); else from every cube rotation of their canonical frames."""
     s, t = cloud_of(source), cloud_of(target)
     return correspond(model_source, s.points, s.normals, t.points, t.normals, target_model=model_target,
-                      partial=source.category != target.category)
+                      partial=source.category != target.category, upright=upright)
+
+
+def pair_item(source: SequenceRecord, source_object: PreparedObject, target_object: PreparedObject,
+              model_source: Canonicaliser | None, model_target: Canonicaliser | None,
+              model_id: str | None = None, key: str | None = None) -> RetargetItem:
+    """The work item of a (sequence, target object) pair: its correspondence
+    (:func:`correspondence_for`) and, across categories, the fit not held upright as the fallback
+    :func:`retarget` tries when the upright one is degenerate (computed only then)."""
+    corr = correspondence_for(model_source, model_target, source_object, target_object)
+    fallback = None
+    if source_object.category != target_object.category:
+        def fallback() -> CorrespondenceResult:
+            return correspondence_for(model_source, model_target, source_object, target_object, upright=False)
+    return RetargetItem(source, source_object, target_object, corr, model_id, key=key, fallback=fallback)
 
 
 def augmented_id(item: RetargetItem, config: RetargetConfig) -> str:
@@ -269,9 +297,12 @@ def retarget(items: list[RetargetItem], config: RetargetConfig = RetargetConfig(
     frame bucket (:func:`~.optimise.padded_frames`, in the order they come): a result is then the
     same bits whatever the batch size and whichever items share its batch. ``on_result(i, result)``
     is called as each item's result is made (a caller can keep it at once); ``queries`` caches a
-    :class:`~pipeline.contacts.MeshQuery` per object id across calls."""
+    :class:`~pipeline.contacts.MeshQuery` per object id across calls. An item of two categories
+    whose correspondence is degenerate is tried once more with its ``fallback`` correspondence
+    (:func:`free_fit` when it has none) before it is rejected."""
     for i, it in enumerate(items):
         _check_item(i, it)
+    items = list(items)  # an item whose correspondence falls back is replaced here, not in the caller's list
     queries = {} if queries is None else queries
 
     def q(obj: PreparedObject) -> MeshQuery:
@@ -309,6 +340,14 @@ def retarget(items: list[RetargetItem], config: RetargetConfig = RetargetConfig(
             src_metrics, _ = motion_metrics(np.asarray(src.joints, float), src.obj_R, src.obj_t,
                                             item.source_object, sq, src.fps)
         problem, why = build_problem(item, contacts, sq, tq, config, quality.min_tipping_angle)
+        if problem is None and item.source_object.category != item.target_object.category:
+            # the upright fit left the contacts without a counterpart: the free fit, when it has one
+            corr = item.fallback() if item.fallback is not None else free_fit(item.source_object, item.target_object)
+            alt = dataclasses.replace(item, correspondence=corr, fallback=None)
+            alt_problem, _ = build_problem(alt, contacts, sq, tq, config, quality.min_tipping_angle)
+            if alt_problem is not None:
+                item, problem, why = alt, alt_problem, None
+                items[i] = alt
         if problem is None:
             res = _rejected_early(item, contacts, src_metrics, config, quality, recipe_hash, tq, why)
             res.seconds = time.perf_counter() - t0
