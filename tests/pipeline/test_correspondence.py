@@ -186,3 +186,47 @@ def test_trimmed_chamfer_against_a_slow_reference():
     want = np.mean(da[:20] ** 2) + np.mean(db[:15] ** 2)
     assert np.isclose(trimmed_chamfer(a, b, 0.5), want)
     assert np.isclose(trimmed_chamfer(a, b, 1.0), np.mean(da ** 2) + np.mean(db ** 2))
+
+
+def test_yaw_kabsch_recovers_a_turn_about_the_vertical():
+    from pipeline.correspondence.dense import yaw_kabsch
+    from pipeline.rotation import rotation_about_y
+
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(50, 3))
+    for yaw in (0.0, 0.7, -2.5, np.pi):
+        R0, t0 = rotation_about_y(np.array(yaw)), np.array([0.3, -0.2, 1.0])
+        R, t = yaw_kabsch(a, a @ R0.T + t0)
+        np.testing.assert_allclose(R, R0, atol=1e-9)
+        np.testing.assert_allclose(t, t0, atol=1e-9)
+    # with noise: the best turn about +y, whatever the noise's tilt (the slow reference: a fine sweep)
+    b = a @ rotation_about_y(np.array(1.0)).T + rng.normal(scale=0.05, size=a.shape)
+    R, t = yaw_kabsch(a, b)
+    np.testing.assert_array_equal(R[1], [0.0, 1.0, 0.0])
+    sweep = np.linspace(-np.pi, np.pi, 20001)
+    cost = [np.sum((a @ rotation_about_y(np.array(s)).T + (b.mean(0) - a.mean(0) @ rotation_about_y(np.array(s)).T)
+                    - b) ** 2) for s in sweep]
+    best = sweep[int(np.argmin(cost))]
+    assert abs(np.arctan2(R[0, 2], R[0, 0]) - best) < 1e-3
+
+
+def test_an_upright_fit_across_categories_maps_a_stools_seat_to_a_chairs_seat():
+    """The fit of two categories held upright keeps +y exactly and sends most of the stool's seat
+    top (upward-facing samples at its top) onto the chair's upward-facing surfaces (its seat); the
+    free fit sent all of one stool's seat onto a chair's back (measured: 0 of its seat samples
+    onto an upward-facing surface, against 0.74 upright)."""
+    objs = synthetic_objects(3, 0, ("chair", "stool"))
+    chairs = [o.prepared for o in objs if o.prepared.category == "chair"]
+    stools = [o.prepared for o in objs if o.prepared.category == "stool"]
+    free_on_seat = []
+    for stool, chair in zip(stools, chairs, strict=True):
+        s, c = cloud_of(stool), cloud_of(chair)
+        top = (s.normals[:, 1] > 0.9) & (s.points[:, 1] > s.points[:, 1].max() - 0.05)
+        assert top.sum() >= 20
+        res = correspond(None, s.points, s.normals, c.points, c.normals, target_model=None, partial=True, upright=True)
+        np.testing.assert_allclose(res.rotation[1], [0.0, 1.0, 0.0], atol=1e-12)
+        np.testing.assert_allclose(res.rotation[:, 1], [0.0, 1.0, 0.0], atol=1e-12)
+        assert (res.target_normals[top, 1] > 0.7).mean() >= 0.6
+        free = correspond(None, s.points, s.normals, c.points, c.normals, target_model=None, partial=True)
+        free_on_seat.append((free.target_normals[top, 1] > 0.7).mean())
+    assert min(free_on_seat) < 0.3

@@ -459,3 +459,38 @@ def test_near_term_keeps_near_hands_at_their_distance_and_far_hands_clear(data):
         if moved:
             clear_part = np.where(far, np.maximum(FAST.near_distance - d, 0) ** 2, 0).sum()
             assert clear_part > 0  # the shifted object reached hands that were far
+
+
+def test_a_degenerate_fit_across_categories_falls_back_on_the_free_fit(data):
+    """Across categories the upright fit can leave the contacts without counterpart (a chair
+    carried by its back, onto a stool); retarget then tries the item's fallback fit once, and
+    only within a category is a degenerate fit rejected outright."""
+    from pipeline.retarget import pair_item
+
+    records, objects = data
+    rec = next(r for r in records if r.object_category == "chair")
+    src = objects[rec.object_id]
+    stool = next(o for o in objects.values() if o.category == "stool")
+    n = len(src.surface_points)
+    hopeless = CorrespondenceResult(np.zeros(n, int), np.repeat(stool.surface_points[:1], n, 0),
+                                    np.repeat(stool.surface_normals[:1], n, 0), np.zeros(n), np.eye(3))
+    called = []
+
+    def fallback():
+        called.append(1)
+        return correspondence_for(None, None, src, stool, upright=False)
+
+    res = retarget([RetargetItem(rec, src, stool, hopeless, fallback=fallback)], FAST)[0]
+    assert called == [1]
+    assert not any("degenerate" in r for r in res.reasons), res.reasons
+    assert res.solution is not None
+    # within a category the same fit is rejected, and no fallback is asked for
+    box_rec, box, other = _pair(data, "box")
+    m = len(box.surface_points)
+    flat = CorrespondenceResult(np.zeros(m, int), np.repeat(other.surface_points[:1], m, 0),
+                                np.repeat(other.surface_normals[:1], m, 0), np.zeros(m), np.eye(3))
+    res = retarget([RetargetItem(box_rec, box, other, flat, fallback=fallback)], FAST)[0]
+    assert called == [1] and any("degenerate" in r for r in res.reasons)
+    # pair_item gives the fallback only across categories
+    assert pair_item(rec, src, stool, None, None).fallback is not None
+    assert pair_item(box_rec, box, other, None, None).fallback is None
