@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections import Counter
 from dataclasses import dataclass
 from typing import Callable
 
@@ -215,13 +216,12 @@ def rejected_items(rows: list[dict]) -> list[dict]:
         out.append({"sequence_id": r["sequence_id"], "source_sequence_id": r["source_sequence_id"],
                     "source_category": src_cat.get(r["source_sequence_id"]), "category": r["category"],
                     "reason": r["reject_reason"], "group": reason_key(reason.split("; ")[0]) if reason else "unknown"})
-    size: dict[tuple, int] = {}
-    for it in out:
-        size[(it["group"],)] = size.get((it["group"],), 0) + 1
-        size[(it["group"], it["source_category"], it["category"])] = \
-            size.get((it["group"], it["source_category"], it["category"]), 0) + 1
-    out.sort(key=lambda it: (-size[(it["group"],)], it["group"], -size[(it["group"], it["source_category"], it["category"])],
-                             str(it["source_category"]), it["category"], it["sequence_id"]))
+    def pair(it: dict) -> tuple:
+        return it["group"], it["source_category"], it["category"]
+
+    groups, pairs = Counter(it["group"] for it in out), Counter(pair(it) for it in out)
+    out.sort(key=lambda it: (-groups[it["group"]], it["group"], -pairs[pair(it)], str(it["source_category"]),
+                             it["category"], it["sequence_id"]))
     return out
 
 

@@ -64,7 +64,8 @@ class RetargetItem:
     correspondence: CorrespondenceResult  # source samples -> target samples
     correspondence_model_id: str | None = None
     key: str | None = None  # the work item's content key (flows); derived when None
-    # objects of two categories: the correspondence to try when this one is degenerate (None: free_fit)
+    # objects of two categories: the correspondence to try when this one is degenerate (None: the
+    # fit not held upright, without category models)
     fallback: Callable[[], CorrespondenceResult] | None = None
 
 
@@ -82,15 +83,6 @@ class RetargetResult:
     @property
     def accepted(self) -> bool:
         return self.record.quality.accepted
-
-
-def free_fit(source: PreparedObject, target: PreparedObject) -> CorrespondenceResult:
-    """The correspondence of two objects of different categories without the upright constraint:
-    the trimmed partial fit from every cube rotation of their PCA frames. :func:`retarget` falls
-    back on it where the upright fit leaves the source's contacts without a counterpart (a chair
-    carried by its back, put on a stool that has none)."""
-    s, t = cloud_of(source), cloud_of(target)
-    return correspond(None, s.points, s.normals, t.points, t.normals, target_model=None, partial=True)
 
 
 def correspondence_for(model_source: Canonicaliser | None, model_target: Canonicaliser | None,
@@ -299,7 +291,8 @@ def retarget(items: list[RetargetItem], config: RetargetConfig = RetargetConfig(
     is called as each item's result is made (a caller can keep it at once); ``queries`` caches a
     :class:`~pipeline.contacts.MeshQuery` per object id across calls. An item of two categories
     whose correspondence is degenerate is tried once more with its ``fallback`` correspondence
-    (:func:`free_fit` when it has none) before it is rejected."""
+    (when it has none, :func:`correspondence_for` not held upright, without models) before it is
+    rejected."""
     for i, it in enumerate(items):
         _check_item(i, it)
     items = list(items)  # an item whose correspondence falls back is replaced here, not in the caller's list
@@ -342,7 +335,8 @@ def retarget(items: list[RetargetItem], config: RetargetConfig = RetargetConfig(
         problem, why = build_problem(item, contacts, sq, tq, config, quality.min_tipping_angle)
         if problem is None and item.source_object.category != item.target_object.category:
             # the upright fit left the contacts without a counterpart: the free fit, when it has one
-            corr = item.fallback() if item.fallback is not None else free_fit(item.source_object, item.target_object)
+            corr = item.fallback() if item.fallback is not None else \
+                correspondence_for(None, None, item.source_object, item.target_object, upright=False)
             alt = dataclasses.replace(item, correspondence=corr, fallback=None)
             alt_problem, _ = build_problem(alt, contacts, sq, tq, config, quality.min_tipping_angle)
             if alt_problem is not None:
