@@ -474,13 +474,18 @@ def hand_contact_prf(source_distances: np.ndarray, result_distances: np.ndarray,
 
 def contact_distance_error(source_distances: np.ndarray, result_distances: np.ndarray,
                            source_contacts: np.ndarray) -> float:
-    """Mean |d_result - d_source| over the source's contact (frame, joint) entries, metres; 0 when
-    the source has none. All (T, J)."""
+    """Mean |d_result - max(d_source, 0)| over the source's contact (frame, joint) entries, metres;
+    0 when the source has none. All (T, J).
+
+    A source joint inside its object (captured fingers sink a few millimetres into what they hold)
+    counts as touching the surface: the result is to touch the target there, not to copy the
+    penetration (which ``penetration`` measures), so a result that lifts a sunken finger onto
+    the surface has no error and one that keeps it sunken has its depth."""
     src, res = np.asarray(source_distances, float), np.asarray(result_distances, float)
     mask = np.asarray(source_contacts, bool)
     if not (src.shape == res.shape == mask.shape):
         raise ValueError(f"distances and contacts: shapes differ: {src.shape}, {res.shape}, {mask.shape}")
-    return float(np.abs(res - src)[mask].mean()) if mask.any() else 0.0
+    return float(np.abs(res - np.maximum(src, 0.0))[mask].mean()) if mask.any() else 0.0
 
 
 def contact_ratio(distances: np.ndarray, threshold: float = HOLD_DISTANCE) -> float:

@@ -88,6 +88,13 @@ def test_contact_distance_error_floating_foot_skating_and_contact_ratio():
     mask = src < 0.03
     assert metrics.contact_distance_error(src, res, mask) == pytest.approx(0.01)
     assert metrics.contact_distance_error(src, res, np.zeros_like(mask)) == 0.0
+    # a source joint inside its object counts as touching the surface: the result lifting it onto
+    # the target's surface has no error, the result copying the depth has the depth
+    sunk = np.array([[-0.006, 0.004]])
+    touching = np.ones((1, 2), bool)
+    assert metrics.contact_distance_error(sunk, np.array([[0.0, 0.004]]), touching) == pytest.approx(0.0)
+    assert metrics.contact_distance_error(sunk, sunk, touching) == pytest.approx(0.003)  # (6 + 0) / 2 mm
+    assert metrics.contact_distance_error(sunk, np.array([[0.002, 0.001]]), touching) == pytest.approx(0.0025)
     assert metrics.contact_ratio(res) == pytest.approx(0.75)
     low = np.array([0.0, 0.5, 0.5, 0.0])
     hands = np.array([[0.5], [0.01], [0.5], [0.5]])  # held in frame 1 only
