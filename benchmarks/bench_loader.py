@@ -40,7 +40,8 @@ def model_run(dataset: str, length: int, batch: int, steps: int, name: str) -> d
     import tempfile
 
     from light_model.model import count_parameters
-    from light_model.train import Trainer, train_config
+    from light_model.config import train_config
+    from light_model.train import Trainer
 
     cfg = train_config(name, {"data": {"length": length, "split": None}, "optim": {"batch_size": batch},
                               "run": {"val_split": "none"}})

@@ -38,7 +38,7 @@ def _setup(ckpt: str | None, batch: int, frames: int):
     from light_model.schedule import NoiseSchedule
 
     if ckpt:
-        from light_model.generate import load_run
+        from light_model.checkpoint import load_run
 
         run = load_run(ckpt)
         model, schedule = run.model, run.schedule

@@ -43,7 +43,7 @@ def dataset(folder: Path, sequences: int = 8) -> Path:
 
 
 def config(steps: int, extra: dict):
-    from light_model.train import train_config
+    from light_model.config import train_config
 
     over = {"data": {"length": 64, "start": "first", "shuffle_groups": 1}, "loss": {"text_dropout": 0.1},
             "optim": {"steps": steps, "batch_size": 8, "lr": 3e-3, "warmup_steps": 50, "decay_steps": steps},
@@ -57,7 +57,7 @@ def evaluate(run_dir: Path, ds_path: Path, settings: dict[str, dict], weights: s
     from light_model.data import WindowConfig, WindowDataset
     from light_model.evaluate.physical import bone_length_spread as bone_spread
     from light_model.evaluate.physical import second_difference
-    from light_model.generate import load_run
+    from light_model.checkpoint import load_run
     from light_model.guidance import GuidanceConfig
     from light_model.sample import Condition, Sampler, SamplerConfig
     from light_model.text import TextEncoder

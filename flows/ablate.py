@@ -24,7 +24,9 @@ from typing import Callable
 
 
 def _train_run(spec, dataset: str, lock_sha: str, config_name: str, seed: int, root: Path, say) -> Path:
-    from light_model.train import CHECKPOINT, load_checkpoint, train, train_config
+    from light_model.checkpoint import CHECKPOINT, load_checkpoint
+    from light_model.config import train_config
+    from light_model.train import train
 
     run_dir = root / "runs" / f"{config_name}-seed{seed}"
     config = train_config(spec.train_preset, spec.train_overrides_for(config_name, seed))
@@ -48,7 +50,8 @@ def _train_run(spec, dataset: str, lock_sha: str, config_name: str, seed: int, r
 
 
 def _sample_set(spec, dataset: str, run_dir: Path, mode: str, say) -> str:
-    from light_model.generate import generate_for_dataset, load_run
+    from light_model.checkpoint import load_run
+    from light_model.generate import generate_for_dataset
     from light_model.guidance import preset
     from light_model.sample import SamplerConfig
     from pipeline.shards.files import atomic_write, delete_tree, is_file, join, read_bytes, resolve

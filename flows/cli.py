@@ -294,7 +294,8 @@ def _yaml_mapping(path: str | None, option: str, what: str) -> dict:
 
 
 def cmd_train(args) -> int:
-    from light_model.train import train, train_config
+    from light_model.config import train_config
+    from light_model.train import train
 
     con = Console.of(args)
     overrides = _yaml_mapping(args.config, "--config", "sections (model, data, optim, ...)")
@@ -320,7 +321,8 @@ def cmd_train(args) -> int:
 def cmd_sample(args) -> int:
     from dataclasses import replace
 
-    from light_model.generate import generate, load_run, resolve_object
+    from light_model.checkpoint import load_run
+    from light_model.generate import generate, resolve_object
     from light_model.guidance import GuidanceConfig, preset
     from light_model.sample import SamplerConfig
 

@@ -22,12 +22,10 @@ from typing import Callable
 import numpy as np
 import torch
 
-from light_model.data import Normaliser, body_shape, frame_features
-from light_model.model import DiffusionForcingTransformer
+from light_model.checkpoint import LoadedRun
+from light_model.data import body_shape, frame_features
 from light_model.sample import Condition, Sampler, SamplerConfig
-from light_model.schedule import NoiseSchedule
 from light_model.text import TextEncoder
-from light_model.train import CHECKPOINT, config_from_dict, load_checkpoint
 from pipeline import metrics
 from pipeline.contacts import MeshQuery, contact_labels, foot_contacts, joint_object_distances
 from pipeline.objects import PreparedObject
@@ -41,58 +39,15 @@ GENERATED_SPLIT = "test"  # generated rows are evaluation data, never training d
 GENERATED_DATASET = "generated"
 
 
-@dataclass
-class LoadedRun:
-    """A trained run ready to sample: the network (EMA or training weights), its schedule,
-    normaliser and training configuration, and what identifies the checkpoint."""
-
-    model: DiffusionForcingTransformer
-    schedule: NoiseSchedule
-    normaliser: Normaliser
-    config: object  # light_model.train.TrainConfig
-    path: Path
-    sha256: str
-    step: int
-    weights: str
-    dataset: str  # the training dataset's location (where object ids are looked up by default)
-
-
-def load_run(run_dir: str | os.PathLike, weights: str = "ema", device: str | torch.device = "cpu") -> LoadedRun:
-    """The run in ``run_dir`` (a folder with checkpoint.pt, or the file itself). ValueError when it
-    is not a checkpoint of this code's format or its configuration does not build."""
-    if weights not in ("ema", "model"):
-        raise ValueError(f"--weights: must be 'ema' or 'model', got {weights!r}")
-    path = Path(run_dir)
-    path = path / CHECKPOINT if path.is_dir() else path
-    if not path.is_file():
-        raise ValueError(f"--ckpt: no checkpoint at {path}")
-    ckpt = load_checkpoint(path)
-    try:
-        config = config_from_dict(ckpt["config"])
-        model = DiffusionForcingTransformer(config.model, config.schedule)
-        model.load_state_dict(ckpt[weights])
-    except (KeyError, RuntimeError, TypeError) as exc:
-        raise ValueError(f"checkpoint {path}: incompatible with this code ({type(exc).__name__}: {str(exc)[:200]})") from None
-    norm = Normaliser(np.asarray(ckpt["normaliser"]["mean"], np.float32), np.asarray(ckpt["normaliser"]["std"], np.float32))
-    sha = hashlib.sha256(path.read_bytes()).hexdigest()
-    return LoadedRun(model.to(device).eval(), NoiseSchedule(config.schedule), norm, config, path, sha,
-                     int(ckpt["step"]), weights, str(ckpt["dataset"]["location"]))
-
-
 def resolve_object(spec: str, dataset: str | None, category: str | None = None) -> tuple[PreparedObject, str]:
     """The object ``spec`` names: a mesh file (prepared as any ingested mesh: SDF, samples, BPS) or
     an object id of ``dataset``. Returns it and its origin. ValueError naming what is wrong."""
-    from pipeline.ingest import USER_LICENCE
-    from pipeline.objects import prepare_object
-    from pipeline.sources.meshes import MeshError, read_mesh
+    from pipeline.sources.meshes import read_object
 
     if os.path.isfile(spec):
-        try:
-            mesh = read_mesh(spec)
-            obj = prepare_object(mesh.vertices, mesh.faces, name=Path(spec).stem, category=category or "unknown",
-                                 source="mesh_file", licence=USER_LICENCE, solid=mesh.solid)
-        except (MeshError, ValueError, RuntimeError) as exc:
-            raise ValueError(f"--object {spec}: the mesh failed preparation ({exc})") from None
+        obj, reason, _ = read_object(spec, Path(spec).stem, category or "unknown", 1.0)
+        if obj is None:
+            raise ValueError(f"--object {spec}: the mesh failed preparation ({reason})")
         return obj, spec
     import pyarrow.compute as pc
 
@@ -178,7 +133,7 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
              out: str | os.PathLike, sampler: SamplerConfig = SamplerConfig(), *, frames: int | None = None,
              seed: int = 0, batch: int = 64, fps: float = 30.0, unconditional: bool = False,
              given: str | None = None, source: SequenceRecord | None = None, fit_body: str | None = None,
-             say: Callable[[str], None] = print) -> GenerateResult:
+             say: Callable[[str], None] = lambda message: None) -> GenerateResult:
     """``num`` samples per prompt (or ``num`` unconditional ones) of ``frames`` frames (default: the
     run's window length) with ``obj``, written as a committed dataset at ``out``. Sample i (over
     prompts, then repeats) has seed ``seed + i``. ``given`` ("object", "human", "first:K",
@@ -188,10 +143,6 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
     (:func:`fit_bodies`). Everything is checked before anything is written; ``out`` must not hold
     anything yet."""
     import time
-
-    from pipeline.ingest import write_tables
-    from pipeline.shards.dataset import commit
-    from pipeline.shards.files import resolve
 
     t0 = time.perf_counter()
     if unconditional:
@@ -213,7 +164,6 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
         known_x = torch.from_numpy(run.normaliser.normalise(frame_features(
             source.joints[:T], source.hand_rot[:T], matrix_to_rot6d(source.obj_R[:T]), source.obj_t[:T])))
     out = str(out)
-    fs, root = resolve(out)
     _check_out(out)
     _check_body_dir(fit_body)
     sampler_obj = Sampler(run.model, run.schedule, sampler)  # checks the guidance against the schedule
@@ -252,11 +202,8 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
         for (p, j), xi in zip(part, x):
             records.append(frames_to_record(xi, obj, query, p, fps, {**settings, "seed": seed + j}, recipe_hash))
         say(f"sampled {min(s + batch, len(jobs))}/{len(jobs)}")
-    records = fit_bodies(records, fit_body, say)
-    lock, counts, stats = write_tables(out, "samples", recipe_hash, ShardSpec(), records, [obj],
-                                       [InputEntry("object", obj.object_id, obj.object_id, object_origin)], [])
-    info = commit(fs, root, lock, counts, stats)
-    return GenerateResult(out, len(records), time.perf_counter() - t0, evaluations, info)
+    inputs = [InputEntry("object", obj.object_id, obj.object_id, object_origin)]
+    return _write_samples(out, records, [obj], inputs, recipe_hash, fit_body, say, evaluations, t0)
 
 
 def _check_body_dir(model_dir: str | None) -> None:
@@ -267,7 +214,7 @@ def _check_body_dir(model_dir: str | None) -> None:
 
 
 def fit_bodies(records: list[SequenceRecord], model_dir: str | None,
-               say: Callable[[str], None] = print) -> list[SequenceRecord]:
+               say: Callable[[str], None] = lambda message: None) -> list[SequenceRecord]:
     """The records with SMPL-H parameters fitted to their joints (body_poses (T, 156), body_trans
     (T, 3), betas, gender; pipeline.export.smplh), the fit's joint error (mm) added to each one's
     ``provenance.generation`` as ``body_fit``; unchanged when ``model_dir`` is None. The raw joints
@@ -328,7 +275,7 @@ def _text_encoder(run: LoadedRun) -> TextEncoder:
 def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, sampler: SamplerConfig = SamplerConfig(),
                          *, split: str = "test", num: int = 1, max_frames: int | None = None, seed: int = 0,
                          batch: int = 64, limit: int | None = None, fit_body: str | None = None,
-                         say: Callable[[str], None] = print) -> GenerateResult:
+                         say: Callable[[str], None] = lambda message: None) -> GenerateResult:
     """Text-to-HOI samples for the ``split`` source rows of ``dataset`` (the evaluation protocol):
     for each row, ``num`` samples (repeats) with its object, its length (cut at ``max_frames``,
     default the run's window length) and, in repeat r, its caption r (cycling). Each sample's
@@ -340,16 +287,13 @@ def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, s
 
     import pyarrow as pa
 
-    from pipeline.ingest import write_tables
     from pipeline.records import objects_from_table, records_from_table
-    from pipeline.shards.dataset import Dataset, commit
-    from pipeline.shards.files import resolve
+    from pipeline.shards.dataset import Dataset
 
     t0 = time.perf_counter()
     if not isinstance(num, int) or num < 1:
         raise ValueError(f"--num: must be a positive integer, got {num!r}")
     out = str(out)
-    fs, root = resolve(out)
     _check_out(out)
     _check_body_dir(fit_body)
     ds = Dataset.open(dataset)
@@ -398,9 +342,24 @@ def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, s
                 records.append(frames_to_record(xi, obj, queries[obj.object_id], p, r.fps, gen, recipe_hash))
             done += n
             say(f"sampled {done}/{len(jobs)}")
-    records = fit_bodies(records, fit_body, say)
     used = sorted({r.object_id for r in rows})
-    lock, counts, stats = write_tables(out, "samples", recipe_hash, ShardSpec(), records, [objects[o] for o in used],
-                                       [InputEntry("object", o, o, f"{dataset}#{o}") for o in used], [])
+    inputs = [InputEntry("object", o, o, f"{dataset}#{o}") for o in used]
+    return _write_samples(out, records, [objects[o] for o in used], inputs, recipe_hash, fit_body, say, evaluations, t0)
+
+
+def _write_samples(out: str, records: list[SequenceRecord], objects: list[PreparedObject], inputs: list[InputEntry],
+                   recipe_hash: str, fit_body: str | None, say: Callable[[str], None], evaluations: int,
+                   t0: float) -> GenerateResult:
+    """What both generation paths end with: the bodies fitted (``fit_body``), the rows and their
+    objects written and committed at ``out`` as a dataset named ``samples``."""
+    import time
+
+    from pipeline.shards.dataset import commit
+    from pipeline.shards.files import resolve
+    from pipeline.shards.tables import write_tables
+
+    records = fit_bodies(records, fit_body, say)
+    lock, counts, stats = write_tables(out, "samples", recipe_hash, ShardSpec(), records, objects, inputs, [])
+    fs, root = resolve(out)
     info = commit(fs, root, lock, counts, stats)
     return GenerateResult(out, len(records), time.perf_counter() - t0, evaluations, info)

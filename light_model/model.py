@@ -29,7 +29,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from light_model.config import with_overrides
 from light_model.schedule import NoiseSchedule, ScheduleConfig
 
 FRAME = 195
@@ -85,6 +84,9 @@ PRESETS = {
 
 
 def preset(name: str, **overrides) -> ModelConfig:
+    """The model preset ``name`` with ``overrides`` (ValueError naming an unknown field)."""
+    from light_model.config import with_overrides  # config imports this module for its presets
+
     if name not in PRESETS:
         raise ValueError(f"preset: must be one of {sorted(PRESETS)}, got {name!r}")
     return with_overrides(PRESETS[name], overrides, "model")

@@ -138,7 +138,7 @@ def loader_rate(dataset: str, data_config, batch: int, workers: int, windows: in
 
 def profile(config, dataset: str | None, cpu_batch: int = 2, workers: tuple[int, ...] = (0, 2, 4),
             loader_windows: int = 2048, text_tokens: int = 16, say=lambda m: None) -> Profile:
-    """The cost of training ``config`` (a :class:`light_model.train.TrainConfig`); the loader is
+    """The cost of training ``config`` (a :class:`light_model.config.TrainConfig`); the loader is
     measured on ``dataset`` when one is given. The model is built with random weights; nothing is
     written."""
     torch.manual_seed(0)

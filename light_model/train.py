@@ -45,292 +45,20 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 
-from light_model.config import with_overrides
-from light_model.data import (
-    BODY,
-    FRAME,
-    HAND,
-    MODALITIES,
-    OBJECT,
-    Normaliser,
-    ResumableBatchSampler,
-    ResumableSampler,
-    WindowConfig,
-    WindowDataset,
-)
-from light_model.model import (
-    PRESETS,
-    DiffusionForcingTransformer,
-    ModelConfig,
-    count_parameters,
-    feature_levels,
-)
-from light_model.schedule import NoiseSchedule, ScheduleConfig, seeded_generator
-from light_model.text import PACKAGED, TextEncoder
-from pipeline.rotation import rot6d_to_matrix_torch
-from pipeline.skeleton import FOOT_JOINTS
-
-CHECKPOINT = "checkpoint.pt"
-CHECKPOINT_FORMAT = 1
-
-
-# ---------------------------------------------------------------------------------------- config
-
-
-def _positive_int(name: str, v) -> None:
-    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-        raise ValueError(f"{name}: must be a positive integer, got {v!r}")
-
-
-@dataclass(frozen=True)
-class OptimConfig:
-    steps: int = 1500  # where the run stops (the LR schedule does not depend on it)
-    batch_size: int = 32  # windows per process and step
-    lr: float = 1e-3
-    weight_decay: float = 0.0
-    warmup_steps: int = 100
-    warmup_start: float = 0.05  # the warm-up starts at this fraction of lr
-    decay_steps: int = 1500  # the cosine reaches min_lr here
-    min_lr: float = 1e-6
-    grad_clip: float = 1.0
-    ema_decay: float = 0.999
-    precision: str = "auto"  # "auto" (bf16 autocast on a GPU, fp32 on the CPU), "fp32", "bf16"
-
-    def __post_init__(self):
-        for name in ("steps", "batch_size", "decay_steps"):
-            _positive_int(f"optim.{name}", getattr(self, name))
-        if not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
-            raise ValueError(f"optim.warmup_steps: must be an integer >= 0, got {self.warmup_steps!r}")
-        if not self.lr > 0 or not 0 <= self.min_lr <= self.lr:
-            raise ValueError(f"optim.lr, optim.min_lr: need lr > 0 and 0 <= min_lr <= lr, got {self.lr}, {self.min_lr}")
-        if not 0 < self.warmup_start <= 1:
-            raise ValueError(f"optim.warmup_start: must be in (0, 1], got {self.warmup_start!r}")
-        if not 0 <= self.ema_decay < 1:
-            raise ValueError(f"optim.ema_decay: must be in [0, 1), got {self.ema_decay!r}")
-        if not self.grad_clip > 0 or self.weight_decay < 0:
-            raise ValueError("optim.grad_clip must be > 0 and optim.weight_decay >= 0")
-        if self.precision not in ("auto", "fp32", "bf16"):
-            raise ValueError(f"optim.precision: must be 'auto', 'fp32' or 'bf16', got {self.precision!r}")
-
-
-@dataclass(frozen=True)
-class LossConfig:
-    weighting: str = "paper"  # or "public" (see the module docstring)
-    fs: float = 1.0  # λ_fs
-    v: float = 0.02  # λ_v
-    cont: float = 0.1  # λ_cont
-    reduction: str = "mean"  # of the regularisers' terms: "mean" over them, or "sum" (the paper's formulas)
-    text_dropout: float = 0.1
-    weight_cap: float = 0.0  # model.prediction "v": the x0-space weight 1 + SNR capped here (0: no cap)
-
-    def __post_init__(self):
-        if not self.weight_cap >= 0:
-            raise ValueError(f"loss.weight_cap: must be >= 0 (0: no cap), got {self.weight_cap!r}")
-        if self.weighting not in ("paper", "public"):
-            raise ValueError(f"loss.weighting: must be 'paper' or 'public', got {self.weighting!r}")
-        if self.reduction not in ("mean", "sum"):
-            raise ValueError(f"loss.reduction: must be 'mean' or 'sum', got {self.reduction!r}")
-        if min(self.fs, self.v, self.cont) < 0:
-            raise ValueError("loss.fs, loss.v, loss.cont: weights must be >= 0")
-        if not 0 <= self.text_dropout < 1:
-            raise ValueError(f"loss.text_dropout: must be in [0, 1), got {self.text_dropout!r}")
-
-
-@dataclass(frozen=True)
-class TextConfig:
-    encoder: str = PACKAGED  # "minilm" (packaged) or a local Hugging Face model folder (DistilBERT)
-    max_tokens: int = 64
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """What to log and keep; none of it changes the weights."""
-
-    log_every: int = 10
-    val_every: int = 100
-    val_windows: int = 64  # fixed validation windows (the first of the validation split's plan)
-    val_levels: tuple[int, ...] = (50, 250, 450)  # every modality at each of these levels
-    val_split: str = "auto"  # "auto": val if it has rows, else test; or a split name; "none"
-    ckpt_every: int = 250
-    keep: int = 3  # checkpoints kept: checkpoint.pt (the newest) and checkpoint-<step>.pt before it
-    workers: int = 0  # DataLoader worker processes
-    device: str = "auto"  # "auto" (the rank's GPU when there is one), "cpu", "cuda"
-
-    def __post_init__(self):
-        for name in ("log_every", "val_every", "val_windows", "ckpt_every", "keep"):
-            _positive_int(f"run.{name}", getattr(self, name))
-        if not isinstance(self.workers, int) or self.workers < 0:
-            raise ValueError(f"run.workers: must be an integer >= 0, got {self.workers!r}")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ValueError(f"run.device: must be 'auto', 'cpu' or 'cuda', got {self.device!r}")
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    preset: str = "tiny"
-    seed: int = 0  # noise levels, noise, text dropout, dropout (the data order has data.seed)
-    model: ModelConfig = field(default_factory=lambda: PRESETS["tiny"])
-    data: WindowConfig = WindowConfig(length=120)
-    schedule: ScheduleConfig = ScheduleConfig()
-    optim: OptimConfig = OptimConfig()
-    loss: LossConfig = LossConfig()
-    text: TextConfig = TextConfig()
-    run: RunConfig = RunConfig()
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["data"].pop("rank"), d["data"].pop("world_size")  # set per process at run time
-        return d
-
-    def weights_dict(self) -> dict:
-        """The settings that decide the weights: all but where the run stops and the run section."""
-        d = self.to_dict()
-        d.pop("run"), d["optim"].pop("steps")
-        return d
-
-
-_SECTIONS = {"model": ModelConfig, "data": WindowConfig, "schedule": ScheduleConfig, "optim": OptimConfig,
-             "loss": LossConfig, "text": TextConfig, "run": RunConfig}
-
-TRAIN_PRESETS = {
-    # learns on 2 CPU cores in minutes (demo sequences are 130-269 frames: 120-frame windows)
-    "tiny": TrainConfig(),
-    # the paper's model and the public code's recipe (FACTS §5), for GPUs
-    "paper": TrainConfig(
-        preset="paper", model=PRESETS["paper"], data=WindowConfig(length=300),
-        optim=OptimConfig(steps=350_000, batch_size=64, lr=1e-4, warmup_steps=2500, decay_steps=350_000,
-                          ema_decay=0.9999),
-        run=RunConfig(log_every=50, val_every=5000, val_windows=256, ckpt_every=5000)),
-}
-
-
-def train_config(preset: str = "tiny", overrides: dict | None = None) -> TrainConfig:
-    """A preset (``tiny`` | ``paper``) with ``overrides`` ({section: {field: value}} as in a YAML
-    config; ``seed`` at the top). ValueError naming an unknown section or field."""
-    if preset not in TRAIN_PRESETS:
-        raise ValueError(f"preset: must be one of {sorted(TRAIN_PRESETS)}, got {preset!r}")
-    cfg = TRAIN_PRESETS[preset]
-    overrides = dict(overrides or {})
-    if "preset" in overrides and overrides.pop("preset") != preset:
-        raise ValueError(f"preset: the config names another preset than {preset!r}")
-    top = {}
-    for key, value in overrides.items():
-        if key == "seed":
-            top["seed"] = value
-            continue
-        if key not in _SECTIONS:
-            raise ValueError(f"config: unknown section {key!r} (sections: seed, {', '.join(_SECTIONS)})")
-        if not isinstance(value, dict):
-            raise ValueError(f"config.{key}: expected a mapping of fields")
-        value = {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}
-        top[key] = with_overrides(getattr(cfg, key), value, f"config.{key}",
-                                  exclude=("rank", "world_size") if key == "data" else ())
-    if "seed" in top and (not isinstance(top["seed"], int) or isinstance(top["seed"], bool)):
-        raise ValueError(f"seed: must be an integer, got {top['seed']!r}")
-    return replace(cfg, **top)
-
-
-def config_from_dict(d: dict) -> TrainConfig:
-    """The inverse of :meth:`TrainConfig.to_dict`."""
-    d = dict(d)
-    return train_config(d.pop("preset", "tiny"), d)
-
-
-def config_differences(a: dict, b: dict, prefix: str = "") -> list[str]:
-    """``section.field: a != b`` for every leaf where two config dicts differ."""
-    out = []
-    for k in sorted(set(a) | set(b)):
-        va, vb = a.get(k), b.get(k)
-        if isinstance(va, dict) and isinstance(vb, dict):
-            out += config_differences(va, vb, f"{prefix}{k}.")
-        elif (list(va) if isinstance(va, (list, tuple)) else va) != (list(vb) if isinstance(vb, (list, tuple)) else vb):
-            out.append(f"{prefix}{k}: {va!r} != {vb!r}")
-    return out
-
-
-# ---------------------------------------------------------------------------------------- losses
-
-
-def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, cols: slice,
-               weight: torch.Tensor | None = None) -> torch.Tensor:
-    """Mean of weight * (pred - target)^2 over the real frames (mask (N, L)) and the columns
-    ``cols`` of (N, L, 195) frames; ``weight`` (N, L, 195), default 1."""
-    sq = (pred[..., cols] - target[..., cols]).pow(2)
-    err = (sq if weight is None else sq * weight[..., cols]).sum(-1)  # (N, L)
-    width = len(range(FRAME)[cols])
-    return (err * mask).sum() / (mask.sum() * width).clamp_min(1)
-
-
-def velocity_error(pred: torch.Tensor, target: torch.Tensor, pair_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per sample: the sum over t >= 1 and the item axes of ||(p_t - p_{t-1}) - (g_t - g_{t-1})||^2
-    weighted by pair_mask, and the number of terms (the mask's sum). pred, target (N, L, ..., C);
-    pair_mask (N, L - 1, ...) 0/1 weight of each (t - 1, t) pair and item. Returns ((N,), (N,))."""
-    d = (pred[:, 1:] - pred[:, :-1]) - (target[:, 1:] - target[:, :-1])
-    e = d.pow(2).sum(-1) * pair_mask
-    return e.reshape(len(e), -1).sum(1), pair_mask.reshape(len(e), -1).sum(1)
-
-
-def contact_error(joints: torch.Tensor, contacts: torch.Tensor, obj_R: torch.Tensor, obj_t: torch.Tensor,
-                  points: torch.Tensor) -> torch.Tensor:
-    """Per sample: sum over the (frame, joint) pairs in contact of the squared distance from the
-    joint to the nearest object surface point, the points placed by the object's pose.
-    joints (N, L, 52, 3) metres; contacts (N, L, 52) bool (real frames only); obj_R (N, L, 3, 3),
-    obj_t (N, L, 3) the object pose; points (N, P, 3) in the object's frame. Returns the sums (N,)
-    and the numbers of terms (N,)."""
-    out = joints.new_zeros(len(joints))
-    count = contacts.reshape(len(contacts), -1).sum(1).to(joints.dtype)
-    for n in range(len(joints)):
-        t, j = torch.nonzero(contacts[n], as_tuple=True)
-        if len(t) == 0:
-            continue
-        local = ((joints[n, t, j] - obj_t[n, t])[:, None, :] @ obj_R[n, t]).squeeze(1)  # R^T (p - t), (K, 3)
-        d = torch.cdist(local, points[n]).amin(1)  # (K,)
-        out[n] = d.pow(2).sum()
-    return out, count
-
-
-def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normaliser, config: LossConfig,
-           weight: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-    """The training loss and its parts. pred, x0 (N, L, 195) normalised frames (prediction and
-    truth); batch: ``mask`` (N, L), ``contacts`` (N, L, 52), ``foot_contacts`` (N, L, 4),
-    ``object_points`` (N, P, 3); ``weight`` (N, L, 195) of each feature's squared x0 error in the
-    denoising terms (``denoising_weight``; default 1). Returns ``loss`` and the parts: body, hand,
-    object (weighted masked MSEs, normalised units), x0 (the unweighted masked MSE over all
-    features), fs, v, cont (metres², reduced as ``config.reduction`` says)."""
-    mask = batch["mask"].to(pred.dtype)
-    parts = {"body": masked_mse(pred, x0, mask, BODY, weight), "hand": masked_mse(pred, x0, mask, HAND, weight),
-             "object": masked_mse(pred, x0, mask, OBJECT, weight), "x0": masked_mse(pred, x0, mask, slice(0, FRAME))}
-    denoise = parts["x0"] if weight is None else masked_mse(pred, x0, mask, slice(0, FRAME), weight)
-    p, g = normaliser.denormalise(pred.float()), normaliser.denormalise(x0.float())
-    N, L = p.shape[:2]
-    pj, gj = p[..., :156].reshape(N, L, 52, 3), g[..., :156].reshape(N, L, 52, 3)
-    pair = mask[:, 1:] * mask[:, :-1]  # (N, L - 1)
-    feet = FOOT_JOINTS.tolist()
-    c = config
-
-    def reduce(*terms: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-        if c.reduction == "sum":
-            return sum(t for t, _ in terms).mean()
-        return sum(t.sum() / n.sum().clamp_min(1) for t, n in terms)
-
-    fs = velocity_error(pj[:, :, feet], gj[:, :, feet], pair[..., None] * batch["foot_contacts"][:, 1:].to(pair))
-    v = (velocity_error(pj, gj, pair[..., None].expand(N, L - 1, 52)),
-         velocity_error(p[..., 192:195], g[..., 192:195], pair), velocity_error(p[..., 186:192], g[..., 186:192], pair))
-    contacts = batch["contacts"] & batch["mask"][..., None]
-    cont = contact_error(pj, contacts, rot6d_to_matrix_torch(g[..., 186:192]), g[..., 192:195], batch["object_points"].float())
-    parts.update(fs=reduce(fs), v=reduce(*v), cont=reduce(cont))
-    if c.weighting == "paper":
-        loss = denoise + c.fs * parts["fs"] + c.v * parts["v"] + c.cont * parts["cont"]
-    else:
-        loss = (parts["body"] + parts["hand"] + 0.6 * parts["object"] + 0.3 * parts["cont"] + 0.8 * parts["fs"] / 2) / 1.6
-    return {"loss": loss, **parts}
+from light_model.checkpoint import CHECKPOINT, CHECKPOINT_FORMAT, newest_checkpoint, write_checkpoint
+from light_model.config import OptimConfig, TrainConfig, config_differences, config_from_dict, train_config, with_overrides
+from light_model.data import FRAME, MODALITIES, ResumableBatchSampler, ResumableSampler, WindowDataset
+from light_model.loss import denoising_weight, losses
+from light_model.model import DiffusionForcingTransformer, count_parameters, feature_levels
+from light_model.schedule import NoiseSchedule, seeded_generator
+from light_model.text import TextEncoder
 
 
 # ---------------------------------------------------------------------------------------- steps
@@ -342,18 +70,6 @@ def lr_factor(step: int, o: OptimConfig) -> float:
         return o.warmup_start + (1 - o.warmup_start) * step / o.warmup_steps
     progress = min((step - o.warmup_steps) / max(o.decay_steps - o.warmup_steps, 1), 1.0)
     return (o.min_lr + (o.lr - o.min_lr) * 0.5 * (1 + math.cos(math.pi * progress))) / o.lr
-
-
-def denoising_weight(prediction: str, schedule: NoiseSchedule, levels: torch.Tensor,
-                     slices: tuple[tuple[int, int], ...], like: torch.Tensor, cap: float = 0.0) -> torch.Tensor | None:
-    """The weight of each feature's squared x0 error (token levels (N, L, M) of the tokens
-    ``slices`` -> (N, L, 195)) that makes the denoising loss the MSE of what the heads predict:
-    None (1) for x0; 1 / (1 - abar) = 1 + SNR for v, since x0_pred - x0 = -sqrt(1 - abar)
-    (v_pred - v), capped at ``cap`` when it is > 0."""
-    if prediction == "x0":
-        return None
-    w = 1.0 / (1.0 - schedule.alpha_bar_at(feature_levels(levels, slices), like)).clamp_min(1e-12)
-    return w.clamp_max(cap) if cap > 0 else w
 
 
 def noisy_input(x0: torch.Tensor, mask: torch.Tensor, schedule: NoiseSchedule, tokens: int,
@@ -483,7 +199,8 @@ class Trainer:
     # --------------------------------------------------------------------------- construction
 
     @staticmethod
-    def create(dataset, run_dir, config: TrainConfig, say=print, progress=False) -> "Trainer":
+    def create(dataset, run_dir, config: TrainConfig, say: Callable[[str], None] = lambda message: None,
+               progress=False) -> "Trainer":
         run_dir = Path(run_dir)
         if (run_dir / CHECKPOINT).exists():
             raise ValueError(f"--out: {run_dir} already holds a run (give --resume to continue it, or another folder)")
@@ -495,8 +212,9 @@ class Trainer:
         return t
 
     @staticmethod
-    def resume(dataset, run_dir, config: TrainConfig | None = None, steps: int | None = None, say=print,
-               progress=False, run: dict | None = None) -> "Trainer":
+    def resume(dataset, run_dir, config: TrainConfig | None = None, steps: int | None = None,
+               say: Callable[[str], None] = lambda message: None, progress=False,
+               run: dict | None = None) -> "Trainer":
         """Continue the run in ``run_dir``; ``config`` (when given) must decide the weights as the
         checkpoint's does (only ``optim.steps`` and the run section may differ); ``run``: overrides
         of the run section (workers, intervals)."""
@@ -717,7 +435,8 @@ class Trainer:
     # --------------------------------------------------------------------------- checkpoints
 
     def save(self) -> None:
-        """Write ``checkpoint.pt`` (rank 0, atomically); every rank gives its sampler state."""
+        """Write ``checkpoint.pt`` (rank 0, atomically, :func:`~light_model.checkpoint.write_checkpoint`);
+        every rank gives its sampler state."""
         samplers = self.dist.gather(self.batches.state_dict())
         if self.dist.rank != 0:
             return
@@ -731,59 +450,14 @@ class Trainer:
                 "normaliser": {"mean": self.normaliser.mean.tolist(), "std": self.normaliser.std.tolist()},
                 "text": {"encoder": self.config.text.encoder, "dim": self.text.dim},
                 "code_version": code_version(), "torch": str(torch.__version__)}
-        tmp = self.run_dir / (CHECKPOINT + ".tmp")
-        torch.save(ckpt, tmp)
-        newest, before = self.run_dir / CHECKPOINT, self._saved_step
-        if before is not None and before != self.step and self.config.run.keep > 1 and newest.is_file():
-            os.replace(newest, self.run_dir / f"checkpoint-{before:08d}.pt")  # the one before stays, named by its step
-        os.replace(tmp, newest)
+        write_checkpoint(self.run_dir, ckpt, self.config.run.keep, self._saved_step)
         self._saved_step = self.step
-        for old in kept_checkpoints(self.run_dir)[self.config.run.keep:]:
-            old.unlink(missing_ok=True)
 
     def close(self) -> None:
         if self._board is not None:
             self._board.close()
             self._board = None
         self.dist.close()
-
-
-def kept_checkpoints(run_dir: str | os.PathLike) -> list[Path]:
-    """The checkpoints of a run, newest first: ``checkpoint.pt``, then ``checkpoint-<step>.pt``
-    by step, descending (``run.keep`` of them are kept)."""
-    d = Path(run_dir)
-    older = sorted(d.glob("checkpoint-*.pt"), key=lambda p: p.stem.split("-", 1)[1], reverse=True)
-    return ([d / CHECKPOINT] if (d / CHECKPOINT).is_file() else []) + [p for p in older if p.stem[11:].isdigit()]
-
-
-def newest_checkpoint(run_dir: str | os.PathLike, say: Callable[[str], None] = print) -> tuple[Path, dict]:
-    """The newest of a run's kept checkpoints that loads, and its path (a damaged newer copy is
-    named and passed over). ValueError when there is none, or none loads."""
-    paths = kept_checkpoints(run_dir)
-    if not paths:
-        raise ValueError(f"--resume: no {CHECKPOINT} in {run_dir}")
-    problems = []
-    for p in paths:
-        try:
-            ckpt = load_checkpoint(p)
-        except ValueError as exc:
-            problems.append(str(exc))
-            continue
-        for problem in problems:
-            say(f"--resume: passed over {problem}")
-        return p, ckpt
-    raise ValueError(f"--resume: no checkpoint of {run_dir} loads ({problems[0]})")
-
-
-def load_checkpoint(path: str | os.PathLike) -> dict:
-    """A checkpoint written by :meth:`Trainer.save` (ValueError when it is not one, and without
-    running anything when its pickle would: :func:`pipeline.checkpoints.load_checkpoint_data`)."""
-    from pipeline.checkpoints import load_checkpoint_data
-
-    ckpt = load_checkpoint_data(path, f"checkpoint {path}", f"a light_model checkpoint of format {CHECKPOINT_FORMAT}")
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"checkpoint {path}: not a light_model checkpoint of format {CHECKPOINT_FORMAT}")
-    return ckpt
 
 
 def _with(config: TrainConfig, steps: int | None, run: dict | None) -> TrainConfig:
@@ -795,7 +469,7 @@ def _with(config: TrainConfig, steps: int | None, run: dict | None) -> TrainConf
 
 
 def train(dataset, run_dir, config: TrainConfig | None = None, *, resume: bool = False, steps: int | None = None,
-          run: dict | None = None, say: Callable[[str], None] = print, progress: bool = False,
+          run: dict | None = None, say: Callable[[str], None] = lambda message: None, progress: bool = False,
           on_batch: Callable[[int, dict], None] | None = None) -> TrainResult:
     """Train (or with ``resume`` continue) the run in ``run_dir`` on the dataset at ``dataset``.
     ``steps`` overrides ``optim.steps``, ``run`` fields of the run section."""

@@ -61,7 +61,7 @@ from schemas.recipe import QualitySpec, Recipe
 
 from .correspondence.clouds import cloud_of
 from .correspondence.train import Checkpoint, TrainConfig, model_key, train_canonicaliser, train_config_from_dict
-from .ingest import Mapper, RowTally, iter_source_records, load_libraries, named_by_uri, object_inputs, run_jobs
+from .ingest import Mapper, iter_source_records, load_libraries, named_by_uri, object_inputs, run_jobs
 from .objects import PreparedObject
 from .records import SequenceRecord, objects_from_table, objects_table, records_from_table, sequences_table
 from .retarget import RetargetConfig, pair_item, retarget
@@ -71,6 +71,7 @@ from .shards.dataset import Dataset, commit, discard_written, refuse_newer_forma
 from .shards.files import (atomic_write, delete_file, delete_tree, is_file, is_local, join, list_files, read_bytes,
                            resolve, verify_files)
 from .shards.reader import open_shard, read_shard, rows_by_id
+from .shards.tables import RowTally
 from .shards.writer import ParquetSettings, ShardWriter
 from .sources import remote
 from .splits import held_out_objects

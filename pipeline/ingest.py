@@ -10,32 +10,27 @@ before anything is written.
 from __future__ import annotations
 
 import time
-from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 
-from schemas.arrow import OBJECT_SCHEMA, SEQUENCE_SCHEMA, schema_hash
-from schemas.manifest import FileEntry, Info, InputEntry, ItemEntry, Lock, RejectedInput, Stats
-from schemas.recipe import MESH_UNITS, Recipe, ShardSpec
+from schemas.manifest import Info, InputEntry, Lock, RejectedInput, Stats
+from schemas.recipe import MESH_UNITS, Recipe
 
 from . import metrics
 from .contacts import MeshQuery, contact_labels, foot_contacts, joint_object_distances
-from .objects import PreparedObject, prepare_object
-from .records import Provenance, Quality, SequenceRecord, objects_table, sequence_content_id, sequences_table
-from .rotation import matrix_to_rot6d
+from .objects import PreparedObject
+from .records import Provenance, Quality, SequenceRecord, sequence_content_id
 from .shards.dataset import commit, discard_written, refuse_newer_format
-from .shards.files import check_location, make_dirs, resolve
+from .shards.files import check_location, resolve
 from .shards.lease import DEFAULT_TTL, BuildLease
-from .shards.stats import STAT_FEATURES, compute, merge
-from .shards.writer import ParquetSettings, write_table_shards
 from .skeleton import hand_rotation_scalars
 from .sources.interact import read_interact_sequence, sequence_dirs
 from .sources.joints_npz import list_joints_npz, read_joints_npz
 from .sources import remote
-from .sources.meshes import MESH_SUFFIXES, MeshEntry, MeshError, category_mapping, list_mesh_folder, read_mesh
+from .shards.tables import write_tables
+from .sources.meshes import MESH_SUFFIXES, MeshEntry, category_mapping, list_mesh_folder, read_object
 from .sources.omomo import load_records, read_omomo_record
 from .sources.record import RawSequence
 from .sources.smplh import SmplhUnavailable
@@ -45,7 +40,6 @@ from .synthetic.shapes import CATEGORIES
 from .synthetic.motion import Infeasible
 from .version import code_version
 
-USER_LICENCE = "user-supplied (see the source's own licence)"
 CHUNK = 128  # sequences whose rows are made together: the most rows a build holds at once
 Progress = Callable[[str], None]
 # runs ``fn(*job)`` for every job and returns the results in the jobs' order: ``run_jobs`` here, in
@@ -132,31 +126,6 @@ def library_entries(root, category_map=None) -> list[MeshEntry]:
         cat = mapping.get(rel, mapping.get(Path(rel).stem, parent))
         out.append(MeshEntry(remote.child(str(root), rel), Path(rel).stem, cat or "uncategorised"))
     return out
-
-
-def read_object(path: str, name: str, category: str, scale: float, up_axis: str = "y"
-                ) -> tuple[PreparedObject | None, str | None, list[str]]:
-    """A library mesh read and prepared: (the object, None, the repairs made), or (None, the
-    reason it was refused, []). ``path``: a local file, or a store URI (fetched into a temporary
-    folder of the process that runs this)."""
-    if remote.is_uri(path):
-        import tempfile
-
-        with tempfile.TemporaryDirectory(prefix="light-hoi-mesh-") as tmp:
-            try:
-                local = str(remote.fetch(path, tmp))
-            except OSError as exc:
-                return None, f"cannot read it from the store ({str(exc).splitlines()[0]})", []
-            obj, reason, fixed = read_object(local, name, category, scale, up_axis)
-        name_of = remote.plain(path)
-        return obj, None if reason is None else reason.replace(local, name_of), [r.replace(local, name_of) for r in fixed]
-    try:
-        mesh = read_mesh(path, scale, up_axis)
-        obj = prepare_object(mesh.vertices, mesh.faces, name=name, category=category,
-                             source="mesh_file", licence=USER_LICENCE, solid=mesh.solid)
-    except (MeshError, ValueError, RuntimeError) as exc:  # RuntimeError: a geometry library refusing the mesh
-        return None, str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}", []
-    return obj, None, [f"{path}: {r}" for r in mesh.repairs]
 
 
 def _synthetic_job(k: int, objects: list[SyntheticObject], seed: int, capture_noise) -> RawSequence | str:
@@ -268,54 +237,6 @@ def source_record(raw: RawSequence, obj: PreparedObject, recipe_hash: str | None
     )
 
 
-class RowTally:
-    """Counts and feature statistics of sequence rows seen a few at a time, equal to those of all
-    the rows at once: the statistics are merged row by row in the order given (of every row, or
-    with ``accepted_only`` of the accepted ones)."""
-
-    def __init__(self, accepted_only: bool = False):
-        self.accepted_only = accepted_only
-        self.sequences = self.frames = self.accepted = 0
-        self.augmented_accepted = self.augmented_rejected = self.sources_without_contact = 0
-        self.by = {k: Counter() for k in ("by_category", "by_kind", "by_source", "by_split")}
-        self.features = {name: compute(np.zeros((0, d))) for name, d in STAT_FEATURES.items()}
-
-    def add(self, records: list[SequenceRecord]) -> "RowTally":
-        for r in records:
-            self.sequences += 1
-            self.frames += r.num_frames
-            self.accepted += bool(r.quality.accepted)
-            for key, value in (("by_category", r.object_category), ("by_kind", r.provenance.kind),
-                               ("by_source", r.dataset), ("by_split", r.split)):
-                self.by[key][value] += 1
-            if r.provenance.kind == "augmented":
-                self.augmented_accepted += bool(r.quality.accepted)
-                self.augmented_rejected += not r.quality.accepted
-            elif r.provenance.kind == "source" and r.quality.accepted and not np.asarray(r.contacts).any():
-                self.sources_without_contact += 1
-            if r.quality.accepted or not self.accepted_only:
-                parts = {"joints": r.joints.reshape(len(r.joints), -1), "hand_rot": r.hand_rot,
-                         "obj_rot6d": matrix_to_rot6d(r.obj_R), "obj_trans": r.obj_t}
-                for name, v in parts.items():
-                    self.features[name] = merge(self.features[name], compute(np.asarray(v, dtype=np.float32)))
-        return self
-
-    def counts(self, objects: list[PreparedObject], files: list[FileEntry], rejected: list[RejectedInput]) -> dict:
-        """The counts of ``info.json`` (the rows added, these objects, files and rejected inputs)."""
-        return {
-            "sequences": self.sequences, "objects": len(objects), "frames": self.frames,
-            "hours": round(self.frames / 30.0 / 3600.0, 4),
-            "by_category": dict(sorted(self.by["by_category"].items())),
-            "objects_by_category": dict(sorted(Counter(o.category for o in objects).items())),
-            "by_kind": dict(sorted(self.by["by_kind"].items())),
-            "by_source": dict(sorted(self.by["by_source"].items())),
-            "by_split": dict(sorted(self.by["by_split"].items())),
-            "accepted": self.accepted,
-            "rejected_inputs": len(rejected),
-            "bytes": sum(f.bytes for f in files),
-        }
-
-
 def write_dataset(recipe: Recipe, location: str, records: list[SequenceRecord], objects: list[PreparedObject],
                   lock_inputs: list[InputEntry], rejected: list[RejectedInput]) -> tuple[Info, Lock]:
     """:func:`write_shards`, then the commit (lock, info, stats), with no report or checks."""
@@ -330,31 +251,6 @@ def write_shards(recipe: Recipe, location: str, records: list[SequenceRecord], o
     same inputs, same bytes."""
     return write_tables(location, recipe.name, recipe.content_hash(), recipe.shards, records, objects,
                         lock_inputs, rejected)
-
-
-def write_tables(location: str, name: str, recipe_hash: str, shards: ShardSpec, records: list[SequenceRecord],
-                 objects: list[PreparedObject], lock_inputs: list[InputEntry], rejected: list[RejectedInput]
-                 ) -> tuple[Lock, dict, Stats]:
-    """The shards of ``records`` and ``objects`` under ``location`` (nothing committed yet), and the
-    lock, counts and stats to commit them with (:func:`pipeline.shards.dataset.commit`); ``name``
-    and ``recipe_hash`` say what built them (a recipe, or a sampling run's settings)."""
-    fs, root = resolve(location)
-    make_dirs(fs, root)
-    objects = sorted(objects, key=lambda o: o.object_id)
-    records = sorted(records, key=lambda r: r.sequence_id)
-    files = write_table_shards(fs, root, [("objects", OBJECT_SCHEMA, objects_table(objects)),
-                                          ("sequences", SEQUENCE_SCHEMA, sequences_table(records))],
-                               shards.target_bytes, ParquetSettings(row_group_rows=shards.row_group_rows))
-    lock = Lock(
-        recipe_name=name, recipe_hash=recipe_hash, code_version=code_version(),
-        schema_hashes={"sequences": schema_hash(SEQUENCE_SCHEMA), "objects": schema_hash(OBJECT_SCHEMA)},
-        files=tuple(files), inputs=tuple(sorted(lock_inputs, key=lambda e: (e.kind, e.id))),
-        items=tuple(ItemEntry(r.sequence_id, r.provenance.kind, r.sequence_id, r.object_id, r.quality.accepted,
-                              r.quality.reject_reason or "") for r in records),
-        rejected_inputs=tuple(sorted(rejected, key=lambda r: (r.origin, r.reason))),
-    )
-    tally = RowTally().add(records)
-    return lock, tally.counts(objects, files, rejected), Stats("", tally.features)
 
 
 def iter_source_records(recipe: Recipe, lib: Library, rejected: list[RejectedInput], repairs: list[str],

@@ -127,7 +127,8 @@ def tiny_dataset(tmp_path_factory) -> Path:
 def train_tiny_run(dataset: Path, out: Path, length: int = 24) -> Path:
     """A 2-step run of a very small model on ``dataset`` (for tests that need a checkpoint, not a
     trained model)."""
-    from light_model.train import train, train_config
+    from light_model.config import train_config
+    from light_model.train import train
 
     cfg = train_config("tiny", {"model": {"width": 32, "ff": 64}, "data": {"length": length},
                                 "optim": {"batch_size": 4, "warmup_steps": 1},

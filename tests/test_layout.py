@@ -39,6 +39,10 @@ def test_library_has_no_cli_prefect_or_print():
             for node in ast.walk(tree):
                 if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "print":
                     bad.append(f"{f.relative_to(ROOT)}:{node.lineno} prints")
+                if isinstance(node, ast.arguments):  # say=print: prints whenever the caller says nothing
+                    for d in node.defaults + [d for d in node.kw_defaults if d is not None]:
+                        if isinstance(d, ast.Name) and d.id == "print":
+                            bad.append(f"{f.relative_to(ROOT)}:{d.lineno} defaults to print")
     assert not bad, "\n".join(bad)
 
 

@@ -223,7 +223,7 @@ def _rprec(ev: Evaluator, motions: list[EvalMotion], seed: int) -> list[float] |
 
 
 def train_evaluator(dataset: str | os.PathLike, out: str | os.PathLike, config: EvaluatorConfig = EvaluatorConfig(),
-                    say: Callable[[str], None] = print,
+                    say: Callable[[str], None] = lambda message: None,
                     progress: Callable[[int, int, float], None] | None = None) -> EvaluatorTrainResult:
     """Train on ``dataset``'s ``config.split`` rows of ``config.kinds`` and write the checkpoint
     file ``out`` (atomically). Each step: ``batch_size`` motions (an epoch-wise permutation), a

@@ -112,7 +112,7 @@ def _physical(motions: list[EvalMotion], refs: dict[str, EvalMotion], itself: bo
 
 
 def evaluate(gt: str | os.PathLike, samples: list[str | os.PathLike], evaluator: Evaluator,
-             config: EvalConfig = EvalConfig(), say: Callable[[str], None] = print,
+             config: EvalConfig = EvalConfig(), say: Callable[[str], None] = lambda message: None,
              only: set[str] | None = None, cache: dict | None = None) -> dict:
     """The table (a dict: ``rows``, ``config``, ``evaluator``, ``ground_truth``) of ``samples``
     folders against the ``config.split`` rows of ``gt`` (``only``: those of these sequence ids,

@@ -11,8 +11,12 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from ..objects import PreparedObject
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 MIN_DIAGONAL = 0.01  # metres; smaller is almost surely a unit mistake
@@ -341,3 +345,34 @@ def list_mesh_folder(root: str | Path, category_map: str | Path | None = None,
         cat = mapping.get(rel, mapping.get(p.stem, p.parent.name if p.parent != root else None))
         out.append(MeshEntry(p, p.stem, cat or "uncategorised"))
     return out
+
+
+USER_LICENCE = "user-supplied (see the source's own licence)"  # the licence of a user's own mesh
+
+
+def read_object(path: str, name: str, category: str, scale: float, up_axis: str = "y"
+                ) -> tuple[PreparedObject | None, str | None, list[str]]:
+    """A library mesh read and prepared: (the object, None, the repairs made), or (None, the
+    reason it was refused, []). ``path``: a local file, or a store URI (fetched into a temporary
+    folder of the process that runs this)."""
+    from ..objects import prepare_object
+    from . import remote
+
+    if remote.is_uri(path):
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="light-hoi-mesh-") as tmp:
+            try:
+                local = str(remote.fetch(path, tmp))
+            except OSError as exc:
+                return None, f"cannot read it from the store ({str(exc).splitlines()[0]})", []
+            obj, reason, fixed = read_object(local, name, category, scale, up_axis)
+        name_of = remote.plain(path)
+        return obj, None if reason is None else reason.replace(local, name_of), [r.replace(local, name_of) for r in fixed]
+    try:
+        mesh = read_mesh(path, scale, up_axis)
+        obj = prepare_object(mesh.vertices, mesh.faces, name=name, category=category,
+                             source="mesh_file", licence=USER_LICENCE, solid=mesh.solid)
+    except (MeshError, ValueError, RuntimeError) as exc:  # RuntimeError: a geometry library refusing the mesh
+        return None, str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}", []
+    return obj, None, [f"{path}: {r}" for r in mesh.repairs]

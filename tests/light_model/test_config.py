@@ -7,7 +7,7 @@ from light_model.config import with_overrides
 from light_model.evaluate.evaluator import evaluator_config
 from light_model.guidance import preset as guidance_preset
 from light_model.model import preset as model_preset
-from light_model.train import train_config
+from light_model.config import train_config
 
 
 @pytest.mark.parametrize("make, where", [

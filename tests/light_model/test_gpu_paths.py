@@ -12,7 +12,9 @@ import torch
 from conftest import ROOT
 from light_model.model import DiffusionForcingTransformer, ModelConfig
 from light_model.profile import forward_flops
-from light_model.train import CHECKPOINT, _Distributed, load_checkpoint, train, train_config, uses_bf16
+from light_model.checkpoint import CHECKPOINT, load_checkpoint
+from light_model.config import train_config
+from light_model.train import _Distributed, train, uses_bf16
 
 STEPS = 50
 
@@ -100,7 +102,7 @@ def test_training_with_pinned_non_blocking_copies(tiny_dataset, tmp_path, monkey
 
 
 def test_a_checkpoint_saved_on_a_gpu_loads_on_the_cpu(tiny_dataset, tmp_path, monkeypatch):
-    from light_model.generate import load_run
+    from light_model.checkpoint import load_run
 
     run = tmp_path / "run"
     train(tiny_dataset, run, _config("fp32"), steps=2, say=lambda m: None)

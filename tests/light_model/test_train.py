@@ -21,9 +21,11 @@ import yaml
 from conftest import ROOT, write_recipe
 from light_model.data import FRAME, Normaliser
 from light_model.schedule import NoiseSchedule, ScheduleConfig
-from light_model.train import (CHECKPOINT, LossConfig, OptimConfig, config_from_dict, contact_error,
-                               denoising_weight, feature_levels, load_checkpoint, losses, lr_factor, noisy_input,
-                               train, train_config, velocity_error)
+from light_model.checkpoint import CHECKPOINT, load_checkpoint
+from light_model.config import LossConfig, OptimConfig, config_from_dict, train_config
+from light_model.loss import contact_error, denoising_weight, losses, velocity_error
+from light_model.model import feature_levels
+from light_model.train import lr_factor, noisy_input, train
 from pipeline.skeleton import FOOT_JOINTS
 from pipeline.rotation import matrix_to_rot6d, rotation_about_y
 
@@ -281,7 +283,7 @@ def test_the_last_checkpoints_are_kept_and_resume_takes_the_newest_that_loads(ti
     """run.keep 3 with a checkpoint every 2 steps: checkpoint.pt (step 10) and the copies of steps
     8 and 6. A damaged newest copy (a bad late save) is passed over, named: the run resumes from
     step 8 and ends with the uninterrupted run's weights."""
-    from light_model.train import kept_checkpoints
+    from light_model.checkpoint import kept_checkpoints
 
     quiet = lambda m: None  # noqa: E731
     cfg = train_config("tiny", _short(run={"ckpt_every": 2, "keep": 3}))
@@ -364,7 +366,7 @@ def test_two_ddp_processes_agree_and_read_disjoint_windows(tiny_dataset, tmp_pat
     script = tmp_path / "ddp.py"
     script.write_text(
         "import json, os, sys, torch\n"
-        "from light_model.train import Trainer, train_config\n"
+        "from light_model.config import train_config\nfrom light_model.train import Trainer\n"
         "cfg = train_config('tiny', json.loads(sys.argv[3]))\n"
         "seen = []\n"
         "t = Trainer.create(sys.argv[1], sys.argv[2], cfg, say=lambda m: None)\n"

@@ -247,7 +247,7 @@ def mixed_dataset(tiny_dataset, tmp_path_factory):
     no words, the rest sources."""
     from dataclasses import replace
 
-    from pipeline.ingest import write_tables
+    from pipeline.shards.tables import write_tables
     from pipeline.records import Quality
     from pipeline.shards.dataset import commit
     from pipeline.shards.files import resolve

@@ -1,0 +1,113 @@
+"""The training loss (FACTS §5, paper appendix A.1), on normalised frames (N, L, 195) and their
+denormalised joints and object pose; see :mod:`light_model.train` for the two weightings and the
+reductions.
+
+- :func:`masked_mse`: the denoising term over a feature slice and the real frames;
+- :func:`velocity_error`: L_fs (feet in ground-truth contact) and L_v (all joints, the object's
+  translation and 6D rotation), the squared difference of predicted and true frame differences;
+- :func:`contact_error`: L_cont, the squared distance of joints in ground-truth contact to the
+  object's surface points placed by the true pose;
+- :func:`denoising_weight`: the per-feature weight that makes the x0 error the MSE of what the
+  heads predict (x0 or v);
+- :func:`losses`: the weighted sum and its parts.
+
+Shapes: N batch, L window frames, M tokens per frame, 195 frame width, P object points.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from light_model.config import LossConfig
+from light_model.data import BODY, FRAME, HAND, OBJECT, Normaliser
+from light_model.model import feature_levels
+from light_model.schedule import NoiseSchedule
+from pipeline.rotation import rot6d_to_matrix_torch
+from pipeline.skeleton import FOOT_JOINTS
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, cols: slice,
+               weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean of weight * (pred - target)^2 over the real frames (mask (N, L)) and the columns
+    ``cols`` of (N, L, 195) frames; ``weight`` (N, L, 195), default 1."""
+    sq = (pred[..., cols] - target[..., cols]).pow(2)
+    err = (sq if weight is None else sq * weight[..., cols]).sum(-1)  # (N, L)
+    width = len(range(FRAME)[cols])
+    return (err * mask).sum() / (mask.sum() * width).clamp_min(1)
+
+
+def velocity_error(pred: torch.Tensor, target: torch.Tensor, pair_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per sample: the sum over t >= 1 and the item axes of ||(p_t - p_{t-1}) - (g_t - g_{t-1})||^2
+    weighted by pair_mask, and the number of terms (the mask's sum). pred, target (N, L, ..., C);
+    pair_mask (N, L - 1, ...) 0/1 weight of each (t - 1, t) pair and item. Returns ((N,), (N,))."""
+    d = (pred[:, 1:] - pred[:, :-1]) - (target[:, 1:] - target[:, :-1])
+    e = d.pow(2).sum(-1) * pair_mask
+    return e.reshape(len(e), -1).sum(1), pair_mask.reshape(len(e), -1).sum(1)
+
+
+def contact_error(joints: torch.Tensor, contacts: torch.Tensor, obj_R: torch.Tensor, obj_t: torch.Tensor,
+                  points: torch.Tensor) -> torch.Tensor:
+    """Per sample: sum over the (frame, joint) pairs in contact of the squared distance from the
+    joint to the nearest object surface point, the points placed by the object's pose.
+    joints (N, L, 52, 3) metres; contacts (N, L, 52) bool (real frames only); obj_R (N, L, 3, 3),
+    obj_t (N, L, 3) the object pose; points (N, P, 3) in the object's frame. Returns the sums (N,)
+    and the numbers of terms (N,)."""
+    out = joints.new_zeros(len(joints))
+    count = contacts.reshape(len(contacts), -1).sum(1).to(joints.dtype)
+    for n in range(len(joints)):
+        t, j = torch.nonzero(contacts[n], as_tuple=True)
+        if len(t) == 0:
+            continue
+        local = ((joints[n, t, j] - obj_t[n, t])[:, None, :] @ obj_R[n, t]).squeeze(1)  # R^T (p - t), (K, 3)
+        d = torch.cdist(local, points[n]).amin(1)  # (K,)
+        out[n] = d.pow(2).sum()
+    return out, count
+
+
+def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normaliser, config: LossConfig,
+           weight: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """The training loss and its parts. pred, x0 (N, L, 195) normalised frames (prediction and
+    truth); batch: ``mask`` (N, L), ``contacts`` (N, L, 52), ``foot_contacts`` (N, L, 4),
+    ``object_points`` (N, P, 3); ``weight`` (N, L, 195) of each feature's squared x0 error in the
+    denoising terms (``denoising_weight``; default 1). Returns ``loss`` and the parts: body, hand,
+    object (weighted masked MSEs, normalised units), x0 (the unweighted masked MSE over all
+    features), fs, v, cont (metres², reduced as ``config.reduction`` says)."""
+    mask = batch["mask"].to(pred.dtype)
+    parts = {"body": masked_mse(pred, x0, mask, BODY, weight), "hand": masked_mse(pred, x0, mask, HAND, weight),
+             "object": masked_mse(pred, x0, mask, OBJECT, weight), "x0": masked_mse(pred, x0, mask, slice(0, FRAME))}
+    denoise = parts["x0"] if weight is None else masked_mse(pred, x0, mask, slice(0, FRAME), weight)
+    p, g = normaliser.denormalise(pred.float()), normaliser.denormalise(x0.float())
+    N, L = p.shape[:2]
+    pj, gj = p[..., :156].reshape(N, L, 52, 3), g[..., :156].reshape(N, L, 52, 3)
+    pair = mask[:, 1:] * mask[:, :-1]  # (N, L - 1)
+    feet = FOOT_JOINTS.tolist()
+    c = config
+
+    def reduce(*terms: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        if c.reduction == "sum":
+            return sum(t for t, _ in terms).mean()
+        return sum(t.sum() / n.sum().clamp_min(1) for t, n in terms)
+
+    fs = velocity_error(pj[:, :, feet], gj[:, :, feet], pair[..., None] * batch["foot_contacts"][:, 1:].to(pair))
+    v = (velocity_error(pj, gj, pair[..., None].expand(N, L - 1, 52)),
+         velocity_error(p[..., 192:195], g[..., 192:195], pair), velocity_error(p[..., 186:192], g[..., 186:192], pair))
+    contacts = batch["contacts"] & batch["mask"][..., None]
+    cont = contact_error(pj, contacts, rot6d_to_matrix_torch(g[..., 186:192]), g[..., 192:195], batch["object_points"].float())
+    parts.update(fs=reduce(fs), v=reduce(*v), cont=reduce(cont))
+    if c.weighting == "paper":
+        loss = denoise + c.fs * parts["fs"] + c.v * parts["v"] + c.cont * parts["cont"]
+    else:
+        loss = (parts["body"] + parts["hand"] + 0.6 * parts["object"] + 0.3 * parts["cont"] + 0.8 * parts["fs"] / 2) / 1.6
+    return {"loss": loss, **parts}
+
+
+def denoising_weight(prediction: str, schedule: NoiseSchedule, levels: torch.Tensor,
+                     slices: tuple[tuple[int, int], ...], like: torch.Tensor, cap: float = 0.0) -> torch.Tensor | None:
+    """The weight of each feature's squared x0 error (token levels (N, L, M) of the tokens
+    ``slices`` -> (N, L, 195)) that makes the denoising loss the MSE of what the heads predict:
+    None (1) for x0; 1 / (1 - abar) = 1 + SNR for v, since x0_pred - x0 = -sqrt(1 - abar)
+    (v_pred - v), capped at ``cap`` when it is > 0."""
+    if prediction == "x0":
+        return None
+    w = 1.0 / (1.0 - schedule.alpha_bar_at(feature_levels(levels, slices), like)).clamp_min(1e-12)
+    return w.clamp_max(cap) if cap > 0 else w
