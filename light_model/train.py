@@ -41,7 +41,6 @@ Shapes: N batch, L window frames, M tokens per frame, 195 frame width, P object 
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import time
@@ -59,17 +58,16 @@ from light_model.loss import denoising_weight, losses
 from light_model.model import DiffusionForcingTransformer, count_parameters, feature_levels
 from light_model.schedule import NoiseSchedule, seeded_generator
 from light_model.text import TextEncoder
+from pipeline.lr_schedule import warmup_cosine
 
 
 # ---------------------------------------------------------------------------------------- steps
 
 
 def lr_factor(step: int, o: OptimConfig) -> float:
-    """The learning rate of optimiser step ``step`` (0-based) as a fraction of ``o.lr``."""
-    if step < o.warmup_steps:
-        return o.warmup_start + (1 - o.warmup_start) * step / o.warmup_steps
-    progress = min((step - o.warmup_steps) / max(o.decay_steps - o.warmup_steps, 1), 1.0)
-    return (o.min_lr + (o.lr - o.min_lr) * 0.5 * (1 + math.cos(math.pi * progress))) / o.lr
+    """The learning rate of optimiser step ``step`` (0-based) as a fraction of ``o.lr``: the
+    warm-up from ``warmup_start`` and the cosine to ``min_lr`` of :func:`pipeline.lr_schedule.warmup_cosine`."""
+    return warmup_cosine(step, o.warmup_steps, o.decay_steps, o.warmup_start, o.min_lr / o.lr)
 
 
 def noisy_input(x0: torch.Tensor, mask: torch.Tensor, schedule: NoiseSchedule, tokens: int,

@@ -31,6 +31,7 @@ from torch import nn
 from light_model.config import with_overrides
 from light_model.evaluate.features import FEATURES, LAYOUT
 from light_model.evaluate.motions import EvalMotion, open_dataset, read_motions
+from pipeline.lr_schedule import warmup_cosine
 
 FORMAT = "light-hoi-evaluator/1"
 
@@ -256,8 +257,8 @@ def train_evaluator(dataset: str | os.PathLike, out: str | os.PathLike, config: 
         f"{int(((sim > config.duplicate_threshold).sum() - len(captions)) / 2)} near-duplicate caption pairs masked")
     model = TextMotionModel(config, enc.dim)
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, config.warmup_steps))
-                                              * 0.5 * (1 + math.cos(math.pi * min(s, config.steps) / config.steps)))
+    sched = torch.optim.lr_scheduler.LambdaLR(  # from 1/warmup of the peak, down to 0 at the last step
+        opt, lambda s: warmup_cosine(s, config.warmup_steps, config.steps, start=1.0 / max(1, config.warmup_steps)))
     order, pos, losses = rng.permutation(len(train)), 0, []
     model.train()
     for step in range(config.steps):

@@ -44,7 +44,6 @@ points, H hull points, G the signed-distance grid's resolution.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -52,6 +51,7 @@ import torch
 import torch.nn.functional as F
 
 from ..body import CAPSULE_JOINTS, segment_distance_torch
+from ..lr_schedule import warmup_cosine
 from ..rotation import matrix_to_rot6d, rot6d_to_matrix, rot6d_to_matrix_torch
 from ..torch_threads import torch_threads
 from .config import RetargetConfig
@@ -397,7 +397,7 @@ def _solve(problems: list[PairProblem], config: RetargetConfig, inject_lr: float
                     x.grad[~alive] = 0.0
         # a short warm-up (Adam's first steps move every parameter by about the learning rate),
         # then cosine decay to a tenth
-        scale = min(1.0, (it + 1) / WARMUP) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * it / max(config.iterations, 1))))
+        scale = warmup_cosine(it, WARMUP, config.iterations, start=1.0 / WARMUP, floor=0.1)
         for g, lr0 in zip(opt.param_groups, base):
             g["lr"] = lr0 * scale
         opt.step()

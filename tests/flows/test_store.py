@@ -18,6 +18,7 @@ import yaml
 
 from conftest import ROOT, free_port
 from flows.cli import main
+from pipeline.records import records_from_table
 from pipeline.shards.dataset import Dataset
 from pipeline.shards.lease import BuildLease, BuildLocked
 
@@ -123,7 +124,9 @@ def test_training_reads_an_s3_dataset_by_verified_range(on_s3, s3):
 
     _, uri = on_s3
     ds = WindowDataset(uri, WindowConfig(length=24, split=None))
-    assert len(ds.rows) == 12 and ds[0]["x"].shape == (24, 195)
+    rows = records_from_table(Dataset.open(uri).read("sequences"))
+    trainable = [r for r in rows if r.quality.accepted and r.provenance.kind in ("source", "augmented")]
+    assert len(trainable) > 6 and len(ds.rows) == len(trainable) and ds[0]["x"].shape == (24, 195)
     entry = max(Dataset.open(uri).files("sequences"), key=lambda e: e.bytes)
     fs, root = Dataset.open(uri).fs, Dataset.open(uri).root
     import pyarrow.parquet as pq
