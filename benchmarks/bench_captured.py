@@ -84,7 +84,7 @@ def scanned(obj: PreparedObject, patches: int, noise: float, seed: int) -> Prepa
 
 def contact_errors(source, result, so: PreparedObject, to: PreparedObject, queries: dict) -> dict:
     """Per source contact (frame, joint within the contact threshold): the source's signed
-    distance, |d_result - d_source| and whether the joint is a hand joint."""
+    distance, the result's, and whether the joint is a hand joint."""
     def q(o):
         if o.object_id not in queries:
             queries[o.object_id] = MeshQuery(*o.solid)

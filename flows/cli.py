@@ -1,5 +1,7 @@
-"""The ``light-hoi`` command line: thin wiring over the library. Each group of subcommands is a
-module of :mod:`flows.commands` that registers its options next to its handlers."""
+"""The light-hoi command line: thin wiring over the library.
+
+Each group of subcommands is a module of :mod:`flows.commands` that registers its options next to
+its handlers."""
 
 from __future__ import annotations
 

@@ -24,7 +24,7 @@ def with_overrides(base, overrides: dict | None, where: str, exclude: tuple[str,
         raise ValueError(f"{where}: {exc}") from None
 
 
-# the sections below import the model, data and text modules, which import with_overrides above
+# below with_overrides: model.preset imports it from here (lazily, since this module imports model)
 from light_model.data import WindowConfig  # noqa: E402
 from light_model.model import PRESETS, ModelConfig  # noqa: E402
 from light_model.schedule import ScheduleConfig  # noqa: E402
@@ -69,7 +69,7 @@ class OptimConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    weighting: str = "paper"  # or "public" (see the module docstring)
+    weighting: str = "paper"  # or "public" (light_model.train's docstring says what each weighs)
     fs: float = 1.0  # λ_fs
     v: float = 0.02  # λ_v
     cont: float = 0.1  # λ_cont

@@ -14,7 +14,6 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-
 from schemas.manifest import Info, InputEntry, Lock, RejectedInput, Stats
 from schemas.recipe import MESH_UNITS, Recipe
 
@@ -25,11 +24,11 @@ from .records import Provenance, Quality, SequenceRecord, sequence_content_id
 from .shards.dataset import commit, discard_written, refuse_newer_format
 from .shards.files import check_location, resolve
 from .shards.lease import DEFAULT_TTL, BuildLease
+from .shards.tables import write_tables
 from .skeleton import hand_rotation_scalars
 from .sources.interact import read_interact_sequence, sequence_dirs
 from .sources.joints_npz import list_joints_npz, read_joints_npz
 from .sources import remote
-from .shards.tables import write_tables
 from .sources.meshes import MESH_SUFFIXES, MeshEntry, category_mapping, list_mesh_folder, read_object
 from .sources.omomo import load_records, read_omomo_record
 from .sources.record import RawSequence

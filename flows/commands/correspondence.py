@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from flows.console import Console
 
+
 def cmd_corr_train(args) -> int:
     from pipeline.correspondence import TrainConfig, clouds_from_dataset, train_canonicaliser
 

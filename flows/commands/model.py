@@ -7,6 +7,7 @@ import os
 from flows.commands import quiet_prefect, yaml_mapping
 from flows.console import Console
 
+
 def _inside(location: str, name: str) -> str:
     """``name`` inside the folder ``location`` (a local path or a store URI)."""
     from pipeline.sources.remote import child

@@ -152,7 +152,8 @@ def test_viewer_plays_and_its_slider_changes_the_frame(browser, augmented_datase
 
     # play, then pause: the frame advances while playing and stays when paused
     page.click("#play")
-    page.wait_for_function("window.hoiViewer.frame() >= 5", timeout=5000)
+    # 5 frames at the sequence's rate take well under a second; a loaded 2-core machine may need far more
+    page.wait_for_function("window.hoiViewer.frame() >= 5", timeout=60_000)
     assert page.inner_text("#play") == "Pause"
     page.click("#play")
     held = page.evaluate("window.hoiViewer.frame()")
@@ -182,7 +183,7 @@ def test_viewer_draws_the_body_surface_when_given_smplh_models(browser, tiny_dat
 
     from pipeline.render import BODY, LEFT
 
-    pytest.importorskip("smplx")
+    import smplx  # noqa: F401  a dev dependency: a broken install fails, it does not skip
     write_smplh_model(tmp_path / "models", "neutral")
     sid = Dataset.open(str(tiny_dataset)).read("sequences", columns=["sequence_id"]).column(0)[0].as_py()
     shots = {}

@@ -34,9 +34,8 @@ def hostile(tmp_path):
 
 
 def test_every_loader_refuses_a_checkpoint_that_would_run_code(hostile, tmp_path):
+    from light_model.checkpoint import load_checkpoint, load_run
     from light_model.evaluate.evaluator import load_evaluator
-    from light_model.checkpoint import load_run
-    from light_model.checkpoint import load_checkpoint
     from pipeline.correspondence.train import Checkpoint
 
     path, marker = hostile

@@ -119,7 +119,7 @@ def test_a_dataloader_with_workers_gives_the_same_batches(tiny_dataset):
         loader = torch.utils.data.DataLoader(ds, batch_size=4, sampler=ResumableSampler(ds), num_workers=workers)
         return [(b["sequence_id"], b["x"]) for b in loader]
 
-    for (ida, xa), (idb, xb) in zip(batches(0), batches(2)):
+    for (ida, xa), (idb, xb) in zip(batches(0), batches(2), strict=True):
         assert ida == idb
         torch.testing.assert_close(xa, xb)
 

@@ -96,11 +96,23 @@ def test_samples_for_a_test_set_come_back_as_a_table(gt, evaluator, run, tmp_pat
     for k in ("top1", "top3", "fid", "mm_dist", "diversity", "fsr", "penetration", "contact", "c_f1"):
         m = s["metrics"][k]
         assert len(m["values"]) == 2 and m["ci95"] is not None and np.isfinite(m["mean"]), k
+        # mean and 95% interval over the repeats, from the per-repeat values (the formula written out)
+        v = np.asarray(m["values"], float)
+        half = 1.96 * np.sqrt(((v - v.mean()) ** 2).sum() / (len(v) - 1)) / np.sqrt(len(v))
+        assert m["mean"] == pytest.approx(v.sum() / len(v)) and m["ci95"] == pytest.approx(half), k
     assert s["metrics"]["fid"]["mean"] > 0
     assert s["metrics"]["multimodality"]["values"] and s["metrics"]["multimodality"]["mean"] > 0
     assert table["config"]["physical"] == {"skating": "public", "penetration": "public", "contact_threshold": 0.05}
     # the ground truth was cut where the samples end (30 frames), for every folder alike
-    assert "±" in (samples / "eval.md").read_text()
+    md = (samples / "eval.md").read_text()
+    assert "±" in md
+    # one Markdown cell: the samples row's FID column holds its mean ± interval as the JSON has them
+    head = next(ln for ln in md.splitlines() if ln.startswith("| Method"))
+    col = [c.strip() for c in head.strip("|").split("|")].index("FID ↓")
+    line = next(ln for ln in md.splitlines() if ln.startswith("| ") and ln.split("|")[1].strip() == names[1])
+    cell = [c.strip() for c in line.strip("|").split("|")][col]
+    fid = s["metrics"]["fid"]
+    assert cell == f"{np.mean(fid['values']):.3f} ± {fid['ci95']:.3f}"
 
 
 def _one_line(capsys, *args):

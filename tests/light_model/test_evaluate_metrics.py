@@ -86,7 +86,7 @@ def test_padding_never_changes_a_metric(cube):
 
 def _slow_prf(ref, pred):
     tp = fp = fn = 0
-    for r, p in zip(ref.ravel(), pred.ravel()):
+    for r, p in zip(ref.ravel(), pred.ravel(), strict=True):
         tp += r and p
         fp += (not r) and p
         fn += r and not p

@@ -180,7 +180,7 @@ def test_samples_carry_a_fitted_body(run, box_id, tmp_path, capsys):
 
     from pipeline.sources.smplh import smplh_joints
 
-    pytest.importorskip("smplx")
+    import smplx  # noqa: F401  a dev dependency: a broken install fails, it does not skip
     models = tmp_path / "models"
     write_smplh_model(models, "neutral")
     args = ["--ckpt", str(run), "--text", "a person lifts a box", "--object", box_id, "--num", "2",

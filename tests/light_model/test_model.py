@@ -99,10 +99,18 @@ def test_adaptive_norm_starts_as_plain_layer_norm():
     m = DiffusionForcingTransformer(c).eval()
     inp = _inputs()
     a = m(**inp)
+    # the modulation is zero at initialisation: BPS and body shape, which reach the network only
+    # through it in this mode, change nothing yet
+    g = torch.Generator().manual_seed(5)
+    other = dict(inp, bps=torch.randn(inp["bps"].shape, generator=g),
+                 body_shape=torch.randn(inp["body_shape"].shape, generator=g))
+    torch.testing.assert_close(m(**other), a, rtol=0, atol=0)
     with torch.no_grad():
         for layer in m.layers:
             layer.ada.weight.normal_(0, 0.1)
-    assert not torch.allclose(m(**inp), a)
+    b = m(**inp)
+    assert not torch.allclose(b, a)
+    assert not torch.allclose(m(**other), b)  # once trained, they condition it
 
 
 def test_presets_and_sizes():

@@ -106,6 +106,24 @@ def test_losses_count_real_frames_only_and_weight_as_the_paper():
     terms = [((pj[t, f] - pj[t - 1, f]) - (gj[t, f] - gj[t - 1, f])).pow(2).sum()
              for t in range(3, L) for f in FOOT_JOINTS]
     torch.testing.assert_close(out["fs"], torch.stack(terms).mean())
+    # velocity term by hand: over the pairs of real frames, the mean over (pair, joint) of the joints'
+    # squared velocity error, plus the means over pairs of the translation's and the 6D rotation's
+    P, G = pred.double(), x0.double()
+    pairs = [(n, t) for n in range(N) for t in range(1, L) if mask[n, t] and mask[n, t - 1]]
+
+    def vel(cols, n, t):
+        return ((P[n, t, cols] - P[n, t - 1, cols]) - (G[n, t, cols] - G[n, t - 1, cols])).pow(2)
+
+    joint_v = torch.stack([vel(slice(0, 156), n, t).reshape(52, 3).sum(1) for n, t in pairs]).mean()
+    trans_v = torch.stack([vel(slice(192, 195), n, t).sum() for n, t in pairs]).mean()
+    rot_v = torch.stack([vel(slice(186, 192), n, t).sum() for n, t in pairs]).mean()
+    torch.testing.assert_close(out["v"].double(), joint_v + trans_v + rot_v, rtol=1e-5, atol=1e-7)
+    # contact term by hand: joint 20 in contact in every real frame; the true pose is the identity
+    # turn and x0's translation, so the points sit at points + t
+    pts = batch["object_points"].double()
+    cont = [((P[n, t, 60:63] - (pts[n] + G[n, t, 192:195])).pow(2).sum(1)).min()
+            for n in range(N) for t in range(L) if mask[n, t]]
+    torch.testing.assert_close(out["cont"].double(), torch.stack(cont).mean(), rtol=1e-5, atol=1e-7)
     c = LossConfig()
     torch.testing.assert_close(out["loss"], out["x0"] + c.fs * out["fs"] + c.v * out["v"] + c.cont * out["cont"])
     public = losses(pred, x0, batch, IDENTITY, replace(c, weighting="public"))

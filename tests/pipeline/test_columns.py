@@ -54,7 +54,7 @@ def _reference(view, width=None):
 
 def _same(got, want, name):
     assert len(got) == len(want), name
-    for i, (g, w) in enumerate(zip(got, want)):
+    for i, (g, w) in enumerate(zip(got, want, strict=True)):
         if w is None:
             assert g is None, f"{name}: row {i} should be null"
         else:

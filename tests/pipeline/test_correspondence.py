@@ -109,7 +109,7 @@ def test_bad_inputs_are_refused(chairs):
 def test_training_is_deterministic_and_checkpoints_round_trip(chairs, tmp_path):
     a = train_canonicaliser(chairs[:3], SMALL)
     b = train_canonicaliser(chairs[:3], SMALL)
-    for (k, va), vb in zip(a.model.state_dict().items(), b.model.state_dict().values()):
+    for (k, va), vb in zip(a.model.state_dict().items(), b.model.state_dict().values(), strict=True):
         assert torch.equal(va, vb), k
     a.save(tmp_path / "c.pt")
     back = Checkpoint.load(tmp_path / "c.pt")

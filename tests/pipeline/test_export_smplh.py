@@ -8,7 +8,7 @@ from pipeline.export import ExportError, export_dataset
 from pipeline.export.smplh import analytic_rotations, fit_smplh
 from pipeline.sources.smplh import smplh_joints
 
-pytest.importorskip("smplx")
+import smplx  # noqa: E402,F401  a dev dependency: a broken install fails here, it does not skip
 
 
 @pytest.fixture(scope="module")

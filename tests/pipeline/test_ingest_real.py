@@ -6,7 +6,6 @@ R v + t from the shards match the fixture's world vertices (converted to y-up)."
 import pickle
 
 import numpy as np
-import pytest
 import trimesh
 from made_up_smplh import NUM_BETAS, descendants, walk, write_smplh_model
 from scipy.spatial.transform import Rotation
@@ -19,7 +18,7 @@ from pipeline.skeleton import JOINT_INDEX
 from pipeline.synthetic.shapes import CATEGORIES
 from schemas.recipe import Recipe
 
-pytest.importorskip("smplx")  # one sequence of each source has its joints from SMPL-H
+import smplx  # noqa: E402,F401  one sequence of each source has its joints from SMPL-H (a dev dependency)
 
 Y_TO_Z = Z_UP_TO_Y_UP.T
 T = 36
@@ -41,7 +40,7 @@ def read_back(location) -> tuple[dict, dict]:
     ds = Dataset.open(location)
     table = ds.read("sequences")
     rows = sequence_arrays(table)
-    for row, texts, oid in zip(rows, table.column("texts").to_pylist(), table.column("object_id").to_pylist()):
+    for row, texts, oid in zip(rows, table.column("texts").to_pylist(), table.column("object_id").to_pylist(), strict=True):
         row["text"], row["object_id"] = texts[0], oid
     return {r["text"]: r for r in rows}, {o.object_id: o for o in objects_from_table(ds.read("objects"))}
 
@@ -81,7 +80,7 @@ def expected_smplh(arrays, poses, trans, betas):
     rest = arrays["J_regressor"] @ (arrays["v_template"] + arrays["shapedirs"] @ betas[:NUM_BETAS])
     e = JOINT_INDEX["left_elbow"]
     out = []
-    for p, tr in zip(poses, trans):
+    for p, tr in zip(poses, trans, strict=True):
         local = rest.copy()
         Re = Rotation.from_rotvec(p[3 * e:3 * e + 3]).as_matrix()
         for k in descendants(e):

@@ -72,9 +72,9 @@ def test_hand_contact_prf_known_answers():
 def test_precision_recall_f1_against_a_loop():
     rng = np.random.default_rng(3)
     a, b = rng.random((50, 2)) < 0.4, rng.random((50, 2)) < 0.5
-    tp = sum(x and y for x, y in zip(a.ravel(), b.ravel()))
-    fp = sum((not x) and y for x, y in zip(a.ravel(), b.ravel()))
-    fn = sum(x and (not y) for x, y in zip(a.ravel(), b.ravel()))
+    tp = sum(x and y for x, y in zip(a.ravel(), b.ravel(), strict=True))
+    fp = sum((not x) and y for x, y in zip(a.ravel(), b.ravel(), strict=True))
+    fn = sum(x and (not y) for x, y in zip(a.ravel(), b.ravel(), strict=True))
     p, r, f = metrics.precision_recall_f1(a, b)
     assert (p, r) == pytest.approx((tp / (tp + fp), tp / (tp + fn)))
     assert f == pytest.approx(2 * tp / (2 * tp + fp + fn))

@@ -1,7 +1,7 @@
 """A dataset written by an older format version still opens, validates against its own version's
 schemas, reads in this code's schema (the fields added since are null) and is recomputed, not
-reused, by a build over it. The old dataset is made here by writing the tiny dataset's rows in
-format 3's schemas (exactly the golden snapshot of version 3, tests/schemas/test_golden.py)."""
+reused, by a build over it. The old datasets are made here by writing the tiny dataset's rows in
+the schemas of formats 1, 2 and 3 (exactly the golden snapshots, tests/schemas/test_golden.py)."""
 
 import dataclasses
 import hashlib
@@ -19,9 +19,6 @@ from pipeline.validate import validate
 from schemas.arrow import FORMAT_VERSION, TABLES, schema_for, schema_hash
 from schemas.errors import DatasetError
 from schemas.manifest import Lock
-
-OLD = 3
-
 
 def _downgrade(column, field: pa.Field):
     """A column in an older field's type: struct children that version lacked dropped."""
@@ -59,8 +56,9 @@ def write_as(version: int, src, dst) -> None:
         (dst / name).write_text(json.dumps(raw))
 
 
-def test_an_older_dataset_validates_reads_and_is_recomputed(tiny_dataset, tmp_path):
-    old = tmp_path / "v3"
+@pytest.mark.parametrize("OLD", [1, 2, 3])
+def test_an_older_dataset_validates_reads_and_is_recomputed(tiny_dataset, tmp_path, OLD):
+    old = tmp_path / f"v{OLD}"
     write_as(OLD, tiny_dataset, old)
     assert json.loads((old / "lock.json").read_text())["format_version"] == OLD < FORMAT_VERSION
     result = validate(str(old))
@@ -70,7 +68,7 @@ def test_an_older_dataset_validates_reads_and_is_recomputed(tiny_dataset, tmp_pa
     assert seq.schema.equals(TABLES["sequences"], check_metadata=True)  # read in this code's schema
     quality = seq.column("quality").to_pylist()
     assert all(q["body_penetration"] is None and q["implausible_rest"] is None for q in quality)
-    assert all(q["penetration"] is not None for q in quality)  # the fields version 3 had are kept
+    assert all(q["penetration"] is not None for q in quality)  # the fields the old version had are kept
     objs = ds.read("objects", columns=["object_id", "solid_vertices"])
     assert objs.column("solid_vertices").null_count == objs.num_rows
     with pytest.raises(DatasetError, match="no column 'bpss'"):  # only newer columns may be absent
@@ -87,12 +85,21 @@ def test_an_older_dataset_validates_reads_and_is_recomputed(tiny_dataset, tmp_pa
     from flows.cli import main
 
     assert main(["report", str(old), "--no-pictures", "--out", str(tmp_path / "report")]) in (0, 1)
-    # what version 3 wrote is checked against version 3's schemas: a changed file is still caught
+    # what the old version wrote is checked against that version's schemas: a lock naming another
+    # version is caught, and so is one flipped byte in a shard
     lock = Lock.from_json((old / "lock.json").read_text())
     bad = tmp_path / "bad"
     shutil.copytree(old, bad)
-    (bad / "lock.json").write_text(dataclasses.replace(lock, format_version=OLD - 1).to_json())
+    (bad / "lock.json").write_text(dataclasses.replace(lock, format_version=OLD + 1).to_json())
     assert not validate(str(bad)).ok
+    flipped = tmp_path / "flipped"
+    shutil.copytree(old, flipped)
+    shard = flipped / next(e.path for e in lock.files if e.table == "sequences")
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    result = validate(str(flipped))
+    assert not result.ok and result.of_kind("checksum"), result.problems
     # a build over it recomputes every item: its rows lack the measures of this version
     previous, note = previous_build(str(old))
     assert previous is None and f"format version {OLD}" in note

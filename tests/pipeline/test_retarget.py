@@ -216,7 +216,7 @@ def test_a_result_is_the_same_bits_in_any_batch_of_its_frame_bucket(data, monkey
     lengths = (top, top - 3, top - FRAME_BUCKET + 1)
     assert len({padded_frames(n) for n in lengths}) == 1
     items = []
-    for (rec, src, tgt), n in zip((_pair(data, "box"), _pair(data, "bottle"), _pair(data, "box")), lengths):
+    for (rec, src, tgt), n in zip((_pair(data, "box"), _pair(data, "bottle"), _pair(data, "box")), lengths, strict=True):
         items.append(RetargetItem(_first(rec, n), src, tgt, correspondence_for(None, None, src, tgt)))
     problems = []
     monkeypatch.setattr(pairs_module, "solve", lambda ps, c, lr=None: problems.extend(ps) or solve(ps, c, lr))
@@ -226,7 +226,7 @@ def test_a_result_is_the_same_bits_in_any_batch_of_its_frame_bucket(data, monkey
     seen = []
     together = retarget(items, dataclasses.replace(config, batch_size=8), on_result=lambda i, r: seen.append(i))
     assert sorted(seen) == [0, 1, 2]
-    for a, b in zip(alone, together):
+    for a, b in zip(alone, together, strict=True):
         assert _same(a, b)
     assert _same(retarget(items[:2], dataclasses.replace(config, batch_size=2))[1], alone[1])
     # a pair of another bucket is not batched with them (it would pad them)

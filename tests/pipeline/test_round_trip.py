@@ -8,10 +8,10 @@ import pyarrow as pa
 import pytest
 
 from conftest import write_recipe
-from pipeline.ingest import write_dataset
+from pipeline.ingest import source_record, write_dataset
 from pipeline.records import objects_from_table, records_from_table
 from pipeline.shards.dataset import Dataset
-from pipeline.synthetic.library import synthetic_objects
+from pipeline.synthetic.library import synthetic_objects, synthetic_sequence
 from pipeline.synthetic.shapes import CATEGORIES
 from schemas.recipe import Recipe
 
@@ -24,6 +24,10 @@ def _equal(a, b, where: str) -> None:
     elif dataclasses.is_dataclass(a):
         for f in dataclasses.fields(a):
             _equal(getattr(a, f.name), getattr(b, f.name), f"{where}.{f.name}")
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and sorted(a) == sorted(b), f"{where}: keys {sorted(a)} != {sorted(b)}"
+        for k in a:
+            _equal(a[k], b[k], f"{where}[{k!r}]")
     elif isinstance(a, float):
         assert a == pytest.approx(b, rel=1e-6, abs=1e-9), where
     else:
@@ -78,6 +82,30 @@ def test_sequences_read_the_same_whole_and_row_by_row(tiny_dataset):
         (r,) = records_from_table(table.slice(i, 1))
         _equal(r, whole[i], f"row {i}")
     batches = pa.Table.from_batches(table.to_batches(max_chunksize=3))
-    for a, b in zip(records_from_table(batches), whole):
+    for a, b in zip(records_from_table(batches), whole, strict=True):
         _equal(a, b, a.sequence_id)
     assert len({r.joints.shape[0] for r in whole}) > 1  # rows of different lengths
+
+
+def test_sequences_read_back_as_written(tmp_path):
+    """The rows read from the shards against the records that were written (not the reader
+    against itself): every field, the quality metrics and the 6D-stored rotations included."""
+    lib = synthetic_objects(1, 0, ("box", "mug"))
+    by_name = {o.prepared.name: o.prepared for o in lib}
+    raws = [synthetic_sequence(k, lib, 0) for k in range(3)]
+    records = [source_record(raw, by_name[raw.object_name], "0" * 16) for raw in raws]
+    recipe = Recipe.load(write_recipe(tmp_path, shards={"target_bytes": 200_000, "row_group_rows": 1}), CATEGORIES)
+    write_dataset(recipe, str(tmp_path / "ds"), records, list(by_name.values()), [], [])
+    read = records_from_table(Dataset.open(tmp_path / "ds").read("sequences"))
+    assert sorted(r.sequence_id for r in read) == sorted(r.sequence_id for r in records)
+    by_id = {r.sequence_id: r for r in read}
+    for r in records:
+        got = by_id[r.sequence_id]
+        # the table has a column for every quality metric: the ones a source row has no value for
+        # (the contact metrics against a source) read back as None
+        extra = set(got.quality.metrics) - set(r.quality.metrics)
+        assert extra and all(got.quality.metrics[k] is None for k in extra), r.sequence_id
+        want = dataclasses.replace(r, quality=dataclasses.replace(
+            r.quality, metrics={k: r.quality.metrics.get(k) for k in got.quality.metrics}))
+        _equal(got, want, r.sequence_id)
+    assert len({r.num_frames for r in records}) > 1 and any(np.asarray(r.contacts).any() for r in records)

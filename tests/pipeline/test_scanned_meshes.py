@@ -25,7 +25,7 @@ from pipeline.objects import object_id, prepare_object, sample_sdf_grid, signed_
 from pipeline.sources import meshes
 from pipeline.sources.meshes import MeshError, clean_mesh, hausdorff, read_mesh, thinnest_extent, wrap_mesh
 
-pytest.importorskip("pymeshlab")
+import pymeshlab  # noqa: E402,F401  a dependency: a broken install fails here, it does not skip
 
 BOX = (0.4, 0.3, 0.2)  # extents of the box the box-like scans are of, metres
 BOX_AREA = 2 * (BOX[0] * BOX[1] + BOX[1] * BOX[2] + BOX[0] * BOX[2])

@@ -69,7 +69,7 @@ def test_synthetic_objects_and_sequences_are_made_once_and_each_call_gets_a_copy
     L._synthetic_object.cache_clear()
     fresh = L.synthetic_objects(1, 5, ("box", "bottle"))  # generated again
     again = L.synthetic_objects(1, 5, ("box", "bottle"))  # from the cache
-    for a, b, c in zip(first, fresh, again):
+    for a, b, c in zip(first, fresh, again, strict=True):
         assert a.prepared.object_id == b.prepared.object_id == c.prepared.object_id
         np.testing.assert_array_equal(b.prepared.sdf_grid, c.prepared.sdf_grid)
     again[0].prepared.sdf_grid[...] = 9.0

@@ -34,7 +34,7 @@ def write(tmp_path, t, target=1 << 20, rows=8, batches=None):
 def test_frames_round_trip():
     t, arrays = table(20)
     back = to_frames(t.column("x"), 3)
-    assert all(np.allclose(a, b) for a, b in zip(arrays, back))
+    assert all(np.allclose(a, b) for a, b in zip(arrays, back, strict=True))
     with_null = frames_array([arrays[0], None], 3)
     assert with_null.null_count == 1
 

@@ -9,7 +9,7 @@ from pipeline.rotation import axis_angle_to_matrix
 from pipeline.skeleton import JOINT_INDEX, JOINT_NAMES
 from pipeline.sources.smplh import SmplhUnavailable, smplh_joints, smplh_model_file
 
-smplx = pytest.importorskip("smplx")
+import smplx  # noqa: E402,F401  a dev dependency: a broken install fails here, it does not skip
 
 
 @pytest.fixture(scope="module")
