@@ -27,7 +27,11 @@ def test_train_and_eval_commands(tmp_path, capsys):
     rep = evaluate_category(ck.model, fresh[:3], fresh[3:], seed=1, max_pairs=3)
     row = format_table([rep]).splitlines()[-1]
     assert row in text.splitlines()
-    assert rep.mean("network") < 0.1  # a 20-step model; an unrelated map scores ~0.3
+    # the network's own map, before the refinement: the refinement alone rescues a poor canonical
+    # frame (an untrained network with it scores 0.016 here), so the bound is on the map without it
+    # (0.035 for this 20-step model, 0.41 for nearest points, 0.47 for principal axes)
+    assert rep.mean("network_no_refine") < 0.06 and rep.mean("network_no_refine") < 0.2 * rep.mean("nearest")
+    assert rep.mean("network") <= rep.mean("network_no_refine")
     assert main(["correspondence", "train", "--dataset", str(out), "--category", "sofa", "--out",
                  str(tmp_path / "x.pt")]) == 2
     assert "sofa" in capsys.readouterr().err
