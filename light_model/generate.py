@@ -27,9 +27,9 @@ from light_model.data import body_shape, frame_features
 from light_model.sample import Condition, Sampler, SamplerConfig
 from light_model.text import TextEncoder
 from pipeline import metrics
-from pipeline.contacts import MeshQuery, contact_labels, foot_contacts, joint_object_distances
+from pipeline.contacts import MeshQuery, joint_object_distances
 from pipeline.objects import PreparedObject
-from pipeline.records import Provenance, Quality, SequenceRecord, sequence_content_id
+from pipeline.records import Provenance, Quality, SequenceRecord, measured_record, sequence_content_id
 from pipeline.rotation import matrix_to_rot6d, rot6d_to_matrix
 from pipeline.version import code_version
 from schemas.manifest import InputEntry
@@ -79,13 +79,11 @@ def frames_to_record(frames: np.ndarray, obj: PreparedObject, query: MeshQuery, 
     quality = Quality(metrics.motion_quality(dist, joints, obj.vertices, R, t, fps, obj))
     texts = [text]
     sid = sequence_content_id(joints, R, t, obj.object_id, texts + [json.dumps(generation, sort_keys=True)])
-    return SequenceRecord(
+    return measured_record(
         sequence_id=sid, source_sequence_id=sid, dataset=GENERATED_DATASET, split=GENERATED_SPLIT, texts=texts,
-        fps=fps, joints=joints, hand_rot=hand_rot, obj_R=R, obj_t=t, object_id=obj.object_id,
-        object_category=obj.category, contacts=contact_labels(dist), foot_contacts=foot_contacts(joints, fps),
+        fps=fps, joints=joints, hand_rot=hand_rot, obj_R=R, obj_t=t, obj=obj, distances=dist, quality=quality,
         provenance=Provenance("generated", source_object_id=obj.object_id, recipe_hash=recipe_hash,
-                              code_version=code_version(), generation=json.dumps(generation, sort_keys=True)),
-        quality=quality)
+                              code_version=code_version(), generation=json.dumps(generation, sort_keys=True)))
 
 
 def given_tokens(given: str, slices: tuple[tuple[int, int], ...], T: int, N: int) -> torch.Tensor:

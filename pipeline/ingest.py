@@ -18,9 +18,9 @@ from schemas.manifest import Info, InputEntry, Lock, RejectedInput, Stats
 from schemas.recipe import MESH_UNITS, Recipe
 
 from . import metrics
-from .contacts import MeshQuery, contact_labels, foot_contacts, joint_object_distances
+from .contacts import MeshQuery, joint_object_distances
 from .objects import PreparedObject
-from .records import Provenance, Quality, SequenceRecord, sequence_content_id
+from .records import Provenance, Quality, SequenceRecord, measured_record, sequence_content_id
 from .shards.dataset import commit, discard_written, refuse_newer_format
 from .shards.files import check_location, resolve
 from .shards.lease import DEFAULT_TTL, BuildLease
@@ -225,15 +225,13 @@ def source_record(raw: RawSequence, obj: PreparedObject, recipe_hash: str | None
     hand_rot = raw.hand_rot if raw.hand_rot is not None else hand_rotation_scalars(raw.joints)
     sid = sequence_content_id(raw.joints, raw.obj_R, raw.obj_t, obj.object_id, raw.texts)
     quality = Quality(metrics.motion_quality(dist, raw.joints, obj.vertices, raw.obj_R, raw.obj_t, raw.fps, obj))
-    return SequenceRecord(
-        sequence_id=sid, source_sequence_id=sid, dataset=raw.dataset, split="train", texts=list(raw.texts),
-        fps=raw.fps, joints=raw.joints, hand_rot=hand_rot, obj_R=raw.obj_R, obj_t=raw.obj_t,
-        object_id=obj.object_id, object_category=obj.category, contacts=contact_labels(dist),
-        foot_contacts=foot_contacts(raw.joints, raw.fps),
+    return measured_record(
+        sequence_id=sid, source_sequence_id=sid, dataset=raw.dataset, split="train", texts=raw.texts,
+        fps=raw.fps, joints=raw.joints, hand_rot=hand_rot, obj_R=raw.obj_R, obj_t=raw.obj_t, obj=obj,
+        distances=dist, quality=quality,
         provenance=Provenance("source", source_object_id=obj.object_id, recipe_hash=recipe_hash,
                               code_version=code_version()),
-        quality=quality, betas=raw.betas, gender=raw.gender, body_poses=raw.body_poses, body_trans=raw.body_trans,
-    )
+        betas=raw.betas, gender=raw.gender, body_poses=raw.body_poses, body_trans=raw.body_trans)
 
 
 def write_dataset(recipe: Recipe, location: str, records: list[SequenceRecord], objects: list[PreparedObject],

@@ -11,6 +11,7 @@ import pyarrow as pa
 
 from schemas.arrow import OBJECT_SCHEMA, QUALITY_METRICS, SEQUENCE_SCHEMA
 
+from .contacts import CONTACT_THRESHOLD, contact_labels, foot_contacts
 from .objects import PreparedObject
 from .rotation import matrix_to_rot6d, rot6d_to_matrix
 from .shards.columns import fixed_array, frames_array, list_array, to_fixed, to_frames, to_lists
@@ -62,6 +63,26 @@ class SequenceRecord:
     @property
     def num_frames(self) -> int:
         return len(self.joints)
+
+
+def measured_record(*, sequence_id: str, source_sequence_id: str, dataset: str, split: str, texts: list[str],
+                    fps: float, joints: np.ndarray, hand_rot: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray,
+                    obj: PreparedObject, distances: np.ndarray, quality: Quality, provenance: Provenance,
+                    contact_threshold: float = CONTACT_THRESHOLD, betas: np.ndarray | None = None,
+                    gender: str | None = None, body_poses: np.ndarray | None = None,
+                    body_trans: np.ndarray | None = None) -> SequenceRecord:
+    """A sequence row whose labels are measured from its motion, as every stage that makes rows
+    (ingest, retargeting, generation) makes them: the contacts are the (frame, joint) entries of
+    ``distances`` (T, 52), the signed joint-to-``obj`` distances, within ``contact_threshold``; the
+    foot contacts come from ``joints`` (T, 52, 3) at ``fps``. The object's id and category are
+    ``obj``'s; hand_rot (T, 30), obj_R (T, 3, 3), obj_t (T, 3) are stored as given."""
+    return SequenceRecord(
+        sequence_id=sequence_id, source_sequence_id=source_sequence_id, dataset=dataset, split=split,
+        texts=list(texts), fps=fps, joints=joints, hand_rot=hand_rot, obj_R=obj_R, obj_t=obj_t,
+        object_id=obj.object_id, object_category=obj.category,
+        contacts=contact_labels(distances, contact_threshold), foot_contacts=foot_contacts(joints, fps),
+        provenance=provenance, quality=quality, betas=betas, gender=gender, body_poses=body_poses,
+        body_trans=body_trans)
 
 
 def sequence_content_id(joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, object_id: str,

@@ -21,8 +21,6 @@ from .. import metrics
 from ..body import CAPSULE_JOINTS, capsule_radii, segment_distance
 from ..contacts import (
     MeshQuery,
-    contact_labels,
-    foot_contacts,
     joint_object_distances,
     to_object_frame,
 )
@@ -30,7 +28,7 @@ from ..correspondence.clouds import cloud_of
 from ..correspondence.dense import CorrespondenceResult, correspond
 from ..correspondence.model import Canonicaliser
 from ..objects import PreparedObject
-from ..records import Provenance, Quality, SequenceRecord
+from ..records import Provenance, Quality, SequenceRecord, measured_record
 from ..skeleton import HAND_JOINTS, NUM_JOINTS, hand_rotation_scalars
 from ..version import code_version
 from .config import RetargetConfig
@@ -250,17 +248,15 @@ def expected_rest_up(item: RetargetItem, min_tipping: float = metrics.TIPPING_AN
 def _record(item: RetargetItem, config: RetargetConfig, joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray,
             dist: np.ndarray, quality: Quality, recipe_hash: str | None) -> SequenceRecord:
     src, to = item.source, item.target_object
-    return SequenceRecord(
+    return measured_record(
         sequence_id=augmented_id(item, config), source_sequence_id=src.sequence_id, dataset=src.dataset,
-        split=src.split, texts=list(src.texts), fps=src.fps, joints=joints.astype(np.float32),
-        hand_rot=hand_rotation_scalars(joints).astype(np.float32), obj_R=obj_R, obj_t=obj_t,
-        object_id=to.object_id, object_category=to.category, contacts=contact_labels(dist, config.contact_threshold),
-        foot_contacts=foot_contacts(joints, src.fps),
+        split=src.split, texts=src.texts, fps=src.fps, joints=joints.astype(np.float32),
+        hand_rot=hand_rotation_scalars(joints).astype(np.float32), obj_R=obj_R, obj_t=obj_t, obj=to,
+        distances=dist, quality=quality, contact_threshold=config.contact_threshold,
         provenance=Provenance("augmented", source_object_id=item.source_object.object_id,
                               target_object_id=to.object_id, correspondence_model_id=item.correspondence_model_id,
                               recipe_hash=recipe_hash, code_version=code_version()),
-        quality=quality, betas=src.betas, gender=src.gender,
-    )
+        betas=src.betas, gender=src.gender)
 
 
 def _check_item(i: int, item: RetargetItem) -> None:
