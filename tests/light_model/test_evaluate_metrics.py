@@ -112,6 +112,27 @@ def test_contact_matching_against_a_slow_count_and_itself():
     assert all(v == 1.0 for v in contact_matching(far, far).values())  # no contact in both scores 1
 
 
+def test_a_shifted_object_lowers_contact_f1(cube):
+    """A hand on the cube's +x face for 20 of 40 frames: the motion against itself scores C_F1 1;
+    the same motion with the object shifted 10 cm away from the hand in the held frames (or in all
+    frames) loses its hand contacts, and its contact F1 falls."""
+    v, f, q = cube
+    T = 40
+    J = _still(T, (3.0, 0.5, 0.0))  # everything far from the cube ...
+    J[10:30, list(HAND_JOINTS)] = (0.52, 0.5, 0.0)  # ... but the fingers, 2 cm off its +x face in frames 10-29
+    R, t = _pose(T)
+    _, dist = sequence_physical(J, R, t, q, v, 30.0, PhysicalConfig())
+    assert contact_matching(dist, dist)["c_f1"] == 1.0 and contact_matching(dist, dist)["ch_f1"] == 1.0
+    shifted = t.copy()
+    shifted[20:30, 0] -= 0.10  # the object 10 cm away from the hand in the second half of the hold
+    _, moved = sequence_physical(J, R, shifted, q, v, 30.0, PhysicalConfig())
+    half = contact_matching(dist, moved)
+    assert half["c_rec"] == pytest.approx(0.5) and half["c_prec"] == pytest.approx(1.0)
+    assert half["c_f1"] == pytest.approx(2 / 3) and half["ch_f1"] == pytest.approx(2 / 3)
+    _, away = sequence_physical(J, R, t - [0.10, 0.0, 0.0], q, v, 30.0, PhysicalConfig())
+    assert contact_matching(dist, away)["c_f1"] < half["c_f1"]
+
+
 def test_public_skating_checks_its_input():
     with pytest.raises(ValueError, match=r"joints: expected shape \(T, 52, 3\)"):
         metrics.foot_skating_public(np.zeros((5, 22, 3)), 30.0)
