@@ -169,19 +169,24 @@ def test_ddim_with_eta_one_over_all_levels_matches_ddpm_in_distribution():
     sched = NoiseSchedule(ScheduleConfig(levels=500))  # all 500 levels (fewer shrink the variance)
     mu, s = 0.7, 0.4
     den = _Gaussian(sched, mu, s)
-    N, T = 20, 5  # 20 samples of 5 frames (each sample's noise is drawn apart: few samples, long ones)
+    N, T = 20, 5  # 20 samples of 5 frames: 19,500 values, each sample's noise drawn apart
     cond = Condition(torch.zeros(N, 1, 8), torch.zeros(N, 1, dtype=torch.bool), torch.zeros(N, 6145),
                      torch.zeros(N, 13), torch.ones(N, T, dtype=torch.bool))
     outs = {}
-    for name, kw in {"ddim1": dict(method="ddim", eta=1.0), "ddpm": dict(method="ddpm"),
-                     "ddim0": dict(method="ddim", eta=0.0)}.items():
+    # each method with seeds of its own: with shared noise DDIM(eta 1) and DDPM would agree sample by
+    # sample even where their distributions differ
+    for k, (name, kw) in enumerate({"ddim1": dict(method="ddim", eta=1.0), "ddpm": dict(method="ddpm"),
+                                    "ddim0": dict(method="ddim", eta=0.0)}.items()):
         cfg = SamplerConfig(guidance=GuidanceConfig(mode="none"), **kw)
-        outs[name] = Sampler(den, sched, cfg).sample(cond, list(range(N))).x0.double().flatten()  # 19,500 values
+        outs[name] = Sampler(den, sched, cfg).sample(cond, [k * 10_000 + i for i in range(N)]).x0.double().flatten()
+    # each against the known answer (500 discrete steps leave both about 1% narrow: 0.396 for 0.4),
+    # then against each other: with independent noise the difference of the two means has a
+    # standard error of s * sqrt(2 / 19,500) = 0.004, of the two stds 0.72% (rel); about 3.5 of them
     for name, x in outs.items():
         assert float(x.mean()) == pytest.approx(mu, abs=0.01), name
         assert float(x.std()) == pytest.approx(s, rel=0.03), name
-    assert float(outs["ddim1"].std()) == pytest.approx(float(outs["ddpm"].std()), rel=0.005)
-    assert float(outs["ddim1"].mean()) == pytest.approx(float(outs["ddpm"].mean()), abs=0.002)
+    assert float(outs["ddim1"].std()) == pytest.approx(float(outs["ddpm"].std()), rel=0.025)
+    assert float(outs["ddim1"].mean()) == pytest.approx(float(outs["ddpm"].mean()), abs=0.014)
     assert not torch.allclose(outs["ddim1"], outs["ddim0"])  # eta changes the path
 
 
