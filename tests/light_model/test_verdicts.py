@@ -4,7 +4,8 @@ standard deviations, in the paper's direction (confirmed) or against it (contrad
 import numpy as np
 import pytest
 
-from light_model.evaluate.ablate import COLUMNS, COMPARISONS, claim_verdicts, comparison_markdown, pooled, verdict
+from light_model.evaluate.ablate import (COLUMNS, COMPARISONS, claim_verdicts, comparison_markdown, pooled,
+                                        unseen_subsets, verdict)
 
 
 def test_the_rule_on_known_answers():
@@ -40,3 +41,29 @@ def test_claims_from_per_seed_tables():
         gt = {"all": {"rows": [{"motions": 9, "metrics": {k: {"mean": 1.0} for k in COLUMNS}}]}}
         md = comparison_markdown("guidance", results, gt, "light-hoi ablate x.yaml", 32)
         assert f"**Claim (all): {want}**" in md and "R@3 " in md
+
+
+def test_unseen_subsets_on_hand_made_rows():
+    rows = [("a", "train", "box"), ("b", "test", "box"), ("c", "test", "mug"), ("d", "train", "chair"),
+            ("e", "test", "chair"), ("f", "val", "mug")]  # no mug trains: its test row is cross-category
+    assert unseen_subsets(rows) == {"all": {"b", "c", "e"}, "in-category": {"b", "e"}, "cross-category": {"c"}}
+    assert unseen_subsets([("a", "train", "box")]) == {"all": set(), "in-category": set(), "cross-category": set()}
+
+
+def test_pooled_is_the_mean_of_per_seed_means_and_their_spread():
+    # three seeds, each with its repeats: per-seed means 0.2, 0.4, 0.9
+    per_seed = [[0.1, 0.3], [0.4, 0.4, 0.4], [0.9]]
+    tables = [{"rows": [{"metrics": {}}, {"metrics": {k: {"values": v if k == "top3" else []} for k in COLUMNS}}]}
+              for v in per_seed]
+    mean, sd, n = pooled(tables, 1)["top3"]
+    assert n == 3 and mean == pytest.approx(0.5)
+    assert sd == pytest.approx(np.sqrt(((0.2 - 0.5) ** 2 + (0.4 - 0.5) ** 2 + (0.9 - 0.5) ** 2) / 2))
+    assert pooled(tables, 1)["fid"] == (None, None, 0)  # no values in any seed
+    # one Markdown cell: the w/ guidance row's R@3 holds that mean and spread
+    results = {("separate+aug", "cfg", "all"): tables, ("separate+aug", "light", "all"): tables}
+    gt = {"all": {"rows": [{"motions": 9, "metrics": {k: {"mean": 1.0} for k in COLUMNS}}]}}
+    md = comparison_markdown("guidance", results, gt, "light-hoi ablate x.yaml", 32)
+    head = next(ln for ln in md.splitlines() if ln.startswith("| Subset"))
+    col = [c.strip() for c in head.strip("|").split("|")].index("R@3 (b=32)")
+    line = next(ln for ln in md.splitlines() if "w/ guidance" in ln)
+    assert [c.strip() for c in line.strip("|").split("|")][col] == f"{0.5:.3f} ± {sd:.3f}"
