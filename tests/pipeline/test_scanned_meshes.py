@@ -182,7 +182,10 @@ def test_a_scan_no_exact_repair_closes_is_wrapped_and_keeps_its_look(cleaned, na
     # the solid is a closed, consistently wound surface with positive volume near the input
     solid = assert_closed_solid(*m.solid)
     diag = diagonal(v)
-    assert hausdorff(v, f, *m.solid, seed=1) <= meshes.WRAP_TOLERANCE * diag
+    # within the wrap's alpha of the input, well inside the acceptance check's WRAP_TOLERANCE that
+    # wrap_mesh already applies (measured: 0.0090, 0.0064, 0.0166, 0.0070 of the diagonal for the
+    # four meshes, against an alpha of 0.02 and a tolerance of 0.03)
+    assert hausdorff(v, f, *m.solid, seed=1) <= meshes.WRAP_ALPHA * diag
     assert np.all(m.solid_vertices.min(0) < v.min(0)) and np.all(m.solid_vertices.max(0) > v.max(0))  # outside
     wrapped = [r for r in m.repairs if r.startswith("wrapped into")]
     assert len(wrapped) == 1 and "Hausdorff distance" in wrapped[0]
