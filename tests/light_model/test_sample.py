@@ -217,3 +217,103 @@ def test_merged_human_tokens_take_body_and_hand_together(schedule):
         Sampler(merged, schedule, SamplerConfig(guidance=GuidanceConfig(delta=12, m1=("body",), m2=("hand", "object"))))
     with pytest.raises(ValueError, match="schedule: 500 levels, the model was built for 40"):
         Sampler(merged, NoiseSchedule(), SamplerConfig(guidance=GuidanceConfig(mode="cfg")))
+
+
+class _Recorder:
+    """A stand-in network for K = 4 levels that records what it is given: x0 = tanh(0.8 x) plus
+    terms of each token's level, of the body columns and all levels of the frame (the tokens
+    see each other) and of the text, so every input shows in the output."""
+
+    WIDTHS = torch.tensor([66, 120, 9])
+
+    def __init__(self):
+        self.config = SimpleNamespace(slices=((0, 66), (66, 186), (186, 195)), levels=4)
+        self.calls = []
+
+    def __call__(self, x, levels, frame_mask, text, text_mask, bps, body_shape):
+        self.calls.append({"x": x.clone(), "levels": levels.clone(), "text": bool(text_mask.any())})
+        per_col = torch.repeat_interleave(levels, self.WIDTHS, dim=-1).to(x.dtype)  # (N, T, 195)
+        across = 0.2 * x[..., :66].mean(-1, keepdim=True) + 0.02 * levels.sum(-1, keepdim=True).to(x.dtype)
+        return (torch.tanh(0.8 * x) + 0.05 * per_col + across  # tokens see each other, as attention lets them
+                + 0.1 * text_mask.any(-1).to(x.dtype)[:, None, None])
+
+
+def _k4(steps=None, **guidance):
+    sched = NoiseSchedule(ScheduleConfig(levels=4))
+    g = GuidanceConfig(**{"delta": 2, "text_weight": 0.5, "pace_weight": 3.0, **guidance})
+    return sched, SamplerConfig(guidance=g, steps=steps, batched=False)
+
+
+def test_algorithm_one_written_out_for_four_levels_equals_the_sampler():
+    """Paper Algorithm 1 by hand (K = 4, δ = 2, DDIM with eta 0, m1 body + hand, m2 object): pass 1
+    is the text-CFG sampler keeping its states; pass 2 starts from the same noise, and at the steps
+    from 4, 3 and 2 it also evaluates the staged input -- m1 columns from the pass-1 state 2 levels
+    cleaner at that level, m2 columns from the current state at the current level -- and adds
+    ω2 (staged - cond) to the m2 columns of the CFG estimate."""
+    from light_model.schedule import seeded_generator
+
+    sched, cfg = _k4()
+    cond = _cond(N=2, T=6)
+    rec = _Recorder()
+    got = Sampler(rec, sched, cfg).sample(cond, [3, 4]).x0
+    f = _Recorder()
+    x_K = torch.stack([torch.randn((6, 195), generator=seeded_generator(s, 0)) for s in (3, 4)])
+    mask = cond.frame_mask[..., None]
+
+    def lv(body_hand, obj):
+        out = torch.tensor([body_hand, body_hand, obj]).expand(2, 6, 3).clone()
+        return torch.where(mask, out, torch.full_like(out, 4))  # padded frames sit at K
+
+    def pred(x, levels, text):
+        tm = cond.text_mask if text else torch.zeros_like(cond.text_mask)
+        return f(x, levels, cond.frame_mask, cond.text, tm, cond.bps, cond.body_shape)
+
+    def ddim(x, x0, k, s):
+        return sched.ddim_step(x, x0, torch.tensor(k), torch.tensor(s), 0.0).prev_sample
+
+    grid = [4, 3, 2, 1, 0]
+    states, x = {0: x_K}, x_K
+    for i in range(4):  # pass 1
+        k = grid[i]
+        c, u = pred(x, lv(k, k), True), pred(x, lv(k, k), False)
+        x = ddim(x, c + 0.5 * (c - u), k, grid[i + 1])
+        states[i + 1] = x
+    m1 = torch.zeros(195, dtype=torch.bool)
+    m1[:186] = True
+    reads = {0: 2, 1: 3, 2: 4}  # the grid index of the level k - δ
+    x = x_K
+    for i in range(4):  # pass 2
+        k = grid[i]
+        c, u = pred(x, lv(k, k), True), pred(x, lv(k, k), False)
+        x0 = c + 0.5 * (c - u)
+        if i in reads:
+            j = reads[i]
+            staged = pred(torch.where(m1, states[j], x), lv(grid[j], k), True)
+            x0 = torch.where(m1, x0, x0 + 3.0 * (staged - c))
+        x = ddim(x, x0, k, grid[i + 1])
+    torch.testing.assert_close(got, x * mask, atol=1e-6, rtol=1e-6)
+
+    # what the network was given at the first guided step of pass 2: calls 8, 9, 10 (pass 1 made
+    # 2 per step for its 4 steps), the staged input's m1 columns the pass-1 state at grid index 2
+    first_c, first_u, staged = rec.calls[8], rec.calls[9], rec.calls[10]
+    assert first_c["text"] and not first_u["text"] and staged["text"]
+    pass1_state_2 = rec.calls[4]["x"]  # the input of pass 1's third step is its state at grid index 2
+    torch.testing.assert_close(staged["x"][..., :186], pass1_state_2[..., :186])
+    torch.testing.assert_close(staged["x"][..., 186:], first_c["x"][..., 186:])  # m2: the current state
+    real = cond.frame_mask
+    assert (staged["levels"][..., :2][real] == 2).all() and (staged["levels"][..., 2][real] == 4).all()
+    assert (first_c["levels"][real] == 4).all()
+    assert len(rec.calls) == 8 + 3 + 3 + 3 + 2  # pass 1, three guided steps, one unguided
+
+
+def test_the_first_guided_step_changes_only_m2():
+    """One step (K = 4 straight to 0, its x0 is the output): against the ω2 = 0 run the output
+    differs in the m2 (object) columns only, and there by ω2 (staged - cond)."""
+    cond = _cond(N=2, T=6)
+    sched, cfg = _k4(steps=1)
+    guided = Sampler(_Recorder(), sched, cfg).sample(cond, [3, 4]).x0
+    sched, cfg0 = _k4(steps=1, pace_weight=0.0)
+    plain = Sampler(_Recorder(), sched, cfg0).sample(cond, [3, 4]).x0
+    torch.testing.assert_close(guided[..., :186], plain[..., :186], atol=0, rtol=0)
+    real = cond.frame_mask
+    assert (guided[..., 186:] - plain[..., 186:])[real].abs().min() > 1e-3
