@@ -149,6 +149,14 @@ def test_evaluation_counts_of_the_paper_and_the_public_window():
     g10 = sched.step_levels(10)  # 500, 450, ..., 0
     reads = guided_steps(g10, GuidanceConfig(delta=120))
     assert reads[0] == 3 and g10[3] == 350 and reads[3] == 6 and reads[8] is None
+    # the same counts from real runs of the sampler (a cheap exact denoiser in place of the network)
+    den = _Gaussian(sched, 0.0, 1.0)
+    cond = Condition(torch.zeros(1, 1, 8), torch.ones(1, 1, dtype=torch.bool), torch.zeros(1, 6145),
+                     torch.zeros(1, 13), torch.ones(1, 2, dtype=torch.bool))
+    run = Sampler(den, sched, SamplerConfig(guidance=preset("interact"))).sample(cond, [0])
+    assert run.pass1_steps == 130 and run.evaluations == 2 * 130 + 2 * S + 11 and run.calls == 130 + S
+    run = Sampler(den, sched, SamplerConfig(guidance=preset("paper"))).sample(cond, [0])
+    assert run.pass1_steps == 500 and run.evaluations == 2 * 500 + 2 * S + 251
 
 
 class _Gaussian(torch.nn.Module):
