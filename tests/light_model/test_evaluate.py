@@ -104,6 +104,27 @@ def test_samples_for_a_test_set_come_back_as_a_table(gt, evaluator, run, tmp_pat
     assert s["metrics"]["multimodality"]["values"] and s["metrics"]["multimodality"]["mean"] > 0
     assert table["config"]["physical"] == {"skating": "public", "penetration": "public", "contact_threshold": 0.05}
     # the ground truth was cut where the samples end (30 frames), for every folder alike
+    # the table's FID and R-precision recomputed from the evaluator's embeddings of the same motions
+    from light_model.evaluate import distribution as dist
+    from light_model.evaluate.evaluator import load_evaluator
+    from light_model.evaluate.motions import read_motions
+
+    ev = load_evaluator(evaluator)
+    mine = [m for m in read_motions(samples, max_frames=ev.config.max_frames) if m.kind == "generated"]
+    # the ground truth is cut where the longest compared motion ends; the ground truth itself was
+    # the second samples folder above, so that is its own longest test row (within the evaluator's)
+    whole = [m for m in read_motions(gt, splits=("test",), kinds=("source",), max_frames=ev.config.max_frames)
+             if m.texts]
+    cut = max(len(m.features) for m in mine + whole)
+    truth = [m for m in read_motions(gt, splits=("test",), kinds=("source",), max_frames=cut) if m.texts]
+    gt_emb = ev.embed_motions([m.features for m in truth])
+    for r in (0, 1):
+        part = [m for m in mine if m.repeat == r]
+        emb = ev.embed_motions([m.features for m in part])
+        assert s["metrics"]["fid"]["values"][r] == pytest.approx(dist.fid(gt_emb, emb), rel=1e-4, abs=1e-6)
+        caps = [m.texts[0] for m in part]
+        top = dist.r_precision(emb, ev.embed_texts(caps), caps, 4, np.random.default_rng([0, 1000 + r]))
+        assert [s["metrics"][k]["values"][r] for k in ("top1", "top2", "top3")] == pytest.approx(list(top))
     md = (samples / "eval.md").read_text()
     assert "±" in md
     # one Markdown cell: the samples row's FID column holds its mean ± interval as the JSON has them
