@@ -13,6 +13,7 @@ ablation need of a run, without the trainer.
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +26,7 @@ from light_model.config import TrainConfig, config_from_dict
 from light_model.data import Normaliser
 from light_model.model import DiffusionForcingTransformer
 from light_model.schedule import NoiseSchedule
+from pipeline.shards.files import write_file
 
 CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_FORMAT = 1
@@ -35,12 +37,12 @@ def write_checkpoint(run_dir: str | os.PathLike, ckpt: dict, keep: int, previous
     newest copy of step ``previous_step`` (None: there is none, or it is damaged) becomes
     ``checkpoint-<step>.pt`` when ``keep`` > 1; of the older copies the newest ``keep`` stay."""
     d = Path(run_dir)
-    tmp = d / (CHECKPOINT + ".tmp")
-    torch.save(ckpt, tmp)
+    buf = io.BytesIO()
+    torch.save(ckpt, buf)  # in memory first: a failure here leaves every file as it was
     newest = d / CHECKPOINT
     if previous_step is not None and previous_step != ckpt["step"] and keep > 1 and newest.is_file():
         os.replace(newest, d / f"checkpoint-{previous_step:08d}.pt")  # the one before stays, named by its step
-    os.replace(tmp, newest)
+    write_file(newest, buf.getvalue())
     for old in kept_checkpoints(d)[keep:]:
         old.unlink(missing_ok=True)
 

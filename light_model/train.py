@@ -59,6 +59,7 @@ from light_model.model import DiffusionForcingTransformer, count_parameters, fea
 from light_model.schedule import NoiseSchedule, seeded_generator
 from light_model.text import TextEncoder
 from pipeline.lr_schedule import warmup_cosine
+from pipeline.shards.files import write_file
 
 
 # ---------------------------------------------------------------------------------------- steps
@@ -206,7 +207,7 @@ class Trainer:
         if t.dist.rank == 0:  # written only once everything above was accepted
             run_dir.mkdir(parents=True, exist_ok=True)
             _write_text(run_dir / "config.yaml", _yaml(t.config.to_dict()))
-            (run_dir / "metrics.jsonl").write_text("")
+            _write_text(run_dir / "metrics.jsonl", "")
         return t
 
     @staticmethod
@@ -496,9 +497,7 @@ def _yaml(d: dict) -> str:
 
 
 def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_file(path, text.encode())
 
 
 def _truncate_log(path: Path, step: int) -> None:

@@ -10,9 +10,11 @@ joints in contact as green dots.
 from __future__ import annotations
 
 import base64
+import io
 import json
 import shutil
 import subprocess
+import tempfile
 from dataclasses import dataclass
 from html import escape
 from pathlib import Path
@@ -36,6 +38,7 @@ from .render import (
     scene_points,
     world_vertices,
 )
+from .shards.files import write_file
 from .skeleton import BONES, JOINT_NAMES
 
 FORMATS = (".html", ".gif", ".mp4")
@@ -233,20 +236,21 @@ def write_animation(seq: ViewerSequence, path: str | Path, fps: float | None = N
     suffix = path.suffix.lower()
     if suffix not in FORMATS:
         raise ValueError(f"out: expected a file ending in one of {', '.join(FORMATS)}, got {path.name!r}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
     if suffix == ".html":
-        tmp.write_text(html_page(seq))
-        tmp.replace(path)
+        write_file(path, html_page(seq).encode())
         return path
     rate = min(float(fps or (15.0 if suffix == ".gif" else seq.fps)), seq.fps)
     step = max(1, int(round(seq.fps / rate)))
     rate = seq.fps / step
     if suffix == ".gif":
         images = [im.quantize(colors=128, method=2) for im in frames(seq, size, step)]
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(round(1000 / rate)),
+        buf = io.BytesIO()
+        images[0].save(buf, format="GIF", save_all=True, append_images=images[1:], duration=int(round(1000 / rate)),
                        loop=0, optimize=False)
-    else:
+        write_file(path, buf.getvalue())
+        return path
+    with tempfile.TemporaryDirectory(prefix="light-hoi-mp4-") as scratch:
+        tmp = Path(scratch) / path.name
         exe = ffmpeg_binary()
         if exe is None:
             raise RuntimeError("out: writing .mp4 needs ffmpeg (pip install imageio-ffmpeg, or ffmpeg on PATH); "
@@ -263,9 +267,8 @@ def write_animation(seq: ViewerSequence, path: str | Path, fps: float | None = N
             pass
         err = proc.stderr.read().decode(errors="replace")
         if proc.wait() != 0:
-            tmp.unlink(missing_ok=True)
             raise RuntimeError(f"ffmpeg failed: {err.strip()[-500:]}")
-    tmp.replace(path)
+        write_file(path, tmp.read_bytes())  # ffmpeg writes a file; it lands whole
     return path
 
 

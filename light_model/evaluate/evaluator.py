@@ -17,6 +17,7 @@ Shapes: N batch, T frames, S text tokens, 549 motion features, 384 text features
 from __future__ import annotations
 
 import hashlib
+import io
 import math
 import os
 import time
@@ -32,6 +33,7 @@ from light_model.config import with_overrides
 from light_model.evaluate.features import FEATURES, LAYOUT
 from light_model.evaluate.motions import EvalMotion, open_dataset, read_motions
 from pipeline.lr_schedule import warmup_cosine
+from pipeline.shards.files import write_file
 
 FORMAT = "light-hoi-evaluator/1"
 
@@ -299,10 +301,9 @@ def train_evaluator(dataset: str | os.PathLike, out: str | os.PathLike, config: 
             "feature_mean": mean.tolist(), "feature_std": std.tolist(), "state": model.state_dict(), **meta,
             "training": {"steps": config.steps, "seconds": result.seconds, "final_loss": result.final_loss,
                          "motions": len(train), "r_precision_train": rp_train, "r_precision_test": rp_test}}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".tmp-{os.getpid()}-{out.name}")
-    torch.save(ckpt, tmp)
-    os.replace(tmp, out)
+    buf = io.BytesIO()
+    torch.save(ckpt, buf)
+    write_file(out, buf.getvalue())
     return result
 
 

@@ -253,8 +253,9 @@ def write(table: dict, out: str | os.PathLike, title: str | None = None) -> tupl
         out = out.with_suffix("")
     elif out.is_dir() or not out.suffix and str(out).endswith(os.sep):
         out = out / "eval"
-    out.parent.mkdir(parents=True, exist_ok=True)
+    from pipeline.shards.files import write_file
+
     md, js = out.with_suffix(".md"), out.with_suffix(".json")
-    md.write_text(markdown(table, title=title))
-    js.write_text(json.dumps(table, indent=1))
+    write_file(md, markdown(table, title=title).encode())
+    write_file(js, json.dumps(table, indent=1).encode())
     return md, js

@@ -72,11 +72,10 @@ class Checkpoint:
         return buf.getvalue()
 
     def save(self, path: str | Path) -> None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(self.to_bytes())
-        tmp.replace(path)
+        """The checkpoint written whole to ``path`` (:func:`pipeline.shards.files.write_file`)."""
+        from ..shards.files import write_file
+
+        write_file(path, self.to_bytes())
 
     @staticmethod
     def load(path: str | Path) -> "Checkpoint":

@@ -52,20 +52,27 @@ def write_result(record: SequenceRecord, path: str | Path) -> Path:
     (joints (T, 52, 3), obj_R (T, 3, 3), obj_t (T, 3), hand_rot, contacts, and the quality)."""
     import pyarrow.parquet as pq
 
+    import io
+
+    import pyarrow as pa
+
+    from ..shards.files import write_file
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
     if path.suffix == ".parquet":
-        pq.write_table(sequences_table([record]), tmp)
+        sink = pa.BufferOutputStream()
+        pq.write_table(sequences_table([record]), sink)
+        data = sink.getvalue().to_pybytes()
     elif path.suffix == ".npz":
-        with open(tmp, "wb") as fh:
-            np.savez(fh, joints=record.joints, obj_R=record.obj_R, obj_t=record.obj_t, hand_rot=record.hand_rot,
-                     contacts=record.contacts, foot_contacts=record.foot_contacts, fps=record.fps,
-                     object_id=record.object_id, source_sequence_id=record.source_sequence_id,
-                     accepted=record.quality.accepted, reject_reason=record.quality.reject_reason or "",
-                     **{f"quality_{k}": np.nan if v is None else v for k, v in record.quality.metrics.items()})
+        buf = io.BytesIO()
+        np.savez(buf, joints=record.joints, obj_R=record.obj_R, obj_t=record.obj_t, hand_rot=record.hand_rot,
+                 contacts=record.contacts, foot_contacts=record.foot_contacts, fps=record.fps,
+                 object_id=record.object_id, source_sequence_id=record.source_sequence_id,
+                 accepted=record.quality.accepted, reject_reason=record.quality.reject_reason or "",
+                 **{f"quality_{k}": np.nan if v is None else v for k, v in record.quality.metrics.items()})
+        data = buf.getvalue()
     else:
         raise ValueError(f"out: expected a .parquet or .npz file, got {path.name}")
-    tmp.replace(path)
+    write_file(path, data)  # whole or not at all
     return path
 

@@ -255,6 +255,13 @@ def atomic_write(fs: pafs.FileSystem, path: str, data) -> None:
     put_file(fs, path, io.BytesIO(data), len(data), sha256(data))
 
 
+def write_file(location: str | os.PathLike, data) -> None:
+    """``data`` (bytes) written whole as the file or store object ``location`` (a path or a URI),
+    through :func:`atomic_write`: readers see the old file or the new one, never a partial one."""
+    fs, path = resolve(location)
+    atomic_write(fs, path, data)
+
+
 def put_file(fs: pafs.FileSystem, path: str, f: BinaryIO, size: int, digest: str) -> None:
     """Store the ``size`` bytes of file object ``f`` (from its current position; sha256
     ``digest``) as ``path`` in one write: an S3 ``PutObject`` with the digest as its checksum, or
