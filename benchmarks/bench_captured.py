@@ -22,7 +22,6 @@ import argparse
 import json
 import tempfile
 import time
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -193,11 +192,8 @@ def main() -> None:
           f"{np.mean([srcq[p[0].sequence_id]['penetration'] for p, _ in acc]):.4f}")
     print()
     print(table(errs))
-    by = defaultdict(list)
-    for e in errs:
-        err = np.abs(e["result"] - np.maximum(e["source"], 0.0))
-        by["hand"].append(err[e["hand"]].mean() if e["hand"].any() else np.nan)
-    print(f"\nper row, hand contacts: mean of row means {np.nanmean(by['hand']) * 1e3:.2f} mm")
+    hand_rows = [np.abs(e["result"] - np.maximum(e["source"], 0.0))[e["hand"]].mean() for e in errs if e["hand"].any()]
+    print(f"\nper row, hand contacts: mean of row means {np.mean(hand_rows) * 1e3:.2f} mm")
 
 
 if __name__ == "__main__":

@@ -237,15 +237,14 @@ def write(table: dict, out: str | os.PathLike, title: str | None = None) -> tupl
     from schemas.recipe import is_uri
 
     if is_uri(out):
-        from pipeline.shards.files import atomic_write, resolve
+        from pipeline.shards.files import write_file
         from pipeline.sources.remote import plain
 
         base, names = str(out), {}
         for suffix, text in ((".md", markdown(table, title=title)), (".json", json.dumps(table, indent=1))):
             head, _, query = base.partition("?")
             loc = head + suffix + (f"?{query}" if query else "")
-            fs, path = resolve(loc)
-            atomic_write(fs, path, text.encode())
+            write_file(loc, text.encode())
             names[suffix] = plain(loc)
         return names[".md"], names[".json"]
     out = Path(out)
