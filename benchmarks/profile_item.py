@@ -67,7 +67,7 @@ def main() -> None:
                 prof.enable()
             corr = correspondence_for(models[src.category], models[src.category], src, tgt)
             t2 = time.perf_counter()
-            res = retarget([RetargetItem(rec, src, tgt, corr)], config, QualitySpec(), None, {})[0]
+            retarget([RetargetItem(rec, src, tgt, corr)], config, QualitySpec(), None, {})[0]
             t3 = time.perf_counter()
             if k:
                 prof.disable()

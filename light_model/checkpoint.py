@@ -2,18 +2,18 @@
 
 A run folder keeps ``run.keep`` checkpoints: ``checkpoint.pt`` (the newest) and
 ``checkpoint-<step>.pt`` before it, so a bad late save does not replace the only copy; ``--resume``
-takes the newest one that loads (:func:`newest_checkpoint`). A checkpoint is a dict of tensors and
-plain values (format, step, weights, EMA, optimiser, LR schedule, sampler states, config, the
-dataset's lock sha256 and normalisation, the text encoder, the code version), read with
-``torch.load(weights_only=True)`` (:func:`pipeline.checkpoints.load_checkpoint_data`): a pickle that
-would run code is refused. :func:`load_run` is what sampling, generation, evaluation and the
-ablation need of a run, without the trainer.
+takes the newest one that loads (:func:`newest_checkpoint`). A checkpoint is a file of the project's
+one format (:mod:`pipeline.checkpoints`): a JSON header (kind ``run``, format, step, config, the
+dataset's location, lock sha256 and normalisation, the text encoder, code and torch versions, the
+sampler states) and the tensors (weights, EMA, optimiser, LR schedule), read with
+``torch.load(weights_only=True)``: a pickle that would run code is refused. Runs saved before that
+format (a torch dict of format 1) still load, named as such. :func:`load_run` is what sampling,
+generation, evaluation and the ablation need of a run, without the trainer.
 """
 
 from __future__ import annotations
 
 import hashlib
-import io
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,23 +26,24 @@ from light_model.config import TrainConfig, config_from_dict
 from light_model.data import Normaliser
 from light_model.model import DiffusionForcingTransformer
 from light_model.schedule import NoiseSchedule
+from pipeline.checkpoints import CheckpointData, checkpoint_bytes, read_checkpoint
 from pipeline.shards.files import write_file
 
 CHECKPOINT = "checkpoint.pt"
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2  # 1: a nested torch dict (before the JSON header), still read
 
 
 def write_checkpoint(run_dir: str | os.PathLike, ckpt: dict, keep: int, previous_step: int | None) -> None:
-    """Write ``ckpt`` (a dict with ``step``) as the run's ``checkpoint.pt``, atomically. The good
+    """Write ``ckpt`` (a dict of tensors and plain values with ``step``) as the run's
+    ``checkpoint.pt`` (:func:`pipeline.checkpoints.checkpoint_bytes`), atomically. The good
     newest copy of step ``previous_step`` (None: there is none, or it is damaged) becomes
     ``checkpoint-<step>.pt`` when ``keep`` > 1; of the older copies the newest ``keep`` stay."""
     d = Path(run_dir)
-    buf = io.BytesIO()
-    torch.save(ckpt, buf)  # in memory first: a failure here leaves every file as it was
+    data = checkpoint_bytes("run", CHECKPOINT_FORMAT, ckpt)  # in memory first: a failure here leaves every file as it was
     newest = d / CHECKPOINT
     if previous_step is not None and previous_step != ckpt["step"] and keep > 1 and newest.is_file():
         os.replace(newest, d / f"checkpoint-{previous_step:08d}.pt")  # the one before stays, named by its step
-    write_file(newest, buf.getvalue())
+    write_file(newest, data)
     for old in kept_checkpoints(d)[keep:]:
         old.unlink(missing_ok=True)
 
@@ -74,15 +75,23 @@ def newest_checkpoint(run_dir: str | os.PathLike, say: Callable[[str], None] | N
     raise ValueError(f"--resume: no checkpoint of {run_dir} loads ({problems[0]})")
 
 
-def load_checkpoint(path: str | os.PathLike) -> dict:
-    """A checkpoint written by :func:`write_checkpoint` (ValueError when it is not one, and without
-    running anything when its pickle would: :func:`pipeline.checkpoints.load_checkpoint_data`)."""
-    from pipeline.checkpoints import load_checkpoint_data
+def read_run_checkpoint(path: str | os.PathLike) -> CheckpointData:
+    """The run checkpoint in file ``path``, with its format (ValueError when it is not one, and
+    without running anything when its pickle would: :func:`pipeline.checkpoints.read_checkpoint`)."""
+    data = read_checkpoint(path, "run", f"checkpoint {path}", _legacy_format)
+    if data.format not in (1, CHECKPOINT_FORMAT) or "step" not in data.payload:
+        raise ValueError(f"checkpoint {path}: a run checkpoint of format {data.format}; this code reads 1 and {CHECKPOINT_FORMAT}")
+    return data
 
-    ckpt = load_checkpoint_data(path, f"checkpoint {path}", f"a light_model checkpoint of format {CHECKPOINT_FORMAT}")
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"checkpoint {path}: not a light_model checkpoint of format {CHECKPOINT_FORMAT}")
-    return ckpt
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    """The contents of the run checkpoint ``path`` (:func:`read_run_checkpoint`): step, model, ema,
+    optimiser, lr_schedule, samplers, config, dataset, normaliser, text, code_version, torch."""
+    return read_run_checkpoint(path).payload
+
+
+def _legacy_format(raw: dict) -> int | None:
+    return 1 if raw.get("format") == 1 and "model" in raw else None
 
 
 @dataclass
@@ -99,6 +108,7 @@ class LoadedRun:
     step: int
     weights: str
     dataset: str  # the training dataset's location (where object ids are looked up by default)
+    older: str | None = None  # an older format of this project's, named (CheckpointData.describe); None: the current one
 
 
 def load_run(run_dir: str | os.PathLike, weights: str = "ema", device: str | torch.device = "cpu") -> LoadedRun:
@@ -110,7 +120,8 @@ def load_run(run_dir: str | os.PathLike, weights: str = "ema", device: str | tor
     path = path / CHECKPOINT if path.is_dir() else path
     if not path.is_file():
         raise ValueError(f"--ckpt: no checkpoint at {path}")
-    ckpt = load_checkpoint(path)
+    data = read_run_checkpoint(path)
+    ckpt = data.payload
     try:
         config = config_from_dict(ckpt["config"])
         model = DiffusionForcingTransformer(config.model, config.schedule)
@@ -120,4 +131,5 @@ def load_run(run_dir: str | os.PathLike, weights: str = "ema", device: str | tor
     norm = Normaliser(np.asarray(ckpt["normaliser"]["mean"], np.float32), np.asarray(ckpt["normaliser"]["std"], np.float32))
     sha = hashlib.sha256(path.read_bytes()).hexdigest()
     return LoadedRun(model.to(device).eval(), NoiseSchedule(config.schedule), norm, config, path, sha,
-                     int(ckpt["step"]), weights, str(ckpt["dataset"]["location"]))
+                     int(ckpt["step"]), weights, str(ckpt["dataset"]["location"]),
+                     data.describe() if data.legacy else None)

@@ -51,7 +51,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from light_model.checkpoint import CHECKPOINT, CHECKPOINT_FORMAT, newest_checkpoint, write_checkpoint
+from light_model.checkpoint import CHECKPOINT, newest_checkpoint, write_checkpoint
 from light_model.config import OptimConfig, TrainConfig, config_differences, config_from_dict, train_config, with_overrides
 from light_model.data import FRAME, MODALITIES, ResumableBatchSampler, ResumableSampler, WindowDataset
 from light_model.loss import denoising_weight, losses
@@ -296,7 +296,7 @@ class Trainer:
     @torch.no_grad()
     def _update_ema(self) -> None:
         decay = min(self.config.optim.ema_decay, (1 + self.step) / (10 + self.step))
-        for e, p in zip(self.ema.parameters(), self.model.parameters()):
+        for e, p in zip(self.ema.parameters(), self.model.parameters(), strict=True):
             e.lerp_(p.detach(), 1 - decay)
 
     # --------------------------------------------------------------------------- validation
@@ -441,7 +441,7 @@ class Trainer:
             return
         from pipeline.version import code_version
 
-        ckpt = {"format": CHECKPOINT_FORMAT, "step": self.step, "model": self.model.state_dict(),
+        ckpt = {"step": self.step, "model": self.model.state_dict(),
                 "ema": self.ema.state_dict(), "optimiser": self.optimiser.state_dict(),
                 "lr_schedule": self.lr_schedule.state_dict(), "samplers": samplers,
                 "config": self.config.to_dict(),

@@ -35,6 +35,8 @@ def cmd_corr_eval(args) -> int:
 
     con = Console.of(args)
     ck = Checkpoint.load(args.ckpt)
+    if ck.older:
+        con.say(f"{args.ckpt}: {ck.older}")
     clouds = clouds_from_dataset(args.dataset, ck.category)
     trained = set(ck.object_ids)
     train = [c for c in clouds if c.object_id in trained]

@@ -76,6 +76,8 @@ def cmd_sample(args) -> int:
     sampler = SamplerConfig(steps=args.steps, eta=args.eta, guidance=g)
     run = load_run(args.ckpt, args.weights)
     say = con.say
+    if run.older:
+        say(f"{run.path}: {run.older}")
     if args.test_set is not None:
         from light_model.generate import generate_for_dataset
 
@@ -139,6 +141,8 @@ def cmd_eval(args) -> int:
                         max_frames=args.max_frames, seed=args.seed,
                         physical=PhysicalConfig(skating=args.skating, penetration=args.penetration))
     ev = load_evaluator(args.evaluator)
+    if ev.meta.get("older"):
+        con.say(f"{args.evaluator}: {ev.meta['older']}")
     table = evaluate(args.dataset, args.samples, ev, config, say=con.say)
     md, js = write(table, args.out or _inside(args.samples[0], "eval"))
     con.say(markdown(table))

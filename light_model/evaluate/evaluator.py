@@ -17,7 +17,6 @@ Shapes: N batch, T frames, S text tokens, 549 motion features, 384 text features
 from __future__ import annotations
 
 import hashlib
-import io
 import math
 import os
 import time
@@ -32,10 +31,12 @@ from torch import nn
 from light_model.config import with_overrides
 from light_model.evaluate.features import FEATURES, LAYOUT
 from light_model.evaluate.motions import EvalMotion, open_dataset, read_motions
+from pipeline.checkpoints import checkpoint_bytes, read_checkpoint
 from pipeline.lr_schedule import warmup_cosine
 from pipeline.shards.files import write_file
 
-FORMAT = "light-hoi-evaluator/1"
+FORMAT = 2  # the checkpoint format (pipeline.checkpoints); 1: a torch dict with "format": "light-hoi-evaluator/1", still read
+_LEGACY_FORMAT = "light-hoi-evaluator/1"
 
 
 @dataclass(frozen=True)
@@ -297,13 +298,11 @@ def train_evaluator(dataset: str | os.PathLike, out: str | os.PathLike, config: 
     rp_train, rp_test = _rprec(ev, train, config.seed), _rprec(ev, test, config.seed)
     result = EvaluatorTrainResult(out, config.steps, time.perf_counter() - t0, float(np.mean(losses[-100:])), len(train),
                                   len(captions), rp_train, rp_test)
-    ckpt = {"format": FORMAT, "config": asdict(config), "layout": LAYOUT, "text_dim": enc.dim,
+    ckpt = {"config": asdict(config), "layout": LAYOUT, "text_dim": enc.dim,
             "feature_mean": mean.tolist(), "feature_std": std.tolist(), "state": model.state_dict(), **meta,
             "training": {"steps": config.steps, "seconds": result.seconds, "final_loss": result.final_loss,
                          "motions": len(train), "r_precision_train": rp_train, "r_precision_test": rp_test}}
-    buf = io.BytesIO()
-    torch.save(ckpt, buf)
-    write_file(out, buf.getvalue())
+    write_file(out, checkpoint_bytes("evaluator", FORMAT, ckpt))
     return result
 
 
@@ -315,11 +314,12 @@ def load_evaluator(path: str | os.PathLike) -> Evaluator:
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"--evaluator: no evaluator checkpoint at {p}")
-    from pipeline.checkpoints import load_checkpoint_data
-
-    ckpt = load_checkpoint_data(p, f"--evaluator {p}", "an evaluator checkpoint")  # weights only: a pickle that would run code is refused
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise ValueError(f"--evaluator {p}: not an evaluator checkpoint of format {FORMAT}")
+    # weights only: a pickle that would run code is refused
+    data = read_checkpoint(p, "evaluator", f"--evaluator {p}",
+                           lambda raw: 1 if raw.get("format") == _LEGACY_FORMAT else None)
+    if data.format not in (1, FORMAT):
+        raise ValueError(f"--evaluator {p}: an evaluator checkpoint of format {data.format}; this code reads 1 and {FORMAT}")
+    ckpt = data.payload
     if ckpt.get("layout") != LAYOUT:
         diff = sorted(k for k in set(LAYOUT) | set(ckpt.get("layout") or {})
                       if (ckpt.get("layout") or {}).get(k) != LAYOUT.get(k))
@@ -333,6 +333,7 @@ def load_evaluator(path: str | os.PathLike) -> Evaluator:
         raise ValueError(f"--evaluator {p}: its text encoder gave width {ckpt['text_dim']}, "
                          f"{config.text_encoder!r} gives {enc.dim} here")
     meta = {"dataset": ckpt["dataset"], "code_version": ckpt["code_version"], "training": ckpt.get("training"),
-            "sha256": hashlib.sha256(p.read_bytes()).hexdigest(), "path": str(p)}
+            "sha256": hashlib.sha256(p.read_bytes()).hexdigest(), "path": str(p),
+            "older": data.describe() if data.legacy else None}
     return Evaluator(config, model, np.asarray(ckpt["feature_mean"], np.float32),
                      np.asarray(ckpt["feature_std"], np.float32), enc, meta)

@@ -42,6 +42,9 @@ class TrainConfig:
     model: CanonicaliserConfig = field(default_factory=CanonicaliserConfig)
 
 
+FORMAT = 2  # the checkpoint format (pipeline.checkpoints); 1: a nested torch dict, still read
+
+
 @dataclass
 class Checkpoint:
     """A trained canonicaliser with what it was trained on."""
@@ -53,6 +56,7 @@ class Checkpoint:
     code_version: str
     losses: list[float]
     seconds: float
+    older: str | None = None  # read from an older format of this project's, named (CheckpointData.describe)
 
     @property
     def model_id(self) -> str:
@@ -60,16 +64,15 @@ class Checkpoint:
         return model_key(self.category, self.object_ids, self.config, self.code_version)
 
     def to_bytes(self) -> bytes:
-        """The checkpoint as the bytes of a torch file of tensors and plain values (the same
-        model gives the same bytes)."""
-        import io
+        """The checkpoint as the bytes of the project's checkpoint file
+        (:func:`pipeline.checkpoints.checkpoint_bytes`, kind ``correspondence``; the same model
+        gives the same bytes)."""
+        from ..checkpoints import checkpoint_bytes
 
-        buf = io.BytesIO()
-        torch.save({"state_dict": self.model.state_dict(), "category": self.category,
-                    "object_ids": self.object_ids, "config": asdict(self.config),
-                    "code_version": self.code_version, "losses": self.losses,
-                    "model_id": self.model_id}, buf)
-        return buf.getvalue()
+        return checkpoint_bytes("correspondence", FORMAT, {
+            "state_dict": self.model.state_dict(), "category": self.category, "object_ids": self.object_ids,
+            "config": asdict(self.config), "code_version": self.code_version, "losses": self.losses,
+            "model_id": self.model_id})
 
     def save(self, path: str | Path) -> None:
         """The checkpoint written whole to ``path`` (:func:`pipeline.shards.files.write_file`)."""
@@ -88,9 +91,14 @@ class Checkpoint:
     def from_bytes(data: bytes, where: str) -> "Checkpoint":
         """The checkpoint in ``data`` (read with ``weights_only``: tensors and plain values only);
         ValueError naming ``where`` for anything else."""
-        from ..checkpoints import load_checkpoint_data
+        from ..checkpoints import read_checkpoint
 
-        raw = load_checkpoint_data(data, f"checkpoint {where}", "a correspondence checkpoint")
+        found = read_checkpoint(data, "correspondence", f"checkpoint {where}",
+                                lambda raw: 1 if {"state_dict", "category", "config"} <= set(raw) else None)
+        if found.format not in (1, FORMAT):
+            raise ValueError(f"checkpoint {where}: a correspondence checkpoint of format {found.format}; "
+                             f"this code reads 1 and {FORMAT}")
+        raw = found.payload
         try:
             cfg = dict(raw["config"])
             cfg["model"] = CanonicaliserConfig(**cfg["model"])
@@ -102,7 +110,8 @@ class Checkpoint:
                              f"({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
         model.eval()
         return Checkpoint(model, raw["category"], list(raw["object_ids"]), config, raw["code_version"],
-                          list(raw["losses"]), float(raw.get("seconds", 0.0)))
+                          list(raw["losses"]), float(raw.get("seconds", 0.0)),
+                          found.describe() if found.legacy else None)
 
 
 _INIT_LOCK = threading.Lock()

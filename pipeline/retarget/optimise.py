@@ -139,7 +139,7 @@ class _Batch:
     """The pairs of one batch as padded tensors."""
 
     def __init__(self, problems: list[PairProblem], dtype=torch.float32):
-        self.N = N = len(problems)
+        self.N = len(problems)
         self.T = T = padded_frames(max(p.num_frames for p in problems))
         self.dtype = dtype
         lens = np.array([p.num_frames for p in problems])

@@ -230,15 +230,15 @@ def test_retarget_tasks_hold_one_frame_bucket_each_longest_first():
 
     rng = np.random.default_rng(0)
     frames = rng.integers(60, 300, size=40)
-    items = [A.Item(f"k{n:02d}", "s", "t", "box", "m", "m", int(f)) for n, f in zip(rng.permutation(40), frames)]
+    items = [A.Item(f"k{n:02d}", "s", "t", "box", "m", "m", int(f)) for n, f in zip(rng.permutation(40), frames, strict=True)]
     tasks = A.retarget_tasks(items, 4)
     assert sorted(i.key for t in tasks for i in t) == sorted(i.key for i in items)  # each item once
     assert all(1 <= len(t) <= 4 for t in tasks)
     buckets = [padded_frames(t[0].frames) for t in tasks]
-    assert all(padded_frames(i.frames) == b for t, b in zip(tasks, buckets) for i in t)
+    assert all(padded_frames(i.frames) == b for t, b in zip(tasks, buckets, strict=True) for i in t)
     assert buckets == sorted(buckets, reverse=True)
     for b in set(buckets):  # a bucket's items in key order, cut into as few tasks as fit
-        run = [i for t, tb in zip(tasks, buckets) if tb == b for i in t]
+        run = [i for t, tb in zip(tasks, buckets, strict=True) if tb == b for i in t]
         assert [i.key for i in run] == sorted(i.key for i in run)
         assert buckets.count(b) == -(-len(run) // 4)
     assert A.retarget_tasks([], 4) == []

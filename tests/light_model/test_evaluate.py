@@ -8,7 +8,6 @@ import shutil
 
 import numpy as np
 import pytest
-import torch
 import yaml
 
 from conftest import train_tiny_run, write_recipe
@@ -51,7 +50,9 @@ def run(gt, tmp_path_factory):
 
 
 def test_the_evaluator_ranks_matching_text_above_random_text(evaluator, capsys):
-    ck = torch.load(evaluator, weights_only=False)
+    from pipeline.checkpoints import read_checkpoint
+
+    ck = read_checkpoint(evaluator, "evaluator", "evaluator").payload
     rp = ck["training"]["r_precision_train"]
     assert rp is not None and len(rp) == 3
     assert rp[2] > 0.5  # top-3 at batch 32 (0.84 after these 80 steps here); chance is 3/32 = 0.094
@@ -158,10 +159,12 @@ def test_bad_input_is_one_line(gt, evaluator, tiny_dataset, run, tmp_path, capsy
     code, err = _one_line(capsys, "eval", "--dataset", str(gt), "--samples", str(old), "--evaluator", str(evaluator))
     assert code == 2 and "\n" not in err and f"format version {FORMAT_VERSION + 1}" in err
     # an evaluator trained on another feature layout
-    ck = torch.load(evaluator, weights_only=False)
-    ck["layout"]["bps_points"] = 64
+    from pipeline.checkpoints import checkpoint_bytes, read_checkpoint
+
+    ck = read_checkpoint(evaluator, "evaluator", "evaluator")
+    ck.payload["layout"]["bps_points"] = 64
     other = tmp_path / "other.pt"
-    torch.save(ck, other)
+    other.write_bytes(checkpoint_bytes("evaluator", ck.format, ck.payload))
     code, err = _one_line(capsys, "eval", "--dataset", str(gt), "--samples", str(gt), "--evaluator", str(other))
     assert code == 2 and "\n" not in err and "another feature layout" in err and "bps_points" in err
     code, err = _one_line(capsys, "eval", "--dataset", str(gt), "--samples", str(gt), "--evaluator", str(gt / "lock.json"))

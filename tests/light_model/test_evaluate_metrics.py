@@ -284,5 +284,5 @@ def test_infonce_masks_near_duplicate_negatives():
     def ce(rows):
         import math
         return sum(-row[i] + math.log(sum(math.exp(row[j]) for j in range(3) if j == i or neg[i, j])) for i, row in enumerate(rows)) / 3
-    cols = [list(c) for c in zip(*logits)]
+    cols = [list(c) for c in zip(*logits, strict=True)]
     assert float(masked) == pytest.approx((ce(logits) + ce(cols)) / 2, rel=1e-3)  # float32

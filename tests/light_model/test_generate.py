@@ -26,7 +26,7 @@ def run(tiny_dataset, tmp_path_factory):
 @pytest.fixture(scope="module")
 def box_id(tiny_dataset):
     t = Dataset.open(tiny_dataset).read("objects", columns=["object_id", "category"])
-    return next(o for o, c in zip(t.column("object_id").to_pylist(), t.column("category").to_pylist()) if c == "box")
+    return next(o for o, c in zip(t.column("object_id").to_pylist(), t.column("category").to_pylist(), strict=True) if c == "box")
 
 
 def _sample(capsys, *args):
@@ -69,7 +69,7 @@ def test_samples_are_a_dataset_the_tools_read(run, box_id, tiny_dataset, tmp_pat
                            "--seed", "8", "--out", str(again))
     assert code == 0, err
     alone = records_from_table(Dataset.open(again).read("sequences"))[0]
-    twin = next(r for r, g in zip(recs, gens) if g["seed"] == 8)
+    twin = next(r for r, g in zip(recs, gens, strict=True) if g["seed"] == 8)
     np.testing.assert_allclose(alone.joints, twin.joints, atol=1e-4)
 
 
@@ -95,7 +95,7 @@ def test_bad_input_is_one_line_and_writes_nothing(run, box_id, tmp_path, capsys)
     cases = [
         (["--text", "lift", "--object", "obj-0000000000000000"], "no such object id"),
         (["--text", "lift", "--object", str(sheet)], "failed preparation"),
-        (["--text", "lift", "--object", box_id, "--ckpt", str(foreign)], "not a light_model checkpoint"),
+        (["--text", "lift", "--object", box_id, "--ckpt", str(foreign)], "not a run checkpoint of this project"),
         (["--text", "  ", "--object", box_id], "non-empty"),
         (["--object", box_id], "give a prompt"),
         (["--text", "lift", "--object", box_id, "--m1", "body,hand,object"], "must split"),

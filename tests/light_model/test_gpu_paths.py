@@ -12,9 +12,10 @@ import torch
 from conftest import ROOT
 from light_model.model import DiffusionForcingTransformer, ModelConfig
 from light_model.profile import forward_flops
-from light_model.checkpoint import CHECKPOINT, load_checkpoint
+from light_model.checkpoint import CHECKPOINT, CHECKPOINT_FORMAT, load_checkpoint
 from light_model.config import train_config
 from light_model.train import _Distributed, train, uses_bf16
+from pipeline.checkpoints import checkpoint_bytes
 
 STEPS = 50
 
@@ -109,7 +110,7 @@ def test_a_checkpoint_saved_on_a_gpu_loads_on_the_cpu(tiny_dataset, tmp_path, mo
     ckpt = load_checkpoint(run / CHECKPOINT)
     # every storage tagged as a GPU's, as torch.save writes a model that lives on cuda:0
     monkeypatch.setattr(torch.serialization, "location_tag", lambda storage: "cuda:0")
-    torch.save(ckpt, run / CHECKPOINT)
+    (run / CHECKPOINT).write_bytes(checkpoint_bytes("run", CHECKPOINT_FORMAT, ckpt))
     monkeypatch.undo()
     with pytest.raises(RuntimeError, match="CUDA"):  # what loading without a map_location does here
         torch.load(run / CHECKPOINT, weights_only=False)

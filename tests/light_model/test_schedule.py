@@ -47,7 +47,7 @@ def test_ddim_with_an_oracle_walks_back_to_the_data():
     eps = torch.randn(4, 7, generator=g, dtype=torch.float64)
     x = S.add_noise(x0, eps, torch.tensor(500))
     path = S.step_levels(25)
-    for t, s in zip(path[:-1], path[1:]):
+    for t, s in zip(path[:-1], path[1:], strict=True):
         out = S.ddim_step(x, x0, torch.tensor(t), torch.tensor(s))
         # eta = 0 keeps the noise direction: the state is exactly the forward process at level s
         torch.testing.assert_close(out.prev_sample, S.add_noise(x0, eps, torch.tensor(s)))

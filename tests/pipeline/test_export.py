@@ -153,7 +153,7 @@ def test_npz_round_trip_through_ingest(tiny_dataset, tmp_path):
     after = records_from_table(Dataset.open(str(tmp_path / "again")).read("sequences"))
     assert len(after) == len(before)
     key = lambda r: (tuple(r.texts), round(float(r.joints[0, 0, 0]), 5))
-    pairs = dict(zip(map(key, after), after))
+    pairs = dict(zip(map(key, after), after, strict=True))
     for r in before:
         a = pairs[key(r)]
         np.testing.assert_allclose(a.joints, r.joints, atol=1e-6)

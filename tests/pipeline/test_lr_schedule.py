@@ -15,7 +15,7 @@ def test_warm_up_then_half_cosine_to_the_floor():
     assert f(35) == pytest.approx(0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi / 4)))
     assert f(110) == pytest.approx(0.01) and f(10_000) == pytest.approx(0.01)  # held after decay_steps
     values = [f(s) for s in range(10, 111)]
-    assert all(a >= b for a, b in zip(values, values[1:]))  # never rises after the warm-up
+    assert all(a >= b for a, b in zip(values, values[1:], strict=False))  # never rises after the warm-up
 
 
 def test_edges():
