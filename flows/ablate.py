@@ -1,12 +1,17 @@
-"""``light-hoi ablate RECIPE``: the paper's comparisons from nothing — build the dataset, train the
-evaluator and every (configuration, seed) model, sample the test rows, evaluate, write one table
-per comparison. Wiring only (what each step computes lives in light_model); each step reuses
-what an earlier run of the same recipe made when its inputs are unchanged:
+"""``light-hoi ablate RECIPE``: the paper's comparisons from nothing, in five named steps —
+:func:`build_dataset`, :func:`ready_evaluator`, :func:`train_models`, :func:`sample_sets`,
+:func:`evaluate_sets` — and the tables (:func:`write_tables`). Wiring only: what each step
+computes lives in light_model and the augment flow.
 
-- the dataset: the augment flow's incremental rebuild;
-- the evaluator and each model: reused when its checkpoint names this dataset's lock and the same
-  configuration (a model with fewer steps is resumed);
-- a sample set: reused when its ``made-from.json`` names the same checkpoint sha256 and settings.
+Each step reuses what an earlier run of the same recipe made by one rule (:func:`reusable`): the
+output records what it was made from, and it is kept when that equals what this run would make
+it from:
+
+- the dataset: the augment flow's incremental rebuild (its own item-level reuse);
+- the evaluator: its checkpoint's dataset lock sha256 and configuration;
+- each model: its checkpoint's lock sha256 and configuration (one stopped short of its steps is
+  resumed);
+- a sample set: its ``made-from.json`` (checkpoint sha256, sampler settings, repeats, dataset).
 
 Everything goes under the recipe's ``output``: dataset/, evaluator.pt, runs/, samples/,
 ablation.md, ablation.json. An ``output`` on a store takes the datasets (dataset/, samples/) and
@@ -18,35 +23,123 @@ from __future__ import annotations
 import json
 import shutil
 import time
-from dataclasses import asdict, replace
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Callable
+
+STEPS = ("dataset", "evaluator", "models", "samples", "evaluation")
 
 
-def _train_run(spec, dataset: str, lock_sha: str, config_name: str, seed: int, root: Path, say) -> Path:
+@dataclass(frozen=True)
+class BuiltDataset:
+    """The ablation's dataset after :func:`build_dataset`."""
+
+    location: str
+    lock_sha256: str
+    counts: dict  # the augment flow's counts (sequences, by kind, augmented accepted)
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """What :func:`evaluate_sets` found: each (configuration, guidance mode, subset) -> one
+    table per seed, the ground truth's table per subset, and the subsets' sequence ids."""
+
+    results: dict
+    ground_truth: dict
+    subsets: dict
+
+
+@dataclass(frozen=True)
+class AblationResult:
+    """One ablation run: the tables (``markdown``, written to ``path``), per-claim ``verdicts``
+    (:func:`light_model.evaluate.ablate.claim_verdicts`), and seconds in all and per step."""
+
+    markdown: str
+    path: str
+    seconds: float
+    timings: dict
+    verdicts: dict
+
+
+def reusable(recorded: dict | None, wanted: dict) -> bool:
+    """The reuse rule of every step: an earlier output is kept when what it records it was made
+    from (None: nothing readable) equals what this run would make it from, both as JSON (what a
+    checkpoint's header and ``made-from.json`` keep: a tuple reads back as a list)."""
+    return recorded is not None and json.loads(json.dumps(recorded)) == json.loads(json.dumps(wanted))
+
+
+def build_dataset(spec, runner: str, workers: int | None, say: Callable[[str], None]) -> BuiltDataset:
+    """Step 1: the recipe's dataset, built or brought up to date by the augment flow."""
+    from flows.augment import run_augment
+    from pipeline.shards.dataset import Dataset
+
+    recipe = spec.recipe()
+    r = run_augment(recipe, runner, workers, say=lambda m: None)
+    c = r["counts"]
+    say(f"  {c['sequences']} sequences ({c['by_kind'].get('source', 0)} source, {c['augmented_accepted']} augmented "
+        f"accepted); items computed {r['computed']}, reused {r['reused']}; checks {r['status']}")
+    location = str(recipe.output)
+    return BuiltDataset(location, Dataset.open(location).lock_sha256, c)
+
+
+def ready_evaluator(spec, data: BuiltDataset, root: Path, say: Callable[[str], None]):
+    """Step 2: the text-motion evaluator at ``root/evaluator.pt``, trained unless reusable."""
+    from light_model.evaluate.evaluator import evaluator_config, load_evaluator, train_evaluator
+
+    path = root / "evaluator.pt"
+    config = evaluator_config(spec.evaluator_preset, spec.evaluator_overrides)
+    wanted = {"lock_sha256": data.lock_sha256, "config": asdict(config)}
+    recorded = None
+    if path.is_file():
+        try:
+            ev = load_evaluator(path)
+            recorded = {"lock_sha256": ev.meta["dataset"]["lock_sha256"], "config": asdict(ev.config)}
+        except ValueError:
+            pass
+    if reusable(recorded, wanted):
+        say("  reused")
+        return ev
+    res = train_evaluator(data.location, path, config, say=lambda m: None)
+    say(f"  trained {res.steps} steps in {res.seconds:.0f} s; R-precision top-3 (batch 32) on its training rows "
+        f"{res.r_precision_train[2] if res.r_precision_train else float('nan'):.3f}")
+    return load_evaluator(path)
+
+
+def _train_run(spec, data: BuiltDataset, config_name: str, seed: int, root: Path, say) -> Path:
     from light_model.checkpoint import CHECKPOINT, load_checkpoint
     from light_model.config import train_config
     from light_model.train import train
 
     run_dir = root / "runs" / f"{config_name}-seed{seed}"
     config = train_config(spec.train_preset, spec.train_overrides_for(config_name, seed))
-    ck = run_dir / CHECKPOINT
-    if ck.is_file():
-        c = load_checkpoint(ck)
-        same = c["dataset"]["lock_sha256"] == lock_sha and c["config"] == config.to_dict()
-        if same and c["step"] >= config.optim.steps:
-            say(f"  {run_dir.name}: reused (step {c['step']})")
-            return run_dir
-        if same:
-            say(f"  {run_dir.name}: resuming at step {c['step']}")
-            train(dataset, run_dir, config, resume=True, say=lambda m: None)
-            return run_dir
-        shutil.rmtree(run_dir)
+    wanted = {"lock_sha256": data.lock_sha256, "config": config.to_dict()}
+    recorded, step = None, 0
+    if (run_dir / CHECKPOINT).is_file():
+        try:
+            c = load_checkpoint(run_dir / CHECKPOINT)
+            recorded, step = {"lock_sha256": c["dataset"]["lock_sha256"], "config": c["config"]}, int(c["step"])
+        except ValueError:
+            pass
+    if reusable(recorded, wanted) and step >= config.optim.steps:
+        say(f"  {run_dir.name}: reused (step {step})")
+        return run_dir
+    if reusable(recorded, wanted):
+        say(f"  {run_dir.name}: resuming at step {step}")
+        train(data.location, run_dir, config, resume=True, say=lambda m: None)
+        return run_dir
+    shutil.rmtree(run_dir, ignore_errors=True)
     t0 = time.perf_counter()
-    r = train(dataset, run_dir, config, say=lambda m: None)
-    say(f"  {run_dir.name}: trained {r.step} steps in {time.perf_counter() - t0:.0f} s "
-        f"(validation x0 {r.validation.get('ema_x0', float('nan')) if r.validation else float('nan'):.3f})")
+    r = train(data.location, run_dir, config, say=lambda m: None)
+    x0 = r.validation.get("ema_x0", float("nan")) if r.validation else float("nan")
+    say(f"  {run_dir.name}: trained {r.step} steps in {time.perf_counter() - t0:.0f} s (validation x0 {x0:.3f})")
     return run_dir
+
+
+def train_models(spec, data: BuiltDataset, root: Path, say: Callable[[str], None]) -> dict:
+    """Step 3: every (configuration, seed) model under ``root/runs``; (name, seed) -> run folder."""
+    from light_model.evaluate.ablate import CONFIGS
+
+    return {(name, seed): _train_run(spec, data, name, seed, root, say) for name in CONFIGS for seed in spec.seeds}
 
 
 def _sample_set(spec, dataset: str, run_dir: Path, mode: str, say) -> str:
@@ -61,89 +154,40 @@ def _sample_set(spec, dataset: str, run_dir: Path, mode: str, say) -> str:
     run = load_run(run_dir)
     g = replace(preset(spec.guidance_preset, **spec.guidance_overrides), mode=mode)
     sampler = SamplerConfig(steps=spec.sample_steps, guidance=g)
-    made = {"checkpoint_sha256": run.sha256, "sampler": sampler.to_dict(), "repeats": spec.repeats, "dataset": dataset}
+    wanted = {"checkpoint_sha256": run.sha256, "sampler": sampler.to_dict(), "repeats": spec.repeats, "dataset": dataset}
     fs, root = resolve(out)
     marker = join(root, "made-from.json")
-    if is_file(fs, marker) and json.loads(read_bytes(fs, marker)) == made:
+    recorded = json.loads(read_bytes(fs, marker)) if is_file(fs, marker) else None
+    if reusable(recorded, wanted):
         say(f"  {name}: reused")
         return out
     delete_tree(fs, root)
     r = generate_for_dataset(run, dataset, out, sampler, num=spec.repeats, batch=spec.sample_batch, say=lambda m: None)
-    atomic_write(fs, marker, json.dumps(made, indent=1).encode())
+    atomic_write(fs, marker, json.dumps(wanted, indent=1).encode())
     say(f"  {name}: {r.samples} samples in {r.seconds:.0f} s")
     return out
 
 
-def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], None] = print,
-                 runner: str = "processes", workers: int | None = None, work: str | None = None) -> dict:
-    """Run (or bring up to date) the ablation of ``recipe_path``; returns ``markdown``, ``path``
-    (ablation.md), ``seconds`` and the per-step ``timings``. ``runner``, ``workers``: the
-    dataset build's task runner (as ``light-hoi augment``); ``out`` / ``work``: the recipe's
-    output (a folder or a store URI) and local work folder, overridden."""
-    from flows.augment import run_augment
+def sample_sets(spec, data: BuiltDataset, runs: dict, say: Callable[[str], None]) -> dict:
+    """Step 4: ``spec.repeats`` samples per test row of each sample set (configuration, guidance
+    mode) and seed; (name, mode, seed) -> the sample dataset's location."""
+    from light_model.evaluate.ablate import SAMPLE_SETS
+
+    return {(name, mode, seed): _sample_set(spec, data.location, runs[(name, seed)], mode, say)
+            for name, mode in SAMPLE_SETS for seed in spec.seeds}
+
+
+def evaluate_sets(spec, data: BuiltDataset, samples: dict, evaluator) -> Evaluation:
+    """Step 5: each sample set that a comparison needs, evaluated on each of its subsets of the
+    test rows (all, unseen objects of seen categories, unseen categories), one table per seed."""
     from light_model.evaluate import ablate as A
-    from light_model.evaluate.evaluator import evaluator_config, load_evaluator, train_evaluator
     from light_model.evaluate.table import EvalConfig, evaluate
     from pipeline.shards.dataset import Dataset
 
-    t0 = time.perf_counter()
-    from pipeline.shards.files import atomic_write, resolve
-
-    spec = A.AblationSpec.load(recipe_path)
-    if out or work:
-        spec = spec.with_output(out or spec.output, work)
-    root = spec.work_folder()
-    root.mkdir(parents=True, exist_ok=True)
-    timings = {}
-    recipe = spec.recipe()
-    dataset = str(recipe.output)
-    say(f"1/5 dataset {dataset}")
-    t = time.perf_counter()
-    r = run_augment(recipe, runner, workers, say=lambda m: None)
-    c = r["counts"]
-    say(f"  {c['sequences']} sequences ({c['by_kind'].get('source', 0)} source, {c['augmented_accepted']} augmented "
-        f"accepted); items computed {r['computed']}, reused {r['reused']}; checks {r['status']}")
-    timings["build"] = time.perf_counter() - t
-    ds = Dataset.open(dataset)
-    lock_sha = ds.lock_sha256
-
-    say("2/5 evaluator")
-    t = time.perf_counter()
-    ev_path = root / "evaluator.pt"
-    ev_config = evaluator_config(spec.evaluator_preset, spec.evaluator_overrides)
-    ev = None
-    if ev_path.is_file():
-        try:
-            ev = load_evaluator(ev_path)
-        except ValueError:
-            ev = None
-        if ev is not None and (ev.meta["dataset"]["lock_sha256"] != lock_sha or asdict(ev.config) != asdict(ev_config)):
-            ev = None
-    if ev is None:
-        res = train_evaluator(dataset, ev_path, ev_config, say=lambda m: None)
-        say(f"  trained {res.steps} steps in {res.seconds:.0f} s; R-precision top-3 (batch 32) on its training rows "
-            f"{res.r_precision_train[2] if res.r_precision_train else float('nan'):.3f}")
-        ev = load_evaluator(ev_path)
-    else:
-        say("  reused")
-    timings["evaluator"] = time.perf_counter() - t
-
-    say(f"3/5 models: {len(A.CONFIGS)} configurations x {len(spec.seeds)} seeds, {spec.train_steps} steps each")
-    t = time.perf_counter()
-    runs = {(name, seed): _train_run(spec, dataset, lock_sha, name, seed, root, say)
-            for name in A.CONFIGS for seed in spec.seeds}
-    timings["train"] = time.perf_counter() - t
-
-    say(f"4/5 samples: {spec.repeats} per test row")
-    t = time.perf_counter()
-    samples = {(name, mode, seed): _sample_set(spec, dataset, runs[(name, seed)], mode, say)
-               for name, mode in A.SAMPLE_SETS for seed in spec.seeds}
-    timings["sample"] = time.perf_counter() - t
-
-    say("5/5 evaluation")
-    t = time.perf_counter()
+    ds = Dataset.open(data.location)
     rows = [(sid, split, cat) for b in ds.iter_batches("sequences", ["sequence_id", "split", "object_category", "provenance"])
-            for sid, split, cat, prov in zip(*(b.column(i).to_pylist() for i in range(4))) if prov["kind"] == "source"]
+            for sid, split, cat, prov in zip(*(b.column(i).to_pylist() for i in range(4)), strict=True)
+            if prov["kind"] == "source"]
     subsets = A.unseen_subsets(rows)
     cfg = EvalConfig(rprecision_batch=spec.rprecision_batch)
     cache: dict = {}
@@ -152,24 +196,29 @@ def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], 
     wanted = {(cfg_name, mode, subset) for comp in A.COMPARISONS.values() for _, cfg_name, mode in comp["rows"]
               for subset in comp["subsets"]}
     for cfg_name, mode, subset in sorted(wanted):
-        tables = []
-        for seed in spec.seeds:
-            tab = evaluate(dataset, [str(samples[(cfg_name, mode, seed)])], ev, cfg, say=lambda m: None,
-                           only=subsets[subset], cache=cache)
-            tables.append(tab)
-        results[(cfg_name, mode, subset)] = tables
-        gt[subset] = tables[0]
-    timings["evaluate"] = time.perf_counter() - t
-    command = f"light-hoi ablate {recipe_path}" + (f" --out {out}" if out else "")
+        results[(cfg_name, mode, subset)] = [
+            evaluate(data.location, [str(samples[(cfg_name, mode, seed)])], evaluator, cfg, say=lambda m: None,
+                     only=subsets[subset], cache=cache) for seed in spec.seeds]
+        gt[subset] = results[(cfg_name, mode, subset)][0]
+    return Evaluation(results, gt, subsets)
+
+
+def write_tables(spec, data: BuiltDataset, found: Evaluation, command: str, timings: dict, seconds: float,
+                 evaluator_path: Path) -> AblationResult:
+    """``ablation.md`` (one table per comparison, its verdicts, the command under it) and
+    ``ablation.json`` (every per-seed table, the subsets, verdicts, timings) under the output."""
+    from light_model.evaluate import ablate as A
+    from pipeline.shards.files import atomic_write, resolve
+
+    s = found.subsets
     parts = [f"# Ablations: {spec.name}", "",
-             f"Dataset {dataset}: test rows {len(subsets['all'])} ({len(subsets['in-category'])} unseen objects of seen "
-             f"categories, {len(subsets['cross-category'])} of unseen categories); models {spec.train_preset}, "
+             f"Dataset {data.location}: test rows {len(s['all'])} ({len(s['in-category'])} unseen objects of seen "
+             f"categories, {len(s['cross-category'])} of unseen categories); models {spec.train_preset}, "
              f"{spec.train_steps} steps, seeds {list(spec.seeds)}; {spec.repeats} samples per test row, "
-             f"{spec.sample_steps} DDIM steps, guidance preset {spec.guidance_preset}; evaluator {ev_path}.", ""]
+             f"{spec.sample_steps} DDIM steps, guidance preset {spec.guidance_preset}; evaluator {evaluator_path}.", ""]
     for name in A.COMPARISONS:
-        parts.append(A.comparison_markdown(name, results, gt, command, spec.rprecision_batch))
-    verdicts = {name: A.claim_verdicts(name, results) for name in A.COMPARISONS}
-    seconds = time.perf_counter() - t0
+        parts.append(A.comparison_markdown(name, found.results, found.ground_truth, command, spec.rprecision_batch))
+    verdicts = {name: A.claim_verdicts(name, found.results) for name in A.COMPARISONS}
     parts.append("Timings: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in timings.items()) + f"; total {seconds / 60:.1f} min.")
     md = "\n".join(parts) + "\n"
     path = spec.place("ablation.md")
@@ -177,7 +226,39 @@ def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], 
     atomic_write(fs, md_path, md.encode())
     fs, js_path = resolve(spec.place("ablation.json"))
     atomic_write(fs, js_path, json.dumps({
-        "recipe": str(spec.path), "dataset": dataset, "lock_sha256": lock_sha, "timings": timings, "seconds": seconds,
-        "subsets": {k: sorted(v) for k, v in subsets.items()},
-        "verdicts": verdicts, "results": {"|".join(k): v for k, v in results.items()}}, indent=1).encode())
-    return {"markdown": md, "path": path, "seconds": seconds, "timings": timings, "verdicts": verdicts}
+        "recipe": str(spec.path), "dataset": data.location, "lock_sha256": data.lock_sha256, "timings": timings,
+        "seconds": seconds, "subsets": {k: sorted(v) for k, v in s.items()},
+        "verdicts": verdicts, "results": {"|".join(k): v for k, v in found.results.items()}}, indent=1).encode())
+    return AblationResult(md, path, seconds, timings, verdicts)
+
+
+def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], None] = lambda message: None,
+                 runner: str = "processes", workers: int | None = None, work: str | None = None) -> AblationResult:
+    """Run (or bring up to date) the ablation of ``recipe_path``, step by step (:data:`STEPS`).
+    ``runner``, ``workers``: the dataset build's task runner (as ``light-hoi augment``); ``out`` /
+    ``work``: the recipe's output (a folder or a store URI) and local work folder, overridden."""
+    from light_model.evaluate import ablate as A
+
+    t0 = time.perf_counter()
+    spec = A.AblationSpec.load(recipe_path)
+    if out or work:
+        spec = spec.with_output(out or spec.output, work)
+    root = spec.work_folder()
+    root.mkdir(parents=True, exist_ok=True)
+    timings: dict = {}
+
+    def step(name: str, detail: str, run: Callable):
+        say(f"{STEPS.index(name) + 1}/{len(STEPS)} {name}{detail}")
+        t = time.perf_counter()
+        value = run()
+        timings[name] = time.perf_counter() - t
+        return value
+
+    data = step("dataset", f" {spec.recipe().output}", lambda: build_dataset(spec, runner, workers, say))
+    evaluator = step("evaluator", "", lambda: ready_evaluator(spec, data, root, say))
+    runs = step("models", f": {len(A.CONFIGS)} configurations x {len(spec.seeds)} seeds, {spec.train_steps} steps each",
+                lambda: train_models(spec, data, root, say))
+    samples = step("samples", f": {spec.repeats} per test row", lambda: sample_sets(spec, data, runs, say))
+    found = step("evaluation", "", lambda: evaluate_sets(spec, data, samples, evaluator))
+    command = f"light-hoi ablate {recipe_path}" + (f" --out {out}" if out else "")
+    return write_tables(spec, data, found, command, timings, time.perf_counter() - t0, root / "evaluator.pt")

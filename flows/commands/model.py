@@ -156,8 +156,8 @@ def cmd_ablate(args) -> int:
     from flows.ablate import run_ablation
 
     r = run_ablation(args.recipe, args.out, say=con.say, runner=args.runner, workers=args.workers, work=args.work)
-    con.say(r["markdown"])
-    con.say(f"wrote {r['path']} in {r['seconds'] / 60:.1f} min")
+    con.say(r.markdown)
+    con.say(f"wrote {r.path} in {r.seconds / 60:.1f} min")
     return 0
 
 

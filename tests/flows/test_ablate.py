@@ -98,3 +98,13 @@ def test_an_ablation_onto_a_store_keeps_its_datasets_there(prefect_harness, s3, 
     assert "Token separation" in keys["ablation.md"].decode() and "ablation.json" in keys
     assert "dataset/lock.json" in keys and len([k for k in keys if k.endswith("/made-from.json")]) == 4
     assert (tmp_path / "work" / "evaluator.pt").is_file() and len(list((tmp_path / "work" / "runs").iterdir())) == 3
+
+
+def test_the_one_reuse_rule_compares_what_the_files_keep():
+    from flows.ablate import reusable
+
+    wanted = {"lock_sha256": "ab", "config": {"run": {"val_levels": (50, 250)}, "lr": 3e-3}}
+    assert reusable({"lock_sha256": "ab", "config": {"run": {"val_levels": [50, 250]}, "lr": 3e-3}}, wanted)
+    assert not reusable(None, wanted)  # nothing readable: made again
+    assert not reusable({"lock_sha256": "ac", "config": wanted["config"]}, wanted)  # another dataset
+    assert not reusable({"lock_sha256": "ab", "config": {"run": {"val_levels": [50, 251]}, "lr": 3e-3}}, wanted)
