@@ -121,20 +121,19 @@ class Dataset:
         text = read_bytes(fs, join(root, LOCK_FILE))
         lock = Lock.from_json(text.decode())
         lock_sha = sha256(text)
-        warnings = []
-        info = stats = None
-        if exists(fs, join(root, INFO_FILE)):
-            info = Info.from_json(read_bytes(fs, join(root, INFO_FILE)).decode())
-            if info.lock_sha256 != lock_sha:
-                warnings.append(f"{INFO_FILE}: stale (written for another lock); the build was interrupted while committing")
-        else:
-            warnings.append(f"{INFO_FILE}: missing")
-        if exists(fs, join(root, STATS_FILE)):
-            stats = Stats.from_json(read_bytes(fs, join(root, STATS_FILE)).decode())
-            if stats.lock_sha256 != lock_sha:
-                warnings.append(f"{STATS_FILE}: stale (written for another lock)")
-        else:
-            warnings.append(f"{STATS_FILE}: missing")
+        warnings: list[str] = []
+
+        def summary(name: str, cls, stale: str):  # info.json / stats.json: written after the lock, for it
+            if not exists(fs, join(root, name)):
+                warnings.append(f"{name}: missing")
+                return None
+            found = cls.from_json(read_bytes(fs, join(root, name)).decode())
+            if found.lock_sha256 != lock_sha:
+                warnings.append(f"{name}: stale (written for another lock){stale}")
+            return found
+
+        info = summary(INFO_FILE, Info, "; the build was interrupted while committing")
+        stats = summary(STATS_FILE, Stats, "")
         return Dataset(fs, root, lock, lock_sha, info, stats, warnings)
 
     def files(self, table: str) -> list[FileEntry]:
