@@ -58,6 +58,7 @@ def evaluate(run_dir: Path, ds_path: Path, settings: dict[str, dict], weights: s
     from light_model.evaluate.physical import bone_length_spread as bone_spread
     from light_model.evaluate.physical import second_difference
     from light_model.checkpoint import load_run
+    from light_model.frame import JOINTS
     from light_model.guidance import GuidanceConfig
     from light_model.sample import Condition, Sampler, SamplerConfig
     from light_model.text import TextEncoder
@@ -71,7 +72,7 @@ def evaluate(run_dir: Path, ds_path: Path, settings: dict[str, dict], weights: s
     n = len(items)
     stack = lambda k: torch.stack([it[k] for it in items])  # noqa: E731
     cond = Condition(text, mask, stack("bps"), stack("body_shape"), stack("mask"))
-    truth = run.normaliser.denormalise(stack("x").numpy())[..., :156].reshape(n, 64, 52, 3)
+    truth = run.normaliser.denormalise(stack("x").numpy())[..., JOINTS].reshape(n, 64, 52, 3)
     out = {}
     # one-shot: the network's x0 from the true x0 noised to one level (all tokens), no sampling chain
     for level in (1, 10, 100, 250, 500):
@@ -81,7 +82,7 @@ def evaluate(run_dir: Path, ds_path: Path, settings: dict[str, dict], weights: s
         x_t = run.schedule.add_noise(x0n, torch.randn(x0n.shape, generator=gen), lv[..., :1].expand(n, 64, 195).clone())
         with torch.no_grad():
             pred = run.model(x_t, lv, cond.frame_mask, cond.text, cond.text_mask, cond.bps, cond.body_shape)
-        j = run.normaliser.denormalise(pred.numpy())[..., :156].reshape(n, 64, 52, 3)
+        j = run.normaliser.denormalise(pred.numpy())[..., JOINTS].reshape(n, 64, 52, 3)
         e = np.linalg.norm(j - truth, axis=-1)
         out[f"oneshot@{level}"] = {"joint_error_cm": float(e.mean() * 100), "max_cm": float(e.max() * 100),
                                    "jitter_ratio": float(np.mean([second_difference(a) / max(second_difference(b), 1e-9)
@@ -92,7 +93,7 @@ def evaluate(run_dir: Path, ds_path: Path, settings: dict[str, dict], weights: s
         sampler = Sampler(run.model, run.schedule, SamplerConfig(steps=s["steps"], guidance=GuidanceConfig(**s["guidance"])))
         t0 = time.perf_counter()
         x = sampler.sample(cond, list(range(n))).x0
-        joints = run.normaliser.denormalise(x.numpy())[..., :156].reshape(n, 64, 52, 3)
+        joints = run.normaliser.denormalise(x.numpy())[..., JOINTS].reshape(n, 64, 52, 3)
         err = np.linalg.norm(joints - truth, axis=-1)
         out[name] = {"joint_error_cm": float(err.mean() * 100), "max_cm": float(err.max() * 100),
                      "jitter_ratio": float(np.mean([second_difference(a) / max(second_difference(b), 1e-9)

@@ -1,9 +1,7 @@
 """Training windows streamed from a built dataset's verified shards.
 
-The frame (FACTS §1): 195 numbers = body (the first 22 joints, 66) | hand (the 30 finger joints,
-90, then the 30 hand rotation scalars) | object (6D rotation, 6, then translation, 3), split into
-the three tokens of LIGHT (66 / 120 / 9). Frames are z-normalised with the dataset's
-``stats.json``.
+Each window is frames of :mod:`light_model.frame`'s layout (195 numbers: body, hand, object),
+z-normalised with the dataset's ``stats.json``.
 
 Streaming: opening a :class:`WindowDataset` reads only the light columns of every sequences shard
 (ids, lengths, split, category, kind, acceptance) and the objects' BPS vectors; the per-frame
@@ -26,32 +24,18 @@ import numpy as np
 import pyarrow.compute as pc
 import torch
 
+from light_model.frame import FRAME, frame_features
 from pipeline.shards.columns import to_fixed, to_frames, to_lists
 from pipeline.shards.dataset import Dataset
 from pipeline.shards.reader import open_shard, read_shard
 from pipeline.skeleton import GENDERS  # the one-hot order of the body-shape vector
 from schemas.errors import DatasetError
 
-FRAME = 195
-BODY, HAND, OBJECT = slice(0, 66), slice(66, 186), slice(186, 195)
-MODALITIES = {"body": BODY, "hand": HAND, "object": OBJECT}
 BETAS = 10  # betas kept in the body-shape vector (FACTS §5: 10 betas + gender one-hot = 13)
 STD_FLOOR = 1e-3  # features whose spread is below this are scaled by it (constant features)
 _INDEX_COLUMNS = ["sequence_id", "num_frames", "split", "object_category", "object_id", "provenance", "quality"]
 _WINDOW_COLUMNS = ["joints", "hand_rot", "obj_rot6d", "obj_trans", "contacts", "foot_contacts", "texts", "betas",
                    "gender", "object_id"]
-
-
-def frame_features(joints: np.ndarray, hand_rot: np.ndarray, obj_rot6d: np.ndarray, obj_trans: np.ndarray) -> np.ndarray:
-    """The 195-number frames (T, 195) of a motion: joints (T, 52, 3) or (T, 156), hand_rot (T, 30),
-    obj_rot6d (T, 6), obj_trans (T, 3)."""
-    J = np.asarray(joints, dtype=np.float32).reshape(len(joints), 52 * 3)
-    parts = [J[:, :66], J[:, 66:], np.asarray(hand_rot, np.float32), np.asarray(obj_rot6d, np.float32),
-             np.asarray(obj_trans, np.float32)]
-    for name, p, w in zip(("joints", "joints", "hand_rot", "obj_rot6d", "obj_trans"), parts, (66, 90, 30, 6, 3)):
-        if p.shape != (len(J), w):
-            raise ValueError(f"{name}: expected {len(J)} frames of width {w}, got {p.shape}")
-    return np.concatenate(parts, 1)
 
 
 @dataclass(frozen=True)

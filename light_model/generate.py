@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 from light_model.checkpoint import LoadedRun
-from light_model.data import body_shape, frame_features
+from light_model.data import body_shape
+from light_model.frame import frame_features, frame_parts
 from light_model.sample import Condition, Sampler, SamplerConfig
 from light_model.text import TextEncoder
 from pipeline import metrics
@@ -70,11 +71,9 @@ def frames_to_record(frames: np.ndarray, obj: PreparedObject, query: MeshQuery, 
     """A generated row from denormalised frames (T, 195): joints, hand scalars (clipped at 0, they
     are norms), the 6D rotation made a rotation (Gram-Schmidt), translation; contacts and quality
     measured as for a source row."""
-    T = len(frames)
-    joints = frames[:, :156].reshape(T, 52, 3).astype(np.float32)
-    hand_rot = np.maximum(frames[:, 156:186], 0).astype(np.float32)
-    R = rot6d_to_matrix(frames[:, 186:192].astype(np.float64)).astype(np.float32)
-    t = frames[:, 192:195].astype(np.float32)
+    joints, hand_rot, rot6d, t = frame_parts(frames)
+    joints, hand_rot, t = joints.astype(np.float32), np.maximum(hand_rot, 0).astype(np.float32), t.astype(np.float32)
+    R = rot6d_to_matrix(rot6d.astype(np.float64)).astype(np.float32)
     dist = joint_object_distances(query, joints, R, t)
     quality = Quality(metrics.motion_quality(dist, joints, obj.vertices, R, t, fps, obj))
     texts = [text]

@@ -19,8 +19,8 @@ from __future__ import annotations
 import torch
 
 from light_model.config import LossConfig
-from light_model.data import BODY, FRAME, HAND, OBJECT, Normaliser
-from light_model.model import feature_levels
+from light_model.data import Normaliser
+from light_model.frame import BODY, FRAME, HAND, JOINTS, OBJ_ROT6D, OBJ_TRANS, OBJECT, feature_levels
 from light_model.schedule import NoiseSchedule
 from pipeline.rotation import rot6d_to_matrix_torch
 from pipeline.skeleton import FOOT_JOINTS
@@ -78,7 +78,7 @@ def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normal
     denoise = parts["x0"] if weight is None else masked_mse(pred, x0, mask, slice(0, FRAME), weight)
     p, g = normaliser.denormalise(pred.float()), normaliser.denormalise(x0.float())
     N, L = p.shape[:2]
-    pj, gj = p[..., :156].reshape(N, L, 52, 3), g[..., :156].reshape(N, L, 52, 3)
+    pj, gj = p[..., JOINTS].reshape(N, L, 52, 3), g[..., JOINTS].reshape(N, L, 52, 3)
     pair = mask[:, 1:] * mask[:, :-1]  # (N, L - 1)
     feet = FOOT_JOINTS.tolist()
     c = config
@@ -90,9 +90,9 @@ def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normal
 
     fs = velocity_error(pj[:, :, feet], gj[:, :, feet], pair[..., None] * batch["foot_contacts"][:, 1:].to(pair))
     v = (velocity_error(pj, gj, pair[..., None].expand(N, L - 1, 52)),
-         velocity_error(p[..., 192:195], g[..., 192:195], pair), velocity_error(p[..., 186:192], g[..., 186:192], pair))
+         velocity_error(p[..., OBJ_TRANS], g[..., OBJ_TRANS], pair), velocity_error(p[..., OBJ_ROT6D], g[..., OBJ_ROT6D], pair))
     contacts = batch["contacts"] & batch["mask"][..., None]
-    cont = contact_error(pj, contacts, rot6d_to_matrix_torch(g[..., 186:192]), g[..., 192:195], batch["object_points"].float())
+    cont = contact_error(pj, contacts, rot6d_to_matrix_torch(g[..., OBJ_ROT6D]), g[..., OBJ_TRANS], batch["object_points"].float())
     parts.update(fs=reduce(fs), v=reduce(*v), cont=reduce(cont))
     if c.weighting == "paper":
         loss = denoise + c.fs * parts["fs"] + c.v * parts["v"] + c.cont * parts["cont"]

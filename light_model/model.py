@@ -29,11 +29,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from light_model.frame import FRAME, MERGED, SEPARATE, feature_levels
 from light_model.schedule import NoiseSchedule, ScheduleConfig
 
-FRAME = 195
-SEPARATE = ((0, 66), (66, 186), (186, 195))  # body, hand, object (light_model.data's layout)
-MERGED = ((0, 186), (186, 195))  # human, object
 
 
 @dataclass(frozen=True)
@@ -251,13 +249,6 @@ def token_positions(N: int, T: int, M: int, positions: torch.Tensor | None = Non
     position (``positions`` (N, T), default 0 .. T - 1)."""
     pos = torch.arange(T, device=device)[None].expand(N, T) if positions is None else positions
     return pos[:, :, None].expand(N, T, M).reshape(N, T * M)
-
-
-def feature_levels(levels: torch.Tensor, slices: tuple[tuple[int, int], ...]) -> torch.Tensor:
-    """Per-token values (N, L, M) -> the value of every frame feature (N, L, 195): a token's noise
-    level (or flag) repeated over its columns ``slices``."""
-    widths = torch.tensor([b - a for a, b in slices], device=levels.device)
-    return torch.repeat_interleave(levels, widths, dim=-1)
 
 
 def count_parameters(model: nn.Module) -> int:

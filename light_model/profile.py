@@ -20,7 +20,8 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from light_model.data import FRAME, WindowDataset
+from light_model.data import WindowDataset
+from light_model.frame import FRAME
 from light_model.model import DiffusionForcingTransformer, count_parameters
 
 GPUS = {"A100": 312e12, "H100": 989e12}  # dense bf16 peak FLOP/s

@@ -28,9 +28,8 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 
-from light_model.data import FRAME, MODALITIES
+from light_model.frame import FRAME, MODALITIES, feature_levels
 from light_model.guidance import MODALITY_NAMES, GuidanceConfig, check_delta, combine, guided_steps, pass1_depth
-from light_model.model import feature_levels
 from light_model.schedule import NoiseSchedule, seeded_generator
 
 

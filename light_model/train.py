@@ -53,9 +53,10 @@ import torch
 
 from light_model.checkpoint import CHECKPOINT, newest_checkpoint, write_checkpoint
 from light_model.config import OptimConfig, TrainConfig, config_differences, config_from_dict, train_config, with_overrides
-from light_model.data import FRAME, MODALITIES, ResumableBatchSampler, ResumableSampler, WindowDataset
+from light_model.data import ResumableBatchSampler, ResumableSampler, WindowDataset
+from light_model.frame import FRAME, MODALITIES, feature_levels
 from light_model.loss import denoising_weight, losses
-from light_model.model import DiffusionForcingTransformer, count_parameters, feature_levels
+from light_model.model import DiffusionForcingTransformer, count_parameters
 from light_model.schedule import NoiseSchedule, seeded_generator
 from light_model.text import TextEncoder
 from pipeline.lr_schedule import warmup_cosine

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from light_model.data import (BODY, FRAME, HAND, OBJECT, Normaliser, ResumableSampler, WindowConfig, WindowDataset,
+from light_model.frame import BODY, FRAME, HAND, OBJECT
+from light_model.data import (Normaliser, ResumableSampler, WindowConfig, WindowDataset,
                               body_shape, frame_features)
 from pipeline.records import records_from_table
 from pipeline.rotation import matrix_to_rot6d

@@ -19,12 +19,13 @@ import torch
 import yaml
 
 from conftest import ROOT, write_recipe
-from light_model.data import FRAME, Normaliser
+from light_model.data import Normaliser
+from light_model.frame import FRAME
 from light_model.schedule import NoiseSchedule, ScheduleConfig
 from light_model.checkpoint import CHECKPOINT, load_checkpoint
 from light_model.config import LossConfig, OptimConfig, config_from_dict, train_config
 from light_model.loss import contact_error, denoising_weight, losses, velocity_error
-from light_model.model import feature_levels
+from light_model.frame import feature_levels
 from light_model.train import lr_factor, noisy_input, train
 from pipeline.skeleton import FOOT_JOINTS
 from pipeline.rotation import matrix_to_rot6d, rotation_about_y
