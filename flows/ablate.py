@@ -9,8 +9,8 @@ it from:
 
 - the dataset: the augment flow's incremental rebuild (its own item-level reuse);
 - the evaluator: its checkpoint's dataset lock sha256 and configuration;
-- each model: its checkpoint's lock sha256 and configuration (one stopped short of its steps is
-  resumed);
+- each model: its newest checkpoint that loads, by lock sha256 and the settings that decide the
+  weights (one stopped short of its steps is resumed, one with more trained anew);
 - a sample set: its ``made-from.json`` (checkpoint sha256, sampler settings, repeats, dataset).
 
 Everything goes under the recipe's ``output``: dataset/, evaluator.pt, runs/, samples/,
@@ -106,24 +106,28 @@ def ready_evaluator(spec, data: BuiltDataset, root: Path, say: Callable[[str], N
 
 
 def _train_run(spec, data: BuiltDataset, config_name: str, seed: int, root: Path, say) -> Path:
-    from light_model.checkpoint import CHECKPOINT, load_checkpoint
-    from light_model.config import train_config
+    from light_model.checkpoint import newest_checkpoint
+    from light_model.config import config_from_dict, train_config
     from light_model.train import train
 
     run_dir = root / "runs" / f"{config_name}-seed{seed}"
     config = train_config(spec.train_preset, spec.train_overrides_for(config_name, seed))
-    wanted = {"lock_sha256": data.lock_sha256, "config": config.to_dict()}
+    # what decides the weights (all but where the run stops and the run section): a model of the
+    # same weights and fewer steps is resumed, one of as many reused, any other trained anew
+    wanted = {"lock_sha256": data.lock_sha256, "weights": config.weights_dict()}
     recorded, step = None, 0
-    if (run_dir / CHECKPOINT).is_file():
+    if run_dir.is_dir():
         try:
-            c = load_checkpoint(run_dir / CHECKPOINT)
-            recorded, step = {"lock_sha256": c["dataset"]["lock_sha256"], "config": c["config"]}, int(c["step"])
-        except ValueError:
-            pass
-    if reusable(recorded, wanted) and step >= config.optim.steps:
+            _, c = newest_checkpoint(run_dir)  # a damaged newest copy is passed over for the one before
+            recorded = {"lock_sha256": c["dataset"]["lock_sha256"], "weights": config_from_dict(c["config"]).weights_dict()}
+            step = int(c["step"])
+        except (ValueError, KeyError, TypeError):
+            recorded = None
+    same = reusable(recorded, wanted)
+    if same and step == config.optim.steps:
         say(f"  {run_dir.name}: reused (step {step})")
         return run_dir
-    if reusable(recorded, wanted):
+    if same and step < config.optim.steps:
         say(f"  {run_dir.name}: resuming at step {step}")
         train(data.location, run_dir, config, resume=True, say=lambda m: None)
         return run_dir

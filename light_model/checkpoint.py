@@ -5,7 +5,8 @@ A run folder keeps ``run.keep`` checkpoints: ``checkpoint.pt`` (the newest) and
 takes the newest one that loads (:func:`newest_checkpoint`). A checkpoint is a file of the project's
 one format (:mod:`pipeline.checkpoints`): a JSON header (kind ``run``, format, step, config, the
 dataset's location, lock sha256 and normalisation, the text encoder, code and torch versions, the
-sampler states) and the tensors (weights, EMA, optimiser, LR schedule), read with
+sampler states, the optimiser's and LR schedule's settings) and the tensors (weights, EMA, the
+optimiser's moments), read with
 ``torch.load(weights_only=True)``: a pickle that would run code is refused. Runs saved before that
 format (a torch dict of format 1) still load, named as such. :func:`load_run` is what sampling,
 generation, evaluation and the ablation need of a run, without the trainer.
@@ -79,8 +80,11 @@ def read_run_checkpoint(path: str | os.PathLike) -> CheckpointData:
     """The run checkpoint in file ``path``, with its format (ValueError when it is not one, and
     without running anything when its pickle would: :func:`pipeline.checkpoints.read_checkpoint`)."""
     data = read_checkpoint(path, "run", f"checkpoint {path}", _legacy_format)
-    if data.format not in (1, CHECKPOINT_FORMAT) or "step" not in data.payload:
+    if data.format not in (1, CHECKPOINT_FORMAT):
         raise ValueError(f"checkpoint {path}: a run checkpoint of format {data.format}; this code reads 1 and {CHECKPOINT_FORMAT}")
+    missing = [k for k in ("step", "model", "ema", "config") if k not in data.payload]
+    if missing:
+        raise ValueError(f"checkpoint {path}: damaged: a run checkpoint without {missing}")
     return data
 
 

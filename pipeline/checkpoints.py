@@ -81,7 +81,7 @@ class CheckpointData:
 
     def describe(self) -> str:
         return (f"an older {self.kind} checkpoint of this project (a torch dict of format {self.format}, "
-                "before the JSON header); re-save it to convert" if self.legacy
+                "before the JSON header), read as such" if self.legacy
                 else f"{_a(self.kind)} checkpoint of format {self.format}")
 
 
@@ -96,7 +96,10 @@ def _split(value: Any, path: str, tensors: dict) -> Any:
         name = path or "value"
         if name in tensors:
             raise ValueError(f"checkpoint field {name}: two tensors would share this name")
-        tensors[name] = value.detach().cpu().contiguous()
+        t = value.detach().cpu()
+        if not t.is_contiguous() or t.untyped_storage().nbytes() != t.numel() * t.element_size():
+            t = t.clone(memory_format=torch.contiguous_format)  # a view: its own values only, not its base's
+        tensors[name] = t
         return {_TENSOR: name}
     if isinstance(value, dict):
         if all(isinstance(k, str) for k in value):
@@ -171,8 +174,14 @@ def read_checkpoint(source: str | os.PathLike | bytes, kind: str, what: str,
         if found != kind:
             raise ValueError(f"{what}: {_a(found)} checkpoint, not {_a(kind)} checkpoint")
         used: set = set()
-        payload = _join(skeleton, tensors, used, what)
-        if used != set(tensors) or not isinstance(payload, dict):
+        try:
+            payload = _join(skeleton, tensors, used, what)
+        except (TypeError, ValueError, AttributeError) as exc:
+            message = str(exc) if str(exc).startswith(what) else f"{what}: damaged: its JSON does not read as a checkpoint ({exc})"
+            raise ValueError(message[:300]) from None
+        if not isinstance(payload, dict):
+            raise ValueError(f"{what}: damaged: its payload is {type(payload).__name__}, not a mapping")
+        if used != set(tensors):
             raise ValueError(f"{what}: damaged: it holds tensors its JSON does not name ({sorted(set(tensors) - used)[:3]})")
         return CheckpointData(kind, fmt, payload)
     fmt = legacy_format(raw) if legacy_format is not None and isinstance(raw, dict) else None

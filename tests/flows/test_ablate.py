@@ -108,3 +108,34 @@ def test_the_one_reuse_rule_compares_what_the_files_keep():
     assert not reusable(None, wanted)  # nothing readable: made again
     assert not reusable({"lock_sha256": "ac", "config": wanted["config"]}, wanted)  # another dataset
     assert not reusable({"lock_sha256": "ab", "config": {"run": {"val_levels": [50, 251]}, "lr": 3e-3}}, wanted)
+
+
+def test_a_model_is_reused_resumed_or_trained_anew(tiny_dataset, tmp_path):
+    """_train_run on one (configuration, seed): reused at its steps, resumed from the newest copy
+    that loads when stopped short (a damaged newest copy passed over, the good ones kept), trained
+    anew when the weights' settings change."""
+    from types import SimpleNamespace
+
+    from flows.ablate import BuiltDataset, _train_run
+    from light_model.checkpoint import CHECKPOINT, kept_checkpoints, load_checkpoint
+    from pipeline.shards.dataset import Dataset
+
+    over = {"model": {"width": 32, "ff": 64}, "data": {"length": 24},
+            "optim": {"batch_size": 4, "warmup_steps": 1, "decay_steps": 10},
+            "run": {"val_split": "none", "ckpt_every": 1, "keep": 3}}
+    spec = SimpleNamespace(train_preset="tiny", train_overrides_for=lambda name, seed: {
+        **over, "optim": {**over["optim"], "steps": spec.steps}, "seed": seed})
+    data = BuiltDataset(str(tiny_dataset), Dataset.open(tiny_dataset).lock_sha256, {})
+    said: list[str] = []
+    spec.steps = 2
+    run = _train_run(spec, data, "separate+aug", 0, tmp_path, said.append)
+    assert "trained 2 steps" in said[-1]
+    assert _train_run(spec, data, "separate+aug", 0, tmp_path, said.append) == run and "reused (step 2)" in said[-1]
+    (run / CHECKPOINT).write_bytes(b"damaged")  # the newest copy; checkpoint-00000001.pt is good
+    spec.steps = 3
+    _train_run(spec, data, "separate+aug", 0, tmp_path, said.append)
+    assert "resuming at step 1" in said[-1] and load_checkpoint(run / CHECKPOINT)["step"] == 3
+    assert len(kept_checkpoints(run)) >= 2
+    over["model"]["width"] = 48  # other weights: the run is made again
+    _train_run(spec, data, "separate+aug", 0, tmp_path, said.append)
+    assert "trained 3 steps" in said[-1]

@@ -164,6 +164,12 @@ def test_a_checkpoint_of_another_kind_or_damaged_is_named(three_kinds, tmp_path)
         torch.save(bad, tmp_path / f"{name}.pt")
         with pytest.raises(ValueError, match=match):
             loaders["evaluator"](tmp_path / f"{name}.pt")
+    odd = dict(raw, light_hoi=json.dumps({**header, "payload": {"w": {"$tensor": [1]}, "p": {"$pairs": 3}}}))
+    torch.save(odd, tmp_path / "odd.pt")
+    with pytest.raises(ValueError, match="odd.pt: damaged"):  # a ValueError, so that --resume passes it over
+        loaders["evaluator"](tmp_path / "odd.pt")
+    big = torch.arange(1000.0)
+    assert len(checkpoint_bytes("run", 2, {"w": big[:2]})) == len(checkpoint_bytes("run", 2, {"w": big[:2].clone()}))
     with pytest.raises(TypeError, match="field config/when: date is neither"):
         import datetime
 
