@@ -64,7 +64,8 @@ def evaluate(run_dir: Path, ds_path: Path, settings: dict[str, dict], weights: s
     from light_model.text import TextEncoder
 
     run = load_run(run_dir, weights)
-    ds = WindowDataset(ds_path, WindowConfig(length=64, start="first", kinds="source", shuffle_groups=1))
+    ds = WindowDataset(ds_path, WindowConfig(length=64, start="first", kinds="source", shuffle_groups=1,
+                                             frame=run.config.data.frame), run.normaliser)
     ds.set_epoch(0)
     items = [ds[i] for i in range(len(ds))]
     enc = TextEncoder(run.config.text.encoder, run.config.text.max_tokens)

@@ -24,7 +24,7 @@ import numpy as np
 import pyarrow.compute as pc
 import torch
 
-from light_model.frame import FRAME, frame_features
+from light_model.frame import FRAME, FRAMES_OF_REFERENCE, facing_transform, frame_features, transform_frames
 from pipeline.shards.columns import to_fixed, to_frames, to_lists
 from pipeline.shards.dataset import Dataset
 from pipeline.shards.reader import open_shard, read_shard
@@ -91,6 +91,8 @@ class WindowConfig:
     object_points: int = 256  # surface points of the window's object in its own frame (for the contact loss)
     rank: int = 0  # this process's part of the plan (DDP), of ``world_size`` disjoint parts
     world_size: int = 1
+    frame: str = "world"  # "world": as stored; "canonical": each window turned and moved so that its
+    #                       first frame's root is on the ground-plane origin facing +z (light_model.frame)
 
     def __post_init__(self):
         if not isinstance(self.length, int) or isinstance(self.length, bool) or self.length < 2:
@@ -107,6 +109,8 @@ class WindowConfig:
             raise ValueError(f"data.start: must be 'random' or 'first', got {self.start!r}")
         if not isinstance(self.object_points, int) or self.object_points < 1:
             raise ValueError(f"data.object_points: must be a positive integer, got {self.object_points!r}")
+        if self.frame not in FRAMES_OF_REFERENCE:
+            raise ValueError(f"data.frame: must be one of {FRAMES_OF_REFERENCE}, got {self.frame!r}")
         if not 0 <= self.rank < self.world_size:
             raise ValueError(f"data.rank: must be in [0, {self.world_size}), got {self.rank!r}")
 
@@ -140,7 +144,10 @@ class WindowDataset(torch.utils.data.Dataset):
     and gender one-hot; ``caption`` str (one of the row's texts, drawn per epoch); ``sequence_id``,
     ``start``, ``frames`` (real frames in the window)."""
 
-    def __init__(self, location: str | os.PathLike, config: WindowConfig = WindowConfig()):
+    def __init__(self, location: str | os.PathLike, config: WindowConfig = WindowConfig(),
+                 normaliser: Normaliser | None = None):
+        """``normaliser``: the one to use (a validation set takes its training set's); default: from
+        ``stats.json`` for ``frame: world``, measured on this set's windows for ``canonical``."""
         self.location = str(location)
         self.config = config
         ds = Dataset.open(self.location)
@@ -149,7 +156,6 @@ class WindowDataset(torch.utils.data.Dataset):
         if ds.stats.lock_sha256 != ds.lock_sha256:
             raise DatasetError("stats.json", "stale: written for another lock (the build was interrupted while committing)")
         self.lock_sha256 = ds.lock_sha256
-        self.normaliser = Normaliser.from_stats(ds.stats)
         self._files = ds.files("sequences")
         self.rows = self._index(ds)
         self.bps, self.points = self._objects(ds)
@@ -157,6 +163,34 @@ class WindowDataset(torch.utils.data.Dataset):
         self._open: dict[int, object] = {}
         self._groups: OrderedDict[tuple[int, int], dict] = OrderedDict()
         self._pid = os.getpid()
+        if normaliser is not None:
+            self.normaliser = normaliser
+        elif config.frame == "world":
+            self.normaliser = Normaliser.from_stats(ds.stats)
+        else:
+            self.normaliser = self._window_normaliser()
+
+    def _window(self, frames: np.ndarray, start: int) -> np.ndarray:
+        """The raw frames (n, 195) of the window at ``start``, in the configured frame of reference."""
+        x = frames[start:start + self.config.length]
+        if self.config.frame == "canonical":
+            x = transform_frames(x, *facing_transform(x[0, :156].reshape(52, 3)))
+        return x
+
+    def _window_normaliser(self, max_rows: int = 2000) -> Normaliser:
+        """Per-feature mean and spread of this set's windows (canonical frames), from windows every
+        half length of up to ``max_rows`` rows (evenly spaced), each row group read once."""
+        L = self.config.length
+        rows = self.rows[::max(1, -(-len(self.rows) // max_rows))]
+        total, sq, n = np.zeros(FRAME), np.zeros(FRAME), 0
+        for ref in sorted(rows, key=lambda r: (r.file, r.group, r.row)):
+            frames = self._group(ref.file, ref.group)["frames"][ref.row]
+            for s in range(0, max(1, ref.num_frames - L + 1), max(1, L // 2)):
+                w = self._window(frames, s).astype(np.float64)
+                total, sq, n = total + w.sum(0), sq + (w * w).sum(0), n + len(w)
+        mean = total / n
+        sd = np.sqrt(np.maximum(sq / n - mean * mean, 0.0))
+        return Normaliser(mean.astype(np.float32), np.maximum(sd, STD_FLOOR).astype(np.float32))
 
     # ------------------------------------------------------------------ index
 
@@ -279,7 +313,7 @@ class WindowDataset(torch.utils.data.Dataset):
         frames = [frame_features(j.reshape(-1, 52, 3), h, r, tr) for j, h, r, tr in
                   zip(to_frames(c["joints"], 156), to_frames(c["hand_rot"], 30), to_frames(c["obj_rot6d"], 6),
                       to_frames(c["obj_trans"], 3))]
-        data = {"x": [self.normaliser.normalise(f) for f in frames], "contacts": to_frames(c["contacts"], 52),
+        data = {"frames": frames, "contacts": to_frames(c["contacts"], 52),
                 "foot_contacts": to_frames(c["foot_contacts"], 4),
                 "texts": c["texts"].to_pylist(), "betas": to_lists(c["betas"]), "gender": c["gender"].to_pylist(),
                 "object_id": c["object_id"].to_pylist()}
@@ -294,7 +328,7 @@ class WindowDataset(torch.utils.data.Dataset):
         ref = self._plan.rows[position]
         g = self._group(ref.file, ref.group)
         L, s = self.config.length, int(self._plan.starts[position])
-        x = g["x"][ref.row][s:s + L]
+        x = self.normaliser.normalise(self._window(g["frames"][ref.row], s))
         n = len(x)
         out_x = np.zeros((L, FRAME), np.float32)
         out_x[:n] = x

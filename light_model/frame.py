@@ -53,3 +53,46 @@ def feature_levels(levels: torch.Tensor, slices: tuple[tuple[int, int], ...]) ->
     level (or flag) repeated over its columns ``slices``."""
     widths = torch.tensor([b - a for a, b in slices], device=levels.device)
     return torch.repeat_interleave(levels, widths, dim=-1)
+
+
+# --------------------------------------------------------------------------- the canonical frame
+
+FRAMES_OF_REFERENCE = ("world", "canonical")  # data.frame: as stored, or each window turned to face +z
+
+
+def facing_transform(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The turn about y and the shift that put a pose's root on the ground-plane origin, facing +z:
+    p' = R (p - o). joints (52, 3) of one frame. Returns R (3, 3), o (3,) (o's height is 0, so the
+    ground stays at y = 0). The facing is the horizontal normal of the line across the hips and the
+    shoulders (HumanML3D's); a pose whose line is vertical keeps its heading."""
+    from pipeline.skeleton import JOINT_INDEX as ix
+
+    j = np.asarray(joints, np.float64)
+    if j.shape != (52, 3):
+        raise ValueError(f"joints: expected shape (52, 3), got {j.shape}")
+    across = j[ix["left_hip"]] - j[ix["right_hip"]] + j[ix["left_shoulder"]] - j[ix["right_shoulder"]]
+    forward = np.cross(across, [0.0, 1.0, 0.0])  # left x up: the way the body faces
+    theta = np.arctan2(forward[0], forward[2]) if np.hypot(forward[0], forward[2]) > 1e-9 else 0.0
+    c, s = np.cos(theta), np.sin(theta)
+    R = np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])  # turns (sin theta, 0, cos theta) onto +z
+    return R, np.array([j[0, 0], 0.0, j[0, 2]])
+
+
+def transform_frames(frames: np.ndarray, R: np.ndarray, o: np.ndarray) -> np.ndarray:
+    """Frames (T, 195) moved rigidly: every joint and the object's translation to R (p - o), the
+    object's rotation to R R_obj (its two 6D columns turned by R); the hand scalars are unchanged."""
+    f = np.asarray(frames)
+    if f.ndim != 2 or f.shape[1] != FRAME:
+        raise ValueError(f"frames: expected shape (T, {FRAME}), got {f.shape}")
+    R, o = np.asarray(R, f.dtype), np.asarray(o, f.dtype)
+    out = f.copy()
+    out[:, JOINTS] = ((f[:, JOINTS].reshape(-1, 52, 3) - o) @ R.T).reshape(-1, 156)
+    out[:, OBJ_ROT6D] = (f[:, OBJ_ROT6D].reshape(-1, 2, 3) @ R.T).reshape(-1, 6)
+    out[:, OBJ_TRANS] = (f[:, OBJ_TRANS] - o) @ R.T
+    return out
+
+
+def untransform_frames(frames: np.ndarray, R: np.ndarray, o: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`transform_frames`: p = R^T p' + o."""
+    R = np.asarray(R, np.float64)
+    return transform_frames(frames, R.T, -(R @ np.asarray(o, np.float64)))

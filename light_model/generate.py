@@ -24,7 +24,7 @@ import torch
 
 from light_model.checkpoint import LoadedRun
 from light_model.data import body_shape
-from light_model.frame import frame_features, frame_parts
+from light_model.frame import facing_transform, frame_features, frame_parts, transform_frames, untransform_frames
 from light_model.sample import Condition, Sampler, SamplerConfig
 from light_model.text import TextEncoder
 from pipeline import metrics
@@ -152,14 +152,15 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
     if not isinstance(T, int) or T < 2:
         raise ValueError(f"--frames: must be an integer >= 2, got {T!r}")
     _check_frames(run, T)
-    known_x = None
+    known_x = place = None
     if given is not None:
         if source is None:
             raise ValueError("--given: needs the sequence to take it from (--from-sequence)")
         T = min(T, source.num_frames)
         given_tokens(given, run.model.config.slices, T, 1)  # refuse a bad --given before anything runs
-        known_x = torch.from_numpy(run.normaliser.normalise(frame_features(
-            source.joints[:T], source.hand_rot[:T], matrix_to_rot6d(source.obj_R[:T]), source.obj_t[:T])))
+        frames = frame_features(source.joints[:T], source.hand_rot[:T], matrix_to_rot6d(source.obj_R[:T]), source.obj_t[:T])
+        place = _placement(run, source.joints[0])  # a canonical model works in the source's canonical frame
+        known_x = torch.from_numpy(run.normaliser.normalise(frames if place is None else transform_frames(frames, *place)))
     out = str(out)
     _check_out(out)
     _check_body_dir(fit_body)
@@ -196,11 +197,19 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
         res = sampler_obj.sample(cond, [seed + j for _, j in part])
         evaluations += res.evaluations
         x = run.normaliser.denormalise(res.x0.float().cpu().numpy())
-        for (p, j), xi in zip(part, x):
+        for (p, j), xi in zip(part, x, strict=True):
+            xi = xi if place is None else untransform_frames(xi, *place)  # back where the source is
             records.append(frames_to_record(xi, obj, query, p, fps, {**settings, "seed": seed + j}, recipe_hash))
         say(f"sampled {min(s + batch, len(jobs))}/{len(jobs)}")
     inputs = [InputEntry("object", obj.object_id, obj.object_id, object_origin)]
     return _write_samples(out, records, [obj], inputs, recipe_hash, fit_body, say, evaluations, t0)
+
+
+def _placement(run: LoadedRun, joints0: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """For a model trained in canonical frames (``data.frame: canonical``), the transform of the
+    pose ``joints0`` (52, 3) to its canonical frame (:func:`light_model.frame.facing_transform`);
+    None for a model of world frames."""
+    return facing_transform(joints0) if run.config.data.frame == "canonical" else None
 
 
 def _check_body_dir(model_dir: str | None) -> None:
@@ -331,7 +340,9 @@ def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, s
             res = sampler_obj.sample(cond, [seed + i for _, _, i in part])
             evaluations += res.evaluations
             x = run.normaliser.denormalise(res.x0.float().cpu().numpy())
-            for (r, k, i), p, xi in zip(part, prompts, x):
+            for (r, k, i), p, xi in zip(part, prompts, x, strict=True):
+                place = _placement(run, r.joints[0])
+                xi = xi if place is None else untransform_frames(xi, *place)  # starting where the row starts
                 obj = objects[r.object_id]
                 if obj.object_id not in queries:
                     queries[obj.object_id] = MeshQuery(*obj.solid)

@@ -244,7 +244,7 @@ class Trainer:
         cfg = replace(self.config.data, kinds="source", augmented_share=None, rank=0, world_size=1)
         for name in (("val", "test") if split == "auto" else (split,)):
             try:
-                return WindowDataset(dataset, replace(cfg, split=name))
+                return WindowDataset(dataset, replace(cfg, split=name), self.train_data.normaliser)
             except ValueError as exc:
                 if split != "auto":
                     raise ValueError(f"run.val_split: {exc}") from None
