@@ -3,7 +3,6 @@ run reuses every step; a recipe that cannot make the comparisons is refused in o
 
 import json
 
-import pytest
 import yaml
 
 from flows.cli import main
