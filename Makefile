@@ -6,7 +6,7 @@ unexport PYTHONDONTWRITEBYTECODE
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-fast bench clean
+.PHONY: setup demo test test-fast test-memorise bench clean
 
 setup: $(STAMP)
 
@@ -31,6 +31,10 @@ test: setup
 # the edit loop: everything but the tests marked slow (flow builds, browser, training subprocesses)
 test-fast: setup
 	$(PYTEST) -m "not slow"
+
+# issue 30's memorisation run (about 6 minutes on 2 cores; left out of `make test`)
+test-memorise: setup
+	LIGHT_HOI_MEMORISE=1 $(BIN)/python -m pytest tests/light_model/test_memorise.py
 
 bench: setup
 	$(BIN)/python benchmarks/bench_shards.py

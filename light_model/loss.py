@@ -7,6 +7,8 @@ reductions.
   translation and 6D rotation), the squared difference of predicted and true frame differences;
 - :func:`contact_error`: L_cont, the squared distance of joints in ground-truth contact to the
   object's surface points placed by the true pose;
+- :func:`bone_error`: L_bone (``loss.bone``, off by default; not in the paper), the squared
+  difference of predicted and true bone lengths;
 - :func:`denoising_weight`: the per-feature weight that makes the x0 error the MSE of what the
   heads predict (x0 or v);
 - :func:`losses`: the weighted sum and its parts.
@@ -23,7 +25,7 @@ from light_model.data import Normaliser
 from light_model.frame import BODY, FRAME, HAND, JOINTS, OBJ_ROT6D, OBJ_TRANS, OBJECT, feature_levels
 from light_model.schedule import NoiseSchedule
 from pipeline.rotation import rot6d_to_matrix_torch
-from pipeline.skeleton import FOOT_JOINTS
+from pipeline.skeleton import BONES, FOOT_JOINTS
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, cols: slice,
@@ -98,7 +100,20 @@ def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normal
         loss = denoise + c.fs * parts["fs"] + c.v * parts["v"] + c.cont * parts["cont"]
     else:
         loss = (parts["body"] + parts["hand"] + 0.6 * parts["object"] + 0.3 * parts["cont"] + 0.8 * parts["fs"] / 2) / 1.6
+    if c.bone > 0:  # only when asked: a length's gradient is undefined where two joints meet
+        parts["bone"] = reduce(bone_error(pj, gj, mask))
+        loss = loss + c.bone * parts["bone"]
     return {"loss": loss, **parts}
+
+
+def bone_error(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per sample: the sum over real frames (mask (N, L)) and the 51 bones of (|p_j - p_parent| -
+    |g_j - g_parent|)^2, and the number of terms. pred, target (N, L, 52, 3) joints in metres.
+    Returns ((N,), (N,))."""
+    child, parent = BONES[:, 0].tolist(), BONES[:, 1].tolist()
+    length = lambda j: ((j[:, :, child] - j[:, :, parent]).pow(2).sum(-1) + 1e-12).sqrt()  # noqa: E731  (N, L, 51)
+    e = (length(pred) - length(target)).pow(2) * mask[..., None]
+    return e.reshape(len(e), -1).sum(1), mask.sum(1) * len(child)
 
 
 def denoising_weight(prediction: str, schedule: NoiseSchedule, levels: torch.Tensor,

@@ -136,6 +136,19 @@ def test_losses_count_real_frames_only_and_weight_as_the_paper():
     zero = losses(x0, x0, batch, IDENTITY, c)
     assert float(zero["x0"]) == 0 and float(zero["fs"]) == 0 and float(zero["v"]) == 0 and float(zero["cont"]) > 0
     torch.testing.assert_close(zero["loss"], c.cont * zero["cont"])
+    # the bone term (off by default: not in the parts): over real frames and the 51 (child, parent)
+    # bones, the mean squared difference of the lengths, by hand
+    assert "bone" not in out
+    boned = losses(pred, x0, batch, IDENTITY, replace(c, bone=10.0))
+    from pipeline.skeleton import PARENTS
+
+    def length(J, n, t, j):
+        return (J[n, t, 3 * j:3 * j + 3] - J[n, t, 3 * int(PARENTS[j]):3 * int(PARENTS[j]) + 3]).norm()
+
+    bone = torch.stack([(length(P, n, t, j) - length(G, n, t, j)) ** 2 for n in range(N) for t in range(L)
+                        if mask[n, t] for j in range(1, 52)]).mean()
+    torch.testing.assert_close(boned["bone"].double(), bone, rtol=1e-4, atol=1e-9)
+    torch.testing.assert_close(boned["loss"], out["loss"] + 10.0 * boned["bone"])
 
 
 def test_the_v_loss_is_the_mse_of_v():
