@@ -1,7 +1,8 @@
 """Training windows streamed from a built dataset's verified shards.
 
 Each window is frames of :mod:`light_model.frame`'s layout (195 numbers: body, hand, object),
-z-normalised with the dataset's ``stats.json``.
+z-normalised with the dataset's ``stats.json`` (``data.frame: world``), or moved to its canonical
+frame and z-normalised with statistics measured on such windows (``canonical``).
 
 Streaming: opening a :class:`WindowDataset` reads only the light columns of every sequences shard
 (ids, lengths, split, category, kind, acceptance) and the objects' BPS vectors; the per-frame
@@ -24,7 +25,7 @@ import numpy as np
 import pyarrow.compute as pc
 import torch
 
-from light_model.frame import FRAME, FRAMES_OF_REFERENCE, facing_transform, frame_features, transform_frames
+from light_model.frame import FRAME, FRAMES_OF_REFERENCE, JOINTS, facing_transform, frame_features, transform_frames
 from pipeline.shards.columns import to_fixed, to_frames, to_lists
 from pipeline.shards.dataset import Dataset
 from pipeline.shards.reader import open_shard, read_shard
@@ -174,7 +175,7 @@ class WindowDataset(torch.utils.data.Dataset):
         """The raw frames (n, 195) of the window at ``start``, in the configured frame of reference."""
         x = frames[start:start + self.config.length]
         if self.config.frame == "canonical":
-            x = transform_frames(x, *facing_transform(x[0, :156].reshape(52, 3)))
+            x = transform_frames(x, *facing_transform(x[0, JOINTS].reshape(52, 3)))
         return x
 
     def _window_normaliser(self, max_rows: int = 2000) -> Normaliser:
