@@ -76,10 +76,11 @@ def newest_checkpoint(run_dir: str | os.PathLike, say: Callable[[str], None] | N
     raise ValueError(f"--resume: no checkpoint of {run_dir} loads ({problems[0]})")
 
 
-def read_run_checkpoint(path: str | os.PathLike) -> CheckpointData:
-    """The run checkpoint in file ``path``, with its format (ValueError when it is not one, and
-    without running anything when its pickle would: :func:`pipeline.checkpoints.read_checkpoint`)."""
-    data = read_checkpoint(path, "run", f"checkpoint {path}", _legacy_format)
+def read_run_checkpoint(path: str | os.PathLike, raw: bytes | None = None) -> CheckpointData:
+    """The run checkpoint in file ``path`` (or ``raw``, that file's bytes already read), with its
+    format (ValueError when it is not one, and without running anything when its pickle would:
+    :func:`pipeline.checkpoints.read_checkpoint`)."""
+    data = read_checkpoint(path if raw is None else raw, "run", f"checkpoint {path}", _legacy_format)
     if data.format not in (1, CHECKPOINT_FORMAT):
         raise ValueError(f"checkpoint {path}: a run checkpoint of format {data.format}; this code reads 1 and {CHECKPOINT_FORMAT}")
     missing = [k for k in ("step", "model", "ema", "config") if k not in data.payload]
@@ -124,7 +125,8 @@ def load_run(run_dir: str | os.PathLike, weights: str = "ema", device: str | tor
     path = path / CHECKPOINT if path.is_dir() else path
     if not path.is_file():
         raise ValueError(f"--ckpt: no checkpoint at {path}")
-    data = read_run_checkpoint(path)
+    raw = path.read_bytes()  # read once: what is loaded is what is hashed
+    data = read_run_checkpoint(path, raw)
     ckpt = data.payload
     try:
         config = config_from_dict(ckpt["config"])
@@ -133,7 +135,7 @@ def load_run(run_dir: str | os.PathLike, weights: str = "ema", device: str | tor
     except (KeyError, RuntimeError, TypeError) as exc:
         raise ValueError(f"checkpoint {path}: incompatible with this code ({type(exc).__name__}: {str(exc)[:200]})") from None
     norm = Normaliser(np.asarray(ckpt["normaliser"]["mean"], np.float32), np.asarray(ckpt["normaliser"]["std"], np.float32))
-    sha = hashlib.sha256(path.read_bytes()).hexdigest()
+    sha = hashlib.sha256(raw).hexdigest()
     return LoadedRun(model.to(device).eval(), NoiseSchedule(config.schedule), norm, config, path, sha,
                      int(ckpt["step"]), weights, str(ckpt["dataset"]["location"]),
                      data.describe() if data.legacy else None)

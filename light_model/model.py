@@ -33,7 +33,6 @@ from light_model.frame import FRAME, MERGED, SEPARATE, feature_levels
 from light_model.schedule import NoiseSchedule, ScheduleConfig
 
 
-
 @dataclass(frozen=True)
 class ModelConfig:
     layers: int = 8  # transformer layers (FACTS §5)

@@ -101,12 +101,13 @@ def _split(value: Any, path: str, tensors: dict) -> Any:
             t = t.clone(memory_format=torch.contiguous_format)  # a view: its own values only, not its base's
         tensors[name] = t
         return {_TENSOR: name}
+    child = lambda key: f"{path}/{key}" if path else str(key)  # noqa: E731  (the tensor names: payload paths)
     if isinstance(value, dict):
         if all(isinstance(k, str) for k in value):
-            return {k: _split(v, f"{path}/{k}" if path else k, tensors) for k, v in value.items()}
-        return {_PAIRS: [[k, _split(v, f"{path}/{k}" if path else str(k), tensors)] for k, v in value.items()]}
+            return {k: _split(v, child(k), tensors) for k, v in value.items()}
+        return {_PAIRS: [[k, _split(v, child(k), tensors)] for k, v in value.items()]}
     if isinstance(value, (list, tuple)):
-        return [_split(v, f"{path}/{i}" if path else str(i), tensors) for i, v in enumerate(value)]
+        return [_split(v, child(i), tensors) for i, v in enumerate(value)]
     if value is None or isinstance(value, (bool, int, float, str)):
         return value
     raise TypeError(f"checkpoint field {path or '<top>'}: {type(value).__name__} is neither a tensor nor a plain value")
@@ -131,7 +132,7 @@ def _join(value: Any, tensors: dict, used: set, where: str) -> Any:
 def checkpoint_bytes(kind: str, format: int, payload: dict) -> bytes:
     """The bytes of a checkpoint file: a torch file holding exactly two entries, ``light_hoi`` (a
     JSON string: ``kind``, ``format`` and ``payload`` with each tensor replaced by a reference)
-    and ``tensors`` (a flat dict, name -> tensor, names the payload's paths: ``model/blocks.0.attn.weight``).
+    and ``tensors`` (a flat dict, name -> tensor, names the payload's paths: ``model/layers.0.self_attn.q.weight``).
     Tensors are moved to the CPU. TypeError naming the field that is neither a tensor nor a plain
     value. The same payload gives the same bytes."""
     import json

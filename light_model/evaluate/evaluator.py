@@ -315,7 +315,8 @@ def load_evaluator(path: str | os.PathLike) -> Evaluator:
     if not p.is_file():
         raise ValueError(f"--evaluator: no evaluator checkpoint at {p}")
     # weights only: a pickle that would run code is refused
-    data = read_checkpoint(p, "evaluator", f"--evaluator {p}",
+    raw = p.read_bytes()  # read once: what is loaded is what is hashed
+    data = read_checkpoint(raw, "evaluator", f"--evaluator {p}",
                            lambda raw: 1 if raw.get("format") == _LEGACY_FORMAT else None)
     if data.format not in (1, FORMAT):
         raise ValueError(f"--evaluator {p}: an evaluator checkpoint of format {data.format}; this code reads 1 and {FORMAT}")
@@ -333,7 +334,7 @@ def load_evaluator(path: str | os.PathLike) -> Evaluator:
         raise ValueError(f"--evaluator {p}: its text encoder gave width {ckpt['text_dim']}, "
                          f"{config.text_encoder!r} gives {enc.dim} here")
     meta = {"dataset": ckpt["dataset"], "code_version": ckpt["code_version"], "training": ckpt.get("training"),
-            "sha256": hashlib.sha256(p.read_bytes()).hexdigest(), "path": str(p),
+            "sha256": hashlib.sha256(raw).hexdigest(), "path": str(p),
             "older": data.describe() if data.legacy else None}
     return Evaluator(config, model, np.asarray(ckpt["feature_mean"], np.float32),
                      np.asarray(ckpt["feature_std"], np.float32), enc, meta)
