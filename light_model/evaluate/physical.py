@@ -57,8 +57,10 @@ def real_frames(frame_mask: np.ndarray | None, T: int) -> np.ndarray:
 def sequence_physical(joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, query: MeshQuery,
                       vertices: np.ndarray, fps: float, config: PhysicalConfig = PhysicalConfig(),
                       frame_mask: np.ndarray | None = None) -> tuple[dict[str, float], np.ndarray]:
-    """The per-sequence metrics ``{"fsr", "penetration", "contact"}`` and the (T', 52) signed
-    joint–object distances they were measured on (T' real frames), for contact matching.
+    """The per-sequence metrics ``{"fsr", "penetration", "contact", "jitter", "bones"}`` and the
+    (T', 52) signed joint–object distances they were measured on (T' real frames), for contact
+    matching. ``jitter``: the mean |second difference| of the joints in mm per frame²
+    (:func:`second_difference`); ``bones``: the bone-length spread in mm (:func:`bone_length_spread`).
 
     joints (T, 52, 3) world; obj_R (T, 3, 3), obj_t (T, 3) the object's pose; ``query`` /
     ``vertices`` (V, 3) the object's mesh in its own frame; ``frame_mask`` (T,) the real frames
@@ -82,7 +84,8 @@ def sequence_physical(joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, 
     else:
         pen = metrics.penetration_joints(dist, drop_last=PUBLIC_PENETRATION_DROP)
     contact = metrics.contact_ratio(dist, config.contact_threshold) if dist.size else 0.0
-    return {"fsr": fsr, "penetration": pen, "contact": contact}, dist
+    return {"fsr": fsr, "penetration": pen, "contact": contact, "jitter": 1000 * second_difference(J),
+            "bones": 1000 * bone_length_spread(J) if len(J) else 0.0}, dist
 
 
 def contact_matching(reference_distances: np.ndarray, distances: np.ndarray,

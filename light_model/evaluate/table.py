@@ -1,7 +1,7 @@
 """Samples folders against a ground truth, in the layout of the paper's Table 1: R-precision
 top-1/2/3 (at the batch size printed beside it), FID, MM-Dist, Diversity, Multimodality, FSR,
-penetration, contact ratio and frame-wise contact matching, each mean ± 95% confidence interval
-over repeats.
+penetration, contact ratio, frame-wise contact matching, and (not in the paper's table) the raw
+output's jitter and bone-length spread, each mean ± 95% confidence interval over repeats.
 
 A repeat is one sample per ground-truth sequence: a samples folder made with ``num`` samples per
 reference holds ``num`` repeats (sample r of every reference is repeat r). R-precision batches and
@@ -31,10 +31,11 @@ from light_model.evaluate.motions import EvalMotion, read_motions
 from light_model.evaluate.physical import PhysicalConfig, contact_matching
 
 METRICS = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality", "fsr", "penetration", "contact",
-           "c_prec", "c_rec", "c_f1", "ch_prec", "ch_rec", "ch_f1")
+           "jitter", "bones", "c_prec", "c_rec", "c_f1", "ch_prec", "ch_rec", "ch_f1")
+PHYSICAL = ("fsr", "penetration", "contact", "jitter", "bones")  # per sequence (physical.sequence_physical)
 HEADERS = {"top1": "Top 1", "top2": "Top 2", "top3": "Top 3", "fid": "FID ↓", "mm_dist": "MM Dist ↓",
            "diversity": "Diversity →", "multimodality": "MModality ↑", "fsr": "FSR ↓", "penetration": "Pene ↓",
-           "contact": "Contact →", "c_prec": "C_prec", "c_rec": "C_rec", "c_f1": "C_F1", "ch_prec": "CH_prec",
+           "contact": "Contact →", "jitter": "Jitter ↓", "bones": "Bones ↓", "c_prec": "C_prec", "c_rec": "C_rec", "c_f1": "C_F1", "ch_prec": "CH_prec",
            "ch_rec": "CH_rec", "ch_f1": "CH_F1"}
 
 
@@ -103,7 +104,7 @@ def _distribution(ev: Evaluator, gt_emb: np.ndarray, emb: np.ndarray, captions: 
 def _physical(motions: list[EvalMotion], refs: dict[str, EvalMotion], itself: bool = False) -> dict[str, float]:
     """Means over ``motions`` of the per-sequence metrics, and of the contact matching against
     each one's reference in ``refs`` (``itself``: against the motion itself, the ground-truth row)."""
-    out = {k: float(np.mean([m.physical[k] for m in motions])) for k in ("fsr", "penetration", "contact")}
+    out = {k: float(np.mean([m.physical[k] for m in motions])) for k in PHYSICAL}
     pairs = [(m, m if itself else refs.get(m.reference)) for m in motions]
     cm = [contact_matching(ref.distances, m.distances) for m, ref in pairs if ref is not None]
     if cm:
@@ -224,7 +225,8 @@ def markdown(table: dict, columns: tuple[str, ...] = METRICS, title: str | None 
               f"(sha256 {str(table['evaluator']['sha256'])[:12]}); R-precision batch {b}; repeats: "
               + ", ".join(f"{r['name']} {r['repeats']}" for r in table["rows"])
               + f"; FSR {c['physical']['skating']}, penetration {c['physical']['penetration']}, contact "
-              f"< {c['physical']['contact_threshold']} m; ± is the 95% interval over repeats."]
+              f"< {c['physical']['contact_threshold']} m; jitter (mean |second difference| of the joints, "
+              "mm/frame²) and bones (bone-length spread, mm) raw; ± is the 95% interval over repeats."]
     for r in table["rows"]:
         for n in r["notes"]:
             lines.append(f"- {r['name']}: {n}")

@@ -13,7 +13,7 @@ from light_model.evaluate.physical import PhysicalConfig, contact_matching, sequ
 from pipeline import metrics
 from pipeline.contacts import MeshQuery
 from pipeline.rotation import rotation_about_y
-from pipeline.skeleton import HAND_JOINTS
+from pipeline.skeleton import BONES, HAND_JOINTS
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +62,24 @@ def test_a_sliding_foot_gives_its_known_skating_ratio(cube):
     J[:, :, 1] = 0.02
     J[:, :, 0] = x[:, None] * 0.5  # 1.5 cm / frame: under both thresholds
     assert sequence_physical(J, R, t, q, v, 30.0)[0]["fsr"] == 0.0
+
+
+def test_jitter_and_bone_spread_have_their_known_values(cube):
+    v, f, q = cube
+    T, a = 30, 0.002  # every joint's x accelerates by 2 mm per frame²: y and z never move
+    rng = np.random.default_rng(3)
+    rest = rng.normal(0.0, 0.3, (52, 3)) + [5.0, 1.0, 0.0]
+    J = np.repeat(rest[None], T, 0)
+    J[:, :, 0] += 0.5 * a * np.arange(T)[:, None] ** 2
+    R, t = _pose(T)
+    m, _ = sequence_physical(J, R, t, q, v, 30.0)
+    assert m["jitter"] == pytest.approx(1000 * a / 3)  # mm per frame², a mean over x, y, z
+    assert m["bones"] == pytest.approx(0.0, abs=1e-9)  # translating the skeleton keeps its bones
+    scale = 1.0 + 0.01 * rng.standard_normal(T)  # the skeleton scaled about its root each frame
+    Js = rest[0] + (rest - rest[0])[None] * scale[:, None, None]
+    lengths = np.linalg.norm(rest[BONES[:, 0]] - rest[BONES[:, 1]], axis=-1)
+    m, _ = sequence_physical(Js, R, t, q, v, 30.0)
+    assert m["bones"] == pytest.approx(1000 * lengths.mean() * scale.std(), rel=1e-9)
 
 
 def test_padding_never_changes_a_metric(cube):
