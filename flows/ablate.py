@@ -59,6 +59,7 @@ class AblationResult:
     seconds: float
     timings: dict
     verdicts: dict
+    plateaus: dict  # model run name -> light_model.evaluate.ablate.plateau's dict
 
 
 def reusable(recorded: dict | None, wanted: dict) -> bool:
@@ -140,10 +141,12 @@ def _train_run(spec, data: BuiltDataset, config_name: str, seed: int, root: Path
 
 
 def train_models(spec, data: BuiltDataset, root: Path, say: Callable[[str], None]) -> dict:
-    """Step 3: every (configuration, seed) model under ``root/runs``; (name, seed) -> run folder."""
-    from light_model.evaluate.ablate import CONFIGS
+    """Step 3: every (configuration, seed) model the recipe's comparisons need, under ``root/runs``;
+    (name, seed) -> run folder."""
+    from light_model.evaluate.ablate import needed
 
-    return {(name, seed): _train_run(spec, data, name, seed, root, say) for name in CONFIGS for seed in spec.seeds}
+    return {(name, seed): _train_run(spec, data, name, seed, root, say)
+            for name in needed(spec.comparisons)[0] for seed in spec.seeds}
 
 
 def _sample_set(spec, dataset: str, run_dir: Path, mode: str, say) -> str:
@@ -175,10 +178,10 @@ def _sample_set(spec, dataset: str, run_dir: Path, mode: str, say) -> str:
 def sample_sets(spec, data: BuiltDataset, runs: dict, say: Callable[[str], None]) -> dict:
     """Step 4: ``spec.repeats`` samples per test row of each sample set (configuration, guidance
     mode) and seed; (name, mode, seed) -> the sample dataset's location."""
-    from light_model.evaluate.ablate import SAMPLE_SETS
+    from light_model.evaluate.ablate import needed
 
     return {(name, mode, seed): _sample_set(spec, data.location, runs[(name, seed)], mode, say)
-            for name, mode in SAMPLE_SETS for seed in spec.seeds}
+            for name, mode in needed(spec.comparisons)[1] for seed in spec.seeds}
 
 
 def evaluate_sets(spec, data: BuiltDataset, samples: dict, evaluator) -> Evaluation:
@@ -197,8 +200,8 @@ def evaluate_sets(spec, data: BuiltDataset, samples: dict, evaluator) -> Evaluat
     cache: dict = {}
     results: dict = {}
     gt: dict = {}
-    wanted = {(cfg_name, mode, subset) for comp in A.COMPARISONS.values() for _, cfg_name, mode in comp["rows"]
-              for subset in comp["subsets"]}
+    wanted = {(cfg_name, mode, subset) for name in spec.comparisons for _, cfg_name, mode in A.COMPARISONS[name]["rows"]
+              for subset in A.COMPARISONS[name]["subsets"]}
     for cfg_name, mode, subset in sorted(wanted):
         results[(cfg_name, mode, subset)] = [
             evaluate(data.location, [str(samples[(cfg_name, mode, seed)])], evaluator, cfg, say=lambda m: None,
@@ -207,12 +210,16 @@ def evaluate_sets(spec, data: BuiltDataset, samples: dict, evaluator) -> Evaluat
     return Evaluation(results, gt, subsets)
 
 
-def write_tables(spec, data: BuiltDataset, found: Evaluation, command: str, timings: dict, seconds: float,
-                 evaluator_path: Path) -> AblationResult:
-    """``ablation.md`` (one table per comparison, its verdicts, the command under it) and
-    ``ablation.json`` (every per-seed table, the subsets, verdicts, timings) under the output."""
+def write_tables(spec, data: BuiltDataset, found: Evaluation, runs: dict, command: str, timings: dict,
+                 seconds: float, evaluator_path: Path) -> AblationResult:
+    """``ablation.md`` (one table per comparison, its verdicts, the command under it, whether its
+    models reached their plateau; then each model's validation record) and ``ablation.json``
+    (every per-seed table, the subsets, verdicts, plateaus, timings) under the output."""
     from light_model.evaluate import ablate as A
+    from light_model.train import validations
     from pipeline.shards.files import atomic_write, resolve
+
+    plateaus = {run_dir.name: A.plateau(validations(run_dir)) for run_dir in runs.values()}
 
     s = found.subsets
     parts = [f"# Ablations: {spec.name}", "",
@@ -220,9 +227,15 @@ def write_tables(spec, data: BuiltDataset, found: Evaluation, command: str, timi
              f"categories, {len(s['cross-category'])} of unseen categories); models {spec.train_preset}, "
              f"{spec.train_steps} steps, seeds {list(spec.seeds)}; {spec.repeats} samples per test row, "
              f"{spec.sample_steps} DDIM steps, guidance preset {spec.guidance_preset}; evaluator {evaluator_path}.", ""]
-    for name in A.COMPARISONS:
+    for name in spec.comparisons:
         parts.append(A.comparison_markdown(name, found.results, found.ground_truth, command, spec.rprecision_batch))
-    verdicts = {name: A.claim_verdicts(name, found.results) for name in A.COMPARISONS}
+        used = {cfg for _, cfg, _ in A.COMPARISONS[name]["rows"]}
+        short = sorted(f"{c}-seed{seed}" for (c, seed) in runs if c in used
+                       and plateaus[f"{c}-seed{seed}"]["reached"] is not True)
+        parts += [f"Its models at their plateau: {'all' if not short else 'not ' + ', '.join(short)} "
+                  "(see Models below).", ""]
+    parts.append(A.plateau_markdown(plateaus))
+    verdicts = {name: A.claim_verdicts(name, found.results) for name in spec.comparisons}
     parts.append("Timings: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in timings.items()) + f"; total {seconds / 60:.1f} min.")
     md = "\n".join(parts) + "\n"
     path = spec.place("ablation.md")
@@ -232,8 +245,9 @@ def write_tables(spec, data: BuiltDataset, found: Evaluation, command: str, timi
     atomic_write(fs, js_path, json.dumps({
         "recipe": str(spec.path), "dataset": data.location, "lock_sha256": data.lock_sha256, "timings": timings,
         "seconds": seconds, "subsets": {k: sorted(v) for k, v in s.items()},
-        "verdicts": verdicts, "results": {"|".join(k): v for k, v in found.results.items()}}, indent=1).encode())
-    return AblationResult(md, path, seconds, timings, verdicts)
+        "verdicts": verdicts, "plateaus": plateaus, "results": {"|".join(k): v for k, v in found.results.items()}},
+        indent=1).encode())
+    return AblationResult(md, path, seconds, timings, verdicts, plateaus)
 
 
 def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], None] = lambda message: None,
@@ -260,9 +274,10 @@ def run_ablation(recipe_path: str, out: str | None = None, say: Callable[[str], 
 
     data = step("dataset", f" {spec.recipe().output}", lambda: build_dataset(spec, runner, workers, say))
     evaluator = step("evaluator", "", lambda: ready_evaluator(spec, data, root, say))
-    runs = step("models", f": {len(A.CONFIGS)} configurations x {len(spec.seeds)} seeds, {spec.train_steps} steps each",
+    configs = A.needed(spec.comparisons)[0]
+    runs = step("models", f": {len(configs)} configurations x {len(spec.seeds)} seeds, {spec.train_steps} steps each",
                 lambda: train_models(spec, data, root, say))
     samples = step("samples", f": {spec.repeats} per test row", lambda: sample_sets(spec, data, runs, say))
     found = step("evaluation", "", lambda: evaluate_sets(spec, data, samples, evaluator))
     command = f"light-hoi ablate {recipe_path}" + (f" --out {out}" if out else "")
-    return write_tables(spec, data, found, command, timings, time.perf_counter() - t0, root / "evaluator.pt")
+    return write_tables(spec, data, found, runs, command, timings, time.perf_counter() - t0, root / "evaluator.pt")

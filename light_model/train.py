@@ -516,6 +516,21 @@ def _truncate_log(path: Path, step: int) -> None:
     _write_text(path, "".join(ln + "\n" for ln in keep))
 
 
+def validations(run_dir: str | os.PathLike, key: str = "ema_x0") -> list[tuple[int, float]]:
+    """A run's logged validations, [(step, ``key``)] in step order (``ema_x0``: the masked x0 error
+    of the EMA weights); empty when the run never validated. Lines a kill cut short are skipped."""
+    path = Path(run_dir) / "metrics.jsonl"
+    out = {}
+    for ln in path.read_text().splitlines() if path.exists() else ():
+        try:
+            r = json.loads(ln)
+            if r.get("kind") == "validation" and key in r:
+                out[int(r["step"])] = float(r[key])  # a resumed run's repeat of a step: the last one logged
+        except (ValueError, TypeError, AttributeError):
+            continue
+    return sorted(out.items())
+
+
 def tensorboard_writer(run_dir: Path):
     """A TensorBoard SummaryWriter on ``run_dir/tensorboard`` when the tensorboard package is
     installed, else None (the JSONL log is always written)."""

@@ -275,10 +275,20 @@ _SLOW_FIXTURES = {"prefect_harness", "augmented_dataset", "browser"}  # a flow b
 
 
 def pytest_collection_modifyitems(config, items):
-    """Tests that need a flow build or a browser are slow (``make test-fast`` leaves them out)."""
+    """Tests that need a flow build or a browser are slow (``make test-fast`` leaves them out).
+    The order files are handed to xdist workers in (``make test`` runs ``--dist loadfile
+    --no-loadscope-reorder``): files with a test marked ``first`` (the longest: minutes on one
+    core) come first, so that one worker starts them while the other works through the rest; then
+    the files with the most tests (xdist's own default order)."""
     for item in items:
         if _SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
+    files: dict[str, list] = {}
+    for item in items:
+        files.setdefault(item.nodeid.split("::")[0], []).append(item)
+    first = {f for f, its in files.items() if any(it.get_closest_marker("first") for it in its)}
+    order = sorted(files, key=lambda f: (f not in first, -len(files[f])))  # stable: ties keep their order
+    items[:] = [it for f in order for it in files[f]]
 
 
 def pytest_sessionfinish(session, exitstatus):

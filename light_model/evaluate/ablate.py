@@ -14,7 +14,11 @@ rows. Three model configurations, each trained with every seed:
 - ``separate+source``: separate tokens, source rows only (no augmentation).
 
 Sample sets: each configuration with LIGHT's guidance, and ``separate+aug`` also without it
-(text CFG only).
+(text CFG only). A recipe may name fewer ``comparisons``; then only the models and sample sets
+they need are made (:func:`needed`), so that each model can train longer in the same time.
+
+Whether a model trained long enough is read off its validation record (:func:`plateau`): a
+comparison between models short of their plateau says so beside its verdict.
 """
 
 from __future__ import annotations
@@ -51,6 +55,43 @@ COMPARISONS = {
 BETTER = {"top1": 1, "top2": 1, "top3": 1, "fid": -1, "mm_dist": -1, "fsr": -1, "penetration": -1,
           "c_prec": 1, "c_rec": 1, "c_f1": 1}
 DECISIVE_SDS = 2.0  # a difference decides when it exceeds this many pooled seed standard deviations
+PLATEAU_TOLERANCE = 0.05  # a model is at its plateau when its last quarter gained less than this
+
+
+def needed(comparisons: tuple[str, ...]) -> tuple[list[str], list[tuple[str, str]]]:
+    """The configurations (in :data:`CONFIGS` order) and the (configuration, guidance mode) sample
+    sets (in :data:`SAMPLE_SETS` order) that ``comparisons`` (names of :data:`COMPARISONS`) use."""
+    sets = {(cfg, mode) for name in comparisons for _, cfg, mode in COMPARISONS[name]["rows"]}
+    return [c for c in CONFIGS if any(c == cfg for cfg, _ in sets)], [s for s in SAMPLE_SETS if s in sets]
+
+
+def plateau(validations: list[tuple[int, float]], tolerance: float = PLATEAU_TOLERANCE) -> dict:
+    """Whether a model trained to its plateau, from its validations [(step, validation x0)] in
+    step order: yes when the x0 of its first validation at or after three quarters of its last
+    step is within ``tolerance`` of the best it reached (the last quarter of the training gained
+    less than that). Returns {steps, best, three_quarters, final, reached}; ``reached`` is None
+    with fewer than 2 validations (nothing to judge by)."""
+    v = [(int(s), float(x)) for s, x in validations if np.isfinite(x)]
+    if len(v) < 2:
+        return {"steps": v[-1][0] if v else None, "best": None, "three_quarters": None, "final": None, "reached": None}
+    last = v[-1][0]
+    at = next(x for s, x in v if s >= 0.75 * last)
+    best = min(x for _, x in v)
+    return {"steps": last, "best": best, "three_quarters": at, "final": v[-1][1],
+            "reached": bool(at <= (1 + tolerance) * best)}
+
+
+def plateau_markdown(plateaus: dict[str, dict]) -> str:
+    """One line per model run (name -> :func:`plateau`'s dict): its validation x0 (EMA weights)."""
+    lines = ["### Models", "", "| Model | Steps | Validation x0: best | at 3/4 of the steps | last | At its plateau |",
+             "|---|---|---|---|---|---|"]
+    for name, p in plateaus.items():
+        f = lambda x: "n/a" if x is None else f"{x:.4f}"  # noqa: E731
+        state = {True: "yes", False: "no", None: "n/a (no validation)"}[p["reached"]]
+        lines.append(f"| {name} | {p['steps']} | {f(p['best'])} | {f(p['three_quarters'])} | {f(p['final'])} | {state} |")
+    lines += ["", f"At its plateau: the validation x0 at three quarters of the steps within "
+              f"{PLATEAU_TOLERANCE:.0%} of the best it reached.", ""]
+    return "\n".join(lines) + "\n"
 COLUMNS = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality", "fsr", "penetration", "contact",
            "c_prec", "c_rec", "c_f1")
 
@@ -84,6 +125,7 @@ class AblationSpec:
     guidance_overrides: dict = field(default_factory=dict)
     sample_batch: int = 64
     rprecision_batch: int = 32
+    comparisons: tuple[str, ...] = tuple(COMPARISONS)  # which of COMPARISONS to make
     path: Path | None = None
     work: Path | None = None  # where models and the evaluator are trained (default: ``output`` when local)
 
@@ -96,7 +138,8 @@ class AblationSpec:
         if not p.is_file():
             raise ValueError(f"recipe: file not found: {p}")
         raw = yaml.safe_load(p.read_text()) or {}
-        raw = _section("recipe", raw, {"name", "output", "work", "dataset", "train", "evaluator", "sample", "eval"})
+        raw = _section("recipe", raw, {"name", "output", "work", "dataset", "train", "evaluator", "sample", "eval",
+                                       "comparisons"})
         for k in ("name", "output", "dataset"):
             if k not in raw:
                 raise ValueError(f"recipe.{k}: missing")
@@ -112,6 +155,11 @@ class AblationSpec:
         seeds = tuple(tr.get("seeds", (0, 1)))
         if not seeds or not all(isinstance(s, int) for s in seeds):
             raise ValueError(f"train.seeds: must be a non-empty list of integers, got {seeds!r}")
+        comparisons = raw.get("comparisons", list(COMPARISONS))
+        if (not isinstance(comparisons, list) or not comparisons or len(set(comparisons)) != len(comparisons)
+                or not set(comparisons) <= set(COMPARISONS)):
+            raise ValueError(f"recipe.comparisons: must be a list of distinct names of {list(COMPARISONS)}, "
+                             f"got {comparisons!r}")
         spec = AblationSpec(
             name=str(raw["name"]), output=location(str(raw["output"]), p.parent), dataset=ds, base=p.parent,
             work=None if raw.get("work") is None else Path(location(str(raw["work"]), p.parent)),
@@ -121,7 +169,8 @@ class AblationSpec:
             evaluator_preset=ev.get("preset", "tiny"), evaluator_overrides=dict(ev.get("overrides") or {}),
             sample_steps=sa.get("steps", 50), repeats=int(sa.get("repeats", 2)),
             guidance_preset=sa.get("guidance", "paper"), guidance_overrides=dict(sa.get("guidance_overrides") or {}),
-            sample_batch=int(sa.get("batch", 64)), rprecision_batch=int(e.get("rprecision_batch", 32)), path=p)
+            sample_batch=int(sa.get("batch", 64)), rprecision_batch=int(e.get("rprecision_batch", 32)),
+            comparisons=tuple(c for c in COMPARISONS if c in comparisons), path=p)
         if spec.repeats < 1:
             raise ValueError(f"sample.repeats: must be >= 1, got {spec.repeats}")
         if spec.train_steps < 1:

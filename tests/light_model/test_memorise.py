@@ -5,10 +5,9 @@ objects, body shapes and lengths gives them back, raw: at 50 and 500 DDIM steps,
 and with LIGHT's, mean joint error <= 1.5 cm without guidance and <= 2.5 cm with it, jitter <= 1.3x
 the originals', bone-length variation <= 3 mm.
 
-Opt-in (``LIGHT_HOI_MEMORISE=1``, ``make test-memorise``): its training alone is most of the CI
-budget's headroom, so ``make test`` leaves it out until a recipe that learns faster is found."""
+The longest test of ``make test`` (about 6 minutes of one core): marked ``first``, so that one
+worker starts it while the other runs the rest; ``make test-memorise`` runs it alone."""
 
-import os
 import sys
 from pathlib import Path
 
@@ -16,8 +15,7 @@ import pytest
 
 from conftest import ROOT
 
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(os.environ.get("LIGHT_HOI_MEMORISE") != "1",
-                                                   reason="opt-in: LIGHT_HOI_MEMORISE=1 (make test-memorise)")]
+pytestmark = [pytest.mark.slow, pytest.mark.first]
 
 
 def test_a_memorised_run_gives_its_motions_back(tmp_path):

@@ -1,11 +1,14 @@
 """The ablation's verdict rule: a difference decides when it is larger than two pooled seed
-standard deviations, in the paper's direction (confirmed) or against it (contradicted)."""
+standard deviations, in the paper's direction (confirmed) or against it (contradicted); whether
+a model reached its plateau; which models a recipe's comparisons need."""
+
+import json
 
 import numpy as np
 import pytest
 
-from light_model.evaluate.ablate import (COLUMNS, COMPARISONS, claim_verdicts, comparison_markdown, pooled,
-                                        unseen_subsets, verdict)
+from light_model.evaluate.ablate import (COLUMNS, COMPARISONS, CONFIGS, SAMPLE_SETS, claim_verdicts, comparison_markdown,
+                                        needed, plateau, pooled, unseen_subsets, verdict)
 
 
 def test_the_rule_on_known_answers():
@@ -67,3 +70,36 @@ def test_pooled_is_the_mean_of_per_seed_means_and_their_spread():
     col = [c.strip() for c in head.strip("|").split("|")].index("R@3 (b=32)")
     line = next(ln for ln in md.splitlines() if "w/ guidance" in ln)
     assert [c.strip() for c in line.strip("|").split("|")][col] == f"{0.5:.3f} ± {sd:.3f}"
+
+
+def test_plateau_on_known_records():
+    # x0 at three quarters of 400 steps (step 300) 0.104, the best 0.100: within 5% -> at its plateau
+    flat = [(0, 1.0), (100, 0.3), (200, 0.15), (300, 0.104), (400, 0.100)]
+    assert plateau(flat) == {"steps": 400, "best": 0.100, "three_quarters": 0.104, "final": 0.100, "reached": True}
+    still = [(0, 1.0), (100, 0.3), (200, 0.15), (300, 0.12), (400, 0.100)]  # the last quarter gained 20%
+    assert plateau(still)["reached"] is False
+    # the first validation at or after 3/4 of the steps (no validation at 300: the one at 350)
+    assert plateau([(0, 1.0), (250, 0.2), (350, 0.104), (400, 0.1)])["three_quarters"] == 0.104
+    # a run that got worse at the end is judged against its best, not its last
+    worse = plateau([(0, 1.0), (100, 0.1), (200, 0.2)])
+    assert worse["reached"] is False and worse["best"] == 0.1 and worse["final"] == 0.2
+    assert plateau([])["reached"] is None and plateau([(10, 0.5)])["reached"] is None
+
+
+def test_a_run_reads_back_its_validations(tmp_path):
+    from light_model.train import validations
+
+    lines = [{"step": 0, "kind": "validation", "x0": 1.0, "ema_x0": 1.0}, {"step": 10, "kind": "train", "loss": 0.5},
+             {"step": 100, "kind": "validation", "x0": 0.3, "ema_x0": 0.35},
+             {"step": 100, "kind": "validation", "x0": 0.3, "ema_x0": 0.33}]  # a resumed run logged 100 again
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines) + '{"step": 200, "ki')
+    assert validations(tmp_path) == [(0, 1.0), (100, 0.33)]
+    assert validations(tmp_path, "x0") == [(0, 1.0), (100, 0.3)]
+    assert validations(tmp_path / "nothing") == []
+
+
+def test_the_comparisons_named_need_only_their_models():
+    assert needed(("guidance",)) == (["separate+aug"], [("separate+aug", "light"), ("separate+aug", "cfg")])
+    assert needed(("augmentation",)) == (["separate+aug", "separate+source"],
+                                         [("separate+aug", "light"), ("separate+source", "light")])
+    assert needed(tuple(COMPARISONS)) == (list(CONFIGS), list(SAMPLE_SETS))
