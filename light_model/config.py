@@ -1,7 +1,7 @@
 """The model side's configuration: a preset with overrides (an unknown field named in one line,
 with the fields there are, instead of a TypeError), and the training configuration -- its sections
 (optimiser, loss, text, run; the model, data window and noise schedule sections live with their
-code), the ``tiny`` and ``paper`` presets, and the dict round trip a checkpoint stores. Every
+code), the ``tiny``, ``cpu`` and ``paper`` presets, and the dict round trip a checkpoint stores. Every
 section checks its fields in ``__post_init__``, naming the bad one (``optim.lr``)."""
 
 from __future__ import annotations
@@ -150,6 +150,12 @@ _SECTIONS = {"model": ModelConfig, "data": WindowConfig, "schedule": ScheduleCon
 TRAIN_PRESETS = {
     # learns on 2 CPU cores in minutes (demo sequences are 130-269 frames: 120-frame windows)
     "tiny": TrainConfig(),
+    # the tiny model with the recipe that makes its samples plausible on 2 CPU cores (README,
+    # "A CPU-sized model"): canonical windows, the bone term, the paper's velocity and foot terms
+    # weighted up, 3,000 steps (about 25 minutes here on the demo)
+    "cpu": TrainConfig(
+        preset="cpu", data=WindowConfig(length=120, frame="canonical"),
+        optim=OptimConfig(steps=3000, decay_steps=3000), loss=LossConfig(bone=30.0, v=1.0, fs=20.0)),
     # the paper's model and the public code's recipe (FACTS §5), for GPUs
     "paper": TrainConfig(
         preset="paper", model=PRESETS["paper"], data=WindowConfig(length=300),
@@ -160,7 +166,7 @@ TRAIN_PRESETS = {
 
 
 def train_config(preset: str = "tiny", overrides: dict | None = None) -> TrainConfig:
-    """A preset (``tiny`` | ``paper``) with ``overrides`` ({section: {field: value}} as in a YAML
+    """A preset (``tiny`` | ``cpu`` | ``paper``) with ``overrides`` ({section: {field: value}} as in a YAML
     config; ``seed`` at the top). ValueError naming an unknown section or field."""
     if preset not in TRAIN_PRESETS:
         raise ValueError(f"preset: must be one of {sorted(TRAIN_PRESETS)}, got {preset!r}")

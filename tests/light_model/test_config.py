@@ -32,3 +32,22 @@ def test_overrides_replace_and_checks_still_run():
 
     base = GuidanceConfig()
     assert with_overrides(base, None, "x") == base
+
+
+def test_the_cpu_preset_is_the_tiny_model_with_its_recipe_and_round_trips():
+    from light_model.config import config_from_dict
+
+    cpu, tiny = train_config("cpu"), train_config("tiny")
+    assert cpu.model == tiny.model and cpu.data.frame == "canonical" and tiny.data.frame == "world"
+    assert (cpu.loss.bone, cpu.loss.v, cpu.loss.fs, cpu.optim.steps, cpu.optim.decay_steps) == (30.0, 1.0, 20.0, 3000, 3000)
+    assert config_from_dict(cpu.to_dict()) == cpu
+    assert train_config("cpu", {"optim": {"steps": 10}}).optim.steps == 10
+
+
+def test_a_preset_that_does_not_exist_is_one_line(capsys, tmp_path):
+    from flows.cli import main
+
+    assert main(["train", "--dataset", str(tmp_path), "--preset", "huge", "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "preset: must be one of ['cpu', 'paper', 'tiny'], got 'huge'" in err
+    assert not (tmp_path / "run").exists()
