@@ -21,8 +21,8 @@ demo: setup
 	$(BIN)/light-hoi info out/demo
 
 # Two pytest workers (pytest-xdist), each test file on one worker (its module fixtures built
-# once), in the order tests/conftest.py gives them (the longest first); each worker's torch and
-# BLAS use one thread. TEST_JOBS=1 runs in this one process.
+# once), in the order tests/conftest.py gives them (the longest first: its worker holds one more
+# file behind it, the other takes the rest); each worker's torch and BLAS use one thread. TEST_JOBS=1 runs in this one process.
 TEST_JOBS ?= 2
 PYTEST := $(BIN)/python -m pytest $(if $(filter 1,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder)
 
@@ -33,7 +33,7 @@ test: setup
 test-fast: setup
 	$(PYTEST) -m "not slow"
 
-# issue 30's memorisation run alone (about 6 minutes on 2 cores; `make test` runs it too, first)
+# issue 30's memorisation run alone (about 6 minutes; `make test` runs it too, first)
 test-memorise: setup
 	$(BIN)/python -m pytest tests/light_model/test_memorise.py
 

@@ -230,10 +230,12 @@ def write_tables(spec, data: BuiltDataset, found: Evaluation, runs: dict, comman
     for name in spec.comparisons:
         parts.append(A.comparison_markdown(name, found.results, found.ground_truth, command, spec.rprecision_batch))
         used = {cfg for _, cfg, _ in A.COMPARISONS[name]["rows"]}
-        short = sorted(f"{c}-seed{seed}" for (c, seed) in runs if c in used
-                       and plateaus[f"{c}-seed{seed}"]["reached"] is not True)
-        parts += [f"Its models at their plateau: {'all' if not short else 'not ' + ', '.join(short)} "
-                  "(see Models below).", ""]
+        state = {r.name: plateaus[r.name]["reached"] for (c, _), r in runs.items() if c in used}
+        short = sorted(n for n, ok in state.items() if ok is False)
+        unknown = sorted(n for n, ok in state.items() if ok is None)
+        parts += ["Its models at their plateau: " + ("all" if not short and not unknown else "; ".join(
+            ([f"not {', '.join(short)}"] if short else []) + ([f"unknown (no validation) {', '.join(unknown)}"]
+                                                              if unknown else []))) + " (see Models below).", ""]
     parts.append(A.plateau_markdown(plateaus))
     verdicts = {name: A.claim_verdicts(name, found.results) for name in spec.comparisons}
     parts.append("Timings: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in timings.items()) + f"; total {seconds / 60:.1f} min.")

@@ -526,7 +526,7 @@ def validations(run_dir: str | os.PathLike, key: str = "ema_x0") -> list[tuple[i
             r = json.loads(ln)
             if r.get("kind") == "validation" and key in r:
                 out[int(r["step"])] = float(r[key])  # a resumed run's repeat of a step: the last one logged
-        except (ValueError, TypeError, AttributeError):
+        except (ValueError, TypeError, AttributeError, KeyError):
             continue
     return sorted(out.items())
 

@@ -278,8 +278,9 @@ def pytest_collection_modifyitems(config, items):
     """Tests that need a flow build or a browser are slow (``make test-fast`` leaves them out).
     The order files are handed to xdist workers in (``make test`` runs ``--dist loadfile
     --no-loadscope-reorder``): files with a test marked ``first`` (the longest: minutes on one
-    core) come first, so that one worker starts them while the other works through the rest; then
-    the files with the most tests (xdist's own default order)."""
+    core) come first, so that one worker starts them while the other works through the rest (xdist
+    hands each worker two files at the start: the second waits behind the first); then the files
+    with the most tests (xdist's own default order)."""
     for item in items:
         if _SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)

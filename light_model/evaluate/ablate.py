@@ -67,31 +67,43 @@ def needed(comparisons: tuple[str, ...]) -> tuple[list[str], list[tuple[str, str
 
 def plateau(validations: list[tuple[int, float]], tolerance: float = PLATEAU_TOLERANCE) -> dict:
     """Whether a model trained to its plateau, from its validations [(step, validation x0)] in
-    step order: yes when the x0 of its first validation at or after three quarters of its last
-    step is within ``tolerance`` of the best it reached (the last quarter of the training gained
-    less than that). Returns {steps, best, three_quarters, final, reached}; ``reached`` is None
-    with fewer than 2 validations (nothing to judge by)."""
-    v = [(int(s), float(x)) for s, x in validations if np.isfinite(x)]
+    step order: yes when the x0 of its last validation at or before three quarters of its last
+    step, and its last x0, are within ``tolerance`` of the best it reached (what came after three
+    quarters gained less than that, and the weights it ends with are about its best).
+    Returns {steps, best, three_quarters, final, reached}, ``three_quarters`` being that
+    validation's x0. ``reached`` is None with fewer than 2 validations or none before the last
+    (nothing to judge by), False when a validation is not finite (the run diverged)."""
+    v = [(int(s), float(x)) for s, x in validations]
+    none = {"steps": v[-1][0] if v else None, "best": None, "three_quarters": None, "final": None, "reached": None}
     if len(v) < 2:
-        return {"steps": v[-1][0] if v else None, "best": None, "three_quarters": None, "final": None, "reached": None}
+        return none
     last = v[-1][0]
-    at = next(x for s, x in v if s >= 0.75 * last)
+    if not all(np.isfinite(x) for _, x in v):
+        return {**none, "final": v[-1][1], "reached": False}
+    before = [x for s, x in v if s <= 0.75 * last]
+    if not before:
+        return none
     best = min(x for _, x in v)
-    return {"steps": last, "best": best, "three_quarters": at, "final": v[-1][1],
-            "reached": bool(at <= (1 + tolerance) * best)}
+    return {"steps": last, "best": best, "three_quarters": before[-1], "final": v[-1][1],
+            "reached": bool(max(before[-1], v[-1][1]) <= (1 + tolerance) * best)}
 
 
 def plateau_markdown(plateaus: dict[str, dict]) -> str:
     """One line per model run (name -> :func:`plateau`'s dict): its validation x0 (EMA weights)."""
     lines = ["### Models", "", "| Model | Steps | Validation x0: best | at 3/4 of the steps | last | At its plateau |",
              "|---|---|---|---|---|---|"]
+    f = lambda x: "n/a" if x is None else f"{x:.4f}"  # noqa: E731
     for name, p in plateaus.items():
-        f = lambda x: "n/a" if x is None else f"{x:.4f}"  # noqa: E731
-        state = {True: "yes", False: "no", None: "n/a (no validation)"}[p["reached"]]
-        lines.append(f"| {name} | {p['steps']} | {f(p['best'])} | {f(p['three_quarters'])} | {f(p['final'])} | {state} |")
-    lines += ["", f"At its plateau: the validation x0 at three quarters of the steps within "
-              f"{PLATEAU_TOLERANCE:.0%} of the best it reached.", ""]
+        state = ("yes" if p["reached"] else "no" if p["best"] is not None or p["final"] is not None
+                 else "n/a (no validation to judge by)")
+        lines.append(f"| {name} | {'n/a' if p['steps'] is None else p['steps']} | {f(p['best'])} | "
+                     f"{f(p['three_quarters'])} | {f(p['final'])} | {state} |")
+    lines += ["", f"At its plateau: its validation x0 at three quarters of its steps (the last validation there "
+              f"or before) and its last one within {PLATEAU_TOLERANCE:.0%} of the best it reached; a run whose "
+              "validation x0 is not finite is not.", ""]
     return "\n".join(lines) + "\n"
+
+
 COLUMNS = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality", "fsr", "penetration", "contact",
            "c_prec", "c_rec", "c_f1")
 
@@ -156,8 +168,8 @@ class AblationSpec:
         if not seeds or not all(isinstance(s, int) for s in seeds):
             raise ValueError(f"train.seeds: must be a non-empty list of integers, got {seeds!r}")
         comparisons = raw.get("comparisons", list(COMPARISONS))
-        if (not isinstance(comparisons, list) or not comparisons or len(set(comparisons)) != len(comparisons)
-                or not set(comparisons) <= set(COMPARISONS)):
+        if (not isinstance(comparisons, list) or not comparisons or not all(isinstance(c, str) for c in comparisons)
+                or len(set(comparisons)) != len(comparisons) or not set(comparisons) <= set(COMPARISONS)):
             raise ValueError(f"recipe.comparisons: must be a list of distinct names of {list(COMPARISONS)}, "
                              f"got {comparisons!r}")
         spec = AblationSpec(

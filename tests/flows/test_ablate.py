@@ -62,8 +62,8 @@ def test_one_command_makes_every_comparison_and_reruns_reuse_it(prefect_harness,
     assert "items computed 0" in again and "trained" not in again
     # the build ("reused N" items), the evaluator, 3 configurations x 2 seeds, 4 sample sets x 2 seeds
     assert again.count("reused") == 1 + 1 + 6 + 8
-    assert "### Models" in md and md.count("| n/a (no validation) |") == 6  # these models never validate
-    assert "Its models at their plateau: not merged+aug-seed0, merged+aug-seed1, separate+aug-seed0" in md
+    assert "### Models" in md and md.count("| n/a (no validation to judge by) |") == 6  # these models never validate
+    assert "Its models at their plateau: unknown (no validation) merged+aug-seed0, merged+aug-seed1, separate+aug" in md
     # a recipe naming one comparison makes (here: reuses) only the models and sample sets it needs
     path.write_text(yaml.safe_dump({**RECIPE, "comparisons": ["guidance"]}))
     assert main(["ablate", str(path), "--runner", "threads", "--workers", "2"]) == 0
@@ -87,9 +87,10 @@ def test_a_recipe_without_unseen_objects_is_refused_in_one_line(tmp_path, capsys
     path.write_text(yaml.safe_dump(raw))
     assert main(["ablate", str(path)]) == 2
     assert "train: unknown key(s) ['typo']" in capsys.readouterr().err
-    path.write_text(yaml.safe_dump({**RECIPE, "comparisons": ["guidance", "speed"]}))
-    assert main(["ablate", str(path)]) == 2
-    assert "recipe.comparisons: must be a list of distinct names of" in capsys.readouterr().err
+    for bad in (["guidance", "speed"], [["guidance"]], [], "guidance"):
+        path.write_text(yaml.safe_dump({**RECIPE, "comparisons": bad}))
+        assert main(["ablate", str(path)]) == 2
+        assert "recipe.comparisons: must be a list of distinct names of" in capsys.readouterr().err
 
 
 def test_an_ablation_onto_a_store_keeps_its_datasets_there(prefect_harness, s3, tmp_path, capsys):

@@ -71,8 +71,9 @@ def test_a_dataset_against_itself_scores_fid_zero_and_contact_f1_one(gt, evaluat
     assert row["metrics"]["fid"]["mean"] == pytest.approx(0.0, abs=1e-5)
     for k in ("c_prec", "c_rec", "c_f1", "ch_f1"):
         assert row["metrics"][k]["mean"] == 1.0 and gt_row["metrics"][k]["mean"] == 1.0
-    for k in ("fsr", "penetration", "contact", "mm_dist"):
+    for k in ("fsr", "penetration", "contact", "jitter", "bones", "mm_dist"):
         assert row["metrics"][k]["mean"] == pytest.approx(gt_row["metrics"][k]["mean"])
+    assert gt_row["metrics"]["jitter"]["mean"] > 0 and gt_row["metrics"]["bones"]["mean"] == pytest.approx(0, abs=1e-3)
     assert "Top 1 (R@8)" in printed and "| Ground Truth |" in printed
     assert (tmp_path / "self.md").read_text().startswith("| Method |")
 
@@ -94,7 +95,7 @@ def test_samples_for_a_test_set_come_back_as_a_table(gt, evaluator, run, tmp_pat
     assert names[0] == "Ground Truth" and len(names) == 3
     s = table["rows"][1]
     assert s["repeats"] == 2 and s["motions"] == len(rows)
-    for k in ("top1", "top3", "fid", "mm_dist", "diversity", "fsr", "penetration", "contact", "c_f1"):
+    for k in ("top1", "top3", "fid", "mm_dist", "diversity", "fsr", "penetration", "contact", "jitter", "bones", "c_f1"):
         m = s["metrics"][k]
         assert len(m["values"]) == 2 and m["ci95"] is not None and np.isfinite(m["mean"]), k
         # mean and 95% interval over the repeats, from the per-repeat values (the formula written out)

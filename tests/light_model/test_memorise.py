@@ -5,8 +5,9 @@ objects, body shapes and lengths gives them back, raw: at 50 and 500 DDIM steps,
 and with LIGHT's, mean joint error <= 1.5 cm without guidance and <= 2.5 cm with it, jitter <= 1.3x
 the originals', bone-length variation <= 3 mm.
 
-The longest test of ``make test`` (about 6 minutes of one core): marked ``first``, so that one
-worker starts it while the other runs the rest; ``make test-memorise`` runs it alone."""
+The longest test of ``make test`` (about 6 minutes on one core, as an xdist worker runs it):
+marked ``first``, so that one worker starts it while the other runs the rest;
+``make test-memorise`` runs it alone."""
 
 import sys
 from pathlib import Path

@@ -78,11 +78,17 @@ def test_plateau_on_known_records():
     assert plateau(flat) == {"steps": 400, "best": 0.100, "three_quarters": 0.104, "final": 0.100, "reached": True}
     still = [(0, 1.0), (100, 0.3), (200, 0.15), (300, 0.12), (400, 0.100)]  # the last quarter gained 20%
     assert plateau(still)["reached"] is False
-    # the first validation at or after 3/4 of the steps (no validation at 300: the one at 350)
-    assert plateau([(0, 1.0), (250, 0.2), (350, 0.104), (400, 0.1)])["three_quarters"] == 0.104
+    # the last validation at or before 3/4 of the steps: 300 steps validated every 100 -> step 200,
+    # not the last one (which would always be within 5% of the best of an improving run)
+    short = plateau([(0, 1.0), (100, 0.5), (200, 0.3), (300, 0.2)])
+    assert short["three_quarters"] == 0.3 and short["reached"] is False
+    assert plateau([(0, 1.0), (250, 0.2), (350, 0.104), (400, 0.1)])["three_quarters"] == 0.2
     # a run that got worse at the end is judged against its best, not its last
     worse = plateau([(0, 1.0), (100, 0.1), (200, 0.2)])
     assert worse["reached"] is False and worse["best"] == 0.1 and worse["final"] == 0.2
+    # a run that diverged is not at its plateau, however good it was before
+    diverged = plateau([(0, 1.0), (100, 0.5), (200, float("nan")), (300, float("nan"))])
+    assert diverged["reached"] is False and diverged["steps"] == 300
     assert plateau([])["reached"] is None and plateau([(10, 0.5)])["reached"] is None
 
 
