@@ -152,7 +152,7 @@ TRAIN_PRESETS = {
     "tiny": TrainConfig(),
     # the tiny model with the recipe that makes its samples plausible on 2 CPU cores (README,
     # "A CPU-sized model"): canonical windows, the bone term, the paper's velocity and foot terms
-    # weighted up, 3,000 steps (about 25 minutes here on the demo)
+    # weighted up, 3,000 steps (23 minutes on 2 cores on the demo)
     "cpu": TrainConfig(
         preset="cpu", data=WindowConfig(length=120, frame="canonical"),
         optim=OptimConfig(steps=3000, decay_steps=3000), loss=LossConfig(bone=30.0, v=1.0, fs=20.0)),

@@ -168,7 +168,7 @@ def register(sub, common) -> None:
     s.add_argument("--out", help="run folder: config.yaml, metrics.jsonl, checkpoint.pt (required unless --dry-run)")
     s.add_argument("--preset",
                    help="model and recipe: tiny (learns in minutes on a CPU), cpu (the tiny model's plausible-sample "
-                        "recipe, about 25 minutes on 2 cores), paper (for GPUs); default tiny, with --resume the run's")
+                        "recipe, 23 minutes on 2 cores on the demo), paper (for GPUs); default tiny, with --resume the run's")
     s.add_argument("--config", help="YAML of overrides by section: seed, model, data, schedule, optim, loss, text, run")
     s.add_argument("--steps", type=int, help="stop after this many steps in all (default: the preset's optim.steps)")
     s.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
