@@ -21,8 +21,8 @@ demo: setup
 	$(BIN)/light-hoi info out/demo
 
 # Two pytest workers (pytest-xdist), each test file on one worker (its module fixtures built
-# once), in the order tests/conftest.py gives them (the longest first: its worker holds one more
-# file behind it, the other takes the rest); each worker's torch and BLAS use one thread. TEST_JOBS=1 runs in this one process.
+# once), in the order tests/conftest.py gives them (file_order: the longest first, with a quick
+# file behind it on its worker); each worker's torch and BLAS use one thread. TEST_JOBS=1 runs in this one process.
 TEST_JOBS ?= 2
 PYTEST := $(BIN)/python -m pytest $(if $(filter 1,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder)
 

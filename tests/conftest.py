@@ -274,13 +274,25 @@ def augmented_dataset(tmp_path_factory, request) -> Path:
 _SLOW_FIXTURES = {"prefect_harness", "augmented_dataset", "browser"}  # a flow build or a browser
 
 
+def file_order(counts: dict[str, int], first: set[str], slow: set[str], workers: int) -> list[str]:
+    """The order test files are handed to xdist workers in (``--dist loadfile
+    --no-loadscope-reorder``). ``counts``: tests per file (in collection order); ``first``: files
+    with a test marked ``first`` (the longest: minutes on one core); ``slow``: files with a slow test.
+
+    xdist hands one file to each worker, then one more to each worker with at most 2 tests
+    pending, which then waits behind the first. So: the ``first`` files, one per worker; then
+    the biggest other files for the remaining workers (more than 2 tests pending: they take no
+    second file yet); then one quick file (no slow test, fewest tests) for each ``first`` file's
+    worker to hold; then the rest, most tests first (xdist's own default order)."""
+    rest = sorted((f for f in counts if f not in first), key=lambda f: -counts[f])  # stable: ties keep their order
+    lead = [f for f in counts if f in first] + rest[:max(workers - len(first), 0)]
+    quick = sorted((f for f in rest if f not in lead and f not in slow), key=lambda f: counts[f])[:len(first)]
+    return lead + quick + [f for f in rest if f not in lead and f not in quick]
+
+
 def pytest_collection_modifyitems(config, items):
     """Tests that need a flow build or a browser are slow (``make test-fast`` leaves them out).
-    The order files are handed to xdist workers in (``make test`` runs ``--dist loadfile
-    --no-loadscope-reorder``): files with a test marked ``first`` (the longest: minutes on one
-    core) come first, so that one worker starts them while the other works through the rest (xdist
-    hands each worker two files at the start: the second waits behind the first); then the files
-    with the most tests (xdist's own default order)."""
+    The files are then ordered for xdist's workers by :func:`file_order`."""
     for item in items:
         if _SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
@@ -288,7 +300,9 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         files.setdefault(item.nodeid.split("::")[0], []).append(item)
     first = {f for f, its in files.items() if any(it.get_closest_marker("first") for it in its)}
-    order = sorted(files, key=lambda f: (f not in first, -len(files[f])))  # stable: ties keep their order
+    slow = {f for f, its in files.items() if any(it.get_closest_marker("slow") for it in its)}
+    workers = int(getattr(config, "workerinput", {}).get("workercount", 1))
+    order = file_order({f: len(its) for f, its in files.items()}, first, slow, workers)
     items[:] = [it for f in order for it in files[f]]
 
 
