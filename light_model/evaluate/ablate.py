@@ -55,7 +55,7 @@ COMPARISONS = {
 BETTER = {"top1": 1, "top2": 1, "top3": 1, "fid": -1, "mm_dist": -1, "fsr": -1, "penetration": -1,
           "c_prec": 1, "c_rec": 1, "c_f1": 1}
 DECISIVE_SDS = 2.0  # a difference decides when it exceeds this many pooled seed standard deviations
-PLATEAU_TOLERANCE = 0.05  # a model is at its plateau when its last quarter gained less than this
+PLATEAU_TOLERANCE = 0.05  # at its plateau: x0 at 3/4 of the steps and at the end within this of the best
 
 
 def needed(comparisons: tuple[str, ...]) -> tuple[list[str], list[tuple[str, str]]]:
