@@ -233,9 +233,9 @@ def write_tables(spec, data: BuiltDataset, found: Evaluation, runs: dict, comman
         state = {r.name: plateaus[r.name]["reached"] for (c, _), r in runs.items() if c in used}
         short = sorted(n for n, ok in state.items() if ok is False)
         unknown = sorted(n for n, ok in state.items() if ok is None)
-        parts += ["Its models at their plateau: " + ("all" if not short and not unknown else "; ".join(
-            ([f"not {', '.join(short)}"] if short else []) + ([f"unknown (no validation) {', '.join(unknown)}"]
-                                                              if unknown else []))) + " (see Models below).", ""]
+        said = ([f"not {', '.join(short)}"] if short else []) + ([f"unknown (no validation) {', '.join(unknown)}"]
+                                                                  if unknown else [])
+        parts += [f"Its models at their plateau: {'; '.join(said) or 'all'} (see Models below).", ""]
     parts.append(A.plateau_markdown(plateaus))
     verdicts = {name: A.claim_verdicts(name, found.results) for name in spec.comparisons}
     parts.append("Timings: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in timings.items()) + f"; total {seconds / 60:.1f} min.")

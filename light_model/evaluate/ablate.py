@@ -94,8 +94,7 @@ def plateau_markdown(plateaus: dict[str, dict]) -> str:
              "|---|---|---|---|---|---|"]
     f = lambda x: "n/a" if x is None else f"{x:.4f}"  # noqa: E731
     for name, p in plateaus.items():
-        state = ("yes" if p["reached"] else "no" if p["best"] is not None or p["final"] is not None
-                 else "n/a (no validation to judge by)")
+        state = {True: "yes", False: "no", None: "n/a (no validation to judge by)"}[p["reached"]]
         lines.append(f"| {name} | {'n/a' if p['steps'] is None else p['steps']} | {f(p['best'])} | "
                      f"{f(p['three_quarters'])} | {f(p['final'])} | {state} |")
     lines += ["", f"At its plateau: its validation x0 at three quarters of its steps (the last validation there "
