@@ -124,21 +124,24 @@ class GenerateResult:
     seconds: float
     evaluations: int  # network evaluations per sample, summed over the batches
     info: object
+    skeleton_fit: str | None = None  # where the skeleton-fitted copy is, when one was asked for
 
 
 def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_origin: str, num: int,
              out: str | os.PathLike, sampler: SamplerConfig = SamplerConfig(), *, frames: int | None = None,
              seed: int = 0, batch: int = 64, fps: float = 30.0, unconditional: bool = False,
              given: str | None = None, source: SequenceRecord | None = None, fit_body: str | None = None,
-             say: Callable[[str], None] = lambda message: None) -> GenerateResult:
+             skeleton_fit: str | None = None, say: Callable[[str], None] = lambda message: None) -> GenerateResult:
     """``num`` samples per prompt (or ``num`` unconditional ones) of ``frames`` frames (default: the
     run's window length) with ``obj``, written as a committed dataset at ``out``. Sample i (over
     prompts, then repeats) has seed ``seed + i``. ``given`` ("object", "human", "first:K",
     "last:K") holds that part of the ``source`` sequence clean (controllable generation,
     inpainting); the samples then have the source's length when it is shorter. ``fit_body``: a
     folder of SMPL-H model files; each sample then carries SMPL-H parameters fitted to its joints
-    (:func:`fit_bodies`). Everything is checked before anything is written; ``out`` must not hold
-    anything yet."""
+    (:func:`fit_bodies`). ``skeleton_fit``: a second location, where the samples are written again
+    with their joints held to one skeleton (:func:`skeleton_fit_records`; the source's bone lengths
+    with ``source``, else each sample's own median ones). Everything is checked before anything is
+    written; ``out`` (and ``skeleton_fit``) must not hold anything yet."""
     import time
 
     t0 = time.perf_counter()
@@ -162,7 +165,7 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
         place = _placement(run, source.joints[0])  # a canonical model works in the source's canonical frame
         known_x = torch.from_numpy(run.normaliser.normalise(frames if place is None else transform_frames(frames, *place)))
     out = str(out)
-    _check_out(out)
+    _check_outs(out, skeleton_fit)
     _check_body_dir(fit_body)
     sampler_obj = Sampler(run.model, run.schedule, sampler)  # checks the guidance against the schedule
     enc = _text_encoder(run)
@@ -202,7 +205,9 @@ def generate(run: LoadedRun, prompts: list[str], obj: PreparedObject, object_ori
             records.append(frames_to_record(xi, obj, query, p, fps, {**settings, "seed": seed + j}, recipe_hash))
         say(f"sampled {min(s + batch, len(jobs))}/{len(jobs)}")
     inputs = [InputEntry("object", obj.object_id, obj.object_id, object_origin)]
-    return _write_samples(out, records, [obj], inputs, recipe_hash, fit_body, say, evaluations, t0)
+    lengths = [None if source is None else reference_lengths(source)] * len(records)
+    return _write_samples(out, records, [obj], inputs, recipe_hash, fit_body, say, evaluations, t0,
+                          skeleton_fit, lengths)
 
 
 def _placement(run: LoadedRun, joints0: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -257,7 +262,63 @@ def _run_settings(run: LoadedRun, sampler: SamplerConfig) -> dict:
             "sampler": sampler.to_dict()}
 
 
-def _check_out(out: str) -> None:
+def _check_outs(out: str, skeleton_fit: str | None) -> None:
+    """The samples' location and the skeleton-fitted copy's (when asked for): new or empty, and
+    not the same."""
+    _check_out(out)
+    if skeleton_fit is not None:
+        if str(skeleton_fit).rstrip("/") == out.rstrip("/"):
+            raise ValueError(f"--skeleton-fit: {skeleton_fit} is --out; the fitted samples go beside the raw ones")
+        _check_out(str(skeleton_fit), "--skeleton-fit")
+
+
+def reference_lengths(record: SequenceRecord) -> np.ndarray:
+    """(51,) a row's bone lengths (metres; each bone's mean over the frames, one length for a
+    captured or retargeted skeleton)."""
+    from pipeline.skeleton import bone_lengths
+
+    return bone_lengths(record.joints.astype(np.float64)).mean(0)
+
+
+def skeleton_fit_records(records: list[SequenceRecord], lengths: list[np.ndarray | None],
+                         objects: dict[str, PreparedObject], recipe_hash: str, chunk: int = 32) -> list[SequenceRecord]:
+    """The generated rows again, their joints moved the least that holds every bone to one length
+    (:func:`light_model.skeleton_fit.fit_skeleton`): ``lengths[i]`` (51,) for row i, or None for
+    its own median bone lengths. Contacts and quality are measured again on the fitted joints; the
+    object and hands are the row's. Each row's ``provenance.generation`` gains ``skeleton_fit``:
+    where its lengths came from, how far the joints moved (mean, max; mm) and the raw row's id.
+    Rows are fitted ``chunk`` at a time in one problem (frames are independent)."""
+    from pipeline.skeleton import bone_lengths
+    from light_model.skeleton_fit import fit_skeleton
+
+    if len(lengths) != len(records):
+        raise ValueError(f"lengths: one per record expected, got {len(lengths)} for {len(records)}")
+    queries: dict[str, MeshQuery] = {}
+    out = []
+    for s in range(0, len(records), chunk):
+        part, ls = records[s:s + chunk], lengths[s:s + chunk]
+        J = np.concatenate([r.joints.astype(np.float64) for r in part])
+        L = np.concatenate([np.broadcast_to(np.median(bone_lengths(r.joints.astype(np.float64)), 0) if l is None else l,
+                                            (r.num_frames, 51)) for r, l in zip(part, ls, strict=True)])
+        fit = fit_skeleton(J, L)
+        at = 0
+        for r, l in zip(part, ls, strict=True):
+            joints = fit.joints[at:at + r.num_frames]
+            moved = np.linalg.norm(joints.astype(np.float64) - r.joints, axis=-1)
+            at += r.num_frames
+            gen = json.loads(r.provenance.generation)
+            gen["skeleton_fit"] = {"lengths": "own median" if l is None else "reference",
+                                   "moved_mean_mm": round(float(moved.mean()) * 1e3, 3),
+                                   "moved_max_mm": round(float(moved.max()) * 1e3, 3), "raw_sequence_id": r.sequence_id}
+            obj = objects[r.object_id]
+            if obj.object_id not in queries:
+                queries[obj.object_id] = MeshQuery(*obj.solid)
+            frames = frame_features(joints, r.hand_rot, matrix_to_rot6d(r.obj_R.astype(np.float64)), r.obj_t)
+            out.append(frames_to_record(frames, obj, queries[obj.object_id], r.texts[0], r.fps, gen, recipe_hash))
+    return out
+
+
+def _check_out(out: str, flag: str = "--out") -> None:
     """``out`` must be a new or empty folder (a store's prefix with nothing under it)."""
     from pipeline.shards.files import check_location, is_uri
     from pipeline.sources.remote import list_tree
@@ -265,9 +326,9 @@ def _check_out(out: str) -> None:
     if is_uri(out):
         check_location(out)
         if list_tree(out):
-            raise ValueError(f"--out: {out} is not empty (samples go to a new location)")
+            raise ValueError(f"{flag}: {out} is not empty (samples go to a new location)")
     elif os.path.exists(out) and os.listdir(out):
-        raise ValueError(f"--out: {out} exists and is not empty (samples go to a new folder)")
+        raise ValueError(f"{flag}: {out} exists and is not empty (samples go to a new folder)")
 
 
 def _text_encoder(run: LoadedRun) -> TextEncoder:
@@ -281,6 +342,7 @@ def _text_encoder(run: LoadedRun) -> TextEncoder:
 def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, sampler: SamplerConfig = SamplerConfig(),
                          *, split: str = "test", num: int = 1, max_frames: int | None = None, seed: int = 0,
                          batch: int = 64, limit: int | None = None, fit_body: str | None = None,
+                         skeleton_fit: str | None = None,
                          say: Callable[[str], None] = lambda message: None) -> GenerateResult:
     """Text-to-HOI samples for the ``split`` source rows of ``dataset`` (the evaluation protocol):
     for each row, ``num`` samples (repeats) with its object, its length (cut at ``max_frames``,
@@ -288,7 +350,9 @@ def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, s
     ``provenance.generation`` names its ``reference`` (the row) and ``repeat``, which the
     evaluation pairs it by. Samples of one length are batched together, so a sample's noise is
     the one it would get alone (seed ``seed`` + its index over rows, then repeats). ``limit``:
-    the first rows only. Written as a committed dataset at ``out`` (new or empty)."""
+    the first rows only. Written as a committed dataset at ``out`` (new or empty); with
+    ``skeleton_fit``, written again there with each sample's joints held to its row's bone lengths
+    (:func:`skeleton_fit_records`), for evaluating beside the raw samples."""
     import time
 
     import pyarrow as pa
@@ -300,7 +364,7 @@ def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, s
     if not isinstance(num, int) or num < 1:
         raise ValueError(f"--num: must be a positive integer, got {num!r}")
     out = str(out)
-    _check_out(out)
+    _check_outs(out, skeleton_fit)
     _check_body_dir(fit_body)
     ds = Dataset.open(dataset)
     rows = []
@@ -325,7 +389,7 @@ def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, s
         by_len.setdefault(min(j[0].num_frames, cap), []).append(j)
     dev = next(run.model.parameters()).device
     queries: dict[str, MeshQuery] = {}
-    records, evaluations, done = [], 0, 0
+    records, lengths, evaluations, done = [], [], 0, 0
     for T in sorted(by_len):
         group = by_len[T]
         for s in range(0, len(group), batch):
@@ -348,26 +412,39 @@ def generate_for_dataset(run: LoadedRun, dataset: str, out: str | os.PathLike, s
                     queries[obj.object_id] = MeshQuery(*obj.solid)
                 gen = {**settings, "frames": T, "seed": seed + i, "reference": r.sequence_id, "repeat": k}
                 records.append(frames_to_record(xi, obj, queries[obj.object_id], p, r.fps, gen, recipe_hash))
+                lengths.append(reference_lengths(r))
             done += n
             say(f"sampled {done}/{len(jobs)}")
     used = sorted({r.object_id for r in rows})
     inputs = [InputEntry("object", o, o, f"{dataset}#{o}") for o in used]
-    return _write_samples(out, records, [objects[o] for o in used], inputs, recipe_hash, fit_body, say, evaluations, t0)
+    return _write_samples(out, records, [objects[o] for o in used], inputs, recipe_hash, fit_body, say, evaluations, t0,
+                          skeleton_fit, lengths)
 
 
 def _write_samples(out: str, records: list[SequenceRecord], objects: list[PreparedObject], inputs: list[InputEntry],
                    recipe_hash: str, fit_body: str | None, say: Callable[[str], None], evaluations: int,
-                   t0: float) -> GenerateResult:
+                   t0: float, skeleton_fit: str | None = None, lengths: list | None = None) -> GenerateResult:
     """What both generation paths end with: the bodies fitted (``fit_body``), the rows and their
-    objects written and committed at ``out`` as a dataset named ``samples``."""
+    objects written and committed at ``out`` as a dataset named ``samples``; with ``skeleton_fit``,
+    the rows held to one skeleton (``lengths``, :func:`skeleton_fit_records`; bodies fitted to
+    those joints) written and committed there too."""
     import time
 
     from pipeline.shards.dataset import commit
     from pipeline.shards.files import resolve
     from pipeline.shards.tables import write_tables
 
-    records = fit_bodies(records, fit_body, say)
-    lock, counts, stats = write_tables(out, "samples", recipe_hash, ShardSpec(), records, objects, inputs, [])
-    fs, root = resolve(out)
-    info = commit(fs, root, lock, counts, stats)
-    return GenerateResult(out, len(records), time.perf_counter() - t0, evaluations, info)
+    sets = [(out, records, recipe_hash)]
+    if skeleton_fit is not None:
+        fit_hash = hashlib.sha256(f"{recipe_hash} skeleton-fit".encode()).hexdigest()
+        fitted = skeleton_fit_records(records, lengths, {o.object_id: o for o in objects}, fit_hash)
+        say(f"held {len(fitted)} samples to one skeleton")
+        sets.append((str(skeleton_fit), fitted, fit_hash))
+    infos = []
+    for where, rows, h in sets:
+        rows = fit_bodies(rows, fit_body, say)
+        lock, counts, stats = write_tables(where, "samples", h, ShardSpec(), rows, objects, inputs, [])
+        fs, root = resolve(where)
+        infos.append(commit(fs, root, lock, counts, stats))
+    return GenerateResult(out, len(records), time.perf_counter() - t0, evaluations, infos[0],
+                          None if skeleton_fit is None else str(skeleton_fit))

@@ -83,9 +83,9 @@ def cmd_sample(args) -> int:
 
         r = generate_for_dataset(run, args.test_set, args.out, sampler, split=args.split, num=args.num,
                                  max_frames=args.frames, seed=args.seed, batch=args.batch, limit=args.limit,
-                                 fit_body=args.fit_body, say=say)
+                                 fit_body=args.fit_body, skeleton_fit=args.skeleton_fit, say=say)
         say(f"wrote {r.samples} samples for the {args.split} rows of {args.test_set} to {r.location} in "
-            f"{r.seconds:.1f} s (guidance {g.mode})")
+            f"{r.seconds:.1f} s (guidance {g.mode})" + _fitted_line(r))
         return 0
     dataset = args.dataset or run.dataset
     source = None
@@ -100,10 +100,14 @@ def cmd_sample(args) -> int:
     obj, origin = resolve_object(args.object or source.object_id, dataset, args.category)
     r = generate(run, prompts, obj, origin, args.num, args.out, sampler, frames=args.frames, seed=args.seed,
                  batch=args.batch, unconditional=args.unconditional, given=args.given, source=source,
-                 fit_body=args.fit_body, say=say)
+                 fit_body=args.fit_body, skeleton_fit=args.skeleton_fit, say=say)
     say(f"wrote {r.samples} samples to {r.location} in {r.seconds:.1f} s "
-        f"({r.evaluations} network evaluations per sample over the batches; guidance {g.mode})")
+        f"({r.evaluations} network evaluations per sample over the batches; guidance {g.mode})" + _fitted_line(r))
     return 0
+
+
+def _fitted_line(r) -> str:
+    return "" if r.skeleton_fit is None else f"; held to one skeleton at {r.skeleton_fit} (evaluate both side by side)"
 
 
 def cmd_evaluator_train(args) -> int:
@@ -208,6 +212,9 @@ def register(sub, common) -> None:
     s.add_argument("--limit", type=int, help="with --test-set: the first N rows only")
     s.add_argument("--fit-body", metavar="SMPLH_DIR",
                    help="fit SMPL-H (the model files in this folder) to each sample's joints; the rows carry the body")
+    s.add_argument("--skeleton-fit", metavar="OUT2",
+                   help="also write the samples here with their joints held to one skeleton (the row's or source's "
+                   "bone lengths, else each sample's median) by a least-squares fit; the raw samples stay at --out")
     s.set_defaults(func=cmd_sample)
     ev = sub.add_parser("evaluator", help="the text-motion evaluator the distribution metrics use")
     esub = ev.add_subparsers(dest="evaluator_command", required=True)

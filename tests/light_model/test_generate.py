@@ -199,3 +199,57 @@ def test_samples_carry_a_fitted_body(run, box_id, tmp_path, capsys):
     assert validate(str(tmp_path / "bodies")).ok
     code, _, err = _sample(capsys, *args, "--fit-body", str(tmp_path / "nothing"), "--out", str(tmp_path / "none"))
     assert code == 2 and "--fit-body:" in err and not (tmp_path / "none").exists()
+
+
+def test_skeleton_fit_writes_a_second_dataset_beside_the_raw_one(run, box_id, tiny_dataset, tmp_path, capsys):
+    """--skeleton-fit OUT2: the raw samples at --out as always, and the same samples at OUT2 with
+    every bone at its reference row's length in every frame; each fitted row names its raw row and
+    how far the joints moved; the object and hands are the raw ones."""
+    from pipeline.skeleton import bone_lengths
+
+    args = ["--ckpt", str(run), "--test-set", str(tiny_dataset), "--split", "train", "--limit", "2", "--num", "2",
+            "--steps", STEPS]
+    code, stdout, err = _sample(capsys, *args, "--out", str(tmp_path / "raw"), "--skeleton-fit", str(tmp_path / "fit"))
+    assert code == 0, err
+    assert "held to one skeleton at" in stdout
+    assert validate(str(tmp_path / "raw")).ok and validate(str(tmp_path / "fit")).ok
+    raw = {r.sequence_id: r for r in records_from_table(Dataset.open(tmp_path / "raw").read("sequences"))}
+    fitted = records_from_table(Dataset.open(tmp_path / "fit").read("sequences"))
+    refs = {r.sequence_id: r for r in records_from_table(Dataset.open(tiny_dataset).read("sequences"))}
+    assert len(fitted) == len(raw) == 4
+    for f in fitted:
+        gen = json.loads(f.provenance.generation)
+        fit = gen.pop("skeleton_fit")
+        r = raw[fit["raw_sequence_id"]]
+        assert gen == json.loads(r.provenance.generation) and fit["lengths"] == "reference"
+        want = bone_lengths(refs[gen["reference"]].joints.astype(float)).mean(0)
+        np.testing.assert_allclose(bone_lengths(f.joints.astype(float)), np.broadcast_to(want, (f.num_frames, 51)),
+                                   atol=1e-5)
+        assert bone_lengths(r.joints.astype(float)).std(0).mean() > 1e-4  # the raw rows were not held
+        moved = np.linalg.norm(f.joints.astype(float) - r.joints, axis=-1)
+        assert fit["moved_mean_mm"] == pytest.approx(moved.mean() * 1e3, abs=1e-3)
+        assert fit["moved_max_mm"] == pytest.approx(moved.max() * 1e3, abs=1e-3)
+        np.testing.assert_allclose(f.obj_R, r.obj_R, atol=1e-5)
+        np.testing.assert_array_equal(f.obj_t, r.obj_t)
+        np.testing.assert_array_equal(f.hand_rot, r.hand_rot)
+    # one output for both, or a fitted one that is not empty: one line, nothing written
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "keep.txt").write_text("mine")
+    for i, (where, match) in enumerate([(tmp_path / "same", "is --out"), (busy, "--skeleton-fit:")]):
+        out = tmp_path / "same" if where == tmp_path / "same" else tmp_path / f"raw-{i}"
+        code, _, err = _sample(capsys, *args, "--out", str(out), "--skeleton-fit", str(where))
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert code == 2 and len(lines) == 1 and match in lines[0], err
+        assert not out.exists()
+    assert [p.name for p in busy.iterdir()] == ["keep.txt"]
+    # a prompt and an object, no row to take a body from: each sample's own median bone lengths
+    code, _, err = _sample(capsys, "--ckpt", str(run), "--text", "lift the box", "--object", box_id, "--num", "1",
+                           "--steps", STEPS, "--frames", "20", "--out", str(tmp_path / "p"), "--skeleton-fit",
+                           str(tmp_path / "pf"))
+    assert code == 0, err
+    [r] = records_from_table(Dataset.open(tmp_path / "p").read("sequences"))
+    [f] = records_from_table(Dataset.open(tmp_path / "pf").read("sequences"))
+    assert json.loads(f.provenance.generation)["skeleton_fit"]["lengths"] == "own median"
+    np.testing.assert_allclose(bone_lengths(f.joints.astype(float)),
+                               np.broadcast_to(np.median(bone_lengths(r.joints.astype(float)), 0), (20, 51)), atol=1e-5)
