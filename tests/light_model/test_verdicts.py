@@ -109,3 +109,19 @@ def test_the_comparisons_named_need_only_their_models():
     assert needed(("augmentation",)) == (["separate+aug", "separate+source"],
                                          [("separate+aug", "light"), ("separate+source", "light")])
     assert needed(tuple(COMPARISONS)) == (list(CONFIGS), list(SAMPLE_SETS))
+
+
+def test_the_shipped_ablation_recipes_load():
+    """Every ablation recipe in data_manifests/ reads and checks (a broken one fails here, not an
+    hour into a run); those past the quick look (ablate-cpu) name fewer comparisons and three seeds."""
+    from pathlib import Path
+
+    from light_model.evaluate.ablate import AblationSpec
+
+    recipes = sorted((Path(__file__).parents[2] / "data_manifests").glob("ablate-*.yaml"))
+    specs = {p.stem: AblationSpec.load(p) for p in recipes}
+    assert {"ablate-cpu", "ablate-cpu-guidance", "ablate-cpu-claims"} <= set(specs)
+    for name, spec in specs.items():
+        assert spec.name == name
+        if name != "ablate-cpu":
+            assert len(spec.comparisons) < len(COMPARISONS) and len(spec.seeds) >= 3, name
