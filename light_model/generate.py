@@ -72,8 +72,17 @@ def frames_to_record(frames: np.ndarray, obj: PreparedObject, query: MeshQuery, 
     are norms), the 6D rotation made a rotation (Gram-Schmidt), translation; contacts and quality
     measured as for a source row."""
     joints, hand_rot, rot6d, t = frame_parts(frames)
-    joints, hand_rot, t = joints.astype(np.float32), np.maximum(hand_rot, 0).astype(np.float32), t.astype(np.float32)
     R = rot6d_to_matrix(rot6d.astype(np.float64)).astype(np.float32)
+    return parts_to_record(joints, hand_rot, R, t, obj, query, text, fps, generation, recipe_hash)
+
+
+def parts_to_record(joints: np.ndarray, hand_rot: np.ndarray, R: np.ndarray, t: np.ndarray, obj: PreparedObject,
+                    query: MeshQuery, text: str, fps: float, generation: dict, recipe_hash: str) -> SequenceRecord:
+    """A generated row from its parts: joints (T, 52, 3), hand scalars (T, 30; clipped at 0),
+    object rotations (T, 3, 3) and translations (T, 3); contacts and quality measured as for a
+    source row."""
+    joints, hand_rot, t = joints.astype(np.float32), np.maximum(hand_rot, 0).astype(np.float32), t.astype(np.float32)
+    R = R.astype(np.float32)
     dist = joint_object_distances(query, joints, R, t)
     quality = Quality(metrics.motion_quality(dist, joints, obj.vertices, R, t, fps, obj))
     texts = [text]
@@ -265,11 +274,19 @@ def _run_settings(run: LoadedRun, sampler: SamplerConfig) -> dict:
 def _check_outs(out: str, skeleton_fit: str | None) -> None:
     """The samples' location and the skeleton-fitted copy's (when asked for): new or empty, and
     not the same."""
+    from pipeline.shards.files import resolve
+
     _check_out(out)
     if skeleton_fit is not None:
-        if str(skeleton_fit).rstrip("/") == out.rstrip("/"):
-            raise ValueError(f"--skeleton-fit: {skeleton_fit} is --out; the fitted samples go beside the raw ones")
-        _check_out(str(skeleton_fit), "--skeleton-fit")
+        skeleton_fit = str(skeleton_fit)
+        if not skeleton_fit.strip():
+            raise ValueError("--skeleton-fit: give the location of the fitted samples")
+        (fa, a), (fb, b) = resolve(out), resolve(skeleton_fit)
+        a, b = a.rstrip("/") + "/", b.rstrip("/") + "/"
+        if fa.type_name == fb.type_name and (a.startswith(b) or b.startswith(a)):
+            raise ValueError(f"--skeleton-fit: {skeleton_fit} is --out or holds it or lies inside it; the fitted "
+                             "samples go beside the raw ones")
+        _check_out(skeleton_fit, "--skeleton-fit")
 
 
 def reference_lengths(record: SequenceRecord) -> np.ndarray:
@@ -283,38 +300,37 @@ def reference_lengths(record: SequenceRecord) -> np.ndarray:
 def skeleton_fit_records(records: list[SequenceRecord], lengths: list[np.ndarray | None],
                          objects: dict[str, PreparedObject], recipe_hash: str, chunk: int = 32) -> list[SequenceRecord]:
     """The generated rows again, their joints moved the least that holds every bone to one length
-    (:func:`light_model.skeleton_fit.fit_skeleton`): ``lengths[i]`` (51,) for row i, or None for
-    its own median bone lengths. Contacts and quality are measured again on the fitted joints; the
-    object and hands are the row's. Each row's ``provenance.generation`` gains ``skeleton_fit``:
-    where its lengths came from, how far the joints moved (mean, max; mm) and the raw row's id.
-    Rows are fitted ``chunk`` at a time in one problem (frames are independent)."""
-    from pipeline.skeleton import bone_lengths
+    (:func:`light_model.skeleton_fit.fit_skeleton`, each row on its own, so a row's fit does not
+    depend on the others): ``lengths[i]`` (51,) for row i, or None for its own median bone
+    lengths. Contacts and quality are measured again on the fitted joints; the object motion and
+    the hand scalars are the row's. Each row's ``provenance.generation`` gains ``skeleton_fit``:
+    where its lengths came from, how far the joints moved (mean, max; mm), the fit's iterations and
+    the raw row's id; a row that cannot be fitted (joints not finite, a length not > 0) is kept as
+    it is, ``skeleton_fit`` saying why."""
     from light_model.skeleton_fit import fit_skeleton
 
     if len(lengths) != len(records):
         raise ValueError(f"lengths: one per record expected, got {len(lengths)} for {len(records)}")
     queries: dict[str, MeshQuery] = {}
     out = []
-    for s in range(0, len(records), chunk):
-        part, ls = records[s:s + chunk], lengths[s:s + chunk]
-        J = np.concatenate([r.joints.astype(np.float64) for r in part])
-        L = np.concatenate([np.broadcast_to(np.median(bone_lengths(r.joints.astype(np.float64)), 0) if l is None else l,
-                                            (r.num_frames, 51)) for r, l in zip(part, ls, strict=True)])
-        fit = fit_skeleton(J, L)
-        at = 0
-        for r, l in zip(part, ls, strict=True):
-            joints = fit.joints[at:at + r.num_frames]
-            moved = np.linalg.norm(joints.astype(np.float64) - r.joints, axis=-1)
-            at += r.num_frames
-            gen = json.loads(r.provenance.generation)
+    for r, l in zip(records, lengths, strict=True):
+        gen = json.loads(r.provenance.generation)
+        obj = objects[r.object_id]
+        try:
+            fit = fit_skeleton(r.joints, l)
+        except ValueError as exc:  # the row stays as sampled, and says why
+            gen["skeleton_fit"] = {"not_fitted": str(exc), "raw_sequence_id": r.sequence_id}
+            joints = r.joints
+        else:
             gen["skeleton_fit"] = {"lengths": "own median" if l is None else "reference",
-                                   "moved_mean_mm": round(float(moved.mean()) * 1e3, 3),
-                                   "moved_max_mm": round(float(moved.max()) * 1e3, 3), "raw_sequence_id": r.sequence_id}
-            obj = objects[r.object_id]
-            if obj.object_id not in queries:
-                queries[obj.object_id] = MeshQuery(*obj.solid)
-            frames = frame_features(joints, r.hand_rot, matrix_to_rot6d(r.obj_R.astype(np.float64)), r.obj_t)
-            out.append(frames_to_record(frames, obj, queries[obj.object_id], r.texts[0], r.fps, gen, recipe_hash))
+                                   "moved_mean_mm": round(fit.moved_mean * 1e3, 3),
+                                   "moved_max_mm": round(fit.moved_max * 1e3, 3), "iterations": fit.iterations, "converged": fit.converged,
+                                   "raw_sequence_id": r.sequence_id}
+            joints = fit.joints
+        if obj.object_id not in queries:
+            queries[obj.object_id] = MeshQuery(*obj.solid)
+        out.append(parts_to_record(joints, r.hand_rot, r.obj_R, r.obj_t, obj, queries[obj.object_id], r.texts[0], r.fps,
+                                   gen, recipe_hash))
     return out
 
 
@@ -443,8 +459,14 @@ def _write_samples(out: str, records: list[SequenceRecord], objects: list[Prepar
     infos = []
     for where, rows, h in sets:
         rows = fit_bodies(rows, fit_body, say)
-        lock, counts, stats = write_tables(where, "samples", h, ShardSpec(), rows, objects, inputs, [])
-        fs, root = resolve(where)
-        infos.append(commit(fs, root, lock, counts, stats))
+        try:
+            lock, counts, stats = write_tables(where, "samples", h, ShardSpec(), rows, objects, inputs, [])
+            fs, root = resolve(where)
+            infos.append(commit(fs, root, lock, counts, stats))
+        except (OSError, ValueError) as exc:
+            if not infos:
+                raise
+            raise ValueError(f"--skeleton-fit: writing {where} failed ({exc}); the raw samples are committed at "
+                             f"{out}") from None
     return GenerateResult(out, len(records), time.perf_counter() - t0, evaluations, infos[0],
                           None if skeleton_fit is None else str(skeleton_fit))

@@ -232,15 +232,38 @@ def test_skeleton_fit_writes_a_second_dataset_beside_the_raw_one(run, box_id, ti
         np.testing.assert_allclose(f.obj_R, r.obj_R, atol=1e-5)
         np.testing.assert_array_equal(f.obj_t, r.obj_t)
         np.testing.assert_array_equal(f.hand_rot, r.hand_rot)
-    # one output for both, or a fitted one that is not empty: one line, nothing written
+    # the raw samples are the ones a run without --skeleton-fit writes
+    code, _, err = _sample(capsys, *args, "--out", str(tmp_path / "alone"))
+    assert code == 0, err
+    alone = {r.sequence_id: r for r in records_from_table(Dataset.open(tmp_path / "alone").read("sequences"))}
+    assert alone.keys() == raw.keys()
+    assert all(np.array_equal(alone[k].joints, raw[k].joints) for k in raw)
+    # a row that cannot be fitted is kept as sampled, saying why
+    from dataclasses import replace
+
+    from light_model.generate import skeleton_fit_records
+    from pipeline.records import objects_from_table
+
+    objects = {o.object_id: o for o in objects_from_table(Dataset.open(tmp_path / "raw").read("objects"))}
+    bad = next(iter(raw.values()))
+    bad = replace(bad, joints=np.where(np.arange(bad.num_frames)[:, None, None] == 3, np.nan, bad.joints))
+    [kept] = skeleton_fit_records([bad], [None], objects, "0" * 64)
+    assert "joints: not finite" in json.loads(kept.provenance.generation)["skeleton_fit"]["not_fitted"]
+    assert np.array_equal(kept.joints, bad.joints, equal_nan=True)
+    # one output for both (spelled another way, or one inside the other), or a fitted one that is
+    # not empty: one line, nothing written
     busy = tmp_path / "busy"
     busy.mkdir()
     (busy / "keep.txt").write_text("mine")
-    for i, (where, match) in enumerate([(tmp_path / "same", "is --out"), (busy, "--skeleton-fit:")]):
-        out = tmp_path / "same" if where == tmp_path / "same" else tmp_path / f"raw-{i}"
-        code, _, err = _sample(capsys, *args, "--out", str(out), "--skeleton-fit", str(where))
+    cases = [(tmp_path / "same", f"{tmp_path}/x/../same/", "is --out or holds it"),
+             (tmp_path / "outer", str(tmp_path / "outer" / "fit"), "is --out or holds it"),
+             (tmp_path / "inner" / "raw", str(tmp_path / "inner"), "is --out or holds it"),
+             (tmp_path / "raw-busy", str(busy), "--skeleton-fit:"),
+             (tmp_path / "raw-empty", " ", "--skeleton-fit: give the location")]
+    for out, where, match in cases:
+        code, _, err = _sample(capsys, *args, "--out", str(out), "--skeleton-fit", where)
         lines = [ln for ln in err.splitlines() if ln.strip()]
-        assert code == 2 and len(lines) == 1 and match in lines[0], err
+        assert code == 2 and len(lines) == 1 and match in lines[0], (where, err)
         assert not out.exists()
     assert [p.name for p in busy.iterdir()] == ["keep.txt"]
     # a prompt and an object, no row to take a body from: each sample's own median bone lengths

@@ -1,6 +1,7 @@
 """The skeleton fit after sampling: exact bone lengths, the least-squares closest joints (a known
 answer for one bone, a constrained solver on a small tree), a consistent motion left where it is,
-many motions fitted as one problem the same as each alone, and bad input named."""
+many motions fitted as one problem the same as each alone (each frame its own stop), and bad
+input named."""
 
 import numpy as np
 import pytest
@@ -80,8 +81,9 @@ def test_motions_fitted_together_are_fitted_as_alone():
     rng = np.random.default_rng(2)
     a, b = a + rng.normal(scale=0.01, size=a.shape), b + rng.normal(scale=0.01, size=b.shape)
     both = fit_skeleton(np.concatenate([a, b]), np.concatenate([np.broadcast_to(la, (4, 51)), np.broadcast_to(lb, (3, 51))]))
-    np.testing.assert_allclose(both.joints[:4], fit_skeleton(a, la).joints, atol=1e-4)
-    np.testing.assert_allclose(both.joints[4:], fit_skeleton(b, lb).joints, atol=1e-4)
+    np.testing.assert_allclose(both.joints[:4], fit_skeleton(a, la).joints, atol=1e-7)
+    np.testing.assert_allclose(both.joints[4:], fit_skeleton(b, lb).joints, atol=1e-7)
+    assert both.converged
 
 
 @pytest.mark.parametrize("joints, lengths, parents, match", [
