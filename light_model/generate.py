@@ -298,7 +298,7 @@ def reference_lengths(record: SequenceRecord) -> np.ndarray:
 
 
 def skeleton_fit_records(records: list[SequenceRecord], lengths: list[np.ndarray | None],
-                         objects: dict[str, PreparedObject], recipe_hash: str, chunk: int = 32) -> list[SequenceRecord]:
+                         objects: dict[str, PreparedObject], recipe_hash: str) -> list[SequenceRecord]:
     """The generated rows again, their joints moved the least that holds every bone to one length
     (:func:`light_model.skeleton_fit.fit_skeleton`, each row on its own, so a row's fit does not
     depend on the others): ``lengths[i]`` (51,) for row i, or None for its own median bone
@@ -313,19 +313,19 @@ def skeleton_fit_records(records: list[SequenceRecord], lengths: list[np.ndarray
         raise ValueError(f"lengths: one per record expected, got {len(lengths)} for {len(records)}")
     queries: dict[str, MeshQuery] = {}
     out = []
-    for r, l in zip(records, lengths, strict=True):
+    for r, length in zip(records, lengths, strict=True):
         gen = json.loads(r.provenance.generation)
         obj = objects[r.object_id]
         try:
-            fit = fit_skeleton(r.joints, l)
+            fit = fit_skeleton(r.joints, length)
         except ValueError as exc:  # the row stays as sampled, and says why
             gen["skeleton_fit"] = {"not_fitted": str(exc), "raw_sequence_id": r.sequence_id}
             joints = r.joints
         else:
-            gen["skeleton_fit"] = {"lengths": "own median" if l is None else "reference",
+            gen["skeleton_fit"] = {"lengths": "own median" if length is None else "reference",
                                    "moved_mean_mm": round(fit.moved_mean * 1e3, 3),
-                                   "moved_max_mm": round(fit.moved_max * 1e3, 3), "iterations": fit.iterations, "converged": fit.converged,
-                                   "raw_sequence_id": r.sequence_id}
+                                   "moved_max_mm": round(fit.moved_max * 1e3, 3), "iterations": fit.iterations,
+                                   "converged": fit.converged, "raw_sequence_id": r.sequence_id}
             joints = fit.joints
         if obj.object_id not in queries:
             queries[obj.object_id] = MeshQuery(*obj.solid)

@@ -80,7 +80,8 @@ def test_motions_fitted_together_are_fitted_as_alone():
     b, lb = _skeleton_motion(3, seed=6)
     rng = np.random.default_rng(2)
     a, b = a + rng.normal(scale=0.01, size=a.shape), b + rng.normal(scale=0.01, size=b.shape)
-    both = fit_skeleton(np.concatenate([a, b]), np.concatenate([np.broadcast_to(la, (4, 51)), np.broadcast_to(lb, (3, 51))]))
+    lengths = np.concatenate([np.broadcast_to(la, (4, 51)), np.broadcast_to(lb, (3, 51))])
+    both = fit_skeleton(np.concatenate([a, b]), lengths)
     np.testing.assert_allclose(both.joints[:4], fit_skeleton(a, la).joints, atol=1e-7)
     np.testing.assert_allclose(both.joints[4:], fit_skeleton(b, lb).joints, atol=1e-7)
     assert both.converged
