@@ -35,7 +35,7 @@ class SkeletonFit:
     lengths: np.ndarray  # (T, J - 1) the bone lengths held (metres)
     moved_mean: float  # mean distance a joint moved (metres)
     moved_max: float  # largest distance a joint moved (metres)
-    iterations: int  # Gauss-Newton steps of the slowest frame
+    iterations: int  # damped Newton steps of the slowest frame
     converged: bool  # every frame stopped by the tolerance, not by the cap on iterations
 
 
