@@ -1,10 +1,11 @@
 # `light-hoi ablate data_manifests/ablate-cpu-claims.yaml`: the paper's token-separation and
 # augmentation comparisons (separate body / hand / object tokens against one merged human token;
 # source + augmented training rows against source rows only, on unseen objects of seen categories
-# and on unseen categories) with three seeds, on this 2-core CPU machine in under an hour from
-# nothing: the dataset of ablate-cpu.yaml, its evaluator, three configurations x three seeds, every
-# test row sampled twice with LIGHT's guidance. Nine models share the hour, so each trains 400
-# steps (ablate-cpu-guidance.yaml's one configuration gets 1,500).
+# and on unseen categories) with three seeds, from nothing: the dataset of ablate-cpu.yaml, its
+# evaluator, three configurations x three seeds, every test row sampled twice with LIGHT's guidance.
+# Nine models at 400 steps each took 66.8 min on a 2-core machine (2026-12-21), and at 400 steps
+# most were short of their plateau: ablate-cpu-tokens.yaml and ablate-cpu-guidance.yaml each make
+# one comparison with longer-trained models (README, "Evaluating a model").
 name: ablate-cpu-claims
 output: ../out/ablate-cpu-claims      # relative to this file
 comparisons: [tokens, augmentation]   # three configurations (separate+aug serves both) x three seeds
@@ -44,7 +45,7 @@ dataset:                       # a dataset recipe (as demo.yaml) without name, o
     mean_ch_f1: {warn: 0.95, fail: null}
 train:
   preset: cpu                  # the tiny model with the plausible-sample recipe (README)
-  steps: 400                   # per model; the cosine decay ends there (the last quarter gains < 5%)
+  steps: 400                   # per model; the cosine decay ends there
   seeds: [0, 1, 2]             # three seeds: the spread that decides what a difference means
 evaluator:
   preset: tiny
