@@ -298,7 +298,8 @@ def reference_lengths(record: SequenceRecord) -> np.ndarray:
 
 
 def skeleton_fit_records(records: list[SequenceRecord], lengths: list[np.ndarray | None],
-                         objects: dict[str, PreparedObject], recipe_hash: str) -> list[SequenceRecord]:
+                         objects: dict[str, PreparedObject], recipe_hash: str,
+                         say: Callable[[str], None] = lambda message: None) -> list[SequenceRecord]:
     """The generated rows again, their joints moved the least that holds every bone to one length
     (:func:`light_model.skeleton_fit.fit_skeleton`, each row on its own, so a row's fit does not
     depend on the others): ``lengths[i]`` (51,) for row i, or None for its own median bone
@@ -306,7 +307,7 @@ def skeleton_fit_records(records: list[SequenceRecord], lengths: list[np.ndarray
     the hand scalars are the row's. Each row's ``provenance.generation`` gains ``skeleton_fit``:
     where its lengths came from, how far the joints moved (mean, max; mm), the fit's iterations and
     the raw row's id; a row that cannot be fitted (joints not finite, a length not > 0) is kept as
-    it is, ``skeleton_fit`` saying why."""
+    it is, ``skeleton_fit`` saying why. ``say`` gets a progress line every 32 rows."""
     from light_model.skeleton_fit import fit_skeleton
 
     if len(lengths) != len(records):
@@ -331,6 +332,8 @@ def skeleton_fit_records(records: list[SequenceRecord], lengths: list[np.ndarray
             queries[obj.object_id] = MeshQuery(*obj.solid)
         out.append(parts_to_record(joints, r.hand_rot, r.obj_R, r.obj_t, obj, queries[obj.object_id], r.texts[0], r.fps,
                                    gen, recipe_hash))
+        if len(out) % 32 == 0 or len(out) == len(records):
+            say(f"held {len(out)}/{len(records)} samples to one skeleton")
     return out
 
 
@@ -453,8 +456,7 @@ def _write_samples(out: str, records: list[SequenceRecord], objects: list[Prepar
     sets = [(out, records, recipe_hash)]
     if skeleton_fit is not None:
         fit_hash = hashlib.sha256(f"{recipe_hash} skeleton-fit".encode()).hexdigest()
-        fitted = skeleton_fit_records(records, lengths, {o.object_id: o for o in objects}, fit_hash)
-        say(f"held {len(fitted)} samples to one skeleton")
+        fitted = skeleton_fit_records(records, lengths, {o.object_id: o for o in objects}, fit_hash, say)
         sets.append((str(skeleton_fit), fitted, fit_hash))
     infos = []
     for where, rows, h in sets:

@@ -211,7 +211,7 @@ def test_skeleton_fit_writes_a_second_dataset_beside_the_raw_one(run, box_id, ti
             "--steps", STEPS]
     code, stdout, err = _sample(capsys, *args, "--out", str(tmp_path / "raw"), "--skeleton-fit", str(tmp_path / "fit"))
     assert code == 0, err
-    assert "held to one skeleton at" in stdout
+    assert "held to one skeleton at" in stdout and "held 4/4 samples to one skeleton" in stdout
     assert validate(str(tmp_path / "raw")).ok and validate(str(tmp_path / "fit")).ok
     raw = {r.sequence_id: r for r in records_from_table(Dataset.open(tmp_path / "raw").read("sequences"))}
     fitted = records_from_table(Dataset.open(tmp_path / "fit").read("sequences"))
