@@ -453,22 +453,20 @@ def _write_samples(out: str, records: list[SequenceRecord], objects: list[Prepar
     from pipeline.shards.files import resolve
     from pipeline.shards.tables import write_tables
 
-    sets = [(out, records, recipe_hash)]
+    def write(where: str, rows: list[SequenceRecord], h: str):
+        rows = fit_bodies(rows, fit_body, say)
+        lock, counts, stats = write_tables(where, "samples", h, ShardSpec(), rows, objects, inputs, [])
+        fs, root = resolve(where)
+        return commit(fs, root, lock, counts, stats)
+
+    infos = [write(out, records, recipe_hash)]  # the raw samples are committed before any fit starts
     if skeleton_fit is not None:
         fit_hash = hashlib.sha256(f"{recipe_hash} skeleton-fit".encode()).hexdigest()
-        fitted = skeleton_fit_records(records, lengths, {o.object_id: o for o in objects}, fit_hash, say)
-        sets.append((str(skeleton_fit), fitted, fit_hash))
-    infos = []
-    for where, rows, h in sets:
-        rows = fit_bodies(rows, fit_body, say)
         try:
-            lock, counts, stats = write_tables(where, "samples", h, ShardSpec(), rows, objects, inputs, [])
-            fs, root = resolve(where)
-            infos.append(commit(fs, root, lock, counts, stats))
+            fitted = skeleton_fit_records(records, lengths, {o.object_id: o for o in objects}, fit_hash, say)
+            infos.append(write(str(skeleton_fit), fitted, fit_hash))
         except (OSError, ValueError) as exc:
-            if not infos:
-                raise
-            raise ValueError(f"--skeleton-fit: writing {where} failed ({exc}); the raw samples are committed at "
-                             f"{out}") from None
+            raise ValueError(f"--skeleton-fit: writing {skeleton_fit} failed ({exc}); the raw samples are committed "
+                             f"at {out}") from None
     return GenerateResult(out, len(records), time.perf_counter() - t0, evaluations, infos[0],
                           None if skeleton_fit is None else str(skeleton_fit))

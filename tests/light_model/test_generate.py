@@ -276,3 +276,23 @@ def test_skeleton_fit_writes_a_second_dataset_beside_the_raw_one(run, box_id, ti
     assert json.loads(f.provenance.generation)["skeleton_fit"]["lengths"] == "own median"
     np.testing.assert_allclose(bone_lengths(f.joints.astype(float)),
                                np.broadcast_to(np.median(bone_lengths(r.joints.astype(float)), 0), (20, 51)), atol=1e-5)
+
+
+def test_a_failed_skeleton_fit_keeps_the_raw_samples(run, box_id, tmp_path, capsys, monkeypatch):
+    """The raw samples are committed before the fit starts: a fit or a write of the fitted copy that
+    fails is one line naming where the raw samples are, and they validate."""
+    import light_model.generate as generate
+
+    def full_disk(*args, **kwargs):
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(generate, "skeleton_fit_records", full_disk)
+    code, _, err = _sample(capsys, "--ckpt", str(run), "--text", "lift the box", "--object", box_id, "--num", "2",
+                           "--steps", STEPS, "--frames", "20", "--out", str(tmp_path / "raw"), "--skeleton-fit",
+                           str(tmp_path / "fit"))
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert code == 2 and len(lines) == 1, err
+    assert "No space left on device" in lines[0] and f"the raw samples are committed at {tmp_path / 'raw'}" in lines[0]
+    assert validate(str(tmp_path / "raw")).ok
+    assert len(records_from_table(Dataset.open(tmp_path / "raw").read("sequences"))) == 2
+    assert not (tmp_path / "fit").exists()
