@@ -1,8 +1,10 @@
 # `light-hoi ablate data_manifests/ablate-cpu-tokens.yaml`: the paper's token-separation comparison
 # alone (separate body / hand / object tokens against one merged human token, both on source +
-# augmented rows) with three seeds, on the dataset and evaluator of ablate-cpu-claims.yaml (the
-# same recipes: a run of either reuses the other's build when its output folder holds it). Two
-# configurations instead of three give each model 600 steps in the hour (README, "Evaluating a model").
+# augmented rows) with three seeds, with the dataset and evaluator recipes of ablate-cpu-claims.yaml
+# (a copy of that run's dataset in this output folder is reused, item by item). Two
+# configurations instead of three give each model 600 steps in the hour (README, "Evaluating a model":
+# 48.6 min with the dataset reused, 2026-12-21; token separation confirmed by R@3, but five of the
+# six models were still short of their plateau at 600 steps).
 name: ablate-cpu-tokens
 output: ../out/ablate-cpu-tokens      # relative to this file
 comparisons: [tokens]                 # two configurations x three seeds
