@@ -88,6 +88,20 @@ def plateau(validations: list[tuple[int, float]], tolerance: float = PLATEAU_TOL
             "reached": bool(max(before[-1], v[-1][1]) <= (1 + tolerance) * best)}
 
 
+def validation_every(steps: int, most: int = 100) -> int:
+    """The validation cadence of an ablation's model of ``steps`` steps: the largest interval of
+    at most ``most`` steps that divides both ``steps`` and three quarters of it, so that
+    :func:`plateau` reads a validation at exactly three quarters (with the trainer's default of
+    100 steps, a 600-step run validated at 400 and 500: its "three quarters" was at two thirds).
+    Where ``steps`` is not a multiple of 4, the largest interval of at most ``most`` that divides
+    ``steps`` (the rule then reads the validation before three quarters). ValueError for steps or
+    most below 1."""
+    if steps < 1 or most < 1:
+        raise ValueError(f"validation_every: steps and most must be >= 1, got {steps}, {most}")
+    span = steps // 4 if steps % 4 == 0 else steps
+    return max(k for k in range(1, min(most, span) + 1) if span % k == 0)
+
+
 def plateau_markdown(plateaus: dict[str, dict]) -> str:
     """One line per model run (name -> :func:`plateau`'s dict): its validation x0 (EMA weights)."""
     lines = ["### Models", "", "| Model | Steps | Validation x0: best | at 3/4 of the steps | last | At its plateau |",
@@ -227,6 +241,11 @@ class AblationSpec:
         out.setdefault("data", {})["seed"] = seed
         out["seed"] = seed
         out.setdefault("optim", {}).update(steps=self.train_steps, decay_steps=self.train_steps)
+        if "val_every" not in out.get("run", {}):  # the plateau rule's validation at three quarters
+            from light_model.config import TRAIN_PRESETS
+
+            most = TRAIN_PRESETS[self.train_preset].run.val_every if self.train_preset in TRAIN_PRESETS else 100
+            out.setdefault("run", {})["val_every"] = validation_every(self.train_steps, most)
         return out
 
 

@@ -3,12 +3,13 @@ standard deviations, in the paper's direction (confirmed) or against it (contrad
 a model reached its plateau; which models a recipe's comparisons need."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from light_model.evaluate.ablate import (COLUMNS, COMPARISONS, CONFIGS, SAMPLE_SETS, claim_verdicts, comparison_markdown,
-                                        needed, plateau, pooled, unseen_subsets, verdict)
+                                        needed, plateau, pooled, unseen_subsets, validation_every, verdict)
 
 
 def test_the_rule_on_known_answers():
@@ -92,6 +93,41 @@ def test_plateau_on_known_records():
     assert plateau([])["reached"] is None and plateau([(10, 0.5)])["reached"] is None
 
 
+def test_the_cadence_validates_at_three_quarters():
+    """validation_every against the obviously correct search: the largest interval of at most
+    ``most`` that hits both the last step and three quarters of it (or only the last step)."""
+    def slow(steps, most):
+        marks = [steps, 3 * steps // 4] if steps % 4 == 0 else [steps]
+        return next(k for k in range(most, 0, -1) if all(m % k == 0 for m in marks))
+
+    assert validation_every(600) == 75 and validation_every(400) == 100 and validation_every(1500) == 75
+    assert validation_every(1000, 100) == 50 and validation_every(7) == 7 and validation_every(4) == 1
+    for steps in range(1, 700, 7):
+        for most in (1, 10, 100, 250):
+            k = validation_every(steps, most)
+            assert k == slow(steps, most), (steps, most)
+            if steps % 4 == 0:
+                assert (3 * steps // 4) % k == 0 and plateau([(s, 1.0) for s in range(0, steps + 1, k)])[
+                    "three_quarters"] is not None
+    with pytest.raises(ValueError, match="steps and most"):
+        validation_every(0)
+
+
+def test_an_ablation_model_validates_at_three_quarters_unless_the_recipe_says(tmp_path):
+    from light_model.config import train_config
+    from light_model.evaluate.ablate import AblationSpec
+
+    recipe = (Path(__file__).parents[2] / "data_manifests" / "ablate-cpu-tokens.yaml").read_text()
+    (tmp_path / "r.yaml").write_text(recipe)
+    spec = AblationSpec.load(tmp_path / "r.yaml")
+    config = train_config(spec.train_preset, spec.train_overrides_for("separate+aug", 1))
+    assert (config.optim.steps, config.run.val_every) == (spec.train_steps, validation_every(spec.train_steps))
+    assert (3 * spec.train_steps // 4) % config.run.val_every == 0
+    (tmp_path / "r.yaml").write_text(recipe.replace("  seeds: [0, 1, 2]", "  seeds: [0, 1, 2]\n  overrides: {run: {val_every: 40}}"))
+    spec = AblationSpec.load(tmp_path / "r.yaml")
+    assert train_config(spec.train_preset, spec.train_overrides_for("separate+aug", 1)).run.val_every == 40
+
+
 def test_a_run_reads_back_its_validations(tmp_path):
     from light_model.train import validations
 
@@ -114,8 +150,6 @@ def test_the_comparisons_named_need_only_their_models():
 def test_the_shipped_ablation_recipes_load():
     """Every ablation recipe in data_manifests/ reads and checks (a broken one fails here, not an
     hour into a run); those past the quick look (ablate-cpu) name fewer comparisons and three seeds."""
-    from pathlib import Path
-
     from light_model.evaluate.ablate import AblationSpec
 
     recipes = sorted((Path(__file__).parents[2] / "data_manifests").glob("ablate-*.yaml"))
