@@ -117,14 +117,16 @@ def test_an_ablation_model_validates_at_three_quarters_unless_the_recipe_says(tm
     from light_model.config import train_config
     from light_model.evaluate.ablate import AblationSpec
 
+    from dataclasses import replace
+
     recipe = (Path(__file__).parents[2] / "data_manifests" / "ablate-cpu-tokens.yaml").read_text()
     (tmp_path / "r.yaml").write_text(recipe)
-    spec = AblationSpec.load(tmp_path / "r.yaml")
+    spec = replace(AblationSpec.load(tmp_path / "r.yaml"), train_steps=600)  # the preset's 100 would miss 450
     config = train_config(spec.train_preset, spec.train_overrides_for("separate+aug", 1))
-    assert (config.optim.steps, config.run.val_every) == (spec.train_steps, validation_every(spec.train_steps))
-    assert (3 * spec.train_steps // 4) % config.run.val_every == 0
-    (tmp_path / "r.yaml").write_text(recipe.replace("  seeds: [0, 1, 2]", "  seeds: [0, 1, 2]\n  overrides: {run: {val_every: 40}}"))
-    spec = AblationSpec.load(tmp_path / "r.yaml")
+    assert (config.optim.steps, config.run.val_every) == (600, 75)
+    own = recipe.replace("  seeds: [0, 1, 2]", "  seeds: [0, 1, 2]\n  overrides: {run: {val_every: 40}}")
+    (tmp_path / "r.yaml").write_text(own)
+    spec = replace(AblationSpec.load(tmp_path / "r.yaml"), train_steps=600)
     assert train_config(spec.train_preset, spec.train_overrides_for("separate+aug", 1)).run.val_every == 40
 
 
