@@ -161,3 +161,18 @@ def test_the_shipped_ablation_recipes_load():
         assert spec.name == name
         if name != "ablate-cpu":
             assert len(spec.comparisons) < len(COMPARISONS) and len(spec.seeds) >= 3, name
+
+
+def test_the_shipped_training_configs_load():
+    """Every training config in data_manifests/ (train-*.yaml, for `train --preset cpu --config`)
+    reads into a configuration of the `cpu` preset."""
+    import yaml
+
+    from light_model.config import train_config
+
+    configs = sorted((Path(__file__).parents[2] / "data_manifests").glob("train-*.yaml"))
+    assert configs
+    for path in configs:
+        config = train_config("cpu", yaml.safe_load(path.read_text()))
+        assert config.preset == "cpu", path
+    assert train_config("cpu", yaml.safe_load(configs[0].read_text())).loss.fs == 50.0
