@@ -65,7 +65,7 @@ def evaluate(run_dir: Path, ds_path: Path, settings: dict[str, dict], weights: s
 
     run = load_run(run_dir, weights)
     ds = WindowDataset(ds_path, WindowConfig(length=64, start="first", kinds="source", shuffle_groups=1,
-                                             frame=run.config.data.frame), run.normaliser)
+                                             frame=run.config.data.frame, joints=run.config.data.joints), run.normaliser)
     ds.set_epoch(0)
     items = [ds[i] for i in range(len(ds))]
     enc = TextEncoder(run.config.text.encoder, run.config.text.max_tokens)

@@ -134,7 +134,8 @@ def load_run(run_dir: str | os.PathLike, weights: str = "ema", device: str | tor
         model.load_state_dict(ckpt[weights])
     except (KeyError, RuntimeError, TypeError) as exc:
         raise ValueError(f"checkpoint {path}: incompatible with this code ({type(exc).__name__}: {str(exc)[:200]})") from None
-    norm = Normaliser(np.asarray(ckpt["normaliser"]["mean"], np.float32), np.asarray(ckpt["normaliser"]["std"], np.float32))
+    norm = Normaliser(np.asarray(ckpt["normaliser"]["mean"], np.float32), np.asarray(ckpt["normaliser"]["std"], np.float32),
+                      ckpt["normaliser"].get("joints", "positions"))
     sha = hashlib.sha256(raw).hexdigest()
     return LoadedRun(model.to(device).eval(), NoiseSchedule(config.schedule), norm, config, path, sha,
                      int(ckpt["step"]), weights, str(ckpt["dataset"]["location"]),

@@ -25,7 +25,8 @@ import numpy as np
 import pyarrow.compute as pc
 import torch
 
-from light_model.frame import FRAME, FRAMES_OF_REFERENCE, JOINTS, facing_transform, frame_features, transform_frames
+from light_model.frame import (FRAME, FRAMES_OF_REFERENCE, JOINT_LAYOUTS, JOINTS, facing_transform, frame_features,
+                               from_offsets, to_offsets, transform_frames)
 from pipeline.shards.columns import to_fixed, to_frames, to_lists
 from pipeline.shards.dataset import Dataset
 from pipeline.shards.reader import open_shard, read_shard
@@ -41,10 +42,17 @@ _WINDOW_COLUMNS = ["joints", "hand_rot", "obj_rot6d", "obj_trans", "contacts", "
 
 @dataclass(frozen=True)
 class Normaliser:
-    """z-normalisation of frames: (x - mean) / std, per feature (195,)."""
+    """z-normalisation of frames: (x - mean) / std, per feature (195,), of the frames in the joints'
+    layout ``joints`` (``positions``: as stored; ``offsets``: :func:`light_model.frame.to_offsets`,
+    applied first by :meth:`normalise` and undone last by :meth:`denormalise`)."""
 
-    mean: np.ndarray  # (195,)
+    mean: np.ndarray  # (195,), of the frames in the layout ``joints``
     std: np.ndarray  # (195,), at least STD_FLOOR
+    joints: str = "positions"  # a light_model.frame.JOINT_LAYOUTS
+
+    def __post_init__(self):
+        if self.joints not in JOINT_LAYOUTS:
+            raise ValueError(f"normaliser joints: must be one of {JOINT_LAYOUTS}, got {self.joints!r}")
 
     @staticmethod
     def from_stats(stats) -> "Normaliser":
@@ -69,14 +77,15 @@ class Normaliser:
         return torch.as_tensor(self.mean).to(x), torch.as_tensor(self.std).to(x)
 
     def normalise(self, x):
-        """(..., 195) -> (..., 195); numpy or torch."""
+        """Frames (..., 195) as stored (joint positions) -> the model's (..., 195); numpy or torch."""
         m, s = self._like(x)
-        return (x - m) / s
+        return ((to_offsets(x) if self.joints == "offsets" else x) - m) / s
 
     def denormalise(self, x):
-        """The inverse of :meth:`normalise`."""
+        """The inverse of :meth:`normalise`: the model's frames -> frames with joint positions."""
         m, s = self._like(x)
-        return x * s + m
+        x = x * s + m
+        return from_offsets(x) if self.joints == "offsets" else x
 
 
 @dataclass(frozen=True)
@@ -94,6 +103,8 @@ class WindowConfig:
     world_size: int = 1
     frame: str = "world"  # "world": as stored; "canonical": each window turned and moved so that its
     #                       first frame's root is on the ground-plane origin facing +z (light_model.frame)
+    joints: str = "positions"  # the model's joint columns: "positions" (the paper's) or "offsets" (the
+    #                            root's position and every other joint's offset from its parent)
 
     def __post_init__(self):
         if not isinstance(self.length, int) or isinstance(self.length, bool) or self.length < 2:
@@ -112,6 +123,8 @@ class WindowConfig:
             raise ValueError(f"data.object_points: must be a positive integer, got {self.object_points!r}")
         if self.frame not in FRAMES_OF_REFERENCE:
             raise ValueError(f"data.frame: must be one of {FRAMES_OF_REFERENCE}, got {self.frame!r}")
+        if self.joints not in JOINT_LAYOUTS:
+            raise ValueError(f"data.joints: must be one of {JOINT_LAYOUTS}, got {self.joints!r}")
         if not 0 <= self.rank < self.world_size:
             raise ValueError(f"data.rank: must be in [0, {self.world_size}), got {self.rank!r}")
 
@@ -165,8 +178,10 @@ class WindowDataset(torch.utils.data.Dataset):
         self._groups: OrderedDict[tuple[int, int], dict] = OrderedDict()
         self._pid = os.getpid()
         if normaliser is not None:
+            if normaliser.joints != config.joints:
+                raise ValueError(f"data.joints: {config.joints!r}, but the normaliser given is of {normaliser.joints!r}")
             self.normaliser = normaliser
-        elif config.frame == "world":
+        elif config.frame == "world" and config.joints == "positions":
             self.normaliser = Normaliser.from_stats(ds.stats)
         else:
             self.normaliser = self._window_normaliser()
@@ -179,8 +194,9 @@ class WindowDataset(torch.utils.data.Dataset):
         return x
 
     def _window_normaliser(self, max_rows: int = 2000) -> Normaliser:
-        """Per-feature mean and spread of this set's windows (canonical frames), from windows every
-        half length of up to ``max_rows`` rows (evenly spaced), each row group read once."""
+        """Per-feature mean and spread of this set's windows (in the configured frame of reference and
+        joints' layout), from windows every half length of up to ``max_rows`` rows (evenly spaced),
+        each row group read once."""
         L = self.config.length
         rows = self.rows[::max(1, -(-len(self.rows) // max_rows))]
         total, sq, n = np.zeros(FRAME), np.zeros(FRAME), 0
@@ -188,10 +204,11 @@ class WindowDataset(torch.utils.data.Dataset):
             frames = self._group(ref.file, ref.group)["frames"][ref.row]
             for s in range(0, max(1, ref.num_frames - L + 1), max(1, L // 2)):
                 w = self._window(frames, s).astype(np.float64)
+                w = to_offsets(w) if self.config.joints == "offsets" else w
                 total, sq, n = total + w.sum(0), sq + (w * w).sum(0), n + len(w)
         mean = total / n
         sd = np.sqrt(np.maximum(sq / n - mean * mean, 0.0))
-        return Normaliser(mean.astype(np.float32), np.maximum(sd, STD_FLOOR).astype(np.float32))
+        return Normaliser(mean.astype(np.float32), np.maximum(sd, STD_FLOOR).astype(np.float32), self.config.joints)
 
     # ------------------------------------------------------------------ index
 

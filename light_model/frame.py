@@ -55,6 +55,57 @@ def feature_levels(levels: torch.Tensor, slices: tuple[tuple[int, int], ...]) ->
     return torch.repeat_interleave(levels, widths, dim=-1)
 
 
+# --------------------------------------------------------------------------- the joints' layout
+
+JOINT_LAYOUTS = ("positions", "offsets")  # data.joints: every joint's position, or the root's position
+#                                           and every other joint's offset from its parent (its bone)
+
+
+def _ancestry() -> tuple[np.ndarray, np.ndarray]:
+    """D, A (52, 52): offsets = D @ positions (D = I - the parent matrix) and positions = A @
+    offsets (A[j, k] = 1 where k is j or one of its ancestors), both exact 0 / +-1 matrices."""
+    from pipeline.skeleton import PARENTS
+
+    D = np.eye(52)
+    for j in range(1, 52):
+        D[j, PARENTS[j]] -= 1.0
+    A = np.zeros((52, 52))
+    for j in range(52):
+        k = j
+        while k >= 0:
+            A[j, k] = 1.0
+            k = int(PARENTS[k])
+    return D, A
+
+
+_D, _A = _ancestry()
+
+
+def _relayout(frames, matrix: np.ndarray):
+    """frames (..., 195) numpy or torch with their joint columns replaced by ``matrix`` (52, 52)
+    applied to the 52 joints (..., 52, 3)."""
+    if frames.shape[-1] != FRAME:
+        raise ValueError(f"frames: expected (..., {FRAME}), got {tuple(frames.shape)}")
+    J = frames[..., JOINTS].reshape(*frames.shape[:-1], 52, 3)
+    if isinstance(frames, np.ndarray):
+        out = frames.copy()
+        out[..., JOINTS] = (matrix.astype(frames.dtype) @ J).reshape(*frames.shape[:-1], 156)
+        return out
+    m = torch.as_tensor(matrix, dtype=frames.dtype, device=frames.device)
+    return torch.cat([(m @ J).reshape(*frames.shape[:-1], 156), frames[..., JOINTS.stop:]], -1)
+
+
+def to_offsets(frames):
+    """Frames (..., 195), numpy or torch, with joint 0 kept and every other joint j written as
+    p_j - p_parent(j) (``data.joints: offsets``); the hand scalars and the object unchanged."""
+    return _relayout(frames, _D)
+
+
+def from_offsets(frames):
+    """The inverse of :func:`to_offsets`: each joint the sum of its own and its ancestors' offsets."""
+    return _relayout(frames, _A)
+
+
 # --------------------------------------------------------------------------- the canonical frame
 
 FRAMES_OF_REFERENCE = ("world", "canonical")  # data.frame: as stored, or each window turned to face +z

@@ -1,14 +1,15 @@
-"""The frame layout's canonical frame of reference (light_model.frame): known answers for the
-facing transform, the rigid move of every part of a frame and its inverse, and windows of a
-dataset read in canonical frames with a normaliser measured on them."""
+"""The frame layout's canonical frame of reference and joints' layouts (light_model.frame): known
+answers for the facing transform, the rigid move of every part of a frame and its inverse, the
+joints as offsets from their parents and back, and windows of a dataset read in canonical frames
+(and as offsets) with a normaliser measured on them."""
 
 import numpy as np
 import pytest
 
 from light_model.frame import (FRAME, JOINTS, OBJ_ROT6D, OBJ_TRANS, facing_transform, frame_features, frame_parts,
-                               transform_frames, untransform_frames)
+                               from_offsets, to_offsets, transform_frames, untransform_frames)
 from pipeline.rotation import matrix_to_rot6d, rot6d_to_matrix
-from pipeline.skeleton import JOINT_INDEX
+from pipeline.skeleton import JOINT_INDEX, PARENTS, bone_lengths
 
 
 def _turn(theta: float) -> np.ndarray:
@@ -94,9 +95,9 @@ def test_canonical_windows_start_at_the_origin_facing_z_with_a_measured_normalis
         WindowConfig(frame="body")
 
 
-@pytest.mark.parametrize("frame", ["world", "canonical"])
+@pytest.mark.parametrize("frame,joints", [("world", "positions"), ("canonical", "positions"), ("canonical", "offsets")])
 def test_samples_of_a_canonical_model_are_placed_where_their_reference_rows_start(tiny_dataset, tmp_path, monkeypatch,
-                                                                                    frame):
+                                                                                    frame, joints):
     """A model of canonical frames samples at the origin facing +z; test-set samples are moved to
     where their reference row starts (a world model's are written as sampled). A stand-in sampler
     returns every joint at (0, 1, 0)."""
@@ -111,11 +112,11 @@ def test_samples_of_a_canonical_model_are_placed_where_their_reference_rows_star
     from pipeline.records import records_from_table
     from pipeline.shards.dataset import Dataset
 
-    cfg = train_config("tiny", {"model": {"width": 32, "ff": 64}, "data": {"length": 24, "frame": frame},
+    cfg = train_config("tiny", {"model": {"width": 32, "ff": 64}, "data": {"length": 24, "frame": frame, "joints": joints},
                                 "optim": {"batch_size": 4, "warmup_steps": 1}, "run": {"val_split": "auto", "ckpt_every": 100}})
     train(tiny_dataset, tmp_path / "run", cfg, steps=2, say=lambda m: None)
     run = load_run(tmp_path / "run")
-    assert run.config.data.frame == frame
+    assert run.config.data.frame == frame and run.normaliser.joints == joints  # the layout travels in the checkpoint
 
     class Stand:
         def __init__(self, *args):
@@ -138,3 +139,53 @@ def test_samples_of_a_canonical_model_are_placed_where_their_reference_rows_star
         where = ref.joints[0, 0, [0, 2]] if frame == "canonical" else np.zeros(2)
         np.testing.assert_allclose(s.joints[:, :, [0, 2]], np.broadcast_to(where, s.joints[:, :, [0, 2]].shape), atol=1e-4)
         np.testing.assert_allclose(s.joints[:, :, 1], 1.0, atol=1e-4)
+
+
+def test_offsets_are_each_joint_minus_its_parent_and_come_back_exactly():
+    import torch
+
+    rng = np.random.default_rng(3)
+    frames = rng.normal(size=(2, 5, FRAME))
+    off = to_offsets(frames)
+    J, O = frames[..., JOINTS].reshape(2, 5, 52, 3), off[..., JOINTS].reshape(2, 5, 52, 3)
+    np.testing.assert_array_equal(O[..., 0, :], J[..., 0, :])  # the root as it is
+    for j in range(1, 52):  # the slow way: one joint at a time
+        np.testing.assert_allclose(O[..., j, :], J[..., j, :] - J[..., PARENTS[j], :], atol=1e-12)
+    np.testing.assert_array_equal(off[..., JOINTS.stop:], frames[..., JOINTS.stop:])  # hand scalars, object
+    np.testing.assert_allclose(np.linalg.norm(O[..., 1:, :], axis=-1), bone_lengths(J), atol=1e-12)  # offsets are bones
+    np.testing.assert_allclose(from_offsets(off), frames, atol=1e-12)
+    t = torch.tensor(frames, dtype=torch.float32, requires_grad=True)
+    back = from_offsets(to_offsets(t))
+    np.testing.assert_allclose(back.detach().numpy(), frames, atol=1e-5)  # torch: the same, differentiable
+    back.sum().backward()
+    assert t.grad is not None and t.grad.shape == t.shape
+    np.testing.assert_allclose(to_offsets(t).detach().numpy(), off, atol=1e-5)
+    with pytest.raises(ValueError, match="frames: expected"):
+        to_offsets(np.zeros((3, 194)))
+
+
+def test_offset_windows_are_the_same_motions_with_a_normaliser_measured_on_offsets(tiny_dataset):
+    from light_model.data import Normaliser, WindowConfig, WindowDataset
+
+    longest = max(r.num_frames for r in WindowDataset(tiny_dataset, WindowConfig(length=2, kinds="source")).rows)
+    cfg = WindowConfig(length=longest, start="first", kinds="source", shuffle_groups=1, frame="canonical")
+    pos = WindowDataset(tiny_dataset, cfg)
+    off = WindowDataset(tiny_dataset, WindowConfig(**{**cfg.__dict__, "joints": "offsets"}))
+    assert off.normaliser.joints == "offsets" and pos.normaliser.joints == "positions"
+    pos.set_epoch(0), off.set_epoch(0)
+    wins = []
+    for i in range(len(off)):
+        a, b = pos[i], off[i]
+        m = a["mask"].numpy()
+        p = pos.normaliser.denormalise(a["x"].numpy())[m].astype(np.float64)
+        np.testing.assert_allclose(off.normaliser.denormalise(b["x"].numpy())[m], p, atol=1e-4)  # the same motion
+        wins.append(to_offsets(p))
+    every = np.concatenate(wins)
+    assert off.normaliser.mean == pytest.approx(every.mean(0), abs=1e-4)
+    assert off.normaliser.std == pytest.approx(np.maximum(every.std(0), 1e-3), abs=1e-4)
+    with pytest.raises(ValueError, match="data.joints: 'offsets', but the normaliser given is of 'positions'"):
+        WindowDataset(tiny_dataset, WindowConfig(**{**cfg.__dict__, "joints": "offsets"}), pos.normaliser)
+    with pytest.raises(ValueError, match="data.joints: must be one of"):
+        WindowConfig(joints="angles")
+    with pytest.raises(ValueError, match="normaliser joints: must be one of"):
+        Normaliser(np.zeros(FRAME, np.float32), np.ones(FRAME, np.float32), "angles")
