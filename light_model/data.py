@@ -2,7 +2,9 @@
 
 Each window is frames of :mod:`light_model.frame`'s layout (195 numbers: body, hand, object),
 z-normalised with the dataset's ``stats.json`` (``data.frame: world``), or moved to its canonical
-frame and z-normalised with statistics measured on such windows (``canonical``).
+frame and z-normalised with statistics measured on such windows (``canonical``). With ``data.joints:
+offsets`` (or ``finger_offsets``) every joint but the root (or every finger joint) is its offset from
+its parent, the statistics measured on such windows in either frame.
 
 Streaming: opening a :class:`WindowDataset` reads only the light columns of every sequences shard
 (ids, lengths, split, category, kind, acceptance) and the objects' BPS vectors; the per-frame
@@ -26,7 +28,7 @@ import pyarrow.compute as pc
 import torch
 
 from light_model.frame import (FRAME, FRAMES_OF_REFERENCE, JOINT_LAYOUTS, JOINTS, facing_transform, frame_features,
-                               from_offsets, to_offsets, transform_frames)
+                               from_layout, to_layout, transform_frames)
 from pipeline.shards.columns import to_fixed, to_frames, to_lists
 from pipeline.shards.dataset import Dataset
 from pipeline.shards.reader import open_shard, read_shard
@@ -43,8 +45,9 @@ _WINDOW_COLUMNS = ["joints", "hand_rot", "obj_rot6d", "obj_trans", "contacts", "
 @dataclass(frozen=True)
 class Normaliser:
     """z-normalisation of frames: (x - mean) / std, per feature (195,), of the frames in the joints'
-    layout ``joints`` (``positions``: as stored; ``offsets``: :func:`light_model.frame.to_offsets`,
-    applied first by :meth:`normalise` and undone last by :meth:`denormalise`)."""
+    layout ``joints`` (``positions``: as stored; ``offsets``, ``finger_offsets``:
+    :func:`light_model.frame.to_layout`, applied first by :meth:`normalise` and undone last by
+    :meth:`denormalise`)."""
 
     mean: np.ndarray  # (195,), of the frames in the layout ``joints``
     std: np.ndarray  # (195,), at least STD_FLOOR
@@ -79,13 +82,13 @@ class Normaliser:
     def normalise(self, x):
         """Frames (..., 195) as stored (joint positions) -> the model's (..., 195); numpy or torch."""
         m, s = self._like(x)
-        return ((to_offsets(x) if self.joints == "offsets" else x) - m) / s
+        return (to_layout(x, self.joints) - m) / s
 
     def denormalise(self, x):
         """The inverse of :meth:`normalise`: the model's frames -> frames with joint positions."""
         m, s = self._like(x)
         x = x * s + m
-        return from_offsets(x) if self.joints == "offsets" else x
+        return from_layout(x, self.joints)
 
 
 @dataclass(frozen=True)
@@ -103,8 +106,9 @@ class WindowConfig:
     world_size: int = 1
     frame: str = "world"  # "world": as stored; "canonical": each window turned and moved so that its
     #                       first frame's root is on the ground-plane origin facing +z (light_model.frame)
-    joints: str = "positions"  # the model's joint columns: "positions" (the paper's) or "offsets" (the
-    #                            root's position and every other joint's offset from its parent)
+    joints: str = "positions"  # the model's joint columns: "positions" (the paper's), "offsets" (the
+    #                            root's position and every other joint's offset from its parent) or
+    #                            "finger_offsets" (the 30 finger joints' offsets, the body's positions)
 
     def __post_init__(self):
         if not isinstance(self.length, int) or isinstance(self.length, bool) or self.length < 2:
@@ -160,8 +164,9 @@ class WindowDataset(torch.utils.data.Dataset):
 
     def __init__(self, location: str | os.PathLike, config: WindowConfig = WindowConfig(),
                  normaliser: Normaliser | None = None):
-        """``normaliser``: the one to use (a validation set takes its training set's); default: from
-        ``stats.json`` for ``frame: world``, measured on this set's windows for ``canonical``."""
+        """``normaliser``: the one to use (a validation set takes its training set's; its layout
+        must be ``config.joints``); default: from ``stats.json`` for ``frame: world`` with ``joints:
+        positions``, else measured on this set's windows."""
         self.location = str(location)
         self.config = config
         ds = Dataset.open(self.location)
@@ -204,7 +209,7 @@ class WindowDataset(torch.utils.data.Dataset):
             frames = self._group(ref.file, ref.group)["frames"][ref.row]
             for s in range(0, max(1, ref.num_frames - L + 1), max(1, L // 2)):
                 w = self._window(frames, s).astype(np.float64)
-                w = to_offsets(w) if self.config.joints == "offsets" else w
+                w = to_layout(w, self.config.joints)
                 total, sq, n = total + w.sum(0), sq + (w * w).sum(0), n + len(w)
         mean = total / n
         sd = np.sqrt(np.maximum(sq / n - mean * mean, 0.0))

@@ -10,6 +10,8 @@ Shapes: T frames, 52 joints.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 
@@ -57,53 +59,71 @@ def feature_levels(levels: torch.Tensor, slices: tuple[tuple[int, int], ...]) ->
 
 # --------------------------------------------------------------------------- the joints' layout
 
-JOINT_LAYOUTS = ("positions", "offsets")  # data.joints: every joint's position, or the root's position
-#                                           and every other joint's offset from its parent (its bone)
+# data.joints: which joints the model sees as their offset from their parent (their bone) instead of
+# their position: none (the paper's), every joint but the root, or the 30 finger joints (each finger's
+# first joint from its wrist, the body's 22 joints positions)
+JOINT_LAYOUTS = ("positions", "offsets", "finger_offsets")
+_RELATIVE = {"positions": range(0), "offsets": range(1, 52), "finger_offsets": range(22, 52)}
 
 
-def _ancestry() -> tuple[np.ndarray, np.ndarray]:
-    """D, A (52, 52): offsets = D @ positions (D = I - the parent matrix) and positions = A @
-    offsets (A[j, k] = 1 where k is j or one of its ancestors), both exact 0 / +-1 matrices."""
+@functools.lru_cache(maxsize=None)
+def _layout_matrices(joints: str) -> tuple[np.ndarray, np.ndarray]:
+    """D, A (52, 52) of the layout ``joints``: model joints = D @ positions (row j of D is e_j, minus
+    e_parent(j) for a joint given relative to its parent) and positions = A @ model joints (A = D^-1:
+    row j sums the joint's own and its relative ancestors' entries, down to the first absolute one);
+    both exact 0 / +-1 matrices."""
     from pipeline.skeleton import PARENTS
 
-    D = np.eye(52)
-    for j in range(1, 52):
+    if joints not in _RELATIVE:
+        raise ValueError(f"joints: must be one of {JOINT_LAYOUTS}, got {joints!r}")
+    relative = set(_RELATIVE[joints])
+    D, A = np.eye(52), np.zeros((52, 52))
+    for j in relative:
         D[j, PARENTS[j]] -= 1.0
-    A = np.zeros((52, 52))
     for j in range(52):
         k = j
-        while k >= 0:
+        while True:  # p_j = o_j + p_parent(j) while j is relative: the sum down to an absolute joint
             A[j, k] = 1.0
+            if k not in relative:
+                break
             k = int(PARENTS[k])
     return D, A
 
 
-_D, _A = _ancestry()
-
-
-def _relayout(frames, matrix: np.ndarray):
-    """frames (..., 195) numpy or torch with their joint columns replaced by ``matrix`` (52, 52)
-    applied to the 52 joints (..., 52, 3)."""
+def _relayout(frames, joints: str, way: int):
+    """frames (..., 195) numpy or torch with their 52 joints (..., 52, 3) multiplied by the layout's
+    matrix ``way`` (0: D, to the layout; 1: A, back to positions); the other columns as they are."""
     if frames.shape[-1] != FRAME:
         raise ValueError(f"frames: expected (..., {FRAME}), got {tuple(frames.shape)}")
+    if joints == "positions":
+        return frames
     J = frames[..., JOINTS].reshape(*frames.shape[:-1], 52, 3)
     if isinstance(frames, np.ndarray):
         out = frames.copy()
-        out[..., JOINTS] = (matrix.astype(frames.dtype) @ J).reshape(*frames.shape[:-1], 156)
+        out[..., JOINTS] = (_layout_matrices(joints)[way].astype(frames.dtype) @ J).reshape(*frames.shape[:-1], 156)
         return out
-    m = torch.as_tensor(matrix, dtype=frames.dtype, device=frames.device)
-    return torch.cat([(m @ J).reshape(*frames.shape[:-1], 156), frames[..., JOINTS.stop:]], -1)
+    # einsum, not m @ J: the batched matmul of N * L (52, 52) @ (52, 3) products is ~6x slower on the CPU
+    new = torch.einsum("jk,...kc->...jc", _matrix(joints, way, frames.dtype, frames.device), J)
+    return torch.cat([frames[..., :JOINTS.start], new.reshape(*frames.shape[:-1], 156), frames[..., JOINTS.stop:]], -1)
 
 
-def to_offsets(frames):
-    """Frames (..., 195), numpy or torch, with joint 0 kept and every other joint j written as
-    p_j - p_parent(j) (``data.joints: offsets``); the hand scalars and the object unchanged."""
-    return _relayout(frames, _D)
+@functools.lru_cache(maxsize=32)
+def _matrix(joints: str, way: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """The layout's (52, 52) matrix ``way`` as a tensor of ``dtype`` on ``device``, made once."""
+    return torch.as_tensor(_layout_matrices(joints)[way], dtype=dtype, device=device)
 
 
-def from_offsets(frames):
-    """The inverse of :func:`to_offsets`: each joint the sum of its own and its ancestors' offsets."""
-    return _relayout(frames, _A)
+def to_layout(frames, joints: str):
+    """Frames (..., 195) as stored (joint positions), numpy or torch, with the joints of the layout
+    ``joints`` (:data:`JOINT_LAYOUTS`) written as offsets, p_j - p_parent(j); the rest unchanged
+    (``positions``: the frames themselves). ValueError for another layout or frame width."""
+    return _relayout(frames, joints, 0)
+
+
+def from_layout(frames, joints: str):
+    """The inverse of :func:`to_layout`: each relative joint the sum of its offset and its parent's
+    position."""
+    return _relayout(frames, joints, 1)
 
 
 # --------------------------------------------------------------------------- the canonical frame

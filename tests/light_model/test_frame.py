@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from light_model.frame import (FRAME, JOINTS, OBJ_ROT6D, OBJ_TRANS, facing_transform, frame_features, frame_parts,
-                               from_offsets, to_offsets, transform_frames, untransform_frames)
+                               from_layout, to_layout, transform_frames, untransform_frames)
 from pipeline.rotation import matrix_to_rot6d, rot6d_to_matrix
 from pipeline.skeleton import JOINT_INDEX, PARENTS, bone_lengths
 
@@ -95,7 +95,8 @@ def test_canonical_windows_start_at_the_origin_facing_z_with_a_measured_normalis
         WindowConfig(frame="body")
 
 
-@pytest.mark.parametrize("frame,joints", [("world", "positions"), ("canonical", "positions"), ("canonical", "offsets")])
+@pytest.mark.parametrize("frame,joints", [("world", "positions"), ("canonical", "positions"), ("canonical", "offsets"),
+                                          ("world", "finger_offsets")])
 def test_samples_of_a_canonical_model_are_placed_where_their_reference_rows_start(tiny_dataset, tmp_path, monkeypatch,
                                                                                     frame, joints):
     """A model of canonical frames samples at the origin facing +z; test-set samples are moved to
@@ -141,37 +142,43 @@ def test_samples_of_a_canonical_model_are_placed_where_their_reference_rows_star
         np.testing.assert_allclose(s.joints[:, :, 1], 1.0, atol=1e-4)
 
 
-def test_offsets_are_each_joint_minus_its_parent_and_come_back_exactly():
+@pytest.mark.parametrize("joints,relative", [("offsets", range(1, 52)), ("finger_offsets", range(22, 52))])
+def test_offsets_are_each_joint_minus_its_parent_and_come_back_exactly(joints, relative):
     import torch
 
     rng = np.random.default_rng(3)
     frames = rng.normal(size=(2, 5, FRAME))
-    off = to_offsets(frames)
+    off = to_layout(frames, joints)
     J, O = frames[..., JOINTS].reshape(2, 5, 52, 3), off[..., JOINTS].reshape(2, 5, 52, 3)
-    np.testing.assert_array_equal(O[..., 0, :], J[..., 0, :])  # the root as it is
-    for j in range(1, 52):  # the slow way: one joint at a time
-        np.testing.assert_allclose(O[..., j, :], J[..., j, :] - J[..., PARENTS[j], :], atol=1e-12)
+    for j in range(52):  # the slow way: one joint at a time
+        want = J[..., j, :] - J[..., PARENTS[j], :] if j in relative else J[..., j, :]
+        np.testing.assert_allclose(O[..., j, :], want, atol=1e-12)
     np.testing.assert_array_equal(off[..., JOINTS.stop:], frames[..., JOINTS.stop:])  # hand scalars, object
-    np.testing.assert_allclose(np.linalg.norm(O[..., 1:, :], axis=-1), bone_lengths(J), atol=1e-12)  # offsets are bones
-    np.testing.assert_allclose(from_offsets(off), frames, atol=1e-12)
+    bones = [j - 1 for j in relative]  # bone_lengths' order: bone b ends at joint b + 1
+    np.testing.assert_allclose(np.linalg.norm(O[..., list(relative), :], axis=-1), bone_lengths(J)[..., bones], atol=1e-12)
+    np.testing.assert_allclose(from_layout(off, joints), frames, atol=1e-12)
     t = torch.tensor(frames, dtype=torch.float32, requires_grad=True)
-    back = from_offsets(to_offsets(t))
+    back = from_layout(to_layout(t, joints), joints)
     np.testing.assert_allclose(back.detach().numpy(), frames, atol=1e-5)  # torch: the same, differentiable
     back.sum().backward()
     assert t.grad is not None and t.grad.shape == t.shape
-    np.testing.assert_allclose(to_offsets(t).detach().numpy(), off, atol=1e-5)
+    np.testing.assert_allclose(to_layout(t, joints).detach().numpy(), off, atol=1e-5)
+    assert to_layout(frames, "positions") is frames and from_layout(frames, "positions") is frames
     with pytest.raises(ValueError, match="frames: expected"):
-        to_offsets(np.zeros((3, 194)))
+        to_layout(np.zeros((3, 194)), joints)
+    with pytest.raises(ValueError, match="joints: must be one of"):
+        to_layout(frames, "angles")
 
 
-def test_offset_windows_are_the_same_motions_with_a_normaliser_measured_on_offsets(tiny_dataset):
+@pytest.mark.parametrize("frame,joints", [("world", "offsets"), ("canonical", "offsets"), ("canonical", "finger_offsets")])
+def test_offset_windows_are_the_same_motions_with_a_normaliser_measured_on_offsets(tiny_dataset, frame, joints):
     from light_model.data import Normaliser, WindowConfig, WindowDataset
 
     longest = max(r.num_frames for r in WindowDataset(tiny_dataset, WindowConfig(length=2, kinds="source")).rows)
-    cfg = WindowConfig(length=longest, start="first", kinds="source", shuffle_groups=1, frame="canonical")
+    cfg = WindowConfig(length=longest, start="first", kinds="source", shuffle_groups=1, frame=frame)
     pos = WindowDataset(tiny_dataset, cfg)
-    off = WindowDataset(tiny_dataset, WindowConfig(**{**cfg.__dict__, "joints": "offsets"}))
-    assert off.normaliser.joints == "offsets" and pos.normaliser.joints == "positions"
+    off = WindowDataset(tiny_dataset, WindowConfig(**{**cfg.__dict__, "joints": joints}))
+    assert off.normaliser.joints == joints and pos.normaliser.joints == "positions"
     pos.set_epoch(0), off.set_epoch(0)
     wins = []
     for i in range(len(off)):
@@ -179,12 +186,12 @@ def test_offset_windows_are_the_same_motions_with_a_normaliser_measured_on_offse
         m = a["mask"].numpy()
         p = pos.normaliser.denormalise(a["x"].numpy())[m].astype(np.float64)
         np.testing.assert_allclose(off.normaliser.denormalise(b["x"].numpy())[m], p, atol=1e-4)  # the same motion
-        wins.append(to_offsets(p))
+        wins.append(to_layout(p, joints))
     every = np.concatenate(wins)
     assert off.normaliser.mean == pytest.approx(every.mean(0), abs=1e-4)
     assert off.normaliser.std == pytest.approx(np.maximum(every.std(0), 1e-3), abs=1e-4)
-    with pytest.raises(ValueError, match="data.joints: 'offsets', but the normaliser given is of 'positions'"):
-        WindowDataset(tiny_dataset, WindowConfig(**{**cfg.__dict__, "joints": "offsets"}), pos.normaliser)
+    with pytest.raises(ValueError, match=f"data.joints: '{joints}', but the normaliser given is of 'positions'"):
+        WindowDataset(tiny_dataset, WindowConfig(**{**cfg.__dict__, "joints": joints}), pos.normaliser)
     with pytest.raises(ValueError, match="data.joints: must be one of"):
         WindowConfig(joints="angles")
     with pytest.raises(ValueError, match="normaliser joints: must be one of"):
