@@ -57,10 +57,12 @@ def real_frames(frame_mask: np.ndarray | None, T: int) -> np.ndarray:
 def sequence_physical(joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, query: MeshQuery,
                       vertices: np.ndarray, fps: float, config: PhysicalConfig = PhysicalConfig(),
                       frame_mask: np.ndarray | None = None) -> tuple[dict[str, float], np.ndarray]:
-    """The per-sequence metrics ``{"fsr", "penetration", "contact", "jitter", "bones"}`` and the
-    (T', 52) signed joint–object distances they were measured on (T' real frames), for contact
+    """The per-sequence metrics ``{"fsr", "penetration", "contact", "jitter", "bones", "speed"}`` and
+    the (T', 52) signed joint–object distances they were measured on (T' real frames), for contact
     matching. ``jitter``: the mean |second difference| of the joints in mm per frame²
-    (:func:`second_difference`); ``bones``: the bone-length spread in mm (:func:`bone_length_spread`).
+    (:func:`second_difference`); ``bones``: the bone-length spread in mm (:func:`bone_length_spread`);
+    ``speed``: the joints' mean speed in m/s (:func:`mean_speed`; a motion too still to skate or
+    jitter shows here).
 
     joints (T, 52, 3) world; obj_R (T, 3, 3), obj_t (T, 3) the object's pose; ``query`` /
     ``vertices`` (V, 3) the object's mesh in its own frame; ``frame_mask`` (T,) the real frames
@@ -85,7 +87,7 @@ def sequence_physical(joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray, 
         pen = metrics.penetration_joints(dist, drop_last=PUBLIC_PENETRATION_DROP)
     contact = metrics.contact_ratio(dist, config.contact_threshold) if dist.size else 0.0
     return {"fsr": fsr, "penetration": pen, "contact": contact, "jitter": 1000 * second_difference(J),
-            "bones": 1000 * bone_length_spread(J) if len(J) else 0.0}, dist
+            "bones": 1000 * bone_length_spread(J) if len(J) else 0.0, "speed": mean_speed(J, fps)}, dist
 
 
 def contact_matching(reference_distances: np.ndarray, distances: np.ndarray,
@@ -111,6 +113,15 @@ def second_difference(joints: np.ndarray) -> float:
     if j.ndim != 3 or j.shape[-1] != 3:
         raise ValueError(f"joints: expected shape (T, J, 3), got {j.shape}")
     return float(np.abs(np.diff(j, n=2, axis=0)).mean()) if len(j) >= 3 else 0.0
+
+
+def mean_speed(joints: np.ndarray, fps: float) -> float:
+    """The joints' mean speed, |p_{t+1} - p_t| * fps averaged over the frame steps and joints
+    (m/s), of joints (T, J, 3); 0 for T < 2. Compared to the ground truth's on the same rows."""
+    j = np.asarray(joints, float)
+    if j.ndim != 3 or j.shape[-1] != 3:
+        raise ValueError(f"joints: expected shape (T, J, 3), got {j.shape}")
+    return float(np.linalg.norm(np.diff(j, axis=0), axis=-1).mean() * fps) if len(j) >= 2 else 0.0
 
 
 def bone_length_spread(joints: np.ndarray) -> float:

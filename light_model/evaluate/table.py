@@ -31,11 +31,12 @@ from light_model.evaluate.motions import EvalMotion, read_motions
 from light_model.evaluate.physical import PhysicalConfig, contact_matching
 
 METRICS = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality", "fsr", "penetration", "contact",
-           "jitter", "bones", "c_prec", "c_rec", "c_f1", "ch_prec", "ch_rec", "ch_f1")
-PHYSICAL = ("fsr", "penetration", "contact", "jitter", "bones")  # per sequence (physical.sequence_physical)
+           "jitter", "bones", "speed", "c_prec", "c_rec", "c_f1", "ch_prec", "ch_rec", "ch_f1")
+PHYSICAL = ("fsr", "penetration", "contact", "jitter", "bones", "speed")  # per sequence (physical.sequence_physical)
 HEADERS = {"top1": "Top 1", "top2": "Top 2", "top3": "Top 3", "fid": "FID ↓", "mm_dist": "MM Dist ↓",
            "diversity": "Diversity →", "multimodality": "MModality ↑", "fsr": "FSR ↓", "penetration": "Pene ↓",
-           "contact": "Contact →", "jitter": "Jitter mm/f² ↓", "bones": "Bones mm ↓", "c_prec": "C_prec",
+           "contact": "Contact →", "jitter": "Jitter mm/f² ↓", "bones": "Bones mm ↓", "speed": "Speed m/s →",
+           "c_prec": "C_prec",
            "c_rec": "C_rec", "c_f1": "C_F1", "ch_prec": "CH_prec", "ch_rec": "CH_rec", "ch_f1": "CH_F1"}
 
 
@@ -226,7 +227,8 @@ def markdown(table: dict, columns: tuple[str, ...] = METRICS, title: str | None 
               + ", ".join(f"{r['name']} {r['repeats']}" for r in table["rows"])
               + f"; FSR {c['physical']['skating']}, penetration {c['physical']['penetration']}, contact "
               f"< {c['physical']['contact_threshold']} m; jitter (mean |second difference| of the joints, "
-              "mm/frame²) and bones (bone-length spread, mm) raw; ± is the 95% interval over repeats."]
+              "mm/frame²), bones (bone-length spread, mm) and speed (the joints' mean speed, m/s) raw; ± is the 95% "
+              "interval over repeats."]
     for r in table["rows"]:
         for n in r["notes"]:
             lines.append(f"- {r['name']}: {n}")

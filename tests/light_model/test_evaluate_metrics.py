@@ -74,6 +74,7 @@ def test_jitter_and_bone_spread_have_their_known_values(cube):
     R, t = _pose(T)
     m, _ = sequence_physical(J, R, t, q, v, 30.0)
     assert m["jitter"] == pytest.approx(1000 * a / 3)  # mm per frame², a mean over x, y, z
+    assert m["speed"] == pytest.approx(30.0 * a * np.arange(T - 1).mean() + 30.0 * a / 2)  # |a t + a/2| per frame, x 30 fps
     assert m["bones"] == pytest.approx(0.0, abs=1e-9)  # translating the skeleton keeps its bones
     scale = 1.0 + 0.01 * rng.standard_normal(T)  # the skeleton scaled about its root each frame
     Js = rest[0] + (rest - rest[0])[None] * scale[:, None, None]
