@@ -36,8 +36,7 @@ PHYSICAL = ("fsr", "penetration", "contact", "jitter", "bones", "speed")  # per 
 HEADERS = {"top1": "Top 1", "top2": "Top 2", "top3": "Top 3", "fid": "FID ↓", "mm_dist": "MM Dist ↓",
            "diversity": "Diversity →", "multimodality": "MModality ↑", "fsr": "FSR ↓", "penetration": "Pene ↓",
            "contact": "Contact →", "jitter": "Jitter mm/f² ↓", "bones": "Bones mm ↓", "speed": "Speed m/s →",
-           "c_prec": "C_prec",
-           "c_rec": "C_rec", "c_f1": "C_F1", "ch_prec": "CH_prec", "ch_rec": "CH_rec", "ch_f1": "CH_F1"}
+           "c_prec": "C_prec", "c_rec": "C_rec", "c_f1": "C_F1", "ch_prec": "CH_prec", "ch_rec": "CH_rec", "ch_f1": "CH_F1"}
 
 
 @dataclass(frozen=True)
