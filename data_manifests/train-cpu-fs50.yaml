@@ -5,6 +5,7 @@
 # bones 5.5 mm (the issue's <= 5 mm missed; `sample --skeleton-fit` holds them beside the raw
 # samples), 26.6 minutes of training on 2 cores. With 8 more samples a row (12 in all): R@3 0.746,
 # FSR 2.3x, penetration 0.93x, jitter 1.29x, bones 5.6 mm. Training seed 1 (`seed: 1`, `data:
-# {seed: 1}`), 12 samples a row: R@3 0.758, FSR 4.2x, penetration 1.71x, jitter 1.08x, bones 7.1 mm.
+# {seed: 1}`), 12 samples a row: R@3 0.758, FSR 4.2x, penetration 1.71x, jitter 1.08x, bones 7.1 mm;
+# seed 2, 4 samples a row: R@3 0.682, FSR 5.4x, penetration 2.87x, jitter 1.00x, bones 6.1 mm.
 # The preset itself is unchanged: the ablation recipes train with it.
 loss: {fs: 50.0}
