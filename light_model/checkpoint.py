@@ -135,9 +135,7 @@ def load_run(run_dir: str | os.PathLike, weights: str = "ema", device: str | tor
     except (KeyError, RuntimeError, TypeError) as exc:
         raise ValueError(f"checkpoint {path}: incompatible with this code ({type(exc).__name__}: {str(exc)[:200]})") from None
     norm = Normaliser(np.asarray(ckpt["normaliser"]["mean"], np.float32), np.asarray(ckpt["normaliser"]["std"], np.float32),
-                      ckpt["normaliser"].get("joints", "positions"))
-    if norm.joints != config.data.joints:
-        raise ValueError(f"checkpoint {path}: its normaliser is of joints {norm.joints!r}, its config of {config.data.joints!r}")
+                      config.data.joints)
     sha = hashlib.sha256(raw).hexdigest()
     return LoadedRun(model.to(device).eval(), NoiseSchedule(config.schedule), norm, config, path, sha,
                      int(ckpt["step"]), weights, str(ckpt["dataset"]["location"]),

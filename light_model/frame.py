@@ -76,18 +76,10 @@ def _layout_matrices(joints: str) -> tuple[np.ndarray, np.ndarray]:
 
     if joints not in _RELATIVE:
         raise ValueError(f"joints: must be one of {JOINT_LAYOUTS}, got {joints!r}")
-    relative = set(_RELATIVE[joints])
-    D, A = np.eye(52), np.zeros((52, 52))
-    for j in relative:
+    D = np.eye(52)
+    for j in _RELATIVE[joints]:
         D[j, PARENTS[j]] -= 1.0
-    for j in range(52):
-        k = j
-        while True:  # p_j = o_j + p_parent(j) while j is relative: the sum down to an absolute joint
-            A[j, k] = 1.0
-            if k not in relative:
-                break
-            k = int(PARENTS[k])
-    return D, A
+    return D, np.rint(np.linalg.inv(D))  # unitriangular with integer entries: its inverse is too
 
 
 def _relayout(frames, joints: str, way: int):

@@ -447,8 +447,7 @@ class Trainer:
                 "lr_schedule": self.lr_schedule.state_dict(), "samplers": samplers,
                 "config": self.config.to_dict(),
                 "dataset": {"location": self.dataset_location, "lock_sha256": self.train_data.lock_sha256},
-                "normaliser": {"mean": self.normaliser.mean.tolist(), "std": self.normaliser.std.tolist(),
-                               "joints": self.normaliser.joints},
+                "normaliser": {"mean": self.normaliser.mean.tolist(), "std": self.normaliser.std.tolist()},
                 "text": {"encoder": self.config.text.encoder, "dim": self.text.dim},
                 "code_version": code_version(), "torch": str(torch.__version__)}
         write_checkpoint(self.run_dir, ckpt, self.config.run.keep, self._saved_step)

@@ -114,10 +114,10 @@ def test_the_cadence_validates_at_three_quarters():
 
 
 def test_an_ablation_model_validates_at_three_quarters_unless_the_recipe_says(tmp_path):
+    from dataclasses import replace
+
     from light_model.config import train_config
     from light_model.evaluate.ablate import AblationSpec
-
-    from dataclasses import replace
 
     recipe = (Path(__file__).parents[2] / "data_manifests" / "ablate-cpu-tokens.yaml").read_text()
     (tmp_path / "r.yaml").write_text(recipe)
