@@ -198,22 +198,32 @@ class WindowDataset(torch.utils.data.Dataset):
             x = transform_frames(x, *facing_transform(x[0, JOINTS].reshape(52, 3)))
         return x
 
-    def _window_normaliser(self, max_rows: int = 2000) -> Normaliser:
+    def _window_normaliser(self, max_rows: int = 2000, joints: str | None = None) -> Normaliser:
         """Per-feature mean and spread of this set's windows (in the configured frame of reference and
-        joints' layout), from windows every half length of up to ``max_rows`` rows (evenly spaced),
-        each row group read once."""
-        L = self.config.length
+        the joints' layout ``joints``, default the configured one), from windows every half length of
+        up to ``max_rows`` rows (evenly spaced), each row group read once."""
+        L, joints = self.config.length, joints or self.config.joints
         rows = self.rows[::max(1, -(-len(self.rows) // max_rows))]
         total, sq, n = np.zeros(FRAME), np.zeros(FRAME), 0
         for ref in sorted(rows, key=lambda r: (r.file, r.group, r.row)):
             frames = self._group(ref.file, ref.group)["frames"][ref.row]
             for s in range(0, max(1, ref.num_frames - L + 1), max(1, L // 2)):
                 w = self._window(frames, s).astype(np.float64)
-                w = to_layout(w, self.config.joints)
+                w = to_layout(w, joints)
                 total, sq, n = total + w.sum(0), sq + (w * w).sum(0), n + len(w)
         mean = total / n
         sd = np.sqrt(np.maximum(sq / n - mean * mean, 0.0))
-        return Normaliser(mean.astype(np.float32), np.maximum(sd, STD_FLOOR).astype(np.float32), self.config.joints)
+        return Normaliser(mean.astype(np.float32), np.maximum(sd, STD_FLOOR).astype(np.float32), joints)
+
+    def bone_vector_spread(self) -> np.ndarray:
+        """(51, 3) float32, metres: the spread (standard deviation, at least STD_FLOOR) of each bone
+        vector's coordinates, p_child - p_parent in :data:`pipeline.skeleton.BONES`' order, over this
+        set's windows in the configured frame of reference (``loss.offsets`` scales by it)."""
+        if self.normaliser.joints == "offsets":
+            std = self.normaliser.std
+        else:
+            std = self._window_normaliser(joints="offsets").std
+        return std[JOINTS].reshape(52, 3)[1:].copy()  # row j - 1: joint j's offset from its parent, bone j - 1
 
     # ------------------------------------------------------------------ index
 

@@ -9,6 +9,10 @@ reductions.
   object's surface points placed by the true pose;
 - :func:`bone_error`: L_bone (``loss.bone``, off by default; not in the paper), the squared
   difference of predicted and true bone lengths;
+- :func:`offset_error`: L_off (``loss.offsets``, off by default; not in the paper), the squared
+  difference of predicted and true bone vectors (each joint's offset from its parent), each
+  coordinate scaled by its spread in the data: the joints' structure weighed as a model of
+  ``data.joints: offsets`` weighs it, while the model still gives positions;
 - :func:`denoising_weight`: the per-feature weight that makes the x0 error the MSE of what the
   heads predict (x0 or v);
 - :func:`losses`: the weighted sum and its parts.
@@ -67,13 +71,15 @@ def contact_error(joints: torch.Tensor, contacts: torch.Tensor, obj_R: torch.Ten
 
 
 def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normaliser, config: LossConfig,
-           weight: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+           weight: torch.Tensor | None = None, offset_spread: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """The training loss and its parts. pred, x0 (N, L, 195) normalised frames (prediction and
     truth); batch: ``mask`` (N, L), ``contacts`` (N, L, 52), ``foot_contacts`` (N, L, 4),
     ``object_points`` (N, P, 3); ``weight`` (N, L, 195) of each feature's squared x0 error in the
-    denoising terms (``denoising_weight``; default 1). Returns ``loss`` and the parts: body, hand,
-    object (weighted masked MSEs, normalised units), x0 (the unweighted masked MSE over all
-    features), fs, v, cont (metres², reduced as ``config.reduction`` says)."""
+    denoising terms (``denoising_weight``; default 1); ``offset_spread`` (51, 3), metres, the
+    spread of each bone vector's coordinates in the data, in :data:`BONES`' order (needed when
+    ``config.offsets`` > 0). Returns ``loss`` and the parts: body, hand, object (weighted masked MSEs, normalised units), x0
+    (the unweighted masked MSE over all features), fs, v, cont, bone (metres², reduced as
+    ``config.reduction`` says) and offsets (normalised units, so reduced)."""
     mask = batch["mask"].to(pred.dtype)
     parts = {"body": masked_mse(pred, x0, mask, BODY, weight), "hand": masked_mse(pred, x0, mask, HAND, weight),
              "object": masked_mse(pred, x0, mask, OBJECT, weight), "x0": masked_mse(pred, x0, mask, slice(0, FRAME))}
@@ -103,7 +109,29 @@ def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normal
     if c.bone > 0:  # only when asked: a length's gradient is undefined where two joints meet
         parts["bone"] = reduce(bone_error(pj, gj, mask))
         loss = loss + c.bone * parts["bone"]
+    if c.offsets > 0:
+        if offset_spread is None or tuple(offset_spread.shape) != (51, 3):
+            raise ValueError("offset_spread: loss.offsets > 0 needs the bone vectors' spread, (51, 3) "
+                             f"metres; got {None if offset_spread is None else tuple(offset_spread.shape)}")
+        parts["offsets"] = reduce(offset_error(pj, gj, mask, offset_spread.to(pj)))
+        loss = loss + c.offsets * parts["offsets"]
     return {"loss": loss, **parts}
+
+
+def offset_error(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+                 spread: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per sample: the sum over real frames (mask (N, L)), the 51 bones and their 3 coordinates of
+    ((o_pred - o_true) / spread)^2, o_j = p_j - p_parent(j) the bone vector; pred, target
+    (N, L, 52, 3) joints in metres, spread (51, 3) metres. Returns ((N,), (N,)): the sum and the
+    number of terms."""
+    e = ((bone_vectors(pred) - bone_vectors(target)) / spread).pow(2).sum((-1, -2)) * mask
+    return e.sum(1), mask.sum(1) * spread.numel()
+
+
+def bone_vectors(joints):
+    """joints (..., 52, 3), numpy or torch -> (..., 51, 3): p_child - p_parent of each bone of
+    :data:`pipeline.skeleton.BONES`, in its order."""
+    return joints[..., BONES[:, 0], :] - joints[..., BONES[:, 1], :]
 
 
 def bone_error(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -175,6 +175,9 @@ class Trainer:
             raise ValueError(f"model.levels ({config.model.levels}) must equal schedule.levels ({config.schedule.levels})")
         self.schedule = NoiseSchedule(config.schedule)
         self.normaliser = self.train_data.normaliser
+        self.offset_spread = None  # (51, 3) metres, for loss.offsets
+        if config.loss.offsets > 0:
+            self.offset_spread = torch.as_tensor(self.train_data.bone_vector_spread(), device=d.device)
         torch.manual_seed(config.seed)
         self.model = DiffusionForcingTransformer(config.model, config.schedule).to(d.device)
         self.ema = DiffusionForcingTransformer(config.model, config.schedule).to(d.device).eval()
@@ -282,7 +285,7 @@ class Trainer:
         with torch.autocast(self.dist.device.type, dtype=torch.bfloat16, enabled=self.autocast):
             pred = self.net(x_t, levels, b["mask"], text, text_mask, b["bps"], b["body_shape"])
         weight = denoising_weight(m.config.prediction, self.schedule, levels, m.config.slices, b["x"], c.loss.weight_cap)
-        parts = losses(pred.float(), b["x"], b, self.normaliser, c.loss, weight)
+        parts = losses(pred.float(), b["x"], b, self.normaliser, c.loss, weight, self.offset_spread)
         self.optimiser.zero_grad(set_to_none=True)
         parts["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(m.parameters(), c.optim.grad_clip)

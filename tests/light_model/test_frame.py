@@ -3,6 +3,8 @@ answers for the facing transform, the rigid move of every part of a frame and it
 joints as offsets from their parents and back, and windows of a dataset read in canonical frames
 (and as offsets) with a normaliser measured on them."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -113,11 +115,15 @@ def test_samples_of_a_canonical_model_are_placed_where_their_reference_rows_star
     from pipeline.records import records_from_table
     from pipeline.shards.dataset import Dataset
 
+    offsets = 0.05 if joints == "finger_offsets" else 0.0  # the bone-vector term, trained with one layout
     cfg = train_config("tiny", {"model": {"width": 32, "ff": 64}, "data": {"length": 24, "frame": frame, "joints": joints},
-                                "optim": {"batch_size": 4, "warmup_steps": 1}, "run": {"val_split": "auto", "ckpt_every": 100}})
+                                "optim": {"batch_size": 4, "warmup_steps": 1}, "loss": {"offsets": offsets},
+                                "run": {"val_split": "auto", "ckpt_every": 100, "log_every": 1}})
     train(tiny_dataset, tmp_path / "run", cfg, steps=2, say=lambda m: None)
     run = load_run(tmp_path / "run")
     assert run.config.data.frame == frame and run.normaliser.joints == joints  # the layout travels in the checkpoint
+    logged = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [("offsets" in m) for m in logged if m["kind"] == "train"] == [offsets > 0] * 2
 
     class Stand:
         def __init__(self, *args):
@@ -180,16 +186,23 @@ def test_offset_windows_are_the_same_motions_with_a_normaliser_measured_on_offse
     off = WindowDataset(tiny_dataset, WindowConfig(**{**cfg.__dict__, "joints": joints}))
     assert off.normaliser.joints == joints and pos.normaliser.joints == "positions"
     pos.set_epoch(0), off.set_epoch(0)
-    wins = []
+    wins, positions = [], []
     for i in range(len(off)):
         a, b = pos[i], off[i]
         m = a["mask"].numpy()
         p = pos.normaliser.denormalise(a["x"].numpy())[m].astype(np.float64)
         np.testing.assert_allclose(off.normaliser.denormalise(b["x"].numpy())[m], p, atol=1e-4)  # the same motion
         wins.append(to_layout(p, joints))
+        positions.append(p)
     every = np.concatenate(wins)
     assert off.normaliser.mean == pytest.approx(every.mean(0), abs=1e-4)
     assert off.normaliser.std == pytest.approx(np.maximum(every.std(0), 1e-3), abs=1e-4)
+    # loss.offsets' scale: the spread of each bone vector over the same windows, whatever the layout
+    from light_model.loss import bone_vectors
+
+    vectors = bone_vectors(np.concatenate(positions)[:, :156].reshape(-1, 52, 3))  # (frames, 51, 3)
+    for d in (pos, off):
+        np.testing.assert_allclose(d.bone_vector_spread(), np.maximum(vectors.std(0), 1e-3), atol=1e-4)
     with pytest.raises(ValueError, match=f"data.joints: '{joints}', but the normaliser given is of 'positions'"):
         WindowDataset(tiny_dataset, WindowConfig(**{**cfg.__dict__, "joints": joints}), pos.normaliser)
     with pytest.raises(ValueError, match="data.joints: must be one of"):

@@ -149,6 +149,21 @@ def test_losses_count_real_frames_only_and_weight_as_the_paper():
                         if mask[n, t] for j in range(1, 52)]).mean()
     torch.testing.assert_close(boned["bone"].double(), bone, rtol=1e-4, atol=1e-9)
     torch.testing.assert_close(boned["loss"], out["loss"] + 10.0 * boned["bone"])
+    # the offsets term (off by default): the mean over real frames, bones and coordinates of the
+    # squared bone-vector error, each coordinate divided by its spread, by hand
+    assert "offsets" not in out
+    spread = 0.01 + torch.rand(51, 3, generator=g)
+    with pytest.raises(ValueError, match="offset_spread"):
+        losses(pred, x0, batch, IDENTITY, replace(c, offsets=2.0))
+    off = losses(pred, x0, batch, IDENTITY, replace(c, offsets=2.0), offset_spread=spread)
+
+    def vec(J, n, t, j):
+        return J[n, t, 3 * j:3 * j + 3] - J[n, t, 3 * int(PARENTS[j]):3 * int(PARENTS[j]) + 3]
+
+    offsets = torch.stack([((vec(P, n, t, j) - vec(G, n, t, j)) / spread[j - 1].double()) ** 2 for n in range(N)
+                           for t in range(L) if mask[n, t] for j in range(1, 52)]).mean()
+    torch.testing.assert_close(off["offsets"].double(), offsets, rtol=1e-4, atol=1e-9)
+    torch.testing.assert_close(off["loss"], out["loss"] + 2.0 * off["offsets"])
 
 
 def test_the_v_loss_is_the_mse_of_v():
