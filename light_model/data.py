@@ -219,10 +219,7 @@ class WindowDataset(torch.utils.data.Dataset):
         """(51, 3) float32, metres: the spread (standard deviation, at least STD_FLOOR) of each bone
         vector's coordinates, p_child - p_parent in :data:`pipeline.skeleton.BONES`' order, over this
         set's windows in the configured frame of reference (``loss.offsets`` scales by it)."""
-        if self.normaliser.joints == "offsets":
-            std = self.normaliser.std
-        else:
-            std = self._window_normaliser(joints="offsets").std
+        std = self._window_normaliser(joints="offsets").std
         return std[JOINTS].reshape(52, 3)[1:].copy()  # row j - 1: joint j's offset from its parent, bone j - 1
 
     # ------------------------------------------------------------------ index

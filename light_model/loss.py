@@ -29,7 +29,7 @@ from light_model.data import Normaliser
 from light_model.frame import BODY, FRAME, HAND, JOINTS, OBJ_ROT6D, OBJ_TRANS, OBJECT, feature_levels
 from light_model.schedule import NoiseSchedule
 from pipeline.rotation import rot6d_to_matrix_torch
-from pipeline.skeleton import BONES, FOOT_JOINTS
+from pipeline.skeleton import BONES, FOOT_JOINTS, bone_vectors
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, cols: slice,
@@ -77,9 +77,9 @@ def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normal
     ``object_points`` (N, P, 3); ``weight`` (N, L, 195) of each feature's squared x0 error in the
     denoising terms (``denoising_weight``; default 1); ``offset_spread`` (51, 3), metres, the
     spread of each bone vector's coordinates in the data, in :data:`BONES`' order (needed when
-    ``config.offsets`` > 0). Returns ``loss`` and the parts: body, hand, object (weighted masked MSEs, normalised units), x0
-    (the unweighted masked MSE over all features), fs, v, cont, bone (metres², reduced as
-    ``config.reduction`` says) and offsets (normalised units, so reduced)."""
+    ``config.offsets`` > 0). Returns ``loss`` and the parts: body, hand, object (weighted masked
+    MSEs, normalised units), x0 (the unweighted masked MSE over all features), fs, v, cont, bone
+    (metres², reduced as ``config.reduction`` says) and offsets (normalised units, so reduced)."""
     mask = batch["mask"].to(pred.dtype)
     parts = {"body": masked_mse(pred, x0, mask, BODY, weight), "hand": masked_mse(pred, x0, mask, HAND, weight),
              "object": masked_mse(pred, x0, mask, OBJECT, weight), "x0": masked_mse(pred, x0, mask, slice(0, FRAME))}
@@ -128,20 +128,13 @@ def offset_error(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
     return e.sum(1), mask.sum(1) * spread.numel()
 
 
-def bone_vectors(joints):
-    """joints (..., 52, 3), numpy or torch -> (..., 51, 3): p_child - p_parent of each bone of
-    :data:`pipeline.skeleton.BONES`, in its order."""
-    return joints[..., BONES[:, 0], :] - joints[..., BONES[:, 1], :]
-
-
 def bone_error(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Per sample: the sum over real frames (mask (N, L)) and the 51 bones of (|p_j - p_parent| -
     |g_j - g_parent|)^2, and the number of terms. pred, target (N, L, 52, 3) joints in metres.
     Returns ((N,), (N,))."""
-    child, parent = BONES[:, 0].tolist(), BONES[:, 1].tolist()
-    length = lambda j: ((j[:, :, child] - j[:, :, parent]).pow(2).sum(-1) + 1e-12).sqrt()  # noqa: E731  (N, L, 51)
+    length = lambda j: (bone_vectors(j).pow(2).sum(-1) + 1e-12).sqrt()  # noqa: E731  (N, L, 51)
     e = (length(pred) - length(target)).pow(2) * mask[..., None]
-    return e.reshape(len(e), -1).sum(1), mask.sum(1) * len(child)
+    return e.reshape(len(e), -1).sum(1), mask.sum(1) * len(BONES)
 
 
 def denoising_weight(prediction: str, schedule: NoiseSchedule, levels: torch.Tensor,

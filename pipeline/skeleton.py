@@ -49,6 +49,12 @@ PROPORTIONS = {
 }
 
 
+def bone_vectors(joints):
+    """joints (..., 52, 3), numpy or torch -> (..., 51, 3): p_child - p_parent of each bone of
+    :data:`BONES`, in its order."""
+    return joints[..., BONES[:, 0], :] - joints[..., BONES[:, 1], :]
+
+
 def bone_lengths(joints: np.ndarray) -> np.ndarray:
     """Per-frame bone lengths.
 
@@ -57,7 +63,7 @@ def bone_lengths(joints: np.ndarray) -> np.ndarray:
     joints = np.asarray(joints)
     if joints.shape[-2:] != (NUM_JOINTS, 3):
         raise ValueError(f"joints: expected shape (..., 52, 3), got {joints.shape}")
-    return np.linalg.norm(joints[..., BONES[:, 0], :] - joints[..., BONES[:, 1], :], axis=-1)
+    return np.linalg.norm(bone_vectors(joints), axis=-1)
 
 
 def hand_rotation_scalars(joints: np.ndarray) -> np.ndarray:

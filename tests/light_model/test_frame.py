@@ -198,7 +198,7 @@ def test_offset_windows_are_the_same_motions_with_a_normaliser_measured_on_offse
     assert off.normaliser.mean == pytest.approx(every.mean(0), abs=1e-4)
     assert off.normaliser.std == pytest.approx(np.maximum(every.std(0), 1e-3), abs=1e-4)
     # loss.offsets' scale: the spread of each bone vector over the same windows, whatever the layout
-    from light_model.loss import bone_vectors
+    from pipeline.skeleton import bone_vectors
 
     vectors = bone_vectors(np.concatenate(positions)[:, :156].reshape(-1, 52, 3))  # (frames, 51, 3)
     for d in (pos, off):
