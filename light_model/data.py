@@ -4,7 +4,8 @@ Each window is frames of :mod:`light_model.frame`'s layout (195 numbers: body, h
 z-normalised with the dataset's ``stats.json`` (``data.frame: world``), or moved to its canonical
 frame and z-normalised with statistics measured on such windows (``canonical``). With ``data.joints:
 offsets`` (or ``finger_offsets``) every joint but the root (or every finger joint) is its offset from
-its parent, the statistics measured on such windows in either frame.
+its parent, with ``hand_local`` every finger joint its offset from its wrist, the statistics
+measured on such windows in either frame.
 
 Streaming: opening a :class:`WindowDataset` reads only the light columns of every sequences shard
 (ids, lengths, split, category, kind, acceptance) and the objects' BPS vectors; the per-frame
@@ -45,7 +46,7 @@ _WINDOW_COLUMNS = ["joints", "hand_rot", "obj_rot6d", "obj_trans", "contacts", "
 @dataclass(frozen=True)
 class Normaliser:
     """z-normalisation of frames: (x - mean) / std, per feature (195,), of the frames in the joints'
-    layout ``joints`` (``positions``: as stored; ``offsets``, ``finger_offsets``:
+    layout ``joints`` (``positions``: as stored; ``offsets``, ``finger_offsets``, ``hand_local``:
     :func:`light_model.frame.to_layout`, applied first by :meth:`normalise` and undone last by
     :meth:`denormalise`)."""
 
@@ -109,6 +110,7 @@ class WindowConfig:
     joints: str = "positions"  # the model's joint columns: "positions" (the paper's), "offsets" (the
     #                            root's position and every other joint's offset from its parent) or
     #                            "finger_offsets" (the 30 finger joints' offsets, the body's positions)
+    #                            or "hand_local" (the 30 finger joints from their wrist, the body's positions)
 
     def __post_init__(self):
         if not isinstance(self.length, int) or isinstance(self.length, bool) or self.length < 2:

@@ -59,26 +59,36 @@ def feature_levels(levels: torch.Tensor, slices: tuple[tuple[int, int], ...]) ->
 
 # --------------------------------------------------------------------------- the joints' layout
 
-# data.joints: which joints the model sees as their offset from their parent (their bone) instead of
-# their position: none (the paper's), every joint but the root, or the 30 finger joints (each finger's
-# first joint from its wrist, the body's 22 joints positions)
-JOINT_LAYOUTS = ("positions", "offsets", "finger_offsets")
-_RELATIVE = {"positions": range(0), "offsets": range(1, 52), "finger_offsets": range(22, 52)}
+# data.joints: which joints the model sees as their offset from another joint instead of their
+# position: none (the paper's); every joint but the root from its parent (its bone); the 30 finger
+# joints from their parents (each finger's first joint from its wrist, the body's 22 joints
+# positions); or the 30 finger joints each from its own wrist (``hand_local``: no chain along the
+# finger, the body's 22 joints positions)
+JOINT_LAYOUTS = ("positions", "offsets", "finger_offsets", "hand_local")
+_FINGERS = range(22, 52)  # 22-36 the left hand's, 37-51 the right's (pipeline.skeleton)
+
+
+def _references(joints: str) -> dict[int, int]:
+    """{joint: the joint it is given relative to} of the layout ``joints``."""
+    from pipeline.skeleton import LEFT_WRIST, PARENTS, RIGHT_WRIST
+
+    if joints not in JOINT_LAYOUTS:
+        raise ValueError(f"joints: must be one of {JOINT_LAYOUTS}, got {joints!r}")
+    if joints == "hand_local":
+        return {j: LEFT_WRIST if j < 37 else RIGHT_WRIST for j in _FINGERS}
+    relative = {"positions": range(0), "offsets": range(1, 52), "finger_offsets": _FINGERS}[joints]
+    return {j: int(PARENTS[j]) for j in relative}
 
 
 @functools.lru_cache(maxsize=None)
 def _layout_matrices(joints: str) -> tuple[np.ndarray, np.ndarray]:
     """D, A (52, 52) of the layout ``joints``: model joints = D @ positions (row j of D is e_j, minus
-    e_parent(j) for a joint given relative to its parent) and positions = A @ model joints (A = D^-1:
-    row j sums the joint's own and its relative ancestors' entries, down to the first absolute one);
-    both exact 0 / +-1 matrices."""
-    from pipeline.skeleton import PARENTS
-
-    if joints not in _RELATIVE:
-        raise ValueError(f"joints: must be one of {JOINT_LAYOUTS}, got {joints!r}")
+    e_r for a joint given relative to joint r, an ancestor: its parent, or its wrist) and positions
+    = A @ model joints (A = D^-1: row j sums the joint's own and its references' entries, down to the
+    first absolute one); both exact 0 / +-1 matrices."""
     D = np.eye(52)
-    for j in _RELATIVE[joints]:
-        D[j, PARENTS[j]] -= 1.0
+    for j, r in _references(joints).items():
+        D[j, r] -= 1.0
     return D, np.rint(np.linalg.inv(D))  # unitriangular with integer entries: its inverse is too
 
 
@@ -107,14 +117,15 @@ def _matrix(joints: str, way: int, dtype: torch.dtype, device: torch.device) -> 
 
 def to_layout(frames, joints: str):
     """Frames (..., 195) as stored (joint positions), numpy or torch, with the joints of the layout
-    ``joints`` (:data:`JOINT_LAYOUTS`) written as offsets, p_j - p_parent(j); the rest unchanged
-    (``positions``: the frames themselves). ValueError for another layout or frame width."""
+    ``joints`` (:data:`JOINT_LAYOUTS`) written as offsets, p_j - p_r(j) (r(j) the joint's parent,
+    or its wrist in ``hand_local``); the rest unchanged (``positions``: the frames themselves).
+    ValueError for another layout or frame width."""
     return _relayout(frames, joints, 0)
 
 
 def from_layout(frames, joints: str):
-    """The inverse of :func:`to_layout`: each relative joint the sum of its offset and its parent's
-    position."""
+    """The inverse of :func:`to_layout`: each relative joint the sum of its offset and its reference
+    joint's position."""
     return _relayout(frames, joints, 1)
 
 

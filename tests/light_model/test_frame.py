@@ -98,7 +98,7 @@ def test_canonical_windows_start_at_the_origin_facing_z_with_a_measured_normalis
 
 
 @pytest.mark.parametrize("frame,joints", [("world", "positions"), ("canonical", "positions"), ("canonical", "offsets"),
-                                          ("world", "finger_offsets")])
+                                          ("world", "finger_offsets"), ("canonical", "hand_local")])
 def test_samples_of_a_canonical_model_are_placed_where_their_reference_rows_start(tiny_dataset, tmp_path, monkeypatch,
                                                                                     frame, joints):
     """A model of canonical frames samples at the origin facing +z; test-set samples are moved to
@@ -148,8 +148,14 @@ def test_samples_of_a_canonical_model_are_placed_where_their_reference_rows_star
         np.testing.assert_allclose(s.joints[:, :, 1], 1.0, atol=1e-4)
 
 
-@pytest.mark.parametrize("joints,relative", [("offsets", range(1, 52)), ("finger_offsets", range(22, 52))])
-def test_offsets_are_each_joint_minus_its_parent_and_come_back_exactly(joints, relative):
+_LEFT_HAND, _RIGHT_HAND = range(22, 37), range(37, 52)  # the finger joints of each hand
+_HAND_LOCAL = {**{j: JOINT_INDEX["left_wrist"] for j in _LEFT_HAND}, **{j: JOINT_INDEX["right_wrist"] for j in _RIGHT_HAND}}
+
+
+@pytest.mark.parametrize("joints,reference", [("offsets", {j: PARENTS[j] for j in range(1, 52)}),
+                                              ("finger_offsets", {j: PARENTS[j] for j in range(22, 52)}),
+                                              ("hand_local", _HAND_LOCAL)])
+def test_offsets_are_each_joint_minus_its_reference_and_come_back_exactly(joints, reference):
     import torch
 
     rng = np.random.default_rng(3)
@@ -157,11 +163,13 @@ def test_offsets_are_each_joint_minus_its_parent_and_come_back_exactly(joints, r
     off = to_layout(frames, joints)
     J, O = frames[..., JOINTS].reshape(2, 5, 52, 3), off[..., JOINTS].reshape(2, 5, 52, 3)
     for j in range(52):  # the slow way: one joint at a time
-        want = J[..., j, :] - J[..., PARENTS[j], :] if j in relative else J[..., j, :]
+        want = J[..., j, :] - J[..., reference[j], :] if j in reference else J[..., j, :]
         np.testing.assert_allclose(O[..., j, :], want, atol=1e-12)
     np.testing.assert_array_equal(off[..., JOINTS.stop:], frames[..., JOINTS.stop:])  # hand scalars, object
-    bones = [j - 1 for j in relative]  # bone_lengths' order: bone b ends at joint b + 1
-    np.testing.assert_allclose(np.linalg.norm(O[..., list(relative), :], axis=-1), bone_lengths(J)[..., bones], atol=1e-12)
+    if joints != "hand_local":  # offsets from parents: their norms are the bones' lengths
+        bones = [j - 1 for j in reference]  # bone_lengths' order: bone b ends at joint b + 1
+        np.testing.assert_allclose(np.linalg.norm(O[..., list(reference), :], axis=-1), bone_lengths(J)[..., bones],
+                                   atol=1e-12)
     np.testing.assert_allclose(from_layout(off, joints), frames, atol=1e-12)
     t = torch.tensor(frames, dtype=torch.float32, requires_grad=True)
     back = from_layout(to_layout(t, joints), joints)
@@ -176,7 +184,8 @@ def test_offsets_are_each_joint_minus_its_parent_and_come_back_exactly(joints, r
         to_layout(frames, "angles")
 
 
-@pytest.mark.parametrize("frame,joints", [("world", "offsets"), ("canonical", "offsets"), ("canonical", "finger_offsets")])
+@pytest.mark.parametrize("frame,joints", [("world", "offsets"), ("canonical", "offsets"), ("canonical", "finger_offsets"),
+                                          ("canonical", "hand_local")])
 def test_offset_windows_are_the_same_motions_with_a_normaliser_measured_on_offsets(tiny_dataset, frame, joints):
     from light_model.data import Normaliser, WindowConfig, WindowDataset
 
