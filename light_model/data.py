@@ -4,7 +4,8 @@ Each window is frames of :mod:`light_model.frame`'s layout (195 numbers: body, h
 z-normalised with the dataset's ``stats.json`` (``data.frame: world``), or moved to its canonical
 frame and z-normalised with statistics measured on such windows (``canonical``). With ``data.joints:
 offsets`` (or ``finger_offsets``) every joint but the root (or every finger joint) is its offset from
-its parent, with ``hand_local`` every finger joint its offset from its wrist, the statistics
+its parent, with ``hand_local`` every finger joint its offset from its wrist, with
+``root_relative`` also every body joint but the root its offset from the root, the statistics
 measured on such windows in either frame.
 
 Streaming: opening a :class:`WindowDataset` reads only the light columns of every sequences shard
@@ -46,8 +47,8 @@ _WINDOW_COLUMNS = ["joints", "hand_rot", "obj_rot6d", "obj_trans", "contacts", "
 @dataclass(frozen=True)
 class Normaliser:
     """z-normalisation of frames: (x - mean) / std, per feature (195,), of the frames in the joints'
-    layout ``joints`` (``positions``: as stored; ``offsets``, ``finger_offsets``, ``hand_local``:
-    :func:`light_model.frame.to_layout`, applied first by :meth:`normalise` and undone last by
+    layout ``joints`` (``positions``: as stored; ``offsets``, ``finger_offsets``, ``hand_local``,
+    ``root_relative``: :func:`light_model.frame.to_layout`, applied first by :meth:`normalise` and undone last by
     :meth:`denormalise`)."""
 
     mean: np.ndarray  # (195,), of the frames in the layout ``joints``
@@ -111,6 +112,7 @@ class WindowConfig:
     #                            root's position and every other joint's offset from its parent) or
     #                            "finger_offsets" (the 30 finger joints' offsets, the body's positions)
     #                            or "hand_local" (the 30 finger joints from their wrist, the body's positions)
+    #                            or "root_relative" (hand_local's fingers, the body's joints from the root)
 
     def __post_init__(self):
         if not isinstance(self.length, int) or isinstance(self.length, bool) or self.length < 2:

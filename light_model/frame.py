@@ -62,9 +62,11 @@ def feature_levels(levels: torch.Tensor, slices: tuple[tuple[int, int], ...]) ->
 # data.joints: which joints the model sees as their offset from another joint instead of their
 # position: none (the paper's); every joint but the root from its parent (its bone); the 30 finger
 # joints from their parents (each finger's first joint from its wrist, the body's 22 joints
-# positions); or the 30 finger joints each from its own wrist (``hand_local``: no chain along the
-# finger, the body's 22 joints positions)
-JOINT_LAYOUTS = ("positions", "offsets", "finger_offsets", "hand_local")
+# positions); the 30 finger joints each from its own wrist (``hand_local``: no chain along the
+# finger, the body's 22 joints positions); or every body joint but the root from the root and the
+# fingers as in ``hand_local`` (``root_relative``: the root's trajectory apart from the pose, as
+# HumanML3D separates them; the wrists from the root, so each finger joint is two offsets from it)
+JOINT_LAYOUTS = ("positions", "offsets", "finger_offsets", "hand_local", "root_relative")
 _FINGERS = range(22, 52)  # 22-36 the left hand's, 37-51 the right's (pipeline.skeleton)
 
 
@@ -74,8 +76,9 @@ def _references(joints: str) -> dict[int, int]:
 
     if joints not in JOINT_LAYOUTS:
         raise ValueError(f"joints: must be one of {JOINT_LAYOUTS}, got {joints!r}")
-    if joints == "hand_local":
-        return {j: LEFT_WRIST if j < 37 else RIGHT_WRIST for j in _FINGERS}
+    if joints in ("hand_local", "root_relative"):
+        hands = {j: LEFT_WRIST if j < 37 else RIGHT_WRIST for j in _FINGERS}
+        return hands if joints == "hand_local" else {**{j: 0 for j in range(1, 22)}, **hands}
     relative = {"positions": range(0), "offsets": range(1, 52), "finger_offsets": _FINGERS}[joints]
     return {j: int(PARENTS[j]) for j in relative}
 
@@ -83,7 +86,7 @@ def _references(joints: str) -> dict[int, int]:
 @functools.lru_cache(maxsize=None)
 def _layout_matrices(joints: str) -> tuple[np.ndarray, np.ndarray]:
     """D, A (52, 52) of the layout ``joints``: model joints = D @ positions (row j of D is e_j, minus
-    e_r for a joint given relative to joint r, an ancestor: its parent, or its wrist) and positions
+    e_r for a joint given relative to joint r, an ancestor: its parent, its wrist, or the root) and positions
     = A @ model joints (A = D^-1: row j sums the joint's own and its references' entries, down to the
     first absolute one); both exact 0 / +-1 matrices."""
     D = np.eye(52)
@@ -118,7 +121,7 @@ def _matrix(joints: str, way: int, dtype: torch.dtype, device: torch.device) -> 
 def to_layout(frames, joints: str):
     """Frames (..., 195) as stored (joint positions), numpy or torch, with the joints of the layout
     ``joints`` (:data:`JOINT_LAYOUTS`) written as offsets, p_j - p_r(j) (r(j) the joint's parent,
-    or its wrist in ``hand_local``); the rest unchanged (``positions``: the frames themselves).
+    or its wrist in ``hand_local``, or for a body joint the root in ``root_relative``); the rest unchanged (``positions``: the frames themselves).
     ValueError for another layout or frame width."""
     return _relayout(frames, joints, 0)
 

@@ -98,7 +98,8 @@ def test_canonical_windows_start_at_the_origin_facing_z_with_a_measured_normalis
 
 
 @pytest.mark.parametrize("frame,joints", [("world", "positions"), ("canonical", "positions"), ("canonical", "offsets"),
-                                          ("world", "finger_offsets"), ("canonical", "hand_local")])
+                                          ("world", "finger_offsets"), ("canonical", "hand_local"),
+                                          ("canonical", "root_relative")])
 def test_samples_of_a_canonical_model_are_placed_where_their_reference_rows_start(tiny_dataset, tmp_path, monkeypatch,
                                                                                     frame, joints):
     """A model of canonical frames samples at the origin facing +z; test-set samples are moved to
@@ -150,11 +151,12 @@ def test_samples_of_a_canonical_model_are_placed_where_their_reference_rows_star
 
 _LEFT_HAND, _RIGHT_HAND = range(22, 37), range(37, 52)  # the finger joints of each hand
 _HAND_LOCAL = {**{j: JOINT_INDEX["left_wrist"] for j in _LEFT_HAND}, **{j: JOINT_INDEX["right_wrist"] for j in _RIGHT_HAND}}
+_ROOT_RELATIVE = {**{j: JOINT_INDEX["pelvis"] for j in range(1, 22)}, **_HAND_LOCAL}
 
 
 @pytest.mark.parametrize("joints,reference", [("offsets", {j: PARENTS[j] for j in range(1, 52)}),
                                               ("finger_offsets", {j: PARENTS[j] for j in range(22, 52)}),
-                                              ("hand_local", _HAND_LOCAL)])
+                                              ("hand_local", _HAND_LOCAL), ("root_relative", _ROOT_RELATIVE)])
 def test_offsets_are_each_joint_minus_its_reference_and_come_back_exactly(joints, reference):
     import torch
 
@@ -166,7 +168,7 @@ def test_offsets_are_each_joint_minus_its_reference_and_come_back_exactly(joints
         want = J[..., j, :] - J[..., reference[j], :] if j in reference else J[..., j, :]
         np.testing.assert_allclose(O[..., j, :], want, atol=1e-12)
     np.testing.assert_array_equal(off[..., JOINTS.stop:], frames[..., JOINTS.stop:])  # hand scalars, object
-    if joints != "hand_local":  # offsets from parents: their norms are the bones' lengths
+    if joints in ("offsets", "finger_offsets"):  # offsets from parents: their norms are the bones' lengths
         bones = [j - 1 for j in reference]  # bone_lengths' order: bone b ends at joint b + 1
         np.testing.assert_allclose(np.linalg.norm(O[..., list(reference), :], axis=-1), bone_lengths(J)[..., bones],
                                    atol=1e-12)
@@ -185,7 +187,7 @@ def test_offsets_are_each_joint_minus_its_reference_and_come_back_exactly(joints
 
 
 @pytest.mark.parametrize("frame,joints", [("world", "offsets"), ("canonical", "offsets"), ("canonical", "finger_offsets"),
-                                          ("canonical", "hand_local")])
+                                          ("canonical", "hand_local"), ("world", "root_relative")])
 def test_offset_windows_are_the_same_motions_with_a_normaliser_measured_on_offsets(tiny_dataset, frame, joints):
     from light_model.data import Normaliser, WindowConfig, WindowDataset
 
