@@ -48,8 +48,8 @@ _WINDOW_COLUMNS = ["joints", "hand_rot", "obj_rot6d", "obj_trans", "contacts", "
 class Normaliser:
     """z-normalisation of frames: (x - mean) / std, per feature (195,), of the frames in the joints'
     layout ``joints`` (``positions``: as stored; ``offsets``, ``finger_offsets``, ``hand_local``,
-    ``root_relative``: :func:`light_model.frame.to_layout`, applied first by :meth:`normalise` and undone last by
-    :meth:`denormalise`)."""
+    ``root_relative``: :func:`light_model.frame.to_layout`, applied first by :meth:`normalise` and
+    undone last by :meth:`denormalise`)."""
 
     mean: np.ndarray  # (195,), of the frames in the layout ``joints``
     std: np.ndarray  # (195,), at least STD_FLOOR

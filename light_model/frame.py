@@ -78,7 +78,7 @@ def _references(joints: str) -> dict[int, int]:
         raise ValueError(f"joints: must be one of {JOINT_LAYOUTS}, got {joints!r}")
     if joints in ("hand_local", "root_relative"):
         hands = {j: LEFT_WRIST if j < 37 else RIGHT_WRIST for j in _FINGERS}
-        return hands if joints == "hand_local" else {**{j: 0 for j in range(1, 22)}, **hands}
+        return hands if joints == "hand_local" else {**{j: 0 for j in range(1, 22)}, **hands}  # 0: the root
     relative = {"positions": range(0), "offsets": range(1, 52), "finger_offsets": _FINGERS}[joints]
     return {j: int(PARENTS[j]) for j in relative}
 
@@ -86,9 +86,9 @@ def _references(joints: str) -> dict[int, int]:
 @functools.lru_cache(maxsize=None)
 def _layout_matrices(joints: str) -> tuple[np.ndarray, np.ndarray]:
     """D, A (52, 52) of the layout ``joints``: model joints = D @ positions (row j of D is e_j, minus
-    e_r for a joint given relative to joint r, an ancestor: its parent, its wrist, or the root) and positions
-    = A @ model joints (A = D^-1: row j sums the joint's own and its references' entries, down to the
-    first absolute one); both exact 0 / +-1 matrices."""
+    e_r for a joint given relative to joint r, an ancestor: its parent, its wrist, or the root) and
+    positions = A @ model joints (A = D^-1: row j sums the joint's own and its references' entries,
+    down to the first absolute one); both exact 0 / +-1 matrices."""
     D = np.eye(52)
     for j, r in _references(joints).items():
         D[j, r] -= 1.0
@@ -121,8 +121,8 @@ def _matrix(joints: str, way: int, dtype: torch.dtype, device: torch.device) -> 
 def to_layout(frames, joints: str):
     """Frames (..., 195) as stored (joint positions), numpy or torch, with the joints of the layout
     ``joints`` (:data:`JOINT_LAYOUTS`) written as offsets, p_j - p_r(j) (r(j) the joint's parent,
-    or its wrist in ``hand_local``, or for a body joint the root in ``root_relative``); the rest unchanged (``positions``: the frames themselves).
-    ValueError for another layout or frame width."""
+    or its wrist in ``hand_local``, or for a body joint the root in ``root_relative``); the rest
+    unchanged (``positions``: the frames themselves). ValueError for another layout or frame width."""
     return _relayout(frames, joints, 0)
 
 
