@@ -3,7 +3,8 @@
 # judged on the test rows of unseen objects of seen categories and of unseen categories) with three
 # seeds, with the dataset and evaluator recipes of ablate-cpu-claims.yaml (a copy of that run's
 # dataset in this output folder is reused, item by item). Two configurations, 800 steps each, as
-# ablate-cpu-tokens.yaml.
+# ablate-cpu-tokens.yaml. Measured 2026-12-22 (README, "Evaluating a model"): 44.9 min from a copy
+# of the tokens run's dataset, all six models at their plateau, both subsets undecided.
 name: ablate-cpu-augmentation
 output: ../out/ablate-cpu-augmentation   # relative to this file
 comparisons: [augmentation]           # two configurations x three seeds
