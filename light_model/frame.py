@@ -67,20 +67,20 @@ def feature_levels(levels: torch.Tensor, slices: tuple[tuple[int, int], ...]) ->
 # fingers as in ``hand_local`` (``root_relative``: the root's trajectory apart from the pose, as
 # HumanML3D separates them; the wrists from the root, so each finger joint is two offsets from it)
 JOINT_LAYOUTS = ("positions", "offsets", "finger_offsets", "hand_local", "root_relative")
-_FINGERS = range(22, 52)  # 22-36 the left hand's, 37-51 the right's (pipeline.skeleton)
 
 
 def _references(joints: str) -> dict[int, int]:
     """{joint: the joint it is given relative to} of the layout ``joints``."""
-    from pipeline.skeleton import LEFT_WRIST, PARENTS, RIGHT_WRIST
+    from pipeline.skeleton import HAND_JOINTS, LEFT_HAND, LEFT_WRIST, NUM_JOINTS, PARENTS, RIGHT_HAND, RIGHT_WRIST
 
     if joints not in JOINT_LAYOUTS:
         raise ValueError(f"joints: must be one of {JOINT_LAYOUTS}, got {joints!r}")
     if joints in ("hand_local", "root_relative"):
-        hands = {j: LEFT_WRIST if j < 37 else RIGHT_WRIST for j in _FINGERS}
-        return hands if joints == "hand_local" else {**{j: 0 for j in range(1, 22)}, **hands}  # 0: the root
-    relative = {"positions": range(0), "offsets": range(1, 52), "finger_offsets": _FINGERS}[joints]
-    return {j: int(PARENTS[j]) for j in relative}
+        hands = {**{int(j): LEFT_WRIST for j in LEFT_HAND}, **{int(j): RIGHT_WRIST for j in RIGHT_HAND}}
+        body = {j: 0 for j in range(1, int(HAND_JOINTS[0]))} if joints == "root_relative" else {}  # 0: the root
+        return {**body, **hands}
+    relative = {"positions": (), "offsets": range(1, NUM_JOINTS), "finger_offsets": HAND_JOINTS}[joints]
+    return {int(j): int(PARENTS[j]) for j in relative}
 
 
 @functools.lru_cache(maxsize=None)
