@@ -151,6 +151,7 @@ def train_models(spec, data: BuiltDataset, root: Path, say: Callable[[str], None
 
 def _sample_set(spec, dataset: str, run_dir: Path, mode: str, say) -> str:
     from light_model.checkpoint import load_run
+    from light_model.device import pick_device
     from light_model.generate import generate_for_dataset
     from light_model.guidance import preset
     from light_model.sample import SamplerConfig
@@ -158,7 +159,7 @@ def _sample_set(spec, dataset: str, run_dir: Path, mode: str, say) -> str:
 
     name = f"{run_dir.name}-{mode}"
     out = spec.place(f"samples/{name}")
-    run = load_run(run_dir)
+    run = load_run(run_dir, device=pick_device("auto", "sample"))  # where the models trained: the GPU when there is one
     g = replace(preset(spec.guidance_preset, **spec.guidance_overrides), mode=mode)
     sampler = SamplerConfig(steps=spec.sample_steps, guidance=g)
     wanted = {"checkpoint_sha256": run.sha256, "sampler": sampler.to_dict(), "repeats": spec.repeats, "dataset": dataset}

@@ -26,6 +26,7 @@ def with_overrides(base, overrides: dict | None, where: str, exclude: tuple[str,
 
 # below with_overrides: model.preset imports it from here (lazily, since this module imports model)
 from light_model.data import WindowConfig  # noqa: E402
+from light_model.device import DEVICES  # noqa: E402
 from light_model.model import PRESETS, ModelConfig  # noqa: E402
 from light_model.schedule import ScheduleConfig  # noqa: E402
 from light_model.text import PACKAGED  # noqa: E402
@@ -117,7 +118,7 @@ class RunConfig:
             _positive_int(f"run.{name}", getattr(self, name))
         if not isinstance(self.workers, int) or self.workers < 0:
             raise ValueError(f"run.workers: must be an integer >= 0, got {self.workers!r}")
-        if self.device not in ("auto", "cpu", "cuda"):
+        if self.device not in DEVICES:
             raise ValueError(f"run.device: must be 'auto', 'cpu' or 'cuda', got {self.device!r}")
 
 

@@ -266,9 +266,12 @@ def _check_frames(run: LoadedRun, frames: int) -> None:
 
 
 def _run_settings(run: LoadedRun, sampler: SamplerConfig) -> dict:
-    """What ``provenance.generation`` records of the checkpoint and the sampler."""
+    """What ``provenance.generation`` records of the checkpoint, the sampler and the device the
+    network ran on (a sample re-made with its seed on another device differs by rounding)."""
+    device = next(run.model.parameters()).device
     return {"checkpoint": str(run.path), "checkpoint_sha256": run.sha256, "step": run.step, "weights": run.weights,
-            "sampler": sampler.to_dict()}
+            "sampler": sampler.to_dict(),
+            "device": torch.cuda.get_device_name(device) if device.type == "cuda" else device.type}
 
 
 def _check_outs(out: str, skeleton_fit: str | None) -> None:

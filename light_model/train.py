@@ -54,6 +54,7 @@ import torch
 from light_model.checkpoint import CHECKPOINT, newest_checkpoint, write_checkpoint
 from light_model.config import OptimConfig, TrainConfig, config_differences, config_from_dict, train_config, with_overrides
 from light_model.data import ResumableBatchSampler, ResumableSampler, WindowDataset
+from light_model.device import pick_device
 from light_model.frame import FRAME, MODALITIES, feature_levels
 from light_model.loss import denoising_weight, losses
 from light_model.model import DiffusionForcingTransformer, count_parameters
@@ -112,10 +113,8 @@ class _Distributed:
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
         local = int(os.environ.get("LOCAL_RANK", "0"))
-        cuda = torch.cuda.is_available() and device_pref != "cpu"
-        if device_pref == "cuda" and not torch.cuda.is_available():
-            raise ValueError("run.device: 'cuda' asked for, but torch sees no GPU")
-        self.device = torch.device("cuda", local) if cuda else torch.device("cpu")
+        self.device = pick_device(device_pref, "run.device", local)
+        cuda = self.device.type == "cuda"
         self.backend = "nccl" if cuda else "gloo"
         self.pin_memory = self.non_blocking = cuda
         self.owned = False

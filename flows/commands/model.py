@@ -45,6 +45,7 @@ def cmd_sample(args) -> int:
     from dataclasses import replace
 
     from light_model.checkpoint import load_run
+    from light_model.device import pick_device
     from light_model.generate import generate, resolve_object
     from light_model.guidance import GuidanceConfig, preset
     from light_model.sample import SamplerConfig
@@ -74,7 +75,7 @@ def cmd_sample(args) -> int:
     if over:
         g = replace(g, **over)
     sampler = SamplerConfig(steps=args.steps, eta=args.eta, guidance=g)
-    run = load_run(args.ckpt, args.weights)
+    run = load_run(args.ckpt, args.weights, pick_device(args.device, "--device"))
     say = con.say
     if run.older:
         say(f"{run.path}: {run.older}")
@@ -206,6 +207,8 @@ def register(sub, common) -> None:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--batch", type=int, default=64)
     s.add_argument("--weights", choices=("ema", "model"), default="ema")
+    s.add_argument("--device", default="auto",
+                   help="where the network runs: auto (the GPU when torch sees one; default), cpu or cuda")
     s.add_argument("--test-set", help="a dataset: sample for each of its --split source rows, with the row's "
                    "caption, object and length (the evaluation protocol; --num repeats)")
     s.add_argument("--split", default="test", help="with --test-set: the rows sampled for (default test)")

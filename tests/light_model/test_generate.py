@@ -50,7 +50,7 @@ def test_samples_are_a_dataset_the_tools_read(run, box_id, tiny_dataset, tmp_pat
     gens = [json.loads(r.provenance.generation) for r in recs]
     assert sorted(g["seed"] for g in gens) == [7, 8, 9]
     g = gens[0]
-    assert g["step"] == 2 and g["weights"] == "ema" and len(g["checkpoint_sha256"]) == 64
+    assert g["step"] == 2 and g["weights"] == "ema" and len(g["checkpoint_sha256"]) == 64 and g["device"] == "cpu"
     assert g["sampler"]["guidance"]["delta"] == 100 and g["sampler"]["steps"] == 4
     # rotations are rotations; contacts and quality measured as for source rows
     for r in recs:
@@ -86,7 +86,8 @@ def test_a_mesh_given_by_path_is_prepared(run, tmp_path, capsys):
     assert [r.texts for r in recs] == [[""], [""]] and validate(str(out)).ok
 
 
-def test_bad_input_is_one_line_and_writes_nothing(run, box_id, tmp_path, capsys):
+def test_bad_input_is_one_line_and_writes_nothing(run, box_id, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # the same answer on a machine with a GPU
     sheet = tmp_path / "sheet.obj"
     sheet.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3\nf 2 4 3\n")
     foreign = tmp_path / "foreign.pt"
@@ -103,6 +104,8 @@ def test_bad_input_is_one_line_and_writes_nothing(run, box_id, tmp_path, capsys)
         (["--text", "lift", "--object", box_id, "--delta", "501"], "guidance.delta: must be in [0, 500]"),
         (["--text", "lift", "--object", box_id, "--delta", "-1"], "guidance.delta"),
         (["--text", "lift", "--object", box_id, "--frames", "1000"], "longer than the model's 24-frame training window"),
+        (["--text", "lift", "--object", box_id, "--device", "gpu"], "--device: must be 'auto', 'cpu' or 'cuda', got 'gpu'"),
+        (["--text", "lift", "--object", box_id, "--device", "cuda"], "--device: 'cuda' asked for, but torch sees no GPU"),
     ]
     for i, (args, match) in enumerate(cases):
         out = tmp_path / f"out-{i}"

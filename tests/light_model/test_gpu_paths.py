@@ -14,6 +14,7 @@ from light_model.model import DiffusionForcingTransformer, ModelConfig
 from light_model.profile import forward_flops
 from light_model.checkpoint import CHECKPOINT, CHECKPOINT_FORMAT, load_checkpoint
 from light_model.config import train_config
+from light_model.device import pick_device
 from light_model.train import _Distributed, train, uses_bf16
 from pipeline.checkpoints import checkpoint_bytes
 
@@ -68,6 +69,19 @@ def test_the_cuda_branches_choose_the_local_gpu_nccl_and_pinned_copies(monkeypat
     d = _Distributed("cpu")  # a GPU is there but the run asks for the CPU
     assert d.device == torch.device("cpu") and d.backend == "gloo" and not d.pin_memory and not d.non_blocking
     assert calls == [("init", "gloo")]
+
+
+def test_the_device_a_command_asks_for(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert pick_device("auto", "--device") == torch.device("cuda", 0)
+    assert pick_device("cuda", "--device", 3) == torch.device("cuda", 3)
+    assert pick_device("cpu", "--device") == torch.device("cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert pick_device("auto", "--device") == torch.device("cpu")
+    with pytest.raises(ValueError, match="--device: 'cuda' asked for, but torch sees no GPU"):
+        pick_device("cuda", "--device")
+    with pytest.raises(ValueError, match="run.device: must be 'auto', 'cpu' or 'cuda', got 'gpu'"):
+        pick_device("gpu", "run.device")
 
 
 def test_asking_for_cuda_without_a_gpu_is_refused(monkeypatch):
