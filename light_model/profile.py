@@ -101,22 +101,27 @@ def _inputs(model: DiffusionForcingTransformer, N: int, L: int, S: int, gen: tor
             torch.ones(N, S, dtype=torch.bool), torch.randn(N, c.bps_dim, generator=gen), torch.randn(N, c.shape_dim, generator=gen))
 
 
-def cpu_step_seconds(model: DiffusionForcingTransformer, batch: int, window: int, text_tokens: int, steps: int = 2,
-                     bf16: bool = False) -> float:
+def step_seconds(model: DiffusionForcingTransformer, batch: int, window: int, text_tokens: int, steps: int = 2,
+                 bf16: bool = False) -> float:
     """Median wall time of a training step (forward, MSE on x0, backward, AdamW) of ``batch``
-    windows on the CPU, after one warm-up step."""
+    random windows on the device ``model`` is on (bf16 autocast when ``bf16``), after one warm-up
+    step; on a GPU each step is timed to its last kernel."""
+    device = next(model.parameters()).device
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    inputs = _inputs(model, batch, window, text_tokens)
+    inputs = tuple(t.to(device) for t in _inputs(model, batch, window, text_tokens))
     model.train()
     times = []
     for i in range(steps + 1):
+        sync()
         t0 = time.perf_counter()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             pred = model(*inputs)
         loss = (pred.float() - inputs[0]).pow(2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        sync()
         if i:
             times.append(time.perf_counter() - t0)
     return sorted(times)[len(times) // 2]
@@ -148,7 +153,7 @@ def profile(config, dataset: str | None, cpu_batch: int = 2, workers: tuple[int,
     say(f"counting the FLOPs of one {L}-frame window")
     fwd = forward_flops(model, L, text_tokens)
     say(f"timing training steps of {cpu_batch} windows on the CPU")
-    step = cpu_step_seconds(model, cpu_batch, L, text_tokens)
+    step = step_seconds(model, cpu_batch, L, text_tokens)
     prof = Profile(count_parameters(model), L, text_tokens, fwd, step, cpu_batch, config.optim.batch_size,
                    config.optim.steps, L)
     if dataset is not None:
