@@ -29,8 +29,9 @@ at 50 DDIM steps on the GPU. A phase that fails is recorded with its error and t
 run. `--budget-s` stops a training phase early (with what it measured) where the card is slower
 than expected.
 
-On a CPU (`--device cpu --preset tiny --steps 20 --fp32-steps 10 --batch 4 --frames 40`) the same
-phases run small, to check the script before a GPU is lent.
+On a CPU (`--device cpu --preset tiny --steps 20 --fp32-steps 10 --batch 4 --frames 40`, or
+`--preset paper --batch 2 --steps 3 --val-windows 2`) the same phases run small, to check the
+script before a GPU is lent.
 """
 
 from __future__ import annotations
@@ -257,6 +258,8 @@ def _phases(args, report: dict, device: torch.device, text_cls) -> dict:
 
     over = {"run": {"device": device.type, "workers": args.workers, "log_every": 10, "val_every": 10**9,
                     "ckpt_every": args.ckpt_every, "keep": 1}}
+    if args.val_windows:
+        over["run"]["val_windows"] = args.val_windows
     if args.batch:
         over["optim"] = {"batch_size": args.batch}
     if args.frames:
@@ -347,6 +350,8 @@ def main(argv=None) -> int:
     r.add_argument("--check-steps", type=int, default=60, help="steps of that phase")
     r.add_argument("--ckpt-every", type=int, default=200)
     r.add_argument("--sample-batch", type=int, default=32)
+    r.add_argument("--val-windows", type=int, help="validation windows (default: the preset's; validation runs "
+                   "at the first and the last step)")
     r.add_argument("--budget-s", type=float, default=150.0, help="a training phase stops after this many seconds")
     args = ap.parse_args(argv)
     if args.command == "prepare":

@@ -257,7 +257,8 @@ class WindowDataset(torch.utils.data.Dataset):
         longest = max(r.num_frames for r in rows)
         if cfg.length > longest:
             raise ValueError(f"data.length: {cfg.length} frames is longer than every selected sequence "
-                             f"(the longest has {longest})")
+                             f"(the longest has {longest}; give a window of at most {longest} frames, "
+                             f"e.g. --config with data: {{length: {longest}}})")
         return rows
 
     def _objects(self, ds: Dataset) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:

@@ -149,7 +149,8 @@ def test_kinds_rejected_rows_and_the_augmented_share(augmented_dataset):
 
 
 def test_bad_input_is_named(tiny_dataset, tmp_path):
-    with pytest.raises(ValueError, match="longer than every selected sequence"):
+    with pytest.raises(ValueError, match=r"longer than every selected sequence \(the longest has (\d+); give a "
+                                         r"window of at most \1 frames, e.g. --config with data: \{length: \1\}"):
         WindowDataset(tiny_dataset, WindowConfig(length=100_000, split=None))
     with pytest.raises(ValueError, match="no accepted"):
         WindowDataset(tiny_dataset, WindowConfig(length=60, categories=("sofa",)))
