@@ -180,7 +180,8 @@ def test_the_gpu_check_runs_its_phases_on_the_cpu(tiny_dataset, tmp_path):
     original = train_module.TextEncoder
     args = ["run", "--dataset", str(tiny_dataset), "--text", str(tmp_path / "carry" / "text.pt"), "--out",
             str(tmp_path / "out"), "--device", "cpu", "--preset", "tiny", "--steps", "20", "--fp32-steps", "10",
-            "--batch", "4", "--frames", "24", "--workers-check", "0", "--sample-batch", "2", "--ckpt-every", "10"]
+            "--batch", "4", "--frames", "24", "--workers-check", "0", "--sample-batch", "2", "--ckpt-every", "10",
+            "--runs", str(tmp_path / "runs")]
     assert gpu_check.main(args) == 0
     assert train_module.TextEncoder is original  # the stand-in encoder is put back
     report = json.loads((tmp_path / "out" / "gpu-check.json").read_text())
@@ -191,6 +192,12 @@ def test_the_gpu_check_runs_its_phases_on_the_cpu(tiny_dataset, tmp_path):
     # the carried features must cover the captions: a file of other captions is refused, naming it
     data = torch.load(tmp_path / "carry" / "text.pt", weights_only=True)
     torch.save({**data, "captions": [c + "!" for c in data["captions"]]}, tmp_path / "other.pt")
-    assert gpu_check.main([*args[:4], str(tmp_path / "other.pt"), *args[5:6], str(tmp_path / "out2"), *args[7:]]) == 1
+    assert gpu_check.main([*args[:4], str(tmp_path / "other.pt"), *args[5:6], str(tmp_path / "out2"), *args[7:-1],
+                           str(tmp_path / "runs2")]) == 1
     bad = json.loads((tmp_path / "out2" / "gpu-check.json").read_text())
     assert "captions have no features" in bad["train_bf16"]["error"]
+    # a phase stopped at its time budget still leaves the checkpoint the sample phase reads
+    assert gpu_check.main([*args[:6], str(tmp_path / "out3"), *args[7:-1], str(tmp_path / "runs3"),
+                           "--budget-s", "0", "--short-budget-s", "0"]) == 0
+    late = json.loads((tmp_path / "out3" / "gpu-check.json").read_text())
+    assert late["train_bf16"]["stopped_at_budget"] == 0 and late["sample"]["loaded_on_cpu"]["step"] == 0
