@@ -6,6 +6,8 @@
 # 12 samples a row: R@3 0.697, FSR 1.96x the ground truth's, penetration 1.60x, jitter 1.36x,
 # bones 4.67 mm, 28.8 minutes of training on 2 cores: the issue's five targets, raw. Seed 1
 # (`seed: 1`, `data: {seed: 1}`), 12 samples a row: R@3 0.701, FSR 2.13x, penetration 2.26x (over
-# the 2x asked), jitter 1.07x, bones 4.34 mm, 28.4 minutes.
+# the 2x asked), jitter 1.07x, bones 4.34 mm, 28.4 minutes. Seed 2 (2026-12-24): R@3 0.689, FSR
+# 3.60x, penetration 2.00x, jitter 1.06x, bones 4.74 mm, 25.6 minutes; seed 0 again on another
+# machine: 0.773, 2.40x, 1.89x, 1.39x, 4.38 mm. Penetration over the four: mean 1.94x.
 data: {joints: hand_local}
 loss: {fs: 50.0}
