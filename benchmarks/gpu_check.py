@@ -51,6 +51,7 @@ import sys
 import tempfile
 import time
 import traceback
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -66,8 +67,6 @@ def prepare(dataset: str, out: str, preset: str) -> None:
     from light_model.config import train_config
     from light_model.data import WindowDataset
     from light_model.text import TextEncoder
-
-    from dataclasses import replace
 
     config = train_config(preset)
     config = replace(config, data=replace(config.data, length=2))  # the rows, whatever the window
@@ -90,8 +89,6 @@ def prepare(dataset: str, out: str, preset: str) -> None:
 
 
 def _eval_data(config, split):
-    from dataclasses import replace
-
     return replace(config.data, kinds="source", augmented_share=None, split=split)
 
 
@@ -194,8 +191,6 @@ def _conditions(dataset, config, text_cls, n, frames, device):
     from light_model.data import WindowDataset
     from light_model.sample import Condition
 
-    from dataclasses import replace
-
     short = replace(config, data=replace(config.data, length=2))  # only captions, BPS and shapes are read
     for split in ("test", "val", "train"):
         try:
@@ -274,8 +269,6 @@ def run(args) -> dict:
 
 
 def _phases(args, report: dict, device: torch.device, text_cls) -> dict:
-    from dataclasses import replace
-
     from light_model.config import train_config
     from light_model.data import WindowDataset
     from light_model.model import DiffusionForcingTransformer
