@@ -79,6 +79,7 @@ class LossConfig:
     weight_cap: float = 0.0  # model.prediction "v": the x0-space weight 1 + SNR capped here (0: no cap)
     bone: float = 0.0  # λ_bone of L_bone (light_model.loss.bone_error), added in either weighting; 0: off
     offsets: float = 0.0  # λ_off of L_off (light_model.loss.offset_error), added in either weighting; 0: off
+    pen: float = 0.0  # λ_pen of L_pen (light_model.loss.penetration_error), added in either weighting; 0: off
 
     def __post_init__(self):
         if not self.weight_cap >= 0:
@@ -87,8 +88,8 @@ class LossConfig:
             raise ValueError(f"loss.weighting: must be 'paper' or 'public', got {self.weighting!r}")
         if self.reduction not in ("mean", "sum"):
             raise ValueError(f"loss.reduction: must be 'mean' or 'sum', got {self.reduction!r}")
-        if min(self.fs, self.v, self.cont, self.bone, self.offsets) < 0:
-            raise ValueError("loss.fs, loss.v, loss.cont, loss.bone, loss.offsets: weights must be >= 0")
+        if min(self.fs, self.v, self.cont, self.bone, self.offsets, self.pen) < 0:
+            raise ValueError("loss.fs, loss.v, loss.cont, loss.bone, loss.offsets, loss.pen: weights must be >= 0")
         if not 0 <= self.text_dropout < 1:
             raise ValueError(f"loss.text_dropout: must be in [0, 1), got {self.text_dropout!r}")
 

@@ -13,6 +13,10 @@ reductions.
   difference of predicted and true bone vectors (each joint's offset from its parent), each
   coordinate scaled by its spread in the data: the joints' structure weighed as a model of
   ``data.joints: offsets`` weighs it, while the model still gives positions;
+- :func:`penetration_error`: L_pen (``loss.pen``, off by default; not in the paper), the squared
+  depth by which the object's surface points lie deeper inside the body's capsules than they do in
+  the truth: the body kept out of the object as far as the data keeps it out (zero at the truth,
+  so the hands' own contacts are not pushed away);
 - :func:`denoising_weight`: the per-feature weight that makes the x0 error the MSE of what the
   heads predict (x0 or v);
 - :func:`losses`: the weighted sum and its parts.
@@ -28,8 +32,15 @@ from light_model.config import LossConfig
 from light_model.data import Normaliser
 from light_model.frame import BODY, FRAME, HAND, JOINTS, OBJ_ROT6D, OBJ_TRANS, OBJECT, feature_levels
 from light_model.schedule import NoiseSchedule
+from pipeline.body import BODY_CAPSULES, capsule_depths_torch, capsule_radii_torch
 from pipeline.rotation import rot6d_to_matrix_torch
 from pipeline.skeleton import BONES, FOOT_JOINTS, bone_vectors
+
+# L_pen's sample of each window, drawn per step: every capsule against every point costs
+# N x L / PEN_STRIDE x PEN_POINTS x 20 distances (64 windows of 120 frames: 1.2 M, forward and
+# backward 0.065 s on 2 cores, measured; 64 points every 2nd frame: 0.68 s)
+PEN_POINTS = 32  # object surface points, at random from the window's
+PEN_STRIDE = 4  # every PEN_STRIDE-th frame, from a random one of the first PEN_STRIDE
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, cols: slice,
@@ -79,7 +90,8 @@ def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normal
     spread of each bone vector's coordinates in the data, in :data:`BONES`' order (needed when
     ``config.offsets`` > 0). Returns ``loss`` and the parts: body, hand, object (weighted masked
     MSEs, normalised units), x0 (the unweighted masked MSE over all features), fs, v, cont, bone
-    (metres², reduced as ``config.reduction`` says) and offsets (normalised units, so reduced)."""
+    (metres², reduced as ``config.reduction`` says), offsets (normalised units, so reduced) and
+    pen (metres², reduced; only when ``config.pen`` > 0)."""
     mask = batch["mask"].to(pred.dtype)
     parts = {"body": masked_mse(pred, x0, mask, BODY, weight), "hand": masked_mse(pred, x0, mask, HAND, weight),
              "object": masked_mse(pred, x0, mask, OBJECT, weight), "x0": masked_mse(pred, x0, mask, slice(0, FRAME))}
@@ -115,7 +127,39 @@ def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normal
                              f"metres; got {None if offset_spread is None else tuple(offset_spread.shape)}")
         parts["offsets"] = reduce(offset_error(pj, gj, mask, offset_spread.to(pj)))
         loss = loss + c.offsets * parts["offsets"]
+    if c.pen > 0:
+        R_p, R_g = rot6d_to_matrix_torch(p[..., OBJ_ROT6D]), rot6d_to_matrix_torch(g[..., OBJ_ROT6D])
+        P = batch["object_points"].shape[1]  # a random subset of the points, from a random frame on (torch's
+        pick = torch.randperm(P, device=pj.device)[:PEN_POINTS]  # generator: train_step seeds it per step)
+        first = int(torch.randint(0, PEN_STRIDE, ()))
+        parts["pen"] = reduce(penetration_error(pj, R_p, p[..., OBJ_TRANS], gj, R_g, g[..., OBJ_TRANS],
+                                                batch["object_points"][:, pick].float(), mask,
+                                                slice(first, None, PEN_STRIDE)))
+        loss = loss + c.pen * parts["pen"]
     return {"loss": loss, **parts}
+
+
+def penetration_error(joints: torch.Tensor, obj_R: torch.Tensor, obj_t: torch.Tensor, true_joints: torch.Tensor,
+                      true_R: torch.Tensor, true_t: torch.Tensor, points: torch.Tensor, mask: torch.Tensor,
+                      frames: slice = slice(None)) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per sample: the sum over the real frames (mask (N, L)) that ``frames`` takes and the object
+    points of relu(depth - true depth)^2, depth how deep the point, placed by the object's pose,
+    lies inside the body's capsules without the hands (:data:`pipeline.body.BODY_CAPSULES`, radii
+    from the true skeleton's real frames), and the number of terms. joints, true_joints
+    (N, L, 52, 3) metres; obj_R, true_R (N, L, 3, 3); obj_t, true_t (N, L, 3) the prediction's and
+    the truth's poses; points (N, P, 3) in the object's frame. Returns ((N,), (N,))."""
+    m = mask[:, frames].to(joints.dtype)
+    pts = points[:, None]  # (N, 1, P, 3)
+    radii = capsule_radii_torch(true_joints, mask)
+
+    def depth(J, R, t):  # (N, L', P): the points posed by R, t against the body of J
+        world = pts @ R[:, frames].transpose(-1, -2) + t[:, frames, None]
+        return capsule_depths_torch(world, J[:, frames], radii[:, None], BODY_CAPSULES)
+
+    with torch.no_grad():
+        truth = depth(true_joints, true_R, true_t)
+    e = (depth(joints, obj_R, obj_t) - truth).clamp_min(0).pow(2).sum(-1) * m
+    return e.sum(1), m.sum(1) * points.shape[1]
 
 
 def offset_error(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,

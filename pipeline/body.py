@@ -64,6 +64,31 @@ def capsule_radii(joints: np.ndarray) -> np.ndarray:
     return CAPSULE_RADII * scale
 
 
+def capsule_radii_torch(joints, mask):
+    """:func:`capsule_radii` of a batch on torch tensors: joints (N, T, 52, 3), mask (N, T) the
+    real frames (1/0 or bool) -> radii (N, K), each sample's leg length the mean over its real
+    frames (a sample with none keeps the reference radii)."""
+    m = mask.to(joints.dtype)
+    bone = lambda a, b: (joints[..., _J[a], :] - joints[..., _J[b], :]).norm(dim=-1)  # noqa: E731  (N, T)
+    leg = ((bone("left_knee", "left_hip") + bone("left_ankle", "left_knee")) * m).sum(1) / m.sum(1).clamp_min(1)
+    scale = (leg / _REFERENCE_LEG).clamp(0.6, 1.4)
+    scale = scale.where((m.sum(1) > 0) & (leg > 0), scale.new_ones(()))
+    return scale[:, None] * joints.new_tensor(CAPSULE_RADII)[None]
+
+
+def capsule_depths_torch(points, joints, radii, capsules: np.ndarray | None = None):
+    """How deep each point lies inside the body's capsules, differentiable in points and joints:
+    the maximum over the capsules of (radius - distance to its segment), 0 outside every one (the
+    depth :func:`pipeline.metrics.capsule_depths` measures). points (..., P, 3) and joints
+    (..., 52, 3) in one frame, radii (..., K) of all K capsules (:func:`capsule_radii_torch`);
+    ``capsules``: indices of the capsules counted (None: all). Returns (..., P)."""
+    ends = CAPSULE_JOINTS if capsules is None else CAPSULE_JOINTS[capsules]
+    r = radii if capsules is None else radii[..., capsules]
+    a, b = joints[..., ends[:, 0], :], joints[..., ends[:, 1], :]  # (..., K, 3)
+    d = segment_distance_torch(points[..., :, None, :], a[..., None, :, :], b[..., None, :, :])  # (..., P, K)
+    return (r[..., None, :] - d).clamp_min(0).amax(-1)
+
+
 def joint_capsules(joint: int) -> np.ndarray:
     """Indices of the capsules that have ``joint`` as an end."""
     return np.flatnonzero((CAPSULE_JOINTS == joint).any(1))

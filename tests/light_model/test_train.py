@@ -506,3 +506,82 @@ def test_resume_drops_log_lines_after_the_checkpoint_and_a_cut_line(tmp_path):
                    '{"step": 5, "ki')
     _truncate_log(log, 3)
     assert [json.loads(ln)["step"] for ln in log.read_text().splitlines()] == [1, 3]
+
+
+def test_the_penetration_term_counts_only_depth_beyond_the_truths():
+    """loss.pen (off by default): over the real frames taken and the object points, the sum of
+    relu(depth - true depth)^2, depth inside the body's capsules (no hands), against
+    pipeline.metrics' k-d tree depths; zero at the truth and for a body moved away; a body moved
+    into the object pays, and the gradient takes it out. In losses(): the mean over a random
+    PEN_POINTS of the points and every PEN_STRIDE-th frame, weighted by loss.pen."""
+    from pipeline.body import BODY_CAPSULES
+    from pipeline.metrics import capsule_depths
+    from pipeline.synthetic.library import synthetic_objects, synthetic_sequence
+    from light_model.loss import PEN_POINTS, PEN_STRIDE, penetration_error
+
+    every = slice(None, None, 2)
+
+    seq = synthetic_sequence(0, synthetic_objects(1, categories=("box",)), seed=0)
+    N, L = 2, 9
+    J = torch.tensor(seq.joints[:L], dtype=torch.float64)
+    gj = torch.stack([J, J + torch.tensor([0.3, 0.0, 0.0], dtype=torch.float64)])  # (N, L, 52, 3)
+    g = torch.Generator().manual_seed(4)
+    # object points in a 30 cm cube 7-37 cm from the pelvis of frame 0 along z (the truth's body
+    # already a little inside), in an object frame turned about its centre and moved per frame
+    pts = (torch.rand(N, 80, 3, generator=g, dtype=torch.float64) - 0.5) * 0.3
+    angle = torch.linspace(0, 0.5, L, dtype=torch.float64)
+    R = torch.zeros(L, 3, 3, dtype=torch.float64)
+    R[:, 0, 0], R[:, 0, 2], R[:, 1, 1], R[:, 2, 0], R[:, 2, 2] = angle.cos(), angle.sin(), 1, -angle.sin(), angle.cos()
+    R = R[None].expand(N, L, 3, 3)
+    t = gj[:, :1, 0].expand(N, L, 3) + torch.tensor([0.0, 0.0, 0.22], dtype=torch.float64)
+    mask = torch.ones(N, L)
+    mask[1, 6:] = 0
+    shift = torch.tensor([0.0, 0.0, 0.12], dtype=torch.float64)  # the body 12 cm toward the object
+    pj = gj + shift
+    total, count = penetration_error(pj, R, t, gj, R, t, pts, mask, every)
+
+    def depth(n, joints):  # (L', P): the slow k-d tree depths of the real frames taken
+        frames = [f for f in range(0, L, 2) if mask[n, f]]
+        return capsule_depths(pts[n].numpy(), R[n, frames].numpy(), t[n, frames].numpy(),
+                              joints[n, frames].numpy(), BODY_CAPSULES)
+
+    for n in range(N):
+        assert (depth(n, gj) > 0).sum() > 20  # the truth's own depth is not penalised
+        want = (np.clip(depth(n, pj) - depth(n, gj), 0, None) ** 2).sum()
+        assert want > 0
+        np.testing.assert_allclose(float(total[n]), want, rtol=1e-6)
+    assert count.tolist() == [5 * 80, 3 * 80]
+    zero, _ = penetration_error(gj, R, t, gj, R, t, pts, mask, every)
+    away, _ = penetration_error(gj - shift, R, t, gj, R, t, pts, mask, every)
+    assert zero.abs().max() == 0 and away.abs().max() == 0
+    moved = pj.clone().requires_grad_(True)
+    penetration_error(moved, R, t, gj, R, t, pts, mask, every)[0].sum().backward()
+    assert moved.grad[..., 2].sum() > 0  # descent moves the body back (-z)
+    step = moved.detach() - 1e-3 * moved.grad / moved.grad.abs().max()
+    assert penetration_error(step, R, t, gj, R, t, pts, mask, every)[0].sum() < total.sum()
+    # in losses(): only when asked, weighted by loss.pen, from the frames' joints and object pose
+    x0 = torch.zeros(N, L, FRAME)
+    x0[..., :156] = gj.reshape(N, L, 156).float()
+    x0[..., 186:192] = torch.cat([R[..., :, 0], R[..., :, 1]], -1).float()  # 6D: the first two columns
+    x0[..., 192:195] = t.float()
+    pred = x0.clone()
+    pred[..., :156] = pj.reshape(N, L, 156).float()
+    batch = {"mask": mask.bool(), "contacts": torch.zeros(N, L, 52, dtype=torch.bool),
+             "foot_contacts": torch.zeros(N, L, 4, dtype=torch.bool), "object_points": pts.float()}
+    c = LossConfig()
+    off = losses(pred, x0, batch, IDENTITY, c)
+    assert "pen" not in off
+    torch.manual_seed(7)
+    on = losses(pred, x0, batch, IDENTITY, replace(c, pen=5.0))
+    torch.manual_seed(7)  # the subset losses() draws: the same calls on the same generator
+    pick, first = torch.randperm(80)[:PEN_POINTS], int(torch.randint(0, PEN_STRIDE, ()))
+    frames = range(first, L, PEN_STRIDE)
+    want = sum((np.clip(capsule_depths(pts[n, pick].numpy(), R[n, f].numpy(), t[n, f].numpy(), pj[n, f].numpy(),
+                                       BODY_CAPSULES)
+                        - capsule_depths(pts[n, pick].numpy(), R[n, f].numpy(), t[n, f].numpy(), gj[n, f].numpy(),
+                                         BODY_CAPSULES), 0, None) ** 2).sum()
+               for n in range(N) for f in [[f for f in frames if mask[n, f]]])
+    terms = sum(len([f for f in frames if mask[n, f]]) for n in range(N)) * PEN_POINTS
+    assert want > 0
+    np.testing.assert_allclose(float(on["pen"]), want / terms, rtol=1e-4)
+    torch.testing.assert_close(on["loss"], off["loss"] + 5.0 * on["pen"])

@@ -57,3 +57,32 @@ def test_radii_scale_with_the_skeleton():
     assert len(body.CAPSULE_NAMES) == body.NUM_CAPSULES == len(body.CAPSULE_RADII)
     assert set(body.joint_capsules(20)) >= {body.CAPSULE_NAMES.index("left_forearm"),
                                             body.CAPSULE_NAMES.index("left_palm")}
+
+
+def test_torch_capsule_depths_equal_the_metrics_k_d_tree_depths():
+    """capsule_depths_torch (every capsule against every point) against pipeline.metrics'
+    capsule_depths (k-d tree queries of segment pieces), all capsules and the body's alone, on a
+    body walking through a cloud of points; radii_torch against capsule_radii."""
+    from pipeline.metrics import capsule_depths
+    from pipeline.synthetic.library import synthetic_objects, synthetic_sequence
+
+    seq = synthetic_sequence(0, synthetic_objects(1, categories=("box",)), seed=0)
+    J = seq.joints[:6].astype(np.float64)
+    rng = np.random.default_rng(3)
+    pts = J[0, 0] + rng.normal(scale=0.3, size=(200, 3))  # object frame = world (identity pose)
+    R, t = np.repeat(np.eye(3)[None], len(J), 0), np.zeros((len(J), 3))
+    radii = body.capsule_radii_torch(torch.tensor(J)[None], torch.ones(1, len(J)))[0]
+    assert np.allclose(radii.numpy(), body.capsule_radii(J), atol=1e-12)
+    for capsules in (None, body.BODY_CAPSULES):
+        slow = capsule_depths(pts, R, t, J, capsules)
+        fast = body.capsule_depths_torch(torch.tensor(pts)[None].expand(len(J), -1, -1), torch.tensor(J),
+                                         radii[None], capsules)
+        assert (slow > 0).sum() > 50  # the cloud is partly inside the body
+        assert np.allclose(fast.numpy(), slow, atol=1e-9)
+    # padded frames do not count in a sample's radii; a sample without real frames keeps the reference
+    mask = torch.tensor([[1.0] * 3 + [0.0] * 3, [0.0] * 6])
+    wild = torch.tensor(J).clone()
+    wild[3:] *= 3.0
+    r = body.capsule_radii_torch(torch.stack([wild, wild]), mask)
+    assert np.allclose(r[0].numpy(), body.capsule_radii(J[:3]), atol=1e-12)
+    assert np.allclose(r[1].numpy(), body.CAPSULE_RADII, atol=1e-12)
