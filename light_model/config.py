@@ -80,12 +80,15 @@ class LossConfig:
     bone: float = 0.0  # λ_bone of L_bone (light_model.loss.bone_error), added in either weighting; 0: off
     offsets: float = 0.0  # λ_off of L_off (light_model.loss.offset_error), added in either weighting; 0: off
     pen: float = 0.0  # λ_pen of L_pen (light_model.loss.penetration_error), added in either weighting; 0: off
+    pen_pose: str = "truth"  # L_pen places the object by the true pose ("truth": the body moves) or "predicted" (both move)
 
     def __post_init__(self):
         if not self.weight_cap >= 0:
             raise ValueError(f"loss.weight_cap: must be >= 0 (0: no cap), got {self.weight_cap!r}")
         if self.weighting not in ("paper", "public"):
             raise ValueError(f"loss.weighting: must be 'paper' or 'public', got {self.weighting!r}")
+        if self.pen_pose not in ("truth", "predicted"):
+            raise ValueError(f"loss.pen_pose: must be 'truth' or 'predicted', got {self.pen_pose!r}")
         if self.reduction not in ("mean", "sum"):
             raise ValueError(f"loss.reduction: must be 'mean' or 'sum', got {self.reduction!r}")
         if min(self.fs, self.v, self.cont, self.bone, self.offsets, self.pen) < 0:

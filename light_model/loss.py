@@ -16,7 +16,9 @@ reductions.
 - :func:`penetration_error`: L_pen (``loss.pen``, off by default; not in the paper), the squared
   depth by which the object's surface points lie deeper inside the body's capsules than they do in
   the truth: the body kept out of the object as far as the data keeps it out (zero at the truth,
-  so the hands' own contacts are not pushed away);
+  so the data's own contacts are not pushed apart); the object placed by its true pose
+  (``loss.pen_pose: truth``, as L_cont places it) or by the predicted one (``predicted``: the
+  object's pose, the least certain of the predictions, then moves away from the body);
 - :func:`denoising_weight`: the per-feature weight that makes the x0 error the MSE of what the
   heads predict (x0 or v);
 - :func:`losses`: the weighted sum and its parts.
@@ -128,11 +130,12 @@ def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normal
         parts["offsets"] = reduce(offset_error(pj, gj, mask, offset_spread.to(pj)))
         loss = loss + c.offsets * parts["offsets"]
     if c.pen > 0:
-        R_p, R_g = rot6d_to_matrix_torch(p[..., OBJ_ROT6D]), rot6d_to_matrix_torch(g[..., OBJ_ROT6D])
+        R_g, t_g = rot6d_to_matrix_torch(g[..., OBJ_ROT6D]), g[..., OBJ_TRANS]
+        R_p, t_p = (R_g, t_g) if c.pen_pose == "truth" else (rot6d_to_matrix_torch(p[..., OBJ_ROT6D]), p[..., OBJ_TRANS])
         P = batch["object_points"].shape[1]  # a random subset of the points, from a random frame on (torch's
         pick = torch.randperm(P, device=pj.device)[:PEN_POINTS]  # generator: train_step seeds it per step)
         first = int(torch.randint(0, PEN_STRIDE, ()))
-        parts["pen"] = reduce(penetration_error(pj, R_p, p[..., OBJ_TRANS], gj, R_g, g[..., OBJ_TRANS],
+        parts["pen"] = reduce(penetration_error(pj, R_p, t_p, gj, R_g, t_g,
                                                 batch["object_points"][:, pick].float(), mask,
                                                 slice(first, None, PEN_STRIDE)))
         loss = loss + c.pen * parts["pen"]

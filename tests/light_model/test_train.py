@@ -576,12 +576,24 @@ def test_the_penetration_term_counts_only_depth_beyond_the_truths():
     torch.manual_seed(7)  # the subset losses() draws: the same calls on the same generator
     pick, first = torch.randperm(80)[:PEN_POINTS], int(torch.randint(0, PEN_STRIDE, ()))
     frames = range(first, L, PEN_STRIDE)
-    want = sum((np.clip(capsule_depths(pts[n, pick].numpy(), R[n, f].numpy(), t[n, f].numpy(), pj[n, f].numpy(),
-                                       BODY_CAPSULES)
-                        - capsule_depths(pts[n, pick].numpy(), R[n, f].numpy(), t[n, f].numpy(), gj[n, f].numpy(),
-                                         BODY_CAPSULES), 0, None) ** 2).sum()
-               for n in range(N) for f in [[f for f in frames if mask[n, f]]])
-    terms = sum(len([f for f in frames if mask[n, f]]) for n in range(N)) * PEN_POINTS
-    assert want > 0
-    np.testing.assert_allclose(float(on["pen"]), want / terms, rtol=1e-4)
+
+    def want(pred_t):  # the mean over the terms, the prediction's object at pred_t (N, L, 3)
+        total = sum((np.clip(capsule_depths(pts[n, pick].numpy(), R[n, f].numpy(), pred_t[n, f].numpy(),
+                                            pj[n, f].numpy(), BODY_CAPSULES)
+                             - capsule_depths(pts[n, pick].numpy(), R[n, f].numpy(), t[n, f].numpy(),
+                                              gj[n, f].numpy(), BODY_CAPSULES), 0, None) ** 2).sum()
+                    for n in range(N) for f in [[f for f in frames if mask[n, f]]])
+        assert total > 0
+        return total / (sum(len([f for f in frames if mask[n, f]]) for n in range(N)) * PEN_POINTS)
+
+    np.testing.assert_allclose(float(on["pen"]), want(t), rtol=1e-4)
     torch.testing.assert_close(on["loss"], off["loss"] + 5.0 * on["pen"])
+    # the predicted object 12 cm nearer the body still: loss.pen_pose "truth" (the default) places
+    # the object by the truth's pose, "predicted" by the prediction's
+    nearer = pred.clone()
+    nearer[..., 192:195] -= shift.float()
+    for pose, at in (("truth", t), ("predicted", t - shift)):
+        torch.manual_seed(7)
+        out = losses(nearer, x0, batch, IDENTITY, replace(c, pen=5.0, pen_pose=pose))
+        np.testing.assert_allclose(float(out["pen"]), want(at), rtol=1e-4)
+    assert want(t - shift) > 1.1 * want(t)  # the two differ
