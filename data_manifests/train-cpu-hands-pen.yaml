@@ -1,0 +1,14 @@
+# `light-hoi train --dataset out/demo --preset cpu --config data_manifests/train-cpu-hands-pen.yaml --out runs/cpu-hands-pen`:
+# train-cpu-hands.yaml (the `cpu` preset, `loss.fs: 50`, fingers from their wrists) with the
+# penetration term: the object's surface points may lie no deeper inside the body's capsules than
+# they do in the data (`loss.pen`, the object placed by its true pose). Measured 2026-12-24, seed 1
+# (`seed: 1`, `data: {seed: 1}`) beside the same recipe without the term on the same machine, the
+# demo's 22 test rows, LIGHT guidance, 50 DDIM steps, 12 samples a row (README, "A CPU-sized
+# model", keeping the body out of the object): penetration 1.88x the ground truth's against 2.72x,
+# R@3 0.735 against 0.697, FSR 2.57x against 1.56x, jitter 0.89x against 1.03x, bones 4.22 mm
+# against 4.40, 20.2 minutes of training against 18.4; but the hands touch the object less
+# (C_F1 0.278 against 0.348, contact ratio 0.172 against 0.212, the data's 0.319) and the body
+# moves slower (0.61x the data's speed against 0.72x). One seed: use it where penetration matters
+# more than contact.
+data: {joints: hand_local}
+loss: {fs: 50.0, pen: 500.0}
