@@ -8,6 +8,8 @@
 # (`seed: 1`, `data: {seed: 1}`), 12 samples a row: R@3 0.701, FSR 2.13x, penetration 2.26x (over
 # the 2x asked), jitter 1.07x, bones 4.34 mm, 28.4 minutes. Seed 2 (2026-12-24): R@3 0.689, FSR
 # 3.60x, penetration 2.00x, jitter 1.06x, bones 4.74 mm, 25.6 minutes; seed 0 again on another
-# machine: 0.773, 2.40x, 1.89x, 1.39x, 4.38 mm. Penetration over the four: mean 1.94x.
+# machine: 0.773, 2.40x, 1.89x, 1.39x, 4.38 mm; seed 1 again on a third machine: 0.697, 1.56x,
+# 2.72x, 1.03x, 4.40 mm. Penetration over the five: 1.60x-2.72x. train-cpu-hands-pen.yaml adds
+# the penetration term (seed 1: 1.88x; less contact).
 data: {joints: hand_local}
 loss: {fs: 50.0}
