@@ -8,7 +8,9 @@
 # R@3 0.735 against 0.697, FSR 2.57x against 1.56x, jitter 0.89x against 1.03x, bones 4.22 mm
 # against 4.40, 20.2 minutes of training against 18.4; but the hands touch the object less
 # (C_F1 0.278 against 0.348, contact ratio 0.172 against 0.212, the data's 0.319) and the body
-# moves slower (0.61x the data's speed against 0.72x). One seed: use it where penetration matters
-# more than contact.
+# moves slower (0.61x the data's speed against 0.72x). Seed 2 (`seed: 2`, `data: {seed: 2}`):
+# penetration 1.75x, R@3 0.769, jitter 0.99x, C_F1 0.310, but FSR 5.96x and bones 5.06 mm, over
+# the 5x and 5 mm asked. Use it where penetration matters more than contact; train-cpu-hands.yaml
+# stays the recipe to use.
 data: {joints: hand_local}
 loss: {fs: 50.0, pen: 500.0}
