@@ -114,7 +114,8 @@ def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normal
     v = (velocity_error(pj, gj, pair[..., None].expand(N, L - 1, 52)),
          velocity_error(p[..., OBJ_TRANS], g[..., OBJ_TRANS], pair), velocity_error(p[..., OBJ_ROT6D], g[..., OBJ_ROT6D], pair))
     contacts = batch["contacts"] & batch["mask"][..., None]
-    cont = contact_error(pj, contacts, rot6d_to_matrix_torch(g[..., OBJ_ROT6D]), g[..., OBJ_TRANS], batch["object_points"].float())
+    R_g, t_g = rot6d_to_matrix_torch(g[..., OBJ_ROT6D]), g[..., OBJ_TRANS]  # the true object pose (L_cont, L_pen)
+    cont = contact_error(pj, contacts, R_g, t_g, batch["object_points"].float())
     parts.update(fs=reduce(fs), v=reduce(*v), cont=reduce(cont))
     if c.weighting == "paper":
         loss = denoise + c.fs * parts["fs"] + c.v * parts["v"] + c.cont * parts["cont"]
@@ -130,7 +131,6 @@ def losses(pred: torch.Tensor, x0: torch.Tensor, batch: dict, normaliser: Normal
         parts["offsets"] = reduce(offset_error(pj, gj, mask, offset_spread.to(pj)))
         loss = loss + c.offsets * parts["offsets"]
     if c.pen > 0:
-        R_g, t_g = rot6d_to_matrix_torch(g[..., OBJ_ROT6D]), g[..., OBJ_TRANS]
         R_p, t_p = (R_g, t_g) if c.pen_pose == "truth" else (rot6d_to_matrix_torch(p[..., OBJ_ROT6D]), p[..., OBJ_TRANS])
         P = batch["object_points"].shape[1]  # a random subset of the points, from a random frame on (torch's
         pick = torch.randperm(P, device=pj.device)[:PEN_POINTS]  # generator: train_step seeds it per step)
