@@ -4,6 +4,7 @@ loader with 0 and 2 DataLoader workers, against the windows per second the train
 backward, AdamW, EMA), each in a fresh process, with its peak resident memory.
 
     python benchmarks/bench_loader.py --dataset out/demo [--dataset out/demo-10x] [--length 240]
+        [--run-steps 80 --run-preset cpu]   # also the trainer's own loop with 0, 2 and 4 workers
 """
 
 from __future__ import annotations
@@ -57,6 +58,35 @@ def model_run(dataset: str, length: int, batch: int, steps: int, name: str) -> d
     return {"params": count_parameters(t.model), "step_s": step, "windows_per_s": batch / step}
 
 
+def trainer_run(dataset: str, preset: str, batch: int, steps: int, workers: int) -> dict:
+    """``steps`` steps of the trainer's own loop (``Trainer.run``: its DataLoader with ``workers``
+    processes, validation and checkpoints out of the way): the wall time, the part spent in
+    ``train_step`` and the rest (waiting for batches, starting workers), the epochs crossed."""
+    import tempfile
+
+    from light_model.config import train_config
+    from light_model.train import Trainer
+
+    cfg = train_config(preset, {"optim": {"batch_size": batch, "steps": steps},
+                                "run": {"workers": workers, "val_split": "none", "val_every": 10**9,
+                                        "ckpt_every": 10**9, "log_every": 10**9}})
+    t = Trainer.create(dataset, tempfile.mkdtemp(prefix="bench-run-"), cfg, say=lambda m: None)
+    inner, step = t.train_step, []
+
+    def timed(b):
+        t0 = time.perf_counter()
+        out = inner(b)
+        step.append(time.perf_counter() - t0)
+        return out
+
+    t.train_step = timed
+    t0 = time.perf_counter()
+    t.run()
+    wall = time.perf_counter() - t0
+    t.close()
+    return {"wall_s": wall, "step_s": sum(step), "epochs": t.batches.sampler.epoch, "length": cfg.data.length}
+
+
 def _child(kind: str, args: list[str]) -> dict:
     out = subprocess.run([sys.executable, __file__, "--child", kind, *args], capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -68,12 +98,19 @@ def main() -> None:
     ap.add_argument("--length", type=int, default=240)  # the demo's sequences are 130-269 frames
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--batches", type=int, default=30)
+    ap.add_argument("--run-steps", type=int, default=0,
+                    help="also time this many steps of the trainer's loop (Trainer.run) with 0, 2 and 4 workers")
+    ap.add_argument("--run-preset", default="cpu")
     ap.add_argument("--child", nargs="+")
     args = ap.parse_args()
     if args.child:
         kind, *rest = args.child
-        res = (loader_run(rest[0], *map(int, rest[1:])) if kind == "loader"
-               else model_run(rest[0], int(rest[1]), int(rest[2]), int(rest[3]), rest[4]))
+        if kind == "run":
+            res = trainer_run(rest[0], rest[1], *map(int, rest[2:]))
+        elif kind == "loader":
+            res = loader_run(rest[0], *map(int, rest[1:]))
+        else:
+            res = model_run(rest[0], int(rest[1]), int(rest[2]), int(rest[3]), rest[4])
         res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         res["worker_rss_mb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
         # resident anonymous memory at the end (the peak RSS also counts the pages of memory-mapped
@@ -92,6 +129,13 @@ def main() -> None:
             r = _child("loader", [d, str(args.length), str(args.batch), str(workers), str(args.batches)])
             print(f"| loader {d}, {workers} workers | {r['rows']} | {r['windows_per_s']:.0f} | {r['peak_rss_mb']:.0f} | "
                   f"anonymous {r['anon_mb']:.0f} MB at the end; largest worker {r['worker_rss_mb']:.0f} MB; opened in {r['open_s']:.1f} s, {r['windows']} windows |", flush=True)
+    if args.run_steps:
+        print(f"\n| trainer loop, {args.run_preset} preset, batch {args.batch}, {args.run_steps} steps | seconds | in train_step | "
+              "the rest (batches, workers) | epochs |\n|---|---|---|---|---|")
+        for workers in (0, 2, 4):
+            r = _child("run", [args.dataset[0], args.run_preset, str(args.batch), str(args.run_steps), str(workers)])
+            print(f"| {workers} workers, {r['length']}-frame windows | {r['wall_s']:.1f} | {r['step_s']:.1f} | "
+                  f"{r['wall_s'] - r['step_s']:.1f} | {r['epochs']} |", flush=True)
 
 
 if __name__ == "__main__":

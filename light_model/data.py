@@ -357,9 +357,19 @@ class WindowDataset(torch.utils.data.Dataset):
             self._groups.popitem(last=False)
         return data
 
-    def __getitem__(self, position: int) -> dict:
-        if self._plan is None:
-            self.set_epoch(0)
+    def __getitem__(self, index: int | tuple[int, int]) -> dict:
+        """The window at ``index``: a position in the current epoch's plan, or ``(epoch,
+        position)``, a position in that epoch's plan (what the samplers below give, so that a
+        DataLoader worker that outlives an epoch reads the epoch it is asked for)."""
+        if isinstance(index, tuple):
+            epoch, position = index
+            self.set_epoch(int(epoch))
+        else:
+            position = index
+            if self._plan is None:
+                self.set_epoch(0)
+        if not 0 <= position < len(self._plan.rows):
+            raise IndexError(f"position {position} outside epoch {self._plan.epoch}'s {len(self._plan.rows)} windows")
         ref = self._plan.rows[position]
         g = self._group(ref.file, ref.group)
         L, s = self.config.length, int(self._plan.starts[position])
@@ -394,7 +404,9 @@ def body_shape(betas: np.ndarray | None, gender: str | None) -> np.ndarray:
 
 
 class ResumableSampler(torch.utils.data.Sampler):
-    """Positions of the current epoch's plan from ``position`` on. ``state_dict`` /
+    """``(epoch, position)`` indices of the current epoch's plan from ``position`` on (the epoch
+    travels with each index: persistent DataLoader workers keep their copy of the dataset from
+    one epoch to the next). ``state_dict`` /
     ``load_state_dict`` hold (epoch, position); the trainer advances ``position`` by the windows
     it consumed, so a resumed run continues with the next unseen window."""
 
@@ -403,8 +415,9 @@ class ResumableSampler(torch.utils.data.Sampler):
         self.epoch, self.position = epoch, position
 
     def __iter__(self):
-        self.dataset.set_epoch(self.epoch)
-        return iter(range(self.position, len(self.dataset)))
+        epoch = self.epoch
+        self.dataset.set_epoch(epoch)
+        return iter([(epoch, p) for p in range(self.position, len(self.dataset))])
 
     def __len__(self) -> int:
         self.dataset.set_epoch(self.epoch)
@@ -424,7 +437,7 @@ class ResumableSampler(torch.utils.data.Sampler):
 
 
 class ResumableBatchSampler(torch.utils.data.Sampler):
-    """Full batches of ``batch_size`` positions of the sampler's epoch, from its position on (the
+    """Full batches of ``batch_size`` ``(epoch, position)`` indices of the sampler's epoch, from its position on (the
     windows left over at an epoch's end, fewer than a batch, are skipped that epoch; the shuffle
     differs per epoch). ``advance`` counts one batch as consumed and moves to the next epoch when
     no full batch is left, so the state held in a checkpoint is the next batch to train on."""
@@ -440,9 +453,10 @@ class ResumableBatchSampler(torch.utils.data.Sampler):
 
     def __iter__(self):
         B, s = self.batch_size, self.sampler
-        s.dataset.set_epoch(s.epoch)
+        epoch = s.epoch
+        s.dataset.set_epoch(epoch)
         for p in range(s.position, len(s.dataset) - B + 1, B):
-            yield list(range(p, p + B))
+            yield [(epoch, q) for q in range(p, p + B)]
 
     def __len__(self) -> int:
         self.sampler.dataset.set_epoch(self.sampler.epoch)

@@ -350,10 +350,12 @@ class Trainer:
     # --------------------------------------------------------------------------- the loop
 
     def _loader(self):
-        self.train_data.set_epoch(self.batches.sampler.epoch)  # before workers fork with the dataset
-        return torch.utils.data.DataLoader(self.train_data, batch_sampler=self.batches,
-                                           num_workers=self.config.run.workers,
-                                           pin_memory=self.dist.pin_memory, persistent_workers=False)
+        """One DataLoader for a whole run: iterated once an epoch, its workers (``run.workers``)
+        started once and kept, with their open shards and decoded row groups (the indices carry
+        their epoch, so a kept worker reads each epoch's plan)."""
+        workers = self.config.run.workers
+        return torch.utils.data.DataLoader(self.train_data, batch_sampler=self.batches, num_workers=workers,
+                                           pin_memory=self.dist.pin_memory, persistent_workers=workers > 0)
 
     def run(self, on_batch: Callable[[int, dict], None] | None = None) -> TrainResult:
         """Train from the current step to ``optim.steps``; ``on_batch(step, batch)`` sees every
@@ -375,8 +377,9 @@ class Trainer:
         window: list[dict] = []
         tick, windows = time.perf_counter(), 0
         last: dict = {}
+        loader = self._loader()
         while self.step < c.optim.steps:
-            for batch in self._loader():
+            for batch in loader:
                 if on_batch is not None:
                     on_batch(self.step, batch)
                 metrics = self.train_step(batch)
@@ -402,6 +405,7 @@ class Trainer:
                     self.save()
                 if self.step >= c.optim.steps:
                     break
+        del loader  # its workers stop with it
         if bar is not None:
             bar.close()
         if self._board is not None:

@@ -326,6 +326,40 @@ def test_resume_continues_exactly(tiny_dataset, tmp_path):
     assert _train_logs(tmp_path / "whole") == _train_logs(tmp_path / "half")
 
 
+def test_loader_workers_are_kept_across_epochs_and_read_each_epochs_windows(tiny_dataset, tmp_path, monkeypatch):
+    """run.workers 2 over several epochs: one DataLoader for the whole run with persistent workers
+    (not started again each epoch), and the same windows, in the same order, with the same bits, as
+    without workers: a kept worker reads the epoch each index names."""
+    import light_model.train as train_module
+
+    made = []
+
+    class Counted(torch.utils.data.DataLoader):
+        def __init__(self, *args, **kw):
+            made.append(kw)
+            super().__init__(*args, **kw)
+
+    monkeypatch.setattr(train_module.torch.utils.data, "DataLoader", Counted)
+
+    def seen(workers):
+        cfg = train_config("tiny", _short(optim={"steps": 12}, run={"workers": workers, "val_split": "none"}))
+        t = train_module.Trainer.create(tiny_dataset, tmp_path / f"w{workers}", cfg)
+        got = []
+        t.run(on_batch=lambda step, b: got.append((t.batches.sampler.epoch, b["sequence_id"], b["start"], b["x"])))
+        t.close()
+        return got
+
+    with_workers = seen(2)
+    assert len(made) == 1 and made[0]["num_workers"] == 2 and made[0]["persistent_workers"] is True
+    without = seen(0)
+    assert len(made) == 2 and made[1]["persistent_workers"] is False
+    assert len({e for e, *_ in without}) >= 3  # the run spans several epochs
+    assert len(with_workers) == len(without) == 12
+    for (ea, ida, sa, xa), (eb, idb, sb, xb) in zip(with_workers, without, strict=True):
+        assert (ea, ida) == (eb, idb)
+        assert torch.equal(sa, sb) and torch.equal(xa, xb)
+
+
 def test_the_last_checkpoints_are_kept_and_resume_takes_the_newest_that_loads(tiny_dataset, tmp_path):
     """run.keep 3 with a checkpoint every 2 steps: checkpoint.pt (step 10) and the copies of steps
     8 and 6. A damaged newest copy (a bad late save) is passed over, named: the run resumes from
