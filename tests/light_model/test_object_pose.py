@@ -1,0 +1,71 @@
+"""benchmarks/object_pose.py: the object's pose in the body's frame, the rotation angle and the
+symmetric surface distance (ADD-S), against known answers and a brute-force nearest point."""
+
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from pipeline.rotation import rotation_about_y
+from pipeline.skeleton import JOINT_INDEX
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from object_pose import body_frame_pose, rotation_angle, symmetric_surface_distance  # noqa: E402
+
+
+def _body_facing_z(rng, frames=3):
+    """(T, 52, 3) joints whose root is at the origin's column (x = z = 0) and whose left hip and
+    shoulder lie on +x, so that the body faces +z."""
+    J = rng.normal(scale=0.3, size=(frames, 52, 3))
+    J[:, 0] = [0.0, 0.9, 0.0]
+    for side, x in (("left", 0.1), ("right", -0.1)):
+        J[:, JOINT_INDEX[f"{side}_hip"]] = [x, 0.85, 0.0]
+        J[:, JOINT_INDEX[f"{side}_shoulder"]] = [1.5 * x, 1.4, 0.0]
+    return J
+
+
+def test_the_pose_is_measured_in_the_bodys_own_frame():
+    rng = np.random.default_rng(0)
+    J = _body_facing_z(rng)
+    R_obj = np.repeat(rotation_about_y(0.3)[None], 3, 0)
+    t_obj = np.tile([0.2, 0.4, 1.0], (3, 1))  # 1 m in front of the body, 0.2 m to its left
+    R, t = body_frame_pose(J, R_obj, t_obj)
+    np.testing.assert_allclose(t, [0.2, 0.4, 1.0], atol=1e-12)
+    np.testing.assert_allclose(R, R_obj[0], atol=1e-12)
+    # the whole scene turned 100 degrees and moved: the same pose in the body's frame
+    turn, shift = rotation_about_y(np.radians(100.0)), np.array([2.0, 0.0, -3.0])
+    R2, t2 = body_frame_pose(J @ turn.T + shift, turn @ R_obj, t_obj @ turn.T + shift)
+    np.testing.assert_allclose(t2, t, atol=1e-9)
+    np.testing.assert_allclose(R2, R, atol=1e-9)
+
+
+def test_the_rotation_angle_is_the_turn_between_them():
+    assert rotation_angle(np.eye(3), rotation_about_y(np.radians(30.0))) == pytest.approx(30.0)
+    assert rotation_angle(rotation_about_y(np.radians(170.0)), rotation_about_y(np.radians(-170.0))) == pytest.approx(20.0)
+    assert rotation_angle(np.eye(3), rotation_about_y(np.pi)) == pytest.approx(180.0)
+
+
+def test_adds_is_the_mean_nearest_distance_and_blind_to_a_shapes_symmetry():
+    rng = np.random.default_rng(1)
+    box = rng.uniform(-1, 1, size=(400, 3)) * [0.3, 0.2, 0.1]
+    box = np.concatenate([box, box * [-1, 1, -1]])  # symmetric under a half turn about y
+    identity, half = (np.eye(3), np.zeros(3)), (rotation_about_y(np.pi), np.zeros(3))
+    assert rotation_angle(identity[0], half[0]) == pytest.approx(180.0)
+    assert symmetric_surface_distance(box, identity, box, half) == pytest.approx(0.0, abs=1e-12)
+    chair = box + [0.0, 0.0, 0.5] * (box[:, [2]] > 0)  # its back on one side only: no half-turn symmetry
+    assert symmetric_surface_distance(chair, identity, chair, half) > 0.1
+    # against a brute-force nearest point, with another shape and a moved pose
+    other = rng.normal(size=(300, 3)) * 0.2
+    pose = (rotation_about_y(0.7), np.array([0.1, 0.0, -0.4]))
+    a = box @ pose[0].T + pose[1]
+    brute = np.sqrt(((a[:, None] - other[None]) ** 2).sum(-1)).min(1).mean()
+    assert symmetric_surface_distance(box, pose, other, identity) == pytest.approx(brute, rel=1e-12)
+
+
+def test_bad_shapes_name_the_field():
+    J = _body_facing_z(np.random.default_rng(2))
+    with pytest.raises(ValueError, match=r"joints: expected shape \(T, 52, 3\)"):
+        body_frame_pose(J[:, :51], np.repeat(np.eye(3)[None], 3, 0), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="obj_R, obj_t"):
+        body_frame_pose(J, np.repeat(np.eye(3)[None], 2, 0), np.zeros((3, 3)))
