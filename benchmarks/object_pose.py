@@ -1,8 +1,9 @@
 """Where a model puts the object relative to the body, against the reference rows it sampled for.
 
 For each generated row and its reference (the test row it was made for, ``provenance.generation``'s
-``reference``), both are moved into their own body frame at frame 0 (root on the ground-plane
-origin, facing +z: ``light_model.frame.facing_transform``), and compared there: the angle between
+``reference``), both are moved into their own body frame at one frame (the first, or ``--at`` a
+fraction of the way through: root on the ground-plane origin, facing +z,
+``light_model.frame.facing_transform``), and compared there: the angle between
 the two object rotations (geodesic, degrees) and the distance between the two object positions
 (metres). A text-conditioned sample need not repeat its reference, but where the data ties the
 object's placement to the action (the demo's chairs stand facing the way the body faces when it
@@ -13,7 +14,7 @@ mean distance from each posed surface point of the sample's object to the neares
 reference's) is zero for poses that differ by a symmetry and is the number to read for them.
 Beside each category, the chance level: the same between every two distinct reference rows of it.
 
-    python benchmarks/object_pose.py --reference out/demo --samples s-A [--samples s-B ...] [--within 45]
+    python benchmarks/object_pose.py --reference out/demo --samples s-A [--samples s-B ...] [--within 45] [--at 0.5]
 """
 
 from __future__ import annotations
@@ -29,8 +30,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
-def body_frame_pose(joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The object's pose at frame 0 in the body's frame at frame 0. joints (T, 52, 3), obj_R
+def body_frame_pose(joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray,
+                    frame: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The object's pose at ``frame`` in the body's frame at that frame. joints (T, 52, 3), obj_R
     (T, 3, 3), obj_t (T, 3) (world). Returns R (3, 3), t (3,) with p_body = R_c (p - o)."""
     from light_model.frame import facing_transform
 
@@ -40,8 +42,10 @@ def body_frame_pose(joints: np.ndarray, obj_R: np.ndarray, obj_t: np.ndarray) ->
     if obj_R.shape != (len(joints), 3, 3) or obj_t.shape != (len(joints), 3):
         raise ValueError(f"obj_R, obj_t: expected shapes ({len(joints)}, 3, 3) and ({len(joints)}, 3), "
                          f"got {obj_R.shape} and {obj_t.shape}")
-    Rc, o = facing_transform(joints[0])
-    return Rc @ obj_R[0], Rc @ (obj_t[0] - o)
+    if not 0 <= frame < len(joints):
+        raise ValueError(f"frame: {frame} outside the {len(joints)} frames")
+    Rc, o = facing_transform(joints[frame])
+    return Rc @ obj_R[frame], Rc @ (obj_t[frame] - o)
 
 
 def rotation_angle(A: np.ndarray, B: np.ndarray) -> float:
@@ -64,11 +68,12 @@ def symmetric_surface_distance(points_a: np.ndarray, pose_a: tuple[np.ndarray, n
     return float(cKDTree(b).query(a)[0].mean())
 
 
-def compare(samples: list[str], reference: str) -> tuple[dict[str, list[tuple[float, float, float]]],
+def compare(samples: list[str], reference: str, at: float = 0.0) -> tuple[dict[str, list[tuple[float, float, float]]],
                                                           dict[str, list[tuple[float, float, float]]]]:
     """Per object category: (rotation angle in degrees, position distance in metres, ADD-S in
-    metres) of each generated row against its reference, both in their own body frame at frame 0
-    (512 surface points of each object); and the same
+    metres) of each generated row against its reference, both in their own body frame at the
+    frame ``at`` of the way through (0: the first, 1: the last of the frames both have; 512
+    surface points of each object); and the same
     between every two distinct reference rows of a category that the samples name (the chance
     level: another motion's placement)."""
     import pyarrow as pa
@@ -86,22 +91,28 @@ def compare(samples: list[str], reference: str) -> tuple[dict[str, list[tuple[fl
                 for o in objects_from_table(open_dataset(location, what).read("objects"))}
 
     points = surfaces(reference, "--reference")
-    ref, category, shape = {}, {}, {}
+    if not 0.0 <= at <= 1.0:
+        raise ValueError(f"--at: a fraction of the frames in [0, 1], got {at}")
+    rows, category, shape = {}, {}, {}
     for r in records(reference, "--reference"):
-        ref[r.sequence_id] = body_frame_pose(r.joints, r.obj_R, r.obj_t)
+        rows[r.sequence_id] = r
         category[r.sequence_id], shape[r.sequence_id] = r.object_category, r.object_id
+
+    def posed(r, frames: int):
+        return body_frame_pose(r.joints, r.obj_R, r.obj_t, int(round(at * (frames - 1))))
+
     out: dict[str, list[tuple[float, float, float]]] = {}
     named: set[str] = set()
     for location in samples:
         own = surfaces(location, "--samples")
         for r in records(location, "--samples"):
             g = json.loads(r.provenance.generation or "{}")
-            if r.provenance.kind != "generated" or g.get("reference") not in ref:
+            if r.provenance.kind != "generated" or g.get("reference") not in rows:
                 raise ValueError(f"--samples {location}: row {r.sequence_id} is not a sample of a --reference row "
                                  f"(reference {g.get('reference')!r})")
-            R, t = body_frame_pose(r.joints, r.obj_R, r.obj_t)
             key = g["reference"]
-            Rr, tr = ref[key]
+            n = min(r.num_frames, rows[key].num_frames)
+            (R, t), (Rr, tr) = posed(r, n), posed(rows[key], n)
             named.add(key)
             adds = symmetric_surface_distance(own[r.object_id], (R, t), points[shape[key]], (Rr, tr))
             out.setdefault(r.object_category, []).append((rotation_angle(R, Rr), float(np.linalg.norm(t - tr)), adds))
@@ -109,8 +120,9 @@ def compare(samples: list[str], reference: str) -> tuple[dict[str, list[tuple[fl
     for a in sorted(named):
         for b in sorted(named):
             if a != b and category[a] == category[b]:
-                (Ra, ta), (Rb, tb) = ref[a], ref[b]
-                adds = symmetric_surface_distance(points[shape[a]], ref[a], points[shape[b]], ref[b])
+                n = min(rows[a].num_frames, rows[b].num_frames)
+                (Ra, ta), (Rb, tb) = posed(rows[a], n), posed(rows[b], n)
+                adds = symmetric_surface_distance(points[shape[a]], (Ra, ta), points[shape[b]], (Rb, tb))
                 chance.setdefault(category[a], []).append((rotation_angle(Ra, Rb), float(np.linalg.norm(ta - tb)), adds))
     return out, chance
 
@@ -120,9 +132,11 @@ def main() -> None:
     ap.add_argument("--reference", required=True, help="the dataset whose test rows were sampled")
     ap.add_argument("--samples", action="append", required=True, help="a samples folder (repeat to pool)")
     ap.add_argument("--within", type=float, default=45.0, help="degrees counted as the reference's rotation")
+    ap.add_argument("--at", type=float, default=0.0,
+                    help="where in the window to compare, a fraction of the frames (0: the first frame, 1: the last)")
     args = ap.parse_args()
     try:
-        by, chance = compare(args.samples, args.reference)
+        by, chance = compare(args.samples, args.reference, args.at)
     except ValueError as exc:
         raise SystemExit(f"error: {exc}") from None
     w = f"{args.within:g}"

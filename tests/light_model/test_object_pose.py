@@ -38,6 +38,10 @@ def test_the_pose_is_measured_in_the_bodys_own_frame():
     R2, t2 = body_frame_pose(J @ turn.T + shift, turn @ R_obj, t_obj @ turn.T + shift)
     np.testing.assert_allclose(t2, t, atol=1e-9)
     np.testing.assert_allclose(R2, R, atol=1e-9)
+    # another frame: that frame's body and object (the body stepped 1 m along +z, the object not)
+    J[2] += [0.0, 0.0, 1.0]
+    R3, t3 = body_frame_pose(J, R_obj, t_obj, frame=2)
+    np.testing.assert_allclose(t3, [0.2, 0.4, 0.0], atol=1e-12)
 
 
 def test_the_rotation_angle_is_the_turn_between_them():
@@ -69,3 +73,5 @@ def test_bad_shapes_name_the_field():
         body_frame_pose(J[:, :51], np.repeat(np.eye(3)[None], 3, 0), np.zeros((3, 3)))
     with pytest.raises(ValueError, match="obj_R, obj_t"):
         body_frame_pose(J, np.repeat(np.eye(3)[None], 2, 0), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="frame: 3 outside the 3 frames"):
+        body_frame_pose(J, np.repeat(np.eye(3)[None], 3, 0), np.zeros((3, 3)), frame=3)
