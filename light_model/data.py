@@ -417,7 +417,7 @@ class ResumableSampler(torch.utils.data.Sampler):
     def __iter__(self):
         epoch = self.epoch
         self.dataset.set_epoch(epoch)
-        return iter([(epoch, p) for p in range(self.position, len(self.dataset))])
+        return ((epoch, p) for p in range(self.position, len(self.dataset)))
 
     def __len__(self) -> int:
         self.dataset.set_epoch(self.epoch)
