@@ -10,6 +10,7 @@
 # 3.60x, penetration 2.00x, jitter 1.06x, bones 4.74 mm, 25.6 minutes; seed 0 again on another
 # machine: 0.773, 2.40x, 1.89x, 1.39x, 4.38 mm; seed 1 again on a third machine: 0.697, 1.56x,
 # 2.72x, 1.03x, 4.40 mm. Penetration over the five: 1.60x-2.72x. train-cpu-hands-pen.yaml adds
-# the penetration term (seed 1: 1.88x; less contact).
+# the penetration term (seed 1: 1.88x; less contact); train-cpu-hands-first.yaml takes every
+# window from its sequence's first frame (the samples begin the action where the data does).
 data: {joints: hand_local}
 loss: {fs: 50.0}
