@@ -74,8 +74,9 @@ def compare(samples: list[str], reference: str, at: float = 0.0) -> tuple[dict[s
     metres) of each generated row against its reference, both in their own body frame at the
     frame ``at`` of the way through (0: the first, 1: the last of the frames both have; 512
     surface points of each object); and the same
-    between every two distinct reference rows of a category that the samples name (the chance
-    level: another motion's placement)."""
+    between every two distinct reference rows of a category that the samples name, at the same
+    frame of the frames sampled for both, the first row's object posed by both (the chance level:
+    another motion's placement of the same shape)."""
     import pyarrow as pa
 
     from light_model.evaluate.motions import open_dataset
@@ -90,9 +91,9 @@ def compare(samples: list[str], reference: str, at: float = 0.0) -> tuple[dict[s
         return {o.object_id: o.surface_points[:512]
                 for o in objects_from_table(open_dataset(location, what).read("objects"))}
 
-    points = surfaces(reference, "--reference")
     if not 0.0 <= at <= 1.0:
         raise ValueError(f"--at: a fraction of the frames in [0, 1], got {at}")
+    points = surfaces(reference, "--reference")
     rows, category, shape = {}, {}, {}
     for r in records(reference, "--reference"):
         rows[r.sequence_id] = r
@@ -102,7 +103,7 @@ def compare(samples: list[str], reference: str, at: float = 0.0) -> tuple[dict[s
         return body_frame_pose(r.joints, r.obj_R, r.obj_t, int(round(at * (frames - 1))))
 
     out: dict[str, list[tuple[float, float, float]]] = {}
-    named: set[str] = set()
+    sampled: dict[str, int] = {}  # reference row -> the frames its samples have
     for location in samples:
         own = surfaces(location, "--samples")
         for r in records(location, "--samples"):
@@ -111,18 +112,21 @@ def compare(samples: list[str], reference: str, at: float = 0.0) -> tuple[dict[s
                 raise ValueError(f"--samples {location}: row {r.sequence_id} is not a sample of a --reference row "
                                  f"(reference {g.get('reference')!r})")
             key = g["reference"]
+            if r.object_id not in own or shape[key] not in points:
+                raise ValueError(f"--samples {location}: row {r.sequence_id}: object {r.object_id!r} or its reference's "
+                                 f"{shape[key]!r} is not in the objects table")
             n = min(r.num_frames, rows[key].num_frames)
             (R, t), (Rr, tr) = posed(r, n), posed(rows[key], n)
-            named.add(key)
+            sampled[key] = min(sampled.get(key, n), n)
             adds = symmetric_surface_distance(own[r.object_id], (R, t), points[shape[key]], (Rr, tr))
             out.setdefault(r.object_category, []).append((rotation_angle(R, Rr), float(np.linalg.norm(t - tr)), adds))
     chance: dict[str, list[tuple[float, float, float]]] = {}
-    for a in sorted(named):
-        for b in sorted(named):
+    for a in sorted(sampled):
+        for b in sorted(sampled):
             if a != b and category[a] == category[b]:
-                n = min(rows[a].num_frames, rows[b].num_frames)
+                n = min(sampled[a], sampled[b])
                 (Ra, ta), (Rb, tb) = posed(rows[a], n), posed(rows[b], n)
-                adds = symmetric_surface_distance(points[shape[a]], (Ra, ta), points[shape[b]], (Rb, tb))
+                adds = symmetric_surface_distance(points[shape[a]], (Ra, ta), points[shape[a]], (Rb, tb))
                 chance.setdefault(category[a], []).append((rotation_angle(Ra, Rb), float(np.linalg.norm(ta - tb)), adds))
     return out, chance
 
@@ -139,6 +143,8 @@ def main() -> None:
         by, chance = compare(args.samples, args.reference, args.at)
     except ValueError as exc:
         raise SystemExit(f"error: {exc}") from None
+    if not by:
+        raise SystemExit("error: --samples: no rows")
     w = f"{args.within:g}"
     print(f"| category | rows | rotation within {w} deg | median rotation error (deg) | median position error (m) | "
           f"median ADD-S (m) | chance: within {w} deg, median deg, m, ADD-S m |")
@@ -151,6 +157,7 @@ def main() -> None:
                 f"{np.median(b[:, 2]):.2f}" if len(b) else "one reference")
         print(f"| {name} | {len(a)} | {np.mean(a[:, 0] < args.within):.2f} | {np.median(a[:, 0]):.0f} | "
               f"{np.median(a[:, 1]):.2f} | {np.median(a[:, 2]):.2f} | {base} |")
+
 
 if __name__ == "__main__":
     main()

@@ -378,34 +378,36 @@ class Trainer:
         tick, windows = time.perf_counter(), 0
         last: dict = {}
         loader = self._loader()
-        while self.step < c.optim.steps:
-            for batch in loader:
-                if on_batch is not None:
-                    on_batch(self.step, batch)
-                metrics = self.train_step(batch)
-                self.batches.advance()
-                window.append(metrics)
-                windows += len(batch["x"]) * d.world
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(loss=f"{metrics['loss']:.4f}")
-                if self.step % c.run.log_every == 0 or self.step == c.optim.steps:
-                    rate = windows / max(time.perf_counter() - tick, 1e-9)
-                    last = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
-                    last.update(lr=self.lr_schedule.get_last_lr()[0], windows_per_s=rate,
-                                epoch=self.batches.sampler.epoch)
-                    if d.rank == 0:
-                        self._log({"step": self.step, "kind": "train", **last, "seconds": time.perf_counter() - t0})
-                        if bar is not None:
-                            bar.set_postfix(loss=f"{last['loss']:.4f}", win_s=f"{rate:.0f}")
-                    window, tick, windows = [], time.perf_counter(), 0
-                if d.rank == 0 and (self.step % c.run.val_every == 0 or self.step == c.optim.steps):
-                    last_val = self._log_validation()
-                if self.step % c.run.ckpt_every == 0 or self.step == c.optim.steps:
-                    self.save()
-                if self.step >= c.optim.steps:
-                    break
-        del loader  # its workers stop with it
+        try:
+            while self.step < c.optim.steps:
+                for batch in loader:
+                    if on_batch is not None:
+                        on_batch(self.step, batch)
+                    metrics = self.train_step(batch)
+                    self.batches.advance()
+                    window.append(metrics)
+                    windows += len(batch["x"]) * d.world
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix(loss=f"{metrics['loss']:.4f}")
+                    if self.step % c.run.log_every == 0 or self.step == c.optim.steps:
+                        rate = windows / max(time.perf_counter() - tick, 1e-9)
+                        last = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
+                        last.update(lr=self.lr_schedule.get_last_lr()[0], windows_per_s=rate,
+                                    epoch=self.batches.sampler.epoch)
+                        if d.rank == 0:
+                            self._log({"step": self.step, "kind": "train", **last, "seconds": time.perf_counter() - t0})
+                            if bar is not None:
+                                bar.set_postfix(loss=f"{last['loss']:.4f}", win_s=f"{rate:.0f}")
+                        window, tick, windows = [], time.perf_counter(), 0
+                    if d.rank == 0 and (self.step % c.run.val_every == 0 or self.step == c.optim.steps):
+                        last_val = self._log_validation()
+                    if self.step % c.run.ckpt_every == 0 or self.step == c.optim.steps:
+                        self.save()
+                    if self.step >= c.optim.steps:
+                        break
+        finally:
+            del loader  # its workers stop with it, also when a step raises
         if bar is not None:
             bar.close()
         if self._board is not None:

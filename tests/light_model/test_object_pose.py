@@ -28,7 +28,9 @@ def _body_facing_z(rng, frames=3):
 def test_the_pose_is_measured_in_the_bodys_own_frame():
     rng = np.random.default_rng(0)
     J = _body_facing_z(rng)
-    R_obj = np.repeat(rotation_about_y(0.3)[None], 3, 0)
+    c, s_ = np.cos(0.4), np.sin(0.4)
+    tilt = np.array([[1.0, 0.0, 0.0], [0.0, c, -s_], [0.0, s_, c]])  # about x: does not commute with a turn about y
+    R_obj = np.repeat((rotation_about_y(0.3) @ tilt)[None], 3, 0)
     t_obj = np.tile([0.2, 0.4, 1.0], (3, 1))  # 1 m in front of the body, 0.2 m to its left
     R, t = body_frame_pose(J, R_obj, t_obj)
     np.testing.assert_allclose(t, [0.2, 0.4, 1.0], atol=1e-12)
