@@ -11,7 +11,7 @@
 # moves slower (0.61x the data's speed against 0.72x). Seed 2 (`seed: 2`, `data: {seed: 2}`):
 # penetration 1.75x, R@3 0.769, jitter 0.99x, C_F1 0.310, but FSR 5.96x and bones 5.06 mm, over
 # the 5x and 5 mm asked. Use it where penetration matters more than contact; train-cpu-hands.yaml
-# stays the recipe to use. A fifth of the weight (`loss: {fs: 50.0, pen: 100.0}`, seed 1, one seed):
-# penetration 1.72x with the contact kept (C_F1 0.359, contact ratio 0.214), FSR 4.18x.
+# stays the recipe to use. A fifth of the weight (`loss: {fs: 50.0, pen: 100.0}`) keeps the contact
+# (C_F1 0.359 / 0.341, seeds 1 / 2): penetration 1.72x / 2.18x, bones 4.38 / 5.24 mm.
 data: {joints: hand_local}
 loss: {fs: 50.0, pen: 500.0}
