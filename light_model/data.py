@@ -311,18 +311,39 @@ class WindowDataset(torch.utils.data.Dataset):
             groups.setdefault((r.file, r.group), []).append(r)
         keys = sorted(groups)
         keys = [keys[i] for i in rng.permutation(len(keys))]
-        buffers = [keys[i:i + cfg.shuffle_groups] for i in range(0, len(keys), cfg.shuffle_groups)]
+        mine, longest = self._share(keys, groups, epoch)
         order: list[RowRef] = []
-        for b, buf in enumerate(buffers):
-            if b % cfg.world_size != cfg.rank:
-                continue  # another rank's part: ranks read disjoint row groups
-            rows = [r for k in buf for r in groups[k]]
-            order.extend(rows[i] for i in rng.permutation(len(rows)))
+        for i in range(0, len(mine), cfg.shuffle_groups):
+            rows = [r for k in mine[i:i + cfg.shuffle_groups] for r in groups[k]]
+            order.extend(rows[j] for j in rng.permutation(len(rows)))
+        # as many windows as the longest rank's: its first ones again (with their own starts), so every
+        # rank trains the same number of batches an epoch (DDP's all-reduces paired, epochs in step)
+        order += [order[i % len(order)] for i in range(longest - len(order))]
         L = cfg.length
         starts = np.array([rng.integers(0, r.num_frames - L + 1) if r.num_frames > L else 0 for r in order], np.int64)
         if cfg.start == "first":
             starts[:] = 0
         self._plan = _Plan(epoch, order, starts, rng.integers(0, 2**31 - 1, len(order)))
+
+    def _share(self, keys: list[tuple[int, int]], groups: dict[tuple[int, int], list[RowRef]],
+               epoch: int) -> tuple[list[tuple[int, int]], int]:
+        """This rank's row groups of the epoch (disjoint from every other rank's), in ``keys``'
+        order, and the windows of the longest rank's share: each group in turn goes to the rank
+        with the fewest windows so far (every rank computes the same split). A world of one: all."""
+        cfg = self.config
+        if cfg.world_size == 1:
+            return keys, sum(len(g) for g in groups.values())
+        load, mine = [0] * cfg.world_size, []
+        for k in keys:
+            owner = load.index(min(load))
+            load[owner] += len(groups[k])
+            if owner == cfg.rank:
+                mine.append(k)
+        if min(load) == 0:
+            raise ValueError(f"data: epoch {epoch} has {len(keys)} row groups for {cfg.world_size} processes, so "
+                             f"rank {load.index(0)} reads none; use fewer processes or build the shards with "
+                             f"smaller row groups (shards.row_group_rows)")
+        return mine, max(load)
 
     def __len__(self) -> int:
         if self._plan is None:

@@ -380,6 +380,7 @@ class Trainer:
         loader = self._loader()
         try:
             while self.step < c.optim.steps:
+                epoch, trained = self.batches.sampler.epoch, self.step
                 for batch in loader:
                     if on_batch is not None:
                         on_batch(self.step, batch)
@@ -406,6 +407,10 @@ class Trainer:
                         self.save()
                     if self.step >= c.optim.steps:
                         break
+                if self.step == trained:  # not one full batch in this epoch: it would come round for ever
+                    raise ValueError(f"optim.batch_size: {c.optim.batch_size} is more than the "
+                                     f"{len(self.train_data)} windows of epoch {epoch}"
+                                     + (f" of rank {d.rank} of {d.world}" if d.world > 1 else ""))
         finally:
             del loader  # its workers stop with it, also when a step raises
         if bar is not None:

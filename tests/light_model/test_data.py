@@ -113,6 +113,46 @@ def test_ranks_read_disjoint_parts(tiny_dataset):
     assert parts[0] | parts[1] == {r.sequence_id for r in WindowDataset(tiny_dataset, WindowConfig(length=60, split=None)).rows}
 
 
+@pytest.mark.parametrize("world", [2, 3])
+def test_every_rank_gets_as_many_windows_each_epoch(tiny_dataset, world):
+    """Row groups of unequal sizes: each epoch every rank's plan is as long as the largest share
+    (so DDP's ranks train the same number of batches), its extra windows repeat its own rows, the
+    ranks' row groups stay disjoint and together hold every row once."""
+    every = {r.sequence_id for r in WindowDataset(tiny_dataset, WindowConfig(length=40)).rows}
+    ranks = [WindowDataset(tiny_dataset, WindowConfig(length=40, rank=k, world_size=world))
+             for k in range(world)]
+    sizes = {len(g) for g in _row_groups(ranks[0].rows).values()}
+    assert len(sizes) > 1  # the training split's row groups are of unequal sizes: some rank is short
+    padded = 0
+    for epoch in range(6):
+        plans = []
+        for ds in ranks:
+            ds.set_epoch(epoch)
+            plans.append(ds._plan.rows)
+        distinct = [{r.sequence_id for r in p} for p in plans]
+        assert len({len(p) for p in plans}) == 1
+        assert len(plans[0]) == max(len(d) for d in distinct)  # as long as the largest share, no longer
+        assert set().union(*distinct) == every and sum(len(d) for d in distinct) == len(every)
+        groups = [set(_row_groups(p)) for p in plans]
+        assert all(groups[i].isdisjoint(groups[j]) for i in range(world) for j in range(i))
+        padded += sum(len(p) - len(d) for p, d in zip(plans, distinct, strict=True))
+    assert padded > 0
+
+
+def _row_groups(rows) -> dict:
+    out: dict = {}
+    for r in rows:
+        out.setdefault((r.file, r.group), []).append(r)
+    return out
+
+
+def test_more_processes_than_row_groups_is_an_error(tiny_dataset):
+    n = len(_row_groups(WindowDataset(tiny_dataset, WindowConfig(length=40, split=None)).rows))
+    ds = WindowDataset(tiny_dataset, WindowConfig(length=40, split=None, rank=0, world_size=n + 1))
+    with pytest.raises(ValueError, match=rf"{n} row groups for {n + 1} processes, so rank {n} reads none"):
+        ds.set_epoch(0)
+
+
 def test_a_dataloader_with_workers_gives_the_same_batches(tiny_dataset):
     ds = WindowDataset(tiny_dataset, WindowConfig(length=60, split=None))
 

@@ -631,3 +631,29 @@ def test_the_penetration_term_counts_only_depth_beyond_the_truths():
         out = losses(nearer, x0, batch, IDENTITY, replace(c, pen=5.0, pen_pose=pose))
         np.testing.assert_allclose(float(out["pen"]), want(at), rtol=1e-4)
     assert want(t - shift) > 1.1 * want(t)  # the two differ
+
+
+def test_an_epoch_without_a_full_batch_is_an_error_not_an_endless_loop(tiny_dataset, tmp_path, monkeypatch):
+    """Epoch 0 checked when the run is made, a later epoch shorter than a batch (a rank's share
+    can change from epoch to epoch) stops the run with the epoch named, instead of asking the
+    loader for it again and again."""
+    from light_model.data import WindowDataset
+
+    made = WindowDataset.set_epoch
+
+    def short_later(self, epoch):
+        made(self, epoch)
+        if epoch >= 1:
+            p = self._plan
+            p.rows, p.starts, p.caption_seeds = p.rows[:3], p.starts[:3], p.caption_seeds[:3]
+
+    monkeypatch.setattr(WindowDataset, "set_epoch", short_later)
+    before = signal.signal(signal.SIGALRM, lambda *a: pytest.fail("the run went on asking for epoch 1"))
+    signal.alarm(120)
+    try:
+        with pytest.raises(ValueError, match="optim.batch_size: 4 is more than the 3 windows of epoch 1"):
+            train(tiny_dataset, tmp_path / "run", train_config("tiny", _short(run={"val_split": "none"})),
+                  steps=50, say=lambda m: None)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, before)
