@@ -77,3 +77,43 @@ def test_bad_shapes_name_the_field():
         body_frame_pose(J, np.repeat(np.eye(3)[None], 2, 0), np.zeros((3, 3)))
     with pytest.raises(ValueError, match="frame: 3 outside the 3 frames"):
         body_frame_pose(J, np.repeat(np.eye(3)[None], 3, 0), np.zeros((3, 3)), frame=3)
+
+
+def test_compare_reads_a_samples_dataset_against_its_references(tiny_dataset, tmp_path, monkeypatch, capsys):
+    """Samples written as `sample --test-set` writes them: one an exact copy of its reference, one
+    its reference with the object turned a quarter about the vertical and moved 0.3 m sideways; the
+    chance level between the two references; and the table of the command line."""
+    import dataclasses
+    import json
+    import time
+
+    import object_pose
+    from light_model.generate import _write_samples
+    from pipeline.records import objects_from_table, records_from_table
+    from pipeline.shards.dataset import Dataset
+
+    ds = Dataset.open(tiny_dataset)
+    rows = records_from_table(ds.read("sequences"))
+    a, b = [r for r in rows if r.object_category == rows[0].object_category][:2]
+    turn, shift = rotation_about_y(np.pi / 2), np.array([0.3, 0.0, 0.0])
+
+    def sample(r, R, t):
+        gen = json.dumps({"reference": r.sequence_id, "repeat": 0})
+        return dataclasses.replace(r, sequence_id=f"{r.sequence_id}-sample", obj_R=R, obj_t=t,
+                                   provenance=dataclasses.replace(r.provenance, kind="generated", generation=gen))
+
+    samples = [sample(a, a.obj_R, a.obj_t), sample(b, turn @ b.obj_R, b.obj_t + shift)]
+    objects = {o.object_id: o for o in objects_from_table(ds.read("objects"))}
+    used = sorted({a.object_id, b.object_id})
+    _write_samples(str(tmp_path / "s"), samples, [objects[o] for o in used], [], "0" * 64, None, lambda m: None, 0,
+                   time.perf_counter())
+    by, chance = object_pose.compare([str(tmp_path / "s")], str(tiny_dataset))
+    (same, moved), = by.values()
+    np.testing.assert_allclose(same, [0.0, 0.0, 0.0], atol=1e-4)
+    assert moved[0] == pytest.approx(90.0, abs=0.01) and moved[1] == pytest.approx(0.3, abs=1e-4) and moved[2] > 0.05
+    (pair,) = chance.values()
+    assert len(pair) == 2 and pair[0][1] > 0 and pair[0][1] == pytest.approx(pair[1][1], abs=1e-9)  # a-b, b-a
+    monkeypatch.setattr(sys, "argv", ["object_pose.py", "--reference", str(tiny_dataset), "--samples", str(tmp_path / "s")])
+    object_pose.main()
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].startswith("| category | rows | rotation within 45 deg") and table[-1].startswith("| all | 2 | 0.50 |")
