@@ -50,9 +50,10 @@ class OptimConfig:
     grad_clip: float = 1.0
     ema_decay: float = 0.999
     precision: str = "auto"  # "auto" (bf16 autocast on a GPU, fp32 on the CPU), "fp32", "bf16"
+    nonfinite_patience: int = 10  # a step whose gradient is not finite changes no weight; this many in a row stop the run
 
     def __post_init__(self):
-        for name in ("steps", "batch_size", "decay_steps"):
+        for name in ("steps", "batch_size", "decay_steps", "nonfinite_patience"):
             _positive_int(f"optim.{name}", getattr(self, name))
         if not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
             raise ValueError(f"optim.warmup_steps: must be an integer >= 0, got {self.warmup_steps!r}")

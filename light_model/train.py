@@ -187,6 +187,7 @@ class Trainer:
         self.optimiser = torch.optim.AdamW(self.model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
         self.lr_schedule = torch.optim.lr_scheduler.LambdaLR(self.optimiser, lambda s: lr_factor(s, o))
         self.step = 0
+        self._nonfinite = 0  # steps in a row whose gradient was not finite
         self._saved_step: int | None = None  # the step of a good checkpoint.pt (None: none, or a damaged one)
         if checkpoint is not None:
             self._load(checkpoint)
@@ -288,12 +289,26 @@ class Trainer:
         self.optimiser.zero_grad(set_to_none=True)
         parts["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(m.parameters(), c.optim.grad_clip)
-        self.optimiser.step()
+        # the step's one wait for the device: every number of it in one copy
+        names = [*parts, "grad_norm"]
+        values = torch.stack([*(v.detach().float() for v in parts.values()), grad_norm.float()]).tolist()
+        out = dict(zip(names, values, strict=True))
+        finite = np.isfinite(out["grad_norm"])  # the same on every rank: the gradients are all-reduced
+        if finite:
+            self.optimiser.step()
+            self._update_ema()
+            self._nonfinite = 0
+        else:  # a non-finite gradient would make every weight NaN: the step changes none (the batch is used)
+            self._nonfinite += 1
+            if self._nonfinite >= c.optim.nonfinite_patience:
+                raise ValueError(
+                    f"training: the gradient was not finite for {self._nonfinite} steps in a row (steps "
+                    f"{self.step + 2 - self._nonfinite}-{self.step + 1}, loss {out['loss']}); no weight was changed by "
+                    f"them and the last checkpoint is kept; lower optim.lr or set optim.precision: fp32 "
+                    f"(optim.nonfinite_patience: {c.optim.nonfinite_patience})")
+        out["skipped"] = float(not finite)
         self.lr_schedule.step()
-        self._update_ema()
         self.step += 1
-        out = {k: float(v.detach()) for k, v in parts.items()}
-        out["grad_norm"] = float(grad_norm)
         return out
 
     @torch.no_grad()
@@ -394,6 +409,7 @@ class Trainer:
                     if self.step % c.run.log_every == 0 or self.step == c.optim.steps:
                         rate = windows / max(time.perf_counter() - tick, 1e-9)
                         last = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
+                        last["skipped"] = sum(w["skipped"] for w in window)  # steps of the window that changed nothing
                         last.update(lr=self.lr_schedule.get_last_lr()[0], windows_per_s=rate,
                                     epoch=self.batches.sampler.epoch)
                         if d.rank == 0:
@@ -442,7 +458,7 @@ class Trainer:
                     self._board.add_scalar(f"{record['kind']}/{k}", v, record["step"])
         if not self.progress:
             keys = [k for k in ("loss", "x0", "body", "hand", "object", "fs", "v", "cont", "windows_per_s", "ema_x0")
-                    if k in record]
+                    if k in record] + (["skipped"] if record.get("skipped") else [])
             self.say(f"step {record['step']:>7} {record['kind']:<10} " + " ".join(f"{k} {record[k]:.4g}" for k in keys))
 
     # --------------------------------------------------------------------------- checkpoints

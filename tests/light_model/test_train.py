@@ -657,3 +657,45 @@ def test_an_epoch_without_a_full_batch_is_an_error_not_an_endless_loop(tiny_data
     finally:
         signal.alarm(0)
         signal.signal(signal.SIGALRM, before)
+
+
+def _nan_at(monkeypatch, bad_steps):
+    """losses() whose total is NaN at the training steps ``bad_steps`` (counted from 1)."""
+    import light_model.train as train_module
+
+    real, calls = train_module.losses, []
+
+    def losses(*args, **kw):
+        parts = real(*args, **kw)
+        calls.append(1)
+        if len(calls) in bad_steps:
+            parts["loss"] = parts["loss"] * float("nan")
+        return parts
+
+    monkeypatch.setattr(train_module, "losses", losses)
+
+
+def test_a_step_with_a_non_finite_gradient_changes_no_weight(tiny_dataset, tmp_path, monkeypatch):
+    cfg = train_config("tiny", _short(run={"val_split": "none"}))
+    quiet = lambda m: None  # noqa: E731
+    train(tiny_dataset, tmp_path / "clean", cfg, steps=2, say=quiet)
+    _nan_at(monkeypatch, {3, 4})
+    train(tiny_dataset, tmp_path / "nan", cfg, steps=4, say=quiet)
+    a, b = load_checkpoint(tmp_path / "clean" / CHECKPOINT), load_checkpoint(tmp_path / "nan" / CHECKPOINT)
+    assert b["step"] == 4 and all(torch.isfinite(v).all() for v in b["model"].values())
+    for part in ("model", "ema"):
+        for k in a[part]:
+            assert torch.equal(a[part][k], b[part][k]), (part, k)
+    sa, sb = a["optimiser"]["state"], b["optimiser"]["state"]
+    assert all(torch.equal(sa[i]["exp_avg"], sb[i]["exp_avg"]) for i in sa)
+    logged = {r["step"]: r["skipped"] for r in _records(tmp_path / "nan") if r["kind"] == "train"}
+    assert logged == {1: 0, 2: 0, 3: 1, 4: 1}
+
+
+def test_non_finite_gradients_in_a_row_stop_the_run_and_keep_the_checkpoint(tiny_dataset, tmp_path, monkeypatch):
+    cfg = train_config("tiny", _short(optim={"nonfinite_patience": 3}, run={"val_split": "none", "ckpt_every": 2}))
+    _nan_at(monkeypatch, set(range(4, 100)))
+    with pytest.raises(ValueError, match=r"not finite for 3 steps in a row \(steps 4-6, loss nan\)"):
+        train(tiny_dataset, tmp_path / "run", cfg, steps=20, say=lambda m: None)
+    kept = load_checkpoint(tmp_path / "run" / CHECKPOINT)
+    assert kept["step"] == 4 and all(torch.isfinite(v).all() for v in kept["model"].values())
