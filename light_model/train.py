@@ -28,7 +28,9 @@ an EMA of the weights; bf16 autocast on a GPU. Randomness of a step (noise level
 dropout, dropout) is drawn from (seed, step, rank), and the data order from (data seed, epoch), so a
 resumed run is the uninterrupted run, bit for bit, on the same machine. Several processes through
 ``torchrun`` (DDP: gloo on CPU, nccl on GPU) each read their own part of the shards; the checkpoint
-holds every rank's sampler state.
+holds every rank's sampler state. SIGTERM (a scheduler's notice) or SIGINT (Ctrl-C) while training:
+the step in progress finishes, every rank stops at the same step, a checkpoint is written, and the
+run returns with ``TrainResult.signal`` set (a second signal acts as it would have before).
 
 A run folder holds ``config.yaml``, ``metrics.jsonl`` (one JSON object per logged step and per
 validation; the same scalars in ``tensorboard/`` when tensorboard is installed) and ``checkpoint.pt`` (weights, EMA, optimiser, LR schedule, sampler states, config,
@@ -42,7 +44,9 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -95,6 +99,50 @@ class TrainResult:
     seconds: float
     last: dict  # the last logged training metrics
     validation: dict | None  # the last validation
+    signal: int | None = None  # the signal (SIGTERM, SIGINT) that stopped the run early, checkpoint written
+
+
+class _StopSignals:
+    """While training: SIGTERM and SIGINT noted, not obeyed at once (their handlers restored after
+    the first, so that a second one acts as it did before); :meth:`agreed` says, the same on every
+    rank, whether one arrived on any rank. Installs nothing outside the main thread."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self, dist: "_Distributed"):
+        self.dist, self.received, self._before = dist, 0, {}
+
+    def install(self) -> "_StopSignals":
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self._before[s] = signal.signal(s, self._note)
+        return self
+
+    def _note(self, signum, frame) -> None:
+        self.received = signum
+        self.restore()
+
+    def restore(self) -> None:
+        """The handlers as they were before :meth:`install`."""
+        for s, h in self._before.items():
+            signal.signal(s, signal.SIG_DFL if h is None else h)
+        self._before = {}
+
+    def agreed(self) -> int:
+        """The signal number to stop for (0: go on): the largest that any rank received (one small
+        all-reduce a step when there are several processes)."""
+        if self.dist.world == 1:
+            return self.received
+        flag = torch.tensor([self.received], device=self.dist.device)
+        torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+        return int(flag.item())
+
+
+def _ignore_stop_signals(worker_id: int) -> None:
+    """A DataLoader worker leaves SIGTERM / SIGINT to the trainer (a terminal's Ctrl-C and a
+    scheduler's SIGTERM reach the whole process group), which stops them when it is done."""
+    for s in _StopSignals.SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
 
 
 def uses_bf16(precision: str, device_type: str) -> bool:
@@ -370,7 +418,8 @@ class Trainer:
         their epoch, so a kept worker reads each epoch's plan)."""
         workers = self.config.run.workers
         return torch.utils.data.DataLoader(self.train_data, batch_sampler=self.batches, num_workers=workers,
-                                           pin_memory=self.dist.pin_memory, persistent_workers=workers > 0)
+                                           pin_memory=self.dist.pin_memory, persistent_workers=workers > 0,
+                                           worker_init_fn=_ignore_stop_signals if workers > 0 else None)
 
     def run(self, on_batch: Callable[[int, dict], None] | None = None) -> TrainResult:
         """Train from the current step to ``optim.steps``; ``on_batch(step, batch)`` sees every
@@ -392,9 +441,9 @@ class Trainer:
         window: list[dict] = []
         tick, windows = time.perf_counter(), 0
         last: dict = {}
-        loader = self._loader()
+        loader, stopped, stop = self._loader(), 0, _StopSignals(d).install()
         try:
-            while self.step < c.optim.steps:
+            while self.step < c.optim.steps and not stopped:
                 epoch, trained = self.batches.sampler.epoch, self.step
                 for batch in loader:
                     if on_batch is not None:
@@ -419,15 +468,25 @@ class Trainer:
                         window, tick, windows = [], time.perf_counter(), 0
                     if d.rank == 0 and (self.step % c.run.val_every == 0 or self.step == c.optim.steps):
                         last_val = self._log_validation()
-                    if self.step % c.run.ckpt_every == 0 or self.step == c.optim.steps:
+                    saved = self.step % c.run.ckpt_every == 0 or self.step == c.optim.steps
+                    if saved:
                         self.save()
                     if self.step >= c.optim.steps:
                         break
-                if self.step == trained:  # not one full batch in this epoch: it would come round for ever
+                    stopped = stop.agreed()
+                    if stopped:  # every rank at this step: written, so --resume goes on from here
+                        if not saved:
+                            self.save()
+                        if d.rank == 0:
+                            self.say(f"stopped by {signal.Signals(stopped).name} after step {self.step}: checkpoint "
+                                     f"written, --resume continues from it")
+                        break
+                if self.step == trained and not stopped:  # not one full batch in this epoch: it would come round for ever
                     raise ValueError(f"optim.batch_size: {c.optim.batch_size} is more than the "
                                      f"{len(self.train_data)} windows of epoch {epoch}"
                                      + (f" of rank {d.rank} of {d.world}" if d.world > 1 else ""))
         finally:
+            stop.restore()
             del loader  # its workers stop with it, also when a step raises
         if bar is not None:
             bar.close()
@@ -438,7 +497,7 @@ class Trainer:
             self.say(f"trained {self.step - start} steps in {seconds:.1f} s; last loss {last.get('loss', float('nan')):.4f}"
                      + (f", validation x0 {last_val['x0']:.4f} (EMA {last_val['ema_x0']:.4f})" if last_val else "")
                      + f"; checkpoint {self.run_dir / CHECKPOINT}")
-        return TrainResult(self.run_dir, self.step, seconds, last, last_val)
+        return TrainResult(self.run_dir, self.step, seconds, last, last_val, stopped or None)
 
     def _log_validation(self) -> dict | None:
         v = self.validate()

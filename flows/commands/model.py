@@ -36,9 +36,9 @@ def cmd_train(args) -> int:
         return 0
     if args.out is None:
         raise ValueError("--out: required (the run folder), unless --dry-run")
-    train(args.dataset, args.out, config, resume=args.resume, steps=args.steps, say=con.say, progress=con.bars,
-          run={"workers": args.workers} if args.workers is not None else None)
-    return 0
+    result = train(args.dataset, args.out, config, resume=args.resume, steps=args.steps, say=con.say,
+                   progress=con.bars, run={"workers": args.workers} if args.workers is not None else None)
+    return 0 if result.signal is None else 128 + result.signal  # stopped early (checkpoint written): as the shell counts it
 
 
 def cmd_sample(args) -> int:

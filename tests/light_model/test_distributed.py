@@ -1,8 +1,10 @@
 """Training in two processes, as torchrun launches it (gloo on the CPU): row groups of unequal
-sizes (some epochs give one rank fewer windows than a batch), several epochs, a resumed run."""
+sizes (some epochs give one rank fewer windows than a batch), several epochs, a SIGTERM that reaches
+one rank only, and the resumed run."""
 
 import json
 import os
+import signal
 import subprocess
 import sys
 
@@ -11,11 +13,18 @@ import torch
 from light_model.checkpoint import CHECKPOINT, load_checkpoint
 
 SCRIPT = """
-import json, sys
+import json, os, signal, sys
 from light_model.config import train_config
 from light_model.train import train
-dataset, out, steps, resume, over = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4] == "resume", sys.argv[5]
-train(dataset, out, None if resume else train_config("tiny", json.loads(over)), resume=resume, steps=steps)
+dataset, out, steps, resume, over, term_at = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4] == "resume", sys.argv[5], int(sys.argv[6])
+
+def on_batch(step, batch):  # rank 1 alone is told to stop, while step term_at trains
+    if step == term_at and os.environ["RANK"] == "1":
+        os.kill(os.getpid(), signal.SIGTERM)
+
+r = train(dataset, out, None if resume else train_config("tiny", json.loads(over)), resume=resume, steps=steps,
+          on_batch=on_batch)
+print(json.dumps({"rank": int(os.environ["RANK"]), "step": r.step, "signal": r.signal}))
 """
 
 # the training split's row groups hold 4, 4 and 3 rows: a rank's share is 3 to 8 windows an epoch,
@@ -25,18 +34,29 @@ CONFIG = {"model": {"width": 32, "ff": 64}, "data": {"length": 40, "shuffle_grou
           "run": {"log_every": 1, "val_split": "none", "ckpt_every": 1000}}
 
 
-def _torchrun(tmp_path, dataset, out, steps: int, resume: bool = False) -> None:
+def _torchrun(tmp_path, dataset, out, steps: int, resume: bool = False, term_at: int = -1) -> list[dict]:
+    """What each rank's train() returned (step, signal), by rank."""
     script = tmp_path / "ddp_train.py"
     script.write_text(SCRIPT)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    p = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-                        str(script), str(dataset), str(out), str(steps), "resume" if resume else "new",
-                        json.dumps(CONFIG)], capture_output=True, text=True, timeout=300, env=env)
-    assert p.returncode == 0, p.stderr[-3000:]
+    p = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                          str(script), str(dataset), str(out), str(steps), "resume" if resume else "new",
+                          json.dumps(CONFIG), str(term_at)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env=env, start_new_session=True)
+    try:
+        stdout, stderr = p.communicate(timeout=300)  # a rank left waiting for the other would hang here
+    finally:
+        if p.poll() is None:  # torchrun and its workers (their own process group)
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    assert p.returncode == 0, stderr[-3000:]
+    ends = [json.loads(ln) for ln in stdout.splitlines() if ln.startswith('{"rank"')]
+    return sorted(ends, key=lambda e: e["rank"])
 
 
-def test_two_processes_train_in_step_over_uneven_epochs_and_resume_exactly(tiny_dataset, tmp_path):
-    _torchrun(tmp_path, tiny_dataset, tmp_path / "whole", 10)
+def test_two_processes_train_in_step_over_uneven_epochs_stop_together_and_resume_exactly(tiny_dataset, tmp_path):
+    ends = _torchrun(tmp_path, tiny_dataset, tmp_path / "whole", 10)
+    assert ends == [{"rank": 0, "step": 10, "signal": None}, {"rank": 1, "step": 10, "signal": None}]
     whole = load_checkpoint(tmp_path / "whole" / CHECKPOINT)
     assert whole["step"] == 10
     samplers = whole["samplers"]
@@ -46,7 +66,10 @@ def test_two_processes_train_in_step_over_uneven_epochs_and_resume_exactly(tiny_
                    if r["kind"] == "train"]
     assert [r["step"] for r in train_lines] == list(range(1, 11))  # rank 0 alone writes the log
 
-    _torchrun(tmp_path, tiny_dataset, tmp_path / "half", 5)
+    # SIGTERM to rank 1 while it trains step 4 (index 3): both ranks finish that step and stop there
+    ends = _torchrun(tmp_path, tiny_dataset, tmp_path / "half", 10, term_at=3)
+    assert ends == [{"rank": 0, "step": 4, "signal": 15}, {"rank": 1, "step": 4, "signal": 15}]
+    assert load_checkpoint(tmp_path / "half" / CHECKPOINT)["step"] == 4
     _torchrun(tmp_path, tiny_dataset, tmp_path / "half", 10, resume=True)
     half = load_checkpoint(tmp_path / "half" / CHECKPOINT)
     assert half["samplers"] == samplers

@@ -699,3 +699,55 @@ def test_non_finite_gradients_in_a_row_stop_the_run_and_keep_the_checkpoint(tiny
         train(tiny_dataset, tmp_path / "run", cfg, steps=20, say=lambda m: None)
     kept = load_checkpoint(tmp_path / "run" / CHECKPOINT)
     assert kept["step"] == 4 and all(torch.isfinite(v).all() for v in kept["model"].values())
+
+
+def test_sigterm_finishes_the_step_writes_a_checkpoint_and_resume_goes_on_exactly(tiny_dataset, tmp_path):
+    cfg = train_config("tiny", _short(run={"val_split": "none"}))
+    quiet = lambda m: None  # noqa: E731
+    before = signal.getsignal(signal.SIGTERM)
+    train(tiny_dataset, tmp_path / "whole", cfg, steps=10, say=quiet)
+
+    def notice(step, batch):
+        if step == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    said = []
+    stopped = train(tiny_dataset, tmp_path / "half", cfg, steps=10, say=said.append, on_batch=notice)
+    assert stopped.signal == signal.SIGTERM and stopped.step == 4
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler as it was
+    assert any("stopped by SIGTERM after step 4: checkpoint written" in m for m in said)
+    assert load_checkpoint(tmp_path / "half" / CHECKPOINT)["step"] == 4  # ckpt_every 1000: written for the stop
+    done = train(tiny_dataset, tmp_path / "half", None, resume=True, steps=10, say=quiet)
+    assert done.signal is None and done.step == 10
+    _same_weights(tmp_path / "whole", tmp_path / "half")
+    assert _train_logs(tmp_path / "whole") == _train_logs(tmp_path / "half")
+
+
+def test_sigterm_to_the_process_group_stops_the_cli_run_with_its_loader_workers_and_keeps_it(tiny_dataset, tmp_path):
+    """SIGTERM to the whole process group (a scheduler ending the job: the trainer and its 2
+    DataLoader workers, which torch's own handler would report as killed): the run stops after its
+    step with a checkpoint, exit 143, and resumes."""
+    out = tmp_path / "run"
+    over = tmp_path / "over.yaml"
+    over.write_text(yaml.safe_dump(_short(run={"val_split": "none", "log_every": 1})))
+    p = subprocess.Popen([sys.executable, "-m", "flows.cli", "train", "--dataset", str(tiny_dataset), "--out", str(out),
+                          "--config", str(over), "--steps", "100000", "--workers", "2", "--verbose"], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not (out / "metrics.jsonl").exists() or '"kind": "train"' not in (out / "metrics.jsonl").read_text():
+            assert p.poll() is None and time.monotonic() < deadline, p.communicate()
+            time.sleep(0.2)
+        os.killpg(p.pid, signal.SIGTERM)
+        stdout, stderr = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    assert p.returncode == 128 + signal.SIGTERM, stderr[-3000:]
+    step = load_checkpoint(out / CHECKPOINT)["step"]
+    assert 1 <= step < 100000 and f"stopped by SIGTERM after step {step}" in stdout + stderr
+    assert "Traceback" not in stderr
+    r = _cli("train", "--dataset", str(tiny_dataset), "--out", str(out), "--resume", "--steps", str(step + 2))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert load_checkpoint(out / CHECKPOINT)["step"] == step + 2
