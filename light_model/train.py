@@ -103,24 +103,32 @@ class TrainResult:
 
 
 class _StopSignals:
-    """While training: SIGTERM and SIGINT noted, not obeyed at once (their handlers restored after
-    the first, so that a second one acts as it did before); :meth:`agreed` says, the same on every
-    rank, whether one arrived on any rank. Installs nothing outside the main thread."""
+    """While training: SIGTERM and SIGINT noted, not obeyed at once. Copies of the notice that
+    follow it are noted too (torchrun passes a signal it gets on to its processes, which a
+    scheduler or a terminal may have signalled themselves); a SIGINT more than ``GRACE_S`` after
+    the first notice stops at once (Ctrl-C twice). :meth:`flags` goes into the step's all-reduce,
+    so that every rank learns of a notice at the same step. Installs nothing outside the main thread."""
 
     SIGNALS = (signal.SIGTERM, signal.SIGINT)
+    GRACE_S = 2.0
 
-    def __init__(self, dist: "_Distributed"):
-        self.dist, self.received, self._before = dist, 0, {}
+    def __init__(self):
+        self.received, self._at, self._before = 0, 0.0, {}
 
     def install(self) -> "_StopSignals":
+        self.received = 0
         if threading.current_thread() is threading.main_thread():
             for s in self.SIGNALS:
                 self._before[s] = signal.signal(s, self._note)
         return self
 
     def _note(self, signum, frame) -> None:
-        self.received = signum
-        self.restore()
+        now = time.monotonic()
+        if not self.received:
+            self.received, self._at = signum, now
+        elif signum == signal.SIGINT and now - self._at > self.GRACE_S:
+            self.restore()
+            raise KeyboardInterrupt
 
     def restore(self) -> None:
         """The handlers as they were before :meth:`install`."""
@@ -128,19 +136,16 @@ class _StopSignals:
             signal.signal(s, signal.SIG_DFL if h is None else h)
         self._before = {}
 
-    def agreed(self) -> int:
-        """The signal number to stop for (0: go on): the largest that any rank received (one small
-        all-reduce a step when there are several processes)."""
-        if self.dist.world == 1:
-            return self.received
-        flag = torch.tensor([self.received], device=self.dist.device)
-        torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
-        return int(flag.item())
+    def flags(self) -> list[float]:
+        """(2,): whether this process was sent SIGTERM, SIGINT."""
+        return [float(self.received == signal.SIGTERM), float(self.received == signal.SIGINT)]
 
 
-def _ignore_stop_signals(worker_id: int) -> None:
-    """A DataLoader worker leaves SIGTERM / SIGINT to the trainer (a terminal's Ctrl-C and a
-    scheduler's SIGTERM reach the whole process group), which stops them when it is done."""
+def _worker_signals(worker_id: int) -> None:
+    """A DataLoader worker leaves SIGTERM and SIGINT to the trainer, which stops its workers when it
+    is done (a scheduler's notice reaches every process, a terminal's Ctrl-C the process group, and
+    torchrun passes a signal on to each rank's whole process group: one worker killed by it would
+    fail the trainer's next step or its save)."""
     for s in _StopSignals.SIGNALS:
         signal.signal(s, signal.SIG_IGN)
 
@@ -208,8 +213,7 @@ class Trainer:
                              f"{self.train_data.lock_sha256[:12]} now)")
         self.batches = ResumableBatchSampler(ResumableSampler(self.train_data), config.optim.batch_size)
         if self.batches.batches_per_epoch() == 0:
-            raise ValueError(f"optim.batch_size: {config.optim.batch_size} is more than the {len(self.train_data)} "
-                             f"windows of an epoch" + (f" of rank {d.rank} of {d.world}" if d.world > 1 else ""))
+            raise self._short_epoch(0)
         self.val_data = self._val_data(dataset)
         self.text = TextEncoder(config.text.encoder, config.text.max_tokens)
         caps = self.train_data.captions() + (self.val_data.captions() if self.val_data is not None else [])
@@ -236,6 +240,8 @@ class Trainer:
         self.lr_schedule = torch.optim.lr_scheduler.LambdaLR(self.optimiser, lambda s: lr_factor(s, o))
         self.step = 0
         self._nonfinite = 0  # steps in a row whose gradient was not finite
+        self._signals = _StopSignals()  # installed while run() trains
+        self.stop_signal = 0  # a stop signal that the last step found sent (to any rank)
         self._saved_step: int | None = None  # the step of a good checkpoint.pt (None: none, or a damaged one)
         if checkpoint is not None:
             self._load(checkpoint)
@@ -302,6 +308,11 @@ class Trainer:
         self.say("validation: off (the dataset has no val or test rows)")
         return None
 
+    def _short_epoch(self, epoch: int) -> ValueError:
+        d = self.dist
+        return ValueError(f"optim.batch_size: {self.config.optim.batch_size} is more than the {len(self.train_data)} "
+                          f"windows of epoch {epoch}" + (f" of rank {d.rank} of {d.world}" if d.world > 1 else ""))
+
     def _load(self, ckpt: dict) -> None:
         self.model.load_state_dict(ckpt["model"])
         self.ema.load_state_dict(ckpt["ema"])
@@ -309,6 +320,13 @@ class Trainer:
         self.lr_schedule.load_state_dict(ckpt["lr_schedule"])
         self.batches.load_state_dict(ckpt["samplers"][self.dist.rank])
         self.step = int(ckpt["step"])
+        s = self.batches.sampler
+        s.dataset.set_epoch(s.epoch)
+        if s.position + self.batches.batch_size > len(s.dataset):  # never so in a checkpoint of this code
+            raise ValueError(f"--resume: rank {self.dist.rank}'s place in the data (window {s.position} of epoch "
+                             f"{s.epoch}) leaves no full batch of the {len(s.dataset)} windows that epoch has now: "
+                             f"the checkpoint was written by code that shared the row groups between processes "
+                             f"otherwise; resume it with that code (version {ckpt.get('code_version')})")
 
     # --------------------------------------------------------------------------- one step
 
@@ -337,10 +355,18 @@ class Trainer:
         self.optimiser.zero_grad(set_to_none=True)
         parts["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(m.parameters(), c.optim.grad_clip)
-        # the step's one wait for the device: every number of it in one copy
+        # the step's one wait for the device: its numbers in one copy; with several processes first
+        # summed over them, with whether any was sent a stop signal (so every rank stops at one step)
         names = [*parts, "grad_norm"]
-        values = torch.stack([*(v.detach().float() for v in parts.values()), grad_norm.float()]).tolist()
-        out = dict(zip(names, values, strict=True))
+        numbers = torch.stack([*(v.detach().float() for v in parts.values()), grad_norm.float()])
+        world = self.dist.world
+        if world > 1:
+            numbers = torch.cat([numbers, torch.tensor(self._signals.flags(), device=numbers.device)])
+            torch.distributed.all_reduce(numbers)
+        values = numbers.tolist()
+        out = {k: v / world for k, v in zip(names, values, strict=False)}  # the mean over the processes
+        term, interrupt = values[len(names):] if world > 1 else self._signals.flags()
+        self.stop_signal = signal.SIGTERM if term else signal.SIGINT if interrupt else 0
         finite = np.isfinite(out["grad_norm"])  # the same on every rank: the gradients are all-reduced
         if finite:
             self.optimiser.step()
@@ -419,7 +445,7 @@ class Trainer:
         workers = self.config.run.workers
         return torch.utils.data.DataLoader(self.train_data, batch_sampler=self.batches, num_workers=workers,
                                            pin_memory=self.dist.pin_memory, persistent_workers=workers > 0,
-                                           worker_init_fn=_ignore_stop_signals if workers > 0 else None)
+                                           worker_init_fn=_worker_signals if workers > 0 else None)
 
     def run(self, on_batch: Callable[[int, dict], None] | None = None) -> TrainResult:
         """Train from the current step to ``optim.steps``; ``on_batch(step, batch)`` sees every
@@ -441,7 +467,8 @@ class Trainer:
         window: list[dict] = []
         tick, windows = time.perf_counter(), 0
         last: dict = {}
-        loader, stopped, stop = self._loader(), 0, _StopSignals(d).install()
+        loader, stopped = self._loader(), 0
+        self._signals.install()
         try:
             while self.step < c.optim.steps and not stopped:
                 epoch, trained = self.batches.sampler.epoch, self.step
@@ -473,7 +500,7 @@ class Trainer:
                         self.save()
                     if self.step >= c.optim.steps:
                         break
-                    stopped = stop.agreed()
+                    stopped = self.stop_signal
                     if stopped:  # every rank at this step: written, so --resume goes on from here
                         if not saved:
                             self.save()
@@ -482,11 +509,9 @@ class Trainer:
                                      f"written, --resume continues from it")
                         break
                 if self.step == trained and not stopped:  # not one full batch in this epoch: it would come round for ever
-                    raise ValueError(f"optim.batch_size: {c.optim.batch_size} is more than the "
-                                     f"{len(self.train_data)} windows of epoch {epoch}"
-                                     + (f" of rank {d.rank} of {d.world}" if d.world > 1 else ""))
+                    raise self._short_epoch(epoch)
         finally:
-            stop.restore()
+            self._signals.restore()
             del loader  # its workers stop with it, also when a step raises
         if bar is not None:
             bar.close()

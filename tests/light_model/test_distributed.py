@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import torch
 
@@ -16,32 +17,34 @@ SCRIPT = """
 import json, os, signal, sys
 from light_model.config import train_config
 from light_model.train import train
-dataset, out, steps, resume, over, term_at = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4] == "resume", sys.argv[5], int(sys.argv[6])
+dataset, out, steps, resume, over, term_at, ends = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4] == "resume", sys.argv[5], int(sys.argv[6]), sys.argv[7]
 
-def on_batch(step, batch):  # rank 1 alone is told to stop, while step term_at trains
+def on_batch(step, batch):  # rank 1 alone is told to stop, twice (as torchrun passes its own on), while step term_at trains
     if step == term_at and os.environ["RANK"] == "1":
+        os.kill(os.getpid(), signal.SIGTERM)
         os.kill(os.getpid(), signal.SIGTERM)
 
 r = train(dataset, out, None if resume else train_config("tiny", json.loads(over)), resume=resume, steps=steps,
           on_batch=on_batch)
-print(json.dumps({"rank": int(os.environ["RANK"]), "step": r.step, "signal": r.signal}))
+with open(f"{ends}-{os.environ['RANK']}.json", "w") as f:
+    json.dump({"rank": int(os.environ["RANK"]), "step": r.step, "signal": r.signal}, f)
 """
 
-# the training split's row groups hold 4, 4 and 3 rows: a rank's share is 3 to 8 windows an epoch,
-# so with batch 4 one rank would have no full batch in some epochs, the other one or two
+# the training split's row groups hold 4, 4 and 3 rows: the ranks' shares are 7 and 4 windows, so at
+# batch 3 one rank would train 2 batches an epoch and the other 1 (their epochs apart) without padding
 CONFIG = {"model": {"width": 32, "ff": 64}, "data": {"length": 40, "shuffle_groups": 1},
-          "optim": {"batch_size": 4, "warmup_steps": 2, "decay_steps": 20},
+          "optim": {"batch_size": 3, "warmup_steps": 2, "decay_steps": 20},
           "run": {"log_every": 1, "val_split": "none", "ckpt_every": 1000}}
 
 
 def _torchrun(tmp_path, dataset, out, steps: int, resume: bool = False, term_at: int = -1) -> list[dict]:
     """What each rank's train() returned (step, signal), by rank."""
-    script = tmp_path / "ddp_train.py"
+    script, ends = tmp_path / "ddp_train.py", tmp_path / f"ends-{out.name}-{steps}"
     script.write_text(SCRIPT)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     p = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
                           str(script), str(dataset), str(out), str(steps), "resume" if resume else "new",
-                          json.dumps(CONFIG), str(term_at)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          json.dumps(CONFIG), str(term_at), str(ends)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True, env=env, start_new_session=True)
     try:
         stdout, stderr = p.communicate(timeout=300)  # a rank left waiting for the other would hang here
@@ -50,8 +53,7 @@ def _torchrun(tmp_path, dataset, out, steps: int, resume: bool = False, term_at:
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
     assert p.returncode == 0, stderr[-3000:]
-    ends = [json.loads(ln) for ln in stdout.splitlines() if ln.startswith('{"rank"')]
-    return sorted(ends, key=lambda e: e["rank"])
+    return [json.loads(Path(f"{ends}-{rank}.json").read_text()) for rank in range(2)]
 
 
 def test_two_processes_train_in_step_over_uneven_epochs_stop_together_and_resume_exactly(tiny_dataset, tmp_path):
@@ -66,7 +68,7 @@ def test_two_processes_train_in_step_over_uneven_epochs_stop_together_and_resume
                    if r["kind"] == "train"]
     assert [r["step"] for r in train_lines] == list(range(1, 11))  # rank 0 alone writes the log
 
-    # SIGTERM to rank 1 while it trains step 4 (index 3): both ranks finish that step and stop there
+    # SIGTERM to rank 1 while it trains step 4 (index 3), and a copy: both ranks finish that step, stop there
     ends = _torchrun(tmp_path, tiny_dataset, tmp_path / "half", 10, term_at=3)
     assert ends == [{"rank": 0, "step": 4, "signal": 15}, {"rank": 1, "step": 4, "signal": 15}]
     assert load_checkpoint(tmp_path / "half" / CHECKPOINT)["step"] == 4

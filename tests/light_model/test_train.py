@@ -708,7 +708,8 @@ def test_sigterm_finishes_the_step_writes_a_checkpoint_and_resume_goes_on_exactl
     train(tiny_dataset, tmp_path / "whole", cfg, steps=10, say=quiet)
 
     def notice(step, batch):
-        if step == 3:
+        if step == 3:  # and a copy of it (torchrun passes on a signal that its processes got too)
+            os.kill(os.getpid(), signal.SIGTERM)
             os.kill(os.getpid(), signal.SIGTERM)
 
     said = []
@@ -721,6 +722,24 @@ def test_sigterm_finishes_the_step_writes_a_checkpoint_and_resume_goes_on_exactl
     assert done.signal is None and done.step == 10
     _same_weights(tmp_path / "whole", tmp_path / "half")
     assert _train_logs(tmp_path / "whole") == _train_logs(tmp_path / "half")
+
+
+def test_a_second_ctrl_c_after_the_grace_stops_at_once(tiny_dataset, tmp_path, monkeypatch):
+    import light_model.train as train_module
+
+    monkeypatch.setattr(train_module._StopSignals, "GRACE_S", 0.0)
+    before = signal.getsignal(signal.SIGINT)
+
+    def twice(step, batch):
+        if step == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)
+            os.kill(os.getpid(), signal.SIGINT)
+
+    cfg = train_config("tiny", _short(run={"val_split": "none"}))
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny_dataset, tmp_path / "run", cfg, steps=10, say=lambda m: None, on_batch=twice)
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def test_sigterm_to_the_process_group_stops_the_cli_run_with_its_loader_workers_and_keeps_it(tiny_dataset, tmp_path):
@@ -751,3 +770,19 @@ def test_sigterm_to_the_process_group_stops_the_cli_run_with_its_loader_workers_
     r = _cli("train", "--dataset", str(tiny_dataset), "--out", str(out), "--resume", "--steps", str(step + 2))
     assert r.returncode == 0, r.stderr[-3000:]
     assert load_checkpoint(out / CHECKPOINT)["step"] == step + 2
+
+
+def test_resuming_a_place_in_the_data_that_this_code_would_not_have_reached_is_named(tiny_dataset, tmp_path,
+                                                                                      monkeypatch):
+    """A checkpoint whose sampler position leaves no full batch in its epoch (written by code that
+    shared the row groups otherwise): one line naming the rank, the place and the code version."""
+    from light_model.data import ResumableBatchSampler
+
+    cfg = train_config("tiny", _short(run={"val_split": "none"}))
+    train(tiny_dataset, tmp_path / "run", cfg, steps=2, say=lambda m: None)
+    real = ResumableBatchSampler.load_state_dict
+    monkeypatch.setattr(ResumableBatchSampler, "load_state_dict",
+                        lambda self, state: real(self, {**state, "position": 1000}))
+    with pytest.raises(ValueError, match=r"--resume: rank 0's place in the data \(window 1000 of epoch \d+\) leaves "
+                                         r"no full batch .* \(version "):
+        train(tiny_dataset, tmp_path / "run", None, resume=True, steps=4, say=lambda m: None)
