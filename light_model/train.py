@@ -30,7 +30,8 @@ resumed run is the uninterrupted run, bit for bit, on the same machine. Several 
 ``torchrun`` (DDP: gloo on CPU, nccl on GPU) each read their own part of the shards; the checkpoint
 holds every rank's sampler state. SIGTERM (a scheduler's notice) or SIGINT (Ctrl-C) while training:
 the step in progress finishes, every rank stops at the same step, a checkpoint is written, and the
-run returns with ``TrainResult.signal`` set (a second signal acts as it would have before).
+run returns with ``TrainResult.signal`` set (copies of the notice change nothing; a second SIGINT
+more than ``_StopSignals.GRACE_S`` later stops at once).
 
 A run folder holds ``config.yaml``, ``metrics.jsonl`` (one JSON object per logged step and per
 validation; the same scalars in ``tensorboard/`` when tensorboard is installed) and ``checkpoint.pt`` (weights, EMA, optimiser, LR schedule, sampler states, config,
@@ -119,7 +120,8 @@ class _StopSignals:
         self.received = 0
         if threading.current_thread() is threading.main_thread():
             for s in self.SIGNALS:
-                self._before[s] = signal.signal(s, self._note)
+                if signal.getsignal(s) is not signal.SIG_IGN:  # one ignored (a background job's SIGINT) stays so
+                    self._before[s] = signal.signal(s, self._note)
         return self
 
     def _note(self, signum, frame) -> None:
@@ -322,7 +324,7 @@ class Trainer:
         self.step = int(ckpt["step"])
         s = self.batches.sampler
         s.dataset.set_epoch(s.epoch)
-        if s.position + self.batches.batch_size > len(s.dataset):  # never so in a checkpoint of this code
+        if s.position > 0 and s.position + self.batches.batch_size > len(s.dataset):  # never in this code's checkpoints
             raise ValueError(f"--resume: rank {self.dist.rank}'s place in the data (window {s.position} of epoch "
                              f"{s.epoch}) leaves no full batch of the {len(s.dataset)} windows that epoch has now: "
                              f"the checkpoint was written by code that shared the row groups between processes "

@@ -724,10 +724,9 @@ def test_sigterm_finishes_the_step_writes_a_checkpoint_and_resume_goes_on_exactl
     assert _train_logs(tmp_path / "whole") == _train_logs(tmp_path / "half")
 
 
-def test_a_second_ctrl_c_after_the_grace_stops_at_once(tiny_dataset, tmp_path, monkeypatch):
+def test_ctrl_c_twice_at_once_is_one_notice_and_after_the_grace_stops_at_once(tiny_dataset, tmp_path, monkeypatch):
     import light_model.train as train_module
 
-    monkeypatch.setattr(train_module._StopSignals, "GRACE_S", 0.0)
     before = signal.getsignal(signal.SIGINT)
 
     def twice(step, batch):
@@ -737,8 +736,13 @@ def test_a_second_ctrl_c_after_the_grace_stops_at_once(tiny_dataset, tmp_path, m
             os.kill(os.getpid(), signal.SIGINT)
 
     cfg = train_config("tiny", _short(run={"val_split": "none"}))
+    quiet = lambda m: None  # noqa: E731
+    stopped = train(tiny_dataset, tmp_path / "soon", cfg, steps=10, say=quiet, on_batch=twice)  # within GRACE_S
+    assert stopped.signal == signal.SIGINT and stopped.step == 3
+    assert load_checkpoint(tmp_path / "soon" / CHECKPOINT)["step"] == 3
+    monkeypatch.setattr(train_module._StopSignals, "GRACE_S", 0.0)
     with pytest.raises(KeyboardInterrupt):
-        train(tiny_dataset, tmp_path / "run", cfg, steps=10, say=lambda m: None, on_batch=twice)
+        train(tiny_dataset, tmp_path / "late", cfg, steps=10, say=quiet, on_batch=twice)
     assert signal.getsignal(signal.SIGINT) is before
 
 
