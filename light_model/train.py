@@ -106,7 +106,7 @@ class TrainResult:
 class _StopSignals:
     """While training: SIGTERM and SIGINT noted, not obeyed at once. Copies of the notice that
     follow it are noted too (torchrun passes a signal it gets on to its processes, which a
-    scheduler or a terminal may have signalled themselves); a SIGINT more than ``GRACE_S`` after
+    scheduler may have signalled too); a SIGINT more than ``GRACE_S`` after
     the first notice stops at once (Ctrl-C twice). :meth:`flags` goes into the step's all-reduce,
     so that every rank learns of a notice at the same step. Installs nothing outside the main thread."""
 
