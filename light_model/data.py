@@ -137,6 +137,10 @@ class WindowConfig:
             raise ValueError(f"data.rank: must be in [0, {self.world_size}), got {self.rank!r}")
 
 
+class NoRowsError(ValueError):
+    """No accepted row of a dataset matches a window configuration's kinds, split and categories."""
+
+
 @dataclass(frozen=True)
 class RowRef:
     """Where one eligible sequence row lives."""
@@ -167,10 +171,13 @@ class WindowDataset(torch.utils.data.Dataset):
     ``start``, ``frames`` (real frames in the window)."""
 
     def __init__(self, location: str | os.PathLike, config: WindowConfig = WindowConfig(),
-                 normaliser: Normaliser | None = None):
+                 normaliser: Normaliser | None = None, shorter: bool = False):
         """``normaliser``: the one to use (a validation set takes its training set's; its layout
         must be ``config.joints``); default: from ``stats.json`` for ``frame: world`` with ``joints:
-        positions``, else measured on this set's windows."""
+        positions``, else measured on this set's windows. ``shorter``: every selected sequence may
+        be shorter than ``config.length`` (each padded, as any shorter one is: a validation set at
+        its training set's window); else a window longer than all of them is a configuration error.
+        Raises :class:`NoRowsError` when no accepted row is selected."""
         self.location = str(location)
         self.config = config
         ds = Dataset.open(self.location)
@@ -180,7 +187,7 @@ class WindowDataset(torch.utils.data.Dataset):
             raise DatasetError("stats.json", "stale: written for another lock (the build was interrupted while committing)")
         self.lock_sha256 = ds.lock_sha256
         self._files = ds.files("sequences")
-        self.rows = self._index(ds)
+        self.rows = self._index(ds, shorter)
         self.bps, self.points = self._objects(ds)
         self._plan: _Plan | None = None
         self._open: dict[int, object] = {}
@@ -228,7 +235,7 @@ class WindowDataset(torch.utils.data.Dataset):
 
     # ------------------------------------------------------------------ index
 
-    def _index(self, ds: Dataset) -> list[RowRef]:
+    def _index(self, ds: Dataset, shorter: bool) -> list[RowRef]:
         cfg = self.config
         rows: list[RowRef] = []
         for f, entry in enumerate(self._files):
@@ -252,10 +259,10 @@ class WindowDataset(torch.utils.data.Dataset):
                 g = int(group_of[i])
                 rows.append(RowRef(f, g, i - int(first[g]), ids[i], int(frames[i]), kind[i] == "augmented"))
         if not rows:
-            raise ValueError(f"data: no accepted {cfg.kinds} rows in {self.location} with split {cfg.split!r}"
+            raise NoRowsError(f"data: no accepted {cfg.kinds} rows in {self.location} with split {cfg.split!r}"
                              + (f" and categories {list(cfg.categories)}" if cfg.categories else ""))
         longest = max(r.num_frames for r in rows)
-        if cfg.length > longest:
+        if cfg.length > longest and not shorter:
             raise ValueError(f"data.length: {cfg.length} frames is longer than every selected sequence "
                              f"(the longest has {longest}; give a window of at most {longest} frames, "
                              f"e.g. --config with data: {{length: {longest}}})")

@@ -58,7 +58,7 @@ import torch
 
 from light_model.checkpoint import CHECKPOINT, newest_checkpoint, write_checkpoint
 from light_model.config import OptimConfig, TrainConfig, config_differences, config_from_dict, train_config, with_overrides
-from light_model.data import ResumableBatchSampler, ResumableSampler, WindowDataset
+from light_model.data import NoRowsError, ResumableBatchSampler, ResumableSampler, WindowDataset
 from light_model.device import pick_device
 from light_model.frame import FRAME, MODALITIES, feature_levels
 from light_model.loss import denoising_weight, losses
@@ -303,8 +303,8 @@ class Trainer:
         cfg = replace(self.config.data, kinds="source", augmented_share=None, rank=0, world_size=1)
         for name in (("val", "test") if split == "auto" else (split,)):
             try:
-                return WindowDataset(dataset, replace(cfg, split=name), self.train_data.normaliser)
-            except ValueError as exc:
+                return WindowDataset(dataset, replace(cfg, split=name), self.train_data.normaliser, shorter=True)
+            except NoRowsError as exc:
                 if split != "auto":
                     raise ValueError(f"run.val_split: {exc}") from None
         self.say("validation: off (the dataset has no val or test rows)")
