@@ -2,10 +2,10 @@
 # alone (separate body / hand / object tokens against one merged human token, both on source +
 # augmented rows) with three seeds, with the dataset and evaluator recipes of ablate-cpu-claims.yaml
 # (a copy of that run's dataset in this output folder is reused, item by item). Two
-# configurations instead of three give each model 800 steps in the hour (README, "Evaluating a
-# model": 46.0 min from nothing, 2026-12-21; five of the six models at their plateau, the
-# comparison in the paper's direction but undecided: R@3 +1.4 pooled seed sd; at 600 steps it
-# was +4.5 sd, confirmed, with five of six models short of their plateau).
+# configurations instead of three give each model 1,000 steps in the hour (README, "Evaluating a
+# model": 57.6 min from nothing, 2026-12-25, all six models at their plateau; separate against
+# merged R@3 0.497 +- 0.061 against 0.427 +- 0.103, +0.8 pooled seed sd, undecided. At 800 steps
+# (2026-12-21, 46.0 min on a faster machine) five of the six were at their plateau, R@3 +1.4 sd).
 name: ablate-cpu-tokens
 output: ../out/ablate-cpu-tokens      # relative to this file
 comparisons: [tokens]                 # two configurations x three seeds
@@ -45,7 +45,7 @@ dataset:                       # a dataset recipe (as demo.yaml) without name, o
     mean_ch_f1: {warn: 0.95, fail: null}
 train:
   preset: cpu                  # the tiny model with the plausible-sample recipe (README)
-  steps: 800                   # per model; the cosine decay ends there
+  steps: 1000                  # per model; the cosine decay ends there
   seeds: [0, 1, 2]             # three seeds: the spread that decides what a difference means
 evaluator:
   preset: tiny
