@@ -28,7 +28,8 @@ still run; those not begun by --deadline-s are marked skipped):
   sequence is shorter (the demo's longest has 269 frames), at the longest sequence: steps/s (the
   median of the trainer's own windows/s over its log intervals, divided by the batch), peak
   memory, utilisation, the loss and learning rate at the first and last log (the paper's warm-up
-  is 2,500 steps, so a short run stays in it), validation where a val or test row is that long;
+  is 2,500 steps, so a short run stays in it), validation (at step 0 and at its last step
+  when it is not stopped by its budget) on the val or test rows, padded to the window;
 - sample: the bf16 run's checkpoint read on the CPU and on the GPU, the same seeds sampled on both
   (LIGHT, the paper's guidance, 20 DDIM steps, 120 frames) and compared, and a batch of
   --sample-batch samples of the trainer's window timed at 50 DDIM steps on the GPU.
@@ -178,7 +179,7 @@ def _train_phase(name, dataset, run_dir, config, budget_s, device):
            "loss_first_log": train_rows[0]["loss"] if train_rows else None,
            "loss_last_log": train_rows[-1]["loss"] if train_rows else None,
            "lr_last_log": train_rows[-1]["lr"] if train_rows else None,  # the paper's warm-up is 2,500 steps
-           "validation_x0": [(v["step"], v["x0"], v.get("ema_x0")) for v in vals] or "off (no val/test row this long)"}
+           "validation_x0": [(v["step"], v["x0"], v.get("ema_x0")) for v in vals] or "off (no val or test rows)"}
     out["steps_per_s"] = out["windows_per_s_median"] / B if rates else None
     if device.type == "cuda":
         out["max_memory_allocated_gib"] = torch.cuda.max_memory_allocated(device) / 2**30

@@ -2,8 +2,8 @@
 # comparison alone (separate tokens trained on source + augmented rows against source rows only,
 # judged on the test rows of unseen objects of seen categories and of unseen categories) with three
 # seeds, with the dataset and evaluator recipes of ablate-cpu-claims.yaml (a copy of that run's
-# dataset in this output folder is reused, item by item). Two configurations, 800 steps each, as
-# ablate-cpu-tokens.yaml. Measured 2026-12-22 (README, "Evaluating a model"): 44.9 min from a copy
+# dataset in this output folder is reused, item by item). Two configurations, 800 steps each (as
+# ablate-cpu-tokens.yaml then; it now trains 1,000). Measured 2026-12-22 (README, "Evaluating a model"): 44.9 min from a copy
 # of the tokens run's dataset, all six models at their plateau, both subsets undecided.
 name: ablate-cpu-augmentation
 output: ../out/ablate-cpu-augmentation   # relative to this file

@@ -5,7 +5,8 @@
 # configurations instead of three give each model 1,000 steps in the hour (README, "Evaluating a
 # model": 57.6 min from nothing, 2026-12-25, all six models at their plateau; separate against
 # merged R@3 0.497 +- 0.061 against 0.427 +- 0.103, +0.8 pooled seed sd, undecided. At 800 steps
-# (2026-12-21, 46.0 min on a faster machine) five of the six were at their plateau, R@3 +1.4 sd).
+# (2026-12-21, 46.0 min, validating every 100 steps instead of 50) five of the six were at their
+# plateau, R@3 +1.4 sd).
 name: ablate-cpu-tokens
 output: ../out/ablate-cpu-tokens      # relative to this file
 comparisons: [tokens]                 # two configurations x three seeds

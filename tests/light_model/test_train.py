@@ -796,6 +796,11 @@ def test_validation_runs_with_a_window_longer_than_every_validation_row(tiny_dat
     """The tiny set's one test row has 228 frames and its training rows up to 269: a 240-frame
     window pads the test row as any shorter row is padded. Validation used to be switched off, with
     "the dataset has no val or test rows" as the reason."""
+    from light_model.data import WindowConfig, WindowDataset
+
+    def lengths(split):
+        return [r.num_frames for r in WindowDataset(tiny_dataset, WindowConfig(length=2, kinds="source", split=split)).rows]
+    assert max(lengths("test")) < 240 <= max(lengths("train"))  # else this test checks nothing
     said = []
     cfg = train_config("tiny", _short(data={"length": 240}, run={"val_every": 1}))
     train(tiny_dataset, tmp_path / "run", cfg, steps=2, say=said.append)
@@ -803,7 +808,7 @@ def test_validation_runs_with_a_window_longer_than_every_validation_row(tiny_dat
     val = [r for r in log if r["kind"] == "validation"]
     assert [r["step"] for r in val] == [0, 1, 2] and all(np.isfinite(r["x0"]) and r["x0"] > 0 for r in val)
     assert not any("validation: off" in m for m in said), said
-    # a split with no rows named by hand is still an error naming it; 'auto' without val or test rows is off
+    # a split with no rows named by hand is still an error naming it
     with pytest.raises(ValueError, match="run.val_split: data: no accepted source rows .* split 'val'"):
         train(tiny_dataset, tmp_path / "named", train_config("tiny", _short(run={"val_split": "val"})),
               steps=1, say=said.append)
