@@ -724,7 +724,19 @@ def test_sigterm_finishes_the_step_writes_a_checkpoint_and_resume_goes_on_exactl
     assert _train_logs(tmp_path / "whole") == _train_logs(tmp_path / "half")
 
 
-def test_ctrl_c_twice_at_once_is_one_notice_and_after_the_grace_stops_at_once(tiny_dataset, tmp_path, monkeypatch):
+@pytest.fixture
+def default_sigint():
+    """SIGINT with Python's own handler during the test, as a terminal's Ctrl-C finds it; the
+    worker's handler put back after. The trainer leaves an ignored SIGINT ignored, and a test suite
+    started as a background job of a non-interactive shell (`cmd &` in a script) inherits SIGINT
+    ignored: this test went red that way (2026-12-25)."""
+    was = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, was)
+
+
+def test_ctrl_c_twice_at_once_is_one_notice_and_after_the_grace_stops_at_once(tiny_dataset, tmp_path, monkeypatch,
+                                                                              default_sigint):
     import light_model.train as train_module
 
     before = signal.getsignal(signal.SIGINT)
